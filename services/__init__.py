@@ -1,0 +1,3 @@
+"""rc-hil services: trajectory, position controller, disturbance, monitor, launcher."""
+
+__version__ = "0.1.0"
