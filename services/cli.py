@@ -14,6 +14,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _root() -> None:
+    """Zenoh-distributed hardware-in-the-loop repetitive control on B-spline trajectories."""
+
+
 @app.command()
 def version() -> None:
     """Print the rc-hil version."""
