@@ -1,0 +1,220 @@
+"""Zenoh key-expressions of rc-hil: the only place key strings are built or parsed.
+
+Every key lives under ``hil/{rig}/``; see the package docstring of :mod:`protocols` for the full table.
+Names that become one chunk of a key (rig, axis, service) are validated so that a typo cannot turn a key
+into a wildcard (``*``, ``**``), a verbatim chunk (``$*``), or add a chunk (``/``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+__all__ = [
+    "DEFAULT_RIG",
+    "KEY_ROOT",
+    "Axis",
+    "KeyKind",
+    "ParsedKey",
+    "RigKeys",
+    "parse_key",
+    "validate_name",
+]
+
+KEY_ROOT = "hil"
+DEFAULT_RIG = "bench"
+
+# Characters with a meaning in Zenoh key-expressions or selectors: chunk separator, wildcards, verbatim
+# chunks ($*), and the characters Zenoh reserves ('#', '?' start fragments and parameters of a selector).
+_FORBIDDEN_CHARS = frozenset("/*$#?")
+_MAX_NAME_LEN = 64
+
+
+class Axis(StrEnum):
+    """The two axes of the bench: ``A`` is position-controlled, ``B`` is the load motor."""
+
+    A = "A"
+    B = "B"
+
+
+class KeyKind(StrEnum):
+    """What a key carries; the value is the last chunk of the key."""
+
+    FEEDBACK = "feedback"
+    COMMAND = "command"
+    SETPOINT = "setpoint"
+    KNOT = "knot"
+    CYCLE = "cycle"
+    HEALTH = "health"
+
+
+# The chunk between rig and axis for each per-axis kind.
+_AXIS_GROUP = {
+    KeyKind.FEEDBACK: "drive",
+    KeyKind.COMMAND: "drive",
+    KeyKind.SETPOINT: "trajectory",
+    KeyKind.KNOT: "trajectory",
+    KeyKind.CYCLE: "trajectory",
+}
+
+
+def validate_name(value: object, parameter: str) -> str:
+    """Check that ``value`` can be used as one chunk of a key-expression.
+
+    Parameters
+    ----------
+    value
+        The candidate rig, service or axis name.
+    parameter
+        The parameter name quoted in the error message (``"rig"``, ``"service"``, ...).
+
+    Returns
+    -------
+    str
+        ``value`` unchanged.
+
+    Raises
+    ------
+    ValueError
+        If ``value`` is not a string, is empty or longer than 64 characters, has surrounding whitespace,
+        or contains one of ``/ * $ # ?``.
+    """
+    if not isinstance(value, str):
+        raise ValueError(f"{parameter} must be a string, got {type(value).__name__} {value!r}")
+    if not value:
+        raise ValueError(f"{parameter} must not be empty")
+    if len(value) > _MAX_NAME_LEN:
+        raise ValueError(f"{parameter} must be at most {_MAX_NAME_LEN} characters, got {len(value)}")
+    if value != value.strip():
+        raise ValueError(f"{parameter} must not start or end with whitespace, got {value!r}")
+    bad = sorted(set(value) & _FORBIDDEN_CHARS)
+    if bad:
+        raise ValueError(
+            f"{parameter} {value!r} contains {' '.join(repr(c) for c in bad)}; "
+            "'/', '*', '$', '#' and '?' are not allowed in a key chunk"
+        )
+    return value
+
+
+def _axis(axis: object) -> Axis:
+    """Return ``axis`` as an :class:`Axis` or raise a ValueError naming the parameter."""
+    if isinstance(axis, Axis):
+        return axis
+    if isinstance(axis, str):
+        try:
+            return Axis(axis)
+        except ValueError:
+            pass
+    names = ", ".join(a.value for a in Axis)
+    raise ValueError(f"axis must be one of {names}, got {axis!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class RigKeys:
+    """Key-expression builder for one rig.
+
+    Parameters
+    ----------
+    rig
+        Rig name, one key chunk (default ``"bench"``).
+
+    Examples
+    --------
+    >>> RigKeys().feedback(Axis.A)
+    'hil/bench/drive/A/feedback'
+    """
+
+    rig: str = DEFAULT_RIG
+
+    def __post_init__(self) -> None:
+        validate_name(self.rig, "rig")
+
+    @property
+    def prefix(self) -> str:
+        """``hil/{rig}``."""
+        return f"{KEY_ROOT}/{self.rig}"
+
+    def _axis_key(self, kind: KeyKind, axis: Axis | str) -> str:
+        return f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[kind]}/{_axis(axis).value}/{kind.value}"
+
+    def feedback(self, axis: Axis | str) -> str:
+        """``hil/{rig}/drive/{axis}/feedback``: drive -> controllers, every Ts."""
+        return self._axis_key(KeyKind.FEEDBACK, axis)
+
+    def command(self, axis: Axis | str) -> str:
+        """``hil/{rig}/drive/{axis}/command``: controller -> drive, every Ts."""
+        return self._axis_key(KeyKind.COMMAND, axis)
+
+    def setpoint(self, axis: Axis | str) -> str:
+        """``hil/{rig}/trajectory/{axis}/setpoint``: trajectory service -> position controller."""
+        return self._axis_key(KeyKind.SETPOINT, axis)
+
+    def knot(self, axis: Axis | str) -> str:
+        """``hil/{rig}/trajectory/{axis}/knot``: one frame per knot (via-point)."""
+        return self._axis_key(KeyKind.KNOT, axis)
+
+    def cycle(self, axis: Axis | str) -> str:
+        """``hil/{rig}/trajectory/{axis}/cycle``: one frame per trajectory period."""
+        return self._axis_key(KeyKind.CYCLE, axis)
+
+    def health(self, service: str) -> str:
+        """``hil/{rig}/service/{service}/health``: liveliness token and periodic status frame."""
+        validate_name(service, "service")
+        return f"{KEY_ROOT}/{self.rig}/service/{service}/health"
+
+    def all_health(self) -> str:
+        """``hil/{rig}/service/*/health``: every service's health key (liveliness queries)."""
+        return f"{KEY_ROOT}/{self.rig}/service/*/health"
+
+    def everything(self) -> str:
+        """``hil/{rig}/**``: what the monitor subscribes to."""
+        return f"{KEY_ROOT}/{self.rig}/**"
+
+
+@dataclass(frozen=True, slots=True)
+class ParsedKey:
+    """A concrete key split into its parts; ``axis`` or ``service`` is ``None`` where not applicable."""
+
+    rig: str
+    kind: KeyKind
+    axis: Axis | None = None
+    service: str | None = None
+
+
+def parse_key(key: str) -> ParsedKey:
+    """Split a concrete rc-hil key (no wildcards) into rig, kind and axis or service.
+
+    Parameters
+    ----------
+    key
+        A key such as ``"hil/bench/drive/A/feedback"``.
+
+    Returns
+    -------
+    ParsedKey
+
+    Raises
+    ------
+    ValueError
+        If ``key`` is not one of the rc-hil keys; the message says which chunk is wrong.
+    """
+    if not isinstance(key, str):
+        raise ValueError(f"key must be a string, got {type(key).__name__} {key!r}")
+    chunks = key.split("/")
+    if len(chunks) != 5 or chunks[0] != KEY_ROOT:
+        raise ValueError(f"key {key!r} is not of the form '{KEY_ROOT}/<rig>/<group>/<name>/<kind>'")
+    _, rig, group, name, last = chunks
+    validate_name(rig, "rig")
+    try:
+        kind = KeyKind(last)
+    except ValueError:
+        kinds = ", ".join(k.value for k in KeyKind)
+        raise ValueError(f"key {key!r}: last chunk {last!r} is not one of {kinds}") from None
+    if kind is KeyKind.HEALTH:
+        if group != "service":
+            raise ValueError(f"key {key!r}: a health key must be '{KEY_ROOT}/<rig>/service/<name>/health'")
+        return ParsedKey(rig=rig, kind=kind, service=validate_name(name, "service"))
+    expected = _AXIS_GROUP[kind]
+    if group != expected:
+        raise ValueError(f"key {key!r}: a {kind.value} key must have {expected!r} as third chunk")
+    return ParsedKey(rig=rig, kind=kind, axis=_axis(name))

@@ -1,0 +1,226 @@
+"""Frame round trips, validation errors naming the field, and hypothesis properties over every frame type."""
+
+import contextlib
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocols import (
+    SCHEMA_VERSION,
+    ControlWord,
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    EncoderScale,
+    ErrorCode,
+    Frame,
+    FrameType,
+    HealthFrame,
+    HealthStatus,
+    KnotFrame,
+    ProtocolError,
+    Setpoint,
+    StatusWord,
+    decode_any,
+)
+
+U16 = st.integers(0, 2**16 - 1)
+U32 = st.integers(0, 2**32 - 1)
+U64 = st.integers(0, 2**64 - 1)
+I32 = st.integers(-(2**31), 2**31 - 1)
+F64 = st.floats(allow_nan=False, allow_infinity=False)
+NAME = st.text(min_size=1, max_size=20)
+
+FRAMES: dict[type[Frame], st.SearchStrategy[Any]] = {
+    DriveFeedback: st.builds(
+        DriveFeedback, U32, U64, U16, st.sampled_from(list(DriveState)), U16, U16, I32, I32, I32
+    ),
+    DriveCommand: st.builds(DriveCommand, U32, U16, I32, st.none() | I32),
+    Setpoint: st.builds(Setpoint, U32, F64, F64, U32, st.booleans()),
+    KnotFrame: st.builds(
+        KnotFrame, U32, U32, U32, F64, F64, F64, st.integers(-1, 2**31 - 1), F64, F64, st.booleans()
+    ),
+    CycleFrame: st.builds(CycleFrame, U32, F64, F64, F64, st.booleans(), st.booleans(), st.text(max_size=50)),
+    HealthFrame: st.builds(
+        HealthFrame,
+        NAME,
+        U32,
+        U64,
+        st.sampled_from(list(HealthStatus)),
+        st.dictionaries(NAME, U64, max_size=8),
+        st.dictionaries(NAME, F64, max_size=8),
+    ),
+}
+
+
+def feedback(**changes: Any) -> DriveFeedback:
+    values: dict[str, Any] = dict(
+        seq=7,
+        timestamp_ns=1_000_000,
+        status_word=int(StatusWord.OPERATION_ENABLED | StatusWord.VOLTAGE_ENABLED),
+        state=DriveState.OPERATION_ENABLED,
+        warn_word=0,
+        error_code=ErrorCode.NONE,
+        position_counts=-12_345,
+        current_ma=250,
+        demand_current_ma=260,
+    )
+    values.update(changes)
+    return DriveFeedback(**values)
+
+
+def wire(frame_type: int, *fields: Any, version: int = SCHEMA_VERSION) -> bytes:
+    return msgpack.packb([version, frame_type, *fields])
+
+
+@pytest.mark.parametrize("cls", list(FRAMES))
+@given(data=st.data())
+@settings(max_examples=60, deadline=None)
+def test_round_trip_every_frame_type(cls: type[Frame], data: st.DataObject) -> None:
+    frame = data.draw(FRAMES[cls])
+    encoded = frame.encode()
+    assert cls.decode(encoded) == frame
+    assert decode_any(encoded) == frame
+    assert type(decode_any(encoded)) is cls
+
+
+@given(st.binary(max_size=200))
+@settings(max_examples=500, deadline=None)
+def test_arbitrary_bytes_only_raise_protocol_error(data: bytes) -> None:
+    try:
+        frame = decode_any(data)
+    except ProtocolError:
+        return
+    assert isinstance(frame, Frame)  # a valid frame by chance: it must re-encode to the same bytes
+    assert decode_any(frame.encode()) == frame
+
+
+ANY_SCALAR = st.one_of(
+    st.integers(-(2**63), 2**64 - 1), st.floats(), st.text(max_size=5), st.booleans(), st.none()
+)
+
+
+@given(st.lists(ANY_SCALAR, max_size=12))
+@settings(max_examples=300, deadline=None)
+def test_arbitrary_msgpack_arrays_with_valid_header_only_raise_protocol_error(fields: list[Any]) -> None:
+    for tag in FrameType:
+        with contextlib.suppress(ProtocolError):
+            decode_any(wire(tag, *fields))
+
+
+def test_wire_layout_is_version_tag_then_fields_in_order() -> None:
+    frame = DriveCommand(seq=3, control_word=int(ControlWord.operate()), demand_current_ma=-40)
+    assert msgpack.unpackb(frame.encode()) == [SCHEMA_VERSION, 2, 3, 0x3F, -40, None]
+    assert FrameType.DRIVE_COMMAND == 2
+
+
+def test_feedback_encode_is_compact() -> None:
+    assert len(feedback().encode()) < 40
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (wire(1, 7, 1, 0, 8, 0, 0, 0, 0, 0, version=2), "schema_version"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 0, 0, 0, version="1"), "schema_version"),  # type: ignore[arg-type]
+        (wire(99, 1), "frame_type"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 0, 0), r"DriveFeedback\.demand_current_ma: missing field"),
+        (wire(1, 7), r"DriveFeedback\.timestamp_ns: missing field"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 0, 0, 0, 0), "extra field"),
+        (wire(1, -1, 1, 0, 8, 0, 0, 0, 0, 0), r"DriveFeedback\.seq: expected an integer in"),
+        (wire(1, 2**32, 1, 0, 8, 0, 0, 0, 0, 0), r"DriveFeedback\.seq"),
+        (wire(1, 7, -1, 0, 8, 0, 0, 0, 0, 0), r"DriveFeedback\.timestamp_ns"),
+        (wire(1, 7, 1, 2**16, 8, 0, 0, 0, 0, 0), r"DriveFeedback\.status_word"),
+        (wire(1, 7, 1, 0, 7, 0, 0, 0, 0, 0), r"DriveFeedback\.state: not a known value"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 2**31, 0, 0), r"DriveFeedback\.position_counts"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 1.5, 0, 0), r"DriveFeedback\.position_counts: expected an integer"),
+        (wire(1, 7, 1, 0, 8, 0, 0, True, 0, 0), r"DriveFeedback\.position_counts: expected an integer"),
+        (wire(1, 7, 1, 0, 8, 0, 0, "3", 0, 0), r"DriveFeedback\.position_counts"),
+        (wire(2, 1, 0, 0, 1.0), r"DriveCommand\.demand_position_counts"),
+        (wire(2, 1, 0, None, None), r"DriveCommand\.demand_current_ma"),
+        (wire(3, 1, math.nan, 0.0, 0, True), r"Setpoint\.position_m: expected a finite float"),
+        (wire(3, 1, 0.0, math.inf, 0, True), r"Setpoint\.velocity_m_s: expected a finite float"),
+        (wire(3, 1, "x", 0.0, 0, True), r"Setpoint\.position_m: expected a float"),
+        (wire(3, 1, 0.0, 0.0, 0, 1), r"Setpoint\.rc_active: expected a bool"),
+        (wire(4, 0, 0, 0, 0.0, 0.0, 0.0, -2, 0.0, 0.0, True), r"KnotFrame\.updated_index"),
+        (wire(5, 0, 0.0, 0.0, 0.0, True, False, 5), r"CycleFrame\.reason: expected a string"),
+        (wire(6, "svc", 1, 2, "dancing", {}, {}), r"HealthFrame\.status: expected one of"),
+        (wire(6, "svc", 1, 2, "running", {"a": -1}, {}), r"HealthFrame\.counters\['a'\]"),
+        (wire(6, "svc", 1, 2, "running", {"a": 1}, {"f": math.nan}), r"HealthFrame\.figures\['f'\]"),
+        (wire(6, "svc", 1, 2, "running", [1], {}), r"HealthFrame\.counters: expected a map"),
+        (wire(6, "svc", 1, 2, "running", {"": 1}, {}), r"HealthFrame\.counters"),
+        (b"", "not a valid msgpack"),
+        (wire(1, 7, 1, 0, 8, 0, 0, 0, 0, 0)[:-3], "not a valid msgpack"),
+        (msgpack.packb({"seq": 1}), "expected a msgpack array"),
+        (msgpack.packb([1]), "fewer than 2"),
+        (b"\xc1", "not a valid msgpack"),
+        (b"\xdd\xff\xff\xff\xff", "not a valid msgpack"),  # array header claiming 2**32-1 elements
+    ],
+)
+def test_decode_errors_name_the_field(data: bytes, match: str) -> None:
+    with pytest.raises(ProtocolError, match=match):
+        decode_any(data)
+
+
+def test_decode_checks_the_tag_of_the_requested_class() -> None:
+    with pytest.raises(ProtocolError, match="frame_type: expected 3"):
+        Setpoint.decode(feedback().encode())
+
+
+def test_decode_rejects_non_bytes_and_oversized_payloads() -> None:
+    with pytest.raises(ProtocolError, match="expected bytes"):
+        decode_any("not bytes")  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match="limit"):
+        decode_any(b"\x00" * 70_000)
+
+
+def test_construction_validates_like_decoding() -> None:
+    with pytest.raises(ProtocolError, match=r"Setpoint\.position_m: expected a finite float"):
+        Setpoint(sample=0, position_m=math.nan, velocity_m_s=0.0, cycle=0, rc_active=False)
+    with pytest.raises(ProtocolError, match=r"DriveFeedback\.seq"):
+        feedback(seq=-1)
+    with pytest.raises(ProtocolError, match=r"DriveCommand\.control_word: expected an integer"):
+        DriveCommand(seq=0, control_word=1.0, demand_current_ma=0)  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match=r"DriveCommand\.demand_current_ma: expected an integer"):
+        DriveCommand(seq=0, control_word=0, demand_current_ma=None)  # type: ignore[arg-type]
+
+
+def test_numpy_scalars_are_normalised_to_python_types() -> None:
+    sp = Setpoint(sample=np.uint32(4), position_m=np.float32(0.5), velocity_m_s=1, cycle=0, rc_active=True)
+    assert type(sp.sample) is int and type(sp.position_m) is float and type(sp.velocity_m_s) is float
+    assert Setpoint.decode(sp.encode()) == sp
+    health = HealthFrame("svc", 1, 2, HealthStatus.RUNNING, {"n": np.int64(3)}, {"lat_us": np.float64(2.5)})
+    assert type(health.status) is str and type(health.counters["n"]) is int
+    assert HealthFrame.decode(health.encode()) == health
+
+
+def test_integer_on_the_wire_is_accepted_for_a_float_field() -> None:
+    assert Setpoint.decode(wire(3, 1, 0, 2, 0, False)).position_m == 0.0
+
+
+def test_linmot_bits_are_documented_positions() -> None:
+    assert ControlWord.SWITCH_ON == 1 and ControlWord.ERROR_ACKNOWLEDGE == 0x80
+    assert ControlWord.QUICK_STOP_N == 0x04 and ControlWord.ENABLE_OPERATION == 0x08
+    assert StatusWord.OPERATION_ENABLED == 1 and StatusWord.ERROR == 0x08 and StatusWord.FATAL_ERROR == 0x1000
+    assert DriveState.OPERATION_ENABLED == 8 and DriveState.ERROR == 4
+
+
+def test_encoder_scale_converts_with_the_given_scale() -> None:
+    scale = EncoderScale(metres_per_count=1e-6)
+    assert scale.to_counts(0.0123456) == 12346
+    assert scale.to_metres(12346) == pytest.approx(0.012346, rel=1e-15)
+    assert EncoderScale(metres_per_count=5e-7).to_counts(0.001) == 2000
+    with pytest.raises(ValueError, match="metres_per_count"):
+        EncoderScale(metres_per_count=0.0)
+    with pytest.raises(ValueError, match="metres_per_count"):
+        EncoderScale(metres_per_count=math.nan)
+    with pytest.raises(ValueError, match="position_m"):
+        scale.to_counts(3000.0)
+    with pytest.raises(ValueError, match="position_m"):
+        scale.to_counts(math.inf)

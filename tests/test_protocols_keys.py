@@ -1,0 +1,75 @@
+"""Key-expression builders and parser: exact strings, round trips, and clear errors on bad names."""
+
+import pytest
+
+from protocols import Axis, KeyKind, ParsedKey, RigKeys, parse_key, validate_name
+
+
+def test_keys_match_the_documented_layout() -> None:
+    keys = RigKeys("bench")
+    assert keys.feedback(Axis.A) == "hil/bench/drive/A/feedback"
+    assert keys.command("B") == "hil/bench/drive/B/command"
+    assert keys.setpoint(Axis.A) == "hil/bench/trajectory/A/setpoint"
+    assert keys.knot(Axis.A) == "hil/bench/trajectory/A/knot"
+    assert keys.cycle(Axis.B) == "hil/bench/trajectory/B/cycle"
+    assert keys.health("controller") == "hil/bench/service/controller/health"
+    assert keys.all_health() == "hil/bench/service/*/health"
+    assert keys.everything() == "hil/bench/**"
+    assert RigKeys().rig == "bench"
+
+
+@pytest.mark.parametrize("axis", list(Axis))
+@pytest.mark.parametrize("kind", ["feedback", "command", "setpoint", "knot", "cycle"])
+def test_parse_inverts_build_for_axis_keys(axis: Axis, kind: str) -> None:
+    key = getattr(RigKeys("rig-2"), kind)(axis)
+    assert parse_key(key) == ParsedKey(rig="rig-2", kind=KeyKind(kind), axis=axis)
+
+
+def test_parse_health_key() -> None:
+    assert parse_key(RigKeys("r").health("trajectory")) == ParsedKey(
+        rig="r", kind=KeyKind.HEALTH, service="trajectory"
+    )
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "a**", "$*", "x#", "q?", " pad", 3, None])
+def test_bad_rig_raises_naming_rig(bad: object) -> None:
+    with pytest.raises(ValueError, match=r"^rig"):
+        RigKeys(bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "$x", "x#y", "?"])
+def test_bad_service_raises_naming_service(bad: str) -> None:
+    with pytest.raises(ValueError, match=r"^service"):
+        RigKeys().health(bad)
+
+
+@pytest.mark.parametrize("bad", ["C", "a", "", "A/", "*", 1])
+def test_bad_axis_raises_naming_axis(bad: object) -> None:
+    with pytest.raises(ValueError, match=r"^axis"):
+        RigKeys().feedback(bad)  # type: ignore[arg-type]
+
+
+def test_validate_name_names_the_parameter() -> None:
+    assert validate_name("ok_name-1", "thing") == "ok_name-1"
+    with pytest.raises(ValueError, match="thing must not be empty"):
+        validate_name("", "thing")
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "hil/bench/drive/A",
+        "hil/bench/drive/A/feedback/extra",
+        "foo/bench/drive/A/feedback",
+        "hil/bench/drive/C/feedback",
+        "hil/bench/trajectory/A/feedback",
+        "hil/bench/drive/A/setpoint",
+        "hil/bench/drive/A/speed",
+        "hil/bench/drive/ctl/health",
+        "hil/*/drive/A/feedback",
+        "hil/bench/service/*/health",
+    ],
+)
+def test_parse_rejects_malformed_keys(key: str) -> None:
+    with pytest.raises(ValueError):
+        parse_key(key)
