@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
+from protocols import router as zenoh_router
+from protocols.node import CheckConfigOption, print_config
 from services import __version__
 
 app = typer.Typer(
@@ -23,6 +27,25 @@ def _root() -> None:
 def version() -> None:
     """Print the rc-hil version."""
     typer.echo(__version__)
+
+
+@app.command()
+def router(
+    listen: Annotated[
+        list[str] | None,
+        typer.Option("--listen", help="Endpoint to listen on (repeatable); default tcp/127.0.0.1:7447."),
+    ] = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Run the embedded Zenoh router (router mode, in Python) until SIGINT/SIGTERM."""
+    try:
+        settings = zenoh_router.RouterSettings.from_cli(listen)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(settings.to_dict())
+        return
+    raise typer.Exit(zenoh_router.main(settings))
 
 
 def main() -> None:

@@ -1,0 +1,368 @@
+"""The bus seam: what a node needs from the middleware, and an in-memory implementation.
+
+A node talks to a :class:`Bus`: it declares publishers on keys (with a :class:`StreamClass` that picks the
+QoS), reads one FIFO :class:`Inbox` fed by several key-expressions, declares a liveliness token for itself
+and can ask which services are alive. :class:`InprocBus` implements the same semantics in memory for unit
+tests and the in-process runner; :class:`protocols.zenoh_bus.ZenohBus` implements it over one Zenoh
+session. This module never imports zenoh.
+
+Semantics both implementations share
+------------------------------------
+* ``Publisher.put`` delivers the payload to every inbox (on this bus or a peer) with a key-expression that
+  matches the key, including inboxes of the publishing bus itself.
+* An inbox delivers messages of one publisher in publication order. An inbox over several key-expressions
+  is one FIFO; a message whose key matches two of its expressions is delivered once per expression
+  (as two Zenoh subscribers would), so give an inbox non-overlapping expressions.
+* ``Inbox.recv(timeout_s)`` returns the next :class:`Message`, or ``None`` after ``timeout_s`` seconds
+  (``0`` polls, ``None`` waits until a message arrives or the inbox/bus is closed).
+* ``declare_alive(service)`` holds a liveliness token on ``hil/{rig}/service/{service}/health`` until
+  the token is undeclared or the bus is closed; ``alive_services()`` lists the services holding one.
+* ``close()`` is idempotent and ends every inbox wait; a closed bus refuses new declarations.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+from types import TracebackType
+from typing import Protocol, Self
+
+from protocols.keys import DEFAULT_RIG, KeyKind, RigKeys, parse_key
+
+__all__ = [
+    "Bus",
+    "BusClosedError",
+    "Inbox",
+    "InprocBus",
+    "InprocNetwork",
+    "Message",
+    "Publisher",
+    "StreamClass",
+    "Token",
+    "key_expr_matches",
+    "stream_class_of",
+]
+
+
+class StreamClass(Enum):
+    """QoS class of a stream (the Zenoh settings behind each are in :mod:`protocols.zenoh_bus`)."""
+
+    CONTROL = "control"
+    """Feedback, command, set-point: in the loop every Ts; express, real-time priority, never dropped."""
+    MONITOR = "monitor"
+    """Knot, cycle, health: observed by the monitor; lower priority than the control path."""
+
+
+_STREAM_OF_KIND = {
+    KeyKind.FEEDBACK: StreamClass.CONTROL,
+    KeyKind.COMMAND: StreamClass.CONTROL,
+    KeyKind.SETPOINT: StreamClass.CONTROL,
+    KeyKind.KNOT: StreamClass.MONITOR,
+    KeyKind.CYCLE: StreamClass.MONITOR,
+    KeyKind.HEALTH: StreamClass.MONITOR,
+}
+
+
+def stream_class_of(key: str) -> StreamClass:
+    """The stream class of an rc-hil key (``ValueError`` if it is not one)."""
+    return _STREAM_OF_KIND[parse_key(key).kind]
+
+
+class BusClosedError(RuntimeError):
+    """A declaration or put on a bus that was already closed."""
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One received payload and the concrete key it was published on."""
+
+    key: str
+    payload: bytes
+
+
+class Publisher(Protocol):
+    """Publishes payloads on one key."""
+
+    @property
+    def key(self) -> str: ...
+
+    def put(self, payload: bytes) -> None: ...
+
+
+class Inbox(Protocol):
+    """One FIFO of messages from one or more key-expressions."""
+
+    def recv(self, timeout_s: float | None) -> Message | None: ...
+
+    def close(self) -> None: ...
+
+
+class Token(Protocol):
+    """A liveliness token; alive until undeclared or its bus closes."""
+
+    def undeclare(self) -> None: ...
+
+
+class Bus(Protocol):
+    """What a node needs from the middleware; see the module docstring for the shared semantics."""
+
+    @property
+    def keys(self) -> RigKeys: ...
+
+    def publisher(self, key: str, stream: StreamClass) -> Publisher: ...
+
+    def inbox(self, keys: Sequence[str]) -> Inbox: ...
+
+    def declare_alive(self, service: str) -> Token: ...
+
+    def alive_services(self) -> set[str]: ...
+
+    def close(self) -> None: ...
+
+
+def _check_key_expr(expr: str, parameter: str) -> list[str]:
+    """Split a key-expression into chunks, accepting only ``*`` and ``**`` as wildcards."""
+    if not isinstance(expr, str) or not expr:
+        raise ValueError(f"{parameter} must be a non-empty key-expression string, got {expr!r}")
+    chunks = expr.split("/")
+    for chunk in chunks:
+        if not chunk:
+            raise ValueError(f"{parameter} {expr!r} has an empty chunk")
+        if chunk not in ("*", "**") and set(chunk) & set("*$#?"):
+            raise ValueError(f"{parameter} {expr!r}: chunk {chunk!r} has a wildcard or reserved character")
+    return chunks
+
+
+def key_expr_matches(expr: str, key: str) -> bool:
+    """Whether concrete ``key`` matches key-expression ``expr`` (``*`` = one chunk, ``**`` = zero or more).
+
+    This is the subset of Zenoh key-expression matching that rc-hil uses (no ``$*`` sub-chunk wildcards).
+    """
+    return _match(_check_key_expr(expr, "expr"), key.split("/"))
+
+
+def _match(pattern: Sequence[str], chunks: Sequence[str]) -> bool:
+    # Position sets of a tiny NFA: robust for any number of '**' without backtracking blow-up.
+    states = {0}
+    for chunk in chunks:
+        expanded = _close(pattern, states)
+        states = set()
+        for i in expanded:
+            if i < len(pattern):
+                if pattern[i] == "**":
+                    states.add(i)
+                elif pattern[i] == "*" or pattern[i] == chunk:
+                    states.add(i + 1)
+        if not states:
+            return False
+    return len(pattern) in _close(pattern, states)
+
+
+def _close(pattern: Sequence[str], states: set[int]) -> set[int]:
+    """Add the positions reachable by letting each ``**`` match zero chunks."""
+    out = set(states)
+    stack = list(states)
+    while stack:
+        i = stack.pop()
+        if i < len(pattern) and pattern[i] == "**" and i + 1 not in out:
+            out.add(i + 1)
+            stack.append(i + 1)
+    return out
+
+
+class _Fifo:
+    """Unbounded thread-safe FIFO with a timed ``get`` that a close wakes up."""
+
+    def __init__(self) -> None:
+        self._items: collections.deque[Message] = collections.deque()
+        self._cond = threading.Condition()
+        self.closed = False
+
+    def push(self, message: Message) -> None:
+        with self._cond:
+            if not self.closed:
+                self._items.append(message)
+                self._cond.notify()
+
+    def get(self, timeout_s: float | None) -> Message | None:
+        with self._cond:
+            if timeout_s is None:
+                while not self._items and not self.closed:
+                    self._cond.wait()
+            elif not self._items and timeout_s > 0:
+                deadline = time.monotonic() + timeout_s
+                while not self._items and not self.closed:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(remaining)
+            return self._items.popleft() if self._items else None
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+
+class InprocNetwork:
+    """Shared medium of several :class:`InprocBus` instances (one per node) in one process."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subscriptions: list[tuple[list[str], _InprocInbox]] = []
+        self._tokens: collections.Counter[str] = collections.Counter()
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        chunks = key.split("/")
+        with self._lock:
+            targets = [inbox for pattern, inbox in self._subscriptions if _match(pattern, chunks)]
+        message = Message(key, payload)
+        for inbox in targets:
+            inbox._fifo.push(message)
+
+
+class _InprocPublisher:
+    __slots__ = ("_bus", "_key", "stream")
+
+    def __init__(self, bus: InprocBus, key: str, stream: StreamClass) -> None:
+        self._bus = bus
+        self._key = key
+        self.stream = stream
+
+    @property
+    def key(self) -> str:
+        return self._key
+
+    def put(self, payload: bytes) -> None:
+        if self._bus.closed:
+            raise BusClosedError(f"put on {self._key!r} after the bus was closed")
+        if not isinstance(payload, bytes | bytearray | memoryview):
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        self._bus.network._deliver(self._key, bytes(payload))
+
+
+class _InprocInbox:
+    def __init__(self, network: InprocNetwork, patterns: list[list[str]]) -> None:
+        self._network = network
+        self._fifo = _Fifo()
+        self._entries = [(pattern, self) for pattern in patterns]
+        with network._lock:
+            network._subscriptions.extend(self._entries)
+
+    def recv(self, timeout_s: float | None) -> Message | None:
+        return self._fifo.get(timeout_s)
+
+    def close(self) -> None:
+        with self._network._lock:
+            self._network._subscriptions = [
+                entry for entry in self._network._subscriptions if entry[1] is not self
+            ]
+        self._fifo.close()
+
+
+class _InprocToken:
+    def __init__(self, network: InprocNetwork, key: str) -> None:
+        self._network = network
+        self._key = key
+        self._alive = True
+        with network._lock:
+            network._tokens[key] += 1
+
+    def undeclare(self) -> None:
+        with self._network._lock:
+            if self._alive:
+                self._alive = False
+                self._network._tokens[self._key] -= 1
+                if self._network._tokens[self._key] <= 0:
+                    del self._network._tokens[self._key]
+
+
+class InprocBus:
+    """In-memory :class:`Bus`: same semantics as the Zenoh bus, no sockets, no threads of its own.
+
+    Parameters
+    ----------
+    rig
+        Rig name used for health / liveliness keys.
+    network
+        Shared medium; pass the same :class:`InprocNetwork` to the buses of several nodes so they hear
+        each other. ``None`` creates a private one (available as :attr:`network`).
+    """
+
+    def __init__(self, rig: str = DEFAULT_RIG, network: InprocNetwork | None = None) -> None:
+        self._keys = RigKeys(rig)
+        self.network = InprocNetwork() if network is None else network
+        self.closed = False
+        self._inboxes: list[_InprocInbox] = []
+        self._tokens: list[_InprocToken] = []
+        self._lock = threading.Lock()
+
+    @property
+    def keys(self) -> RigKeys:
+        """Key builder of this bus's rig."""
+        return self._keys
+
+    def _check_open(self, what: str) -> None:
+        if self.closed:
+            raise BusClosedError(f"{what} on a closed bus")
+
+    def publisher(self, key: str, stream: StreamClass) -> _InprocPublisher:
+        """Declare a publisher on concrete ``key`` with QoS class ``stream``."""
+        self._check_open("publisher")
+        chunks = _check_key_expr(key, "key")
+        if "*" in chunks or "**" in chunks:
+            raise ValueError(f"key {key!r} must be concrete (no wildcards) to publish on")
+        if not isinstance(stream, StreamClass):
+            raise ValueError(f"stream must be a StreamClass, got {stream!r}")
+        return _InprocPublisher(self, key, stream)
+
+    def inbox(self, keys: Sequence[str]) -> _InprocInbox:
+        """One FIFO over the key-expressions ``keys``."""
+        self._check_open("inbox")
+        if isinstance(keys, str) or not keys:
+            raise ValueError(f"keys must be a non-empty sequence of key-expressions, got {keys!r}")
+        inbox = _InprocInbox(self.network, [_check_key_expr(k, "keys") for k in keys])
+        with self._lock:
+            self._inboxes.append(inbox)
+        return inbox
+
+    def declare_alive(self, service: str) -> _InprocToken:
+        """Hold a liveliness token on ``hil/{rig}/service/{service}/health``."""
+        self._check_open("declare_alive")
+        token = _InprocToken(self.network, self._keys.health(service))
+        with self._lock:
+            self._tokens.append(token)
+        return token
+
+    def alive_services(self) -> set[str]:
+        """Names of the services of this rig holding a liveliness token."""
+        self._check_open("alive_services")
+        with self.network._lock:
+            keys = list(self.network._tokens)
+        pattern = _check_key_expr(self._keys.all_health(), "key")
+        return {parse_key(k).service or "" for k in keys if _match(pattern, k.split("/"))}
+
+    def close(self) -> None:
+        """Close every inbox and token of this bus; idempotent."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            inboxes, self._inboxes = self._inboxes, []
+            tokens, self._tokens = self._tokens, []
+        for inbox in inboxes:
+            inbox.close()
+        for token in tokens:
+            token.undeclare()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

@@ -1,0 +1,378 @@
+"""Thin-shell helpers every rc-hil node uses: common CLI options, signals, bus lifetime, health.
+
+A node's main looks like::
+
+    def main(config: ControllerConfig) -> int:
+        with run_node("controller", config.node) as node:
+            inbox = node.bus.inbox([node.keys.feedback(Axis.A), node.keys.setpoint(Axis.A)])
+            command = node.bus.publisher(node.keys.command(Axis.A), StreamClass.CONTROL)
+            while not node.stop:
+                message = inbox.recv(0.1)
+                if message is None:
+                    continue
+                node.counters.add("frames_in")
+                ...
+        return 0
+
+:func:`run_node` installs SIGINT/SIGTERM handlers that set ``node.stop`` (a second signal raises
+``KeyboardInterrupt``), opens the bus (a :class:`~protocols.zenoh_bus.ZenohBus` unless one is passed in),
+declares the service's liveliness token, publishes a :class:`~protocols.frames.HealthFrame` every
+``health_period_s`` from a background thread, and on every exit path (normal end, signal, exception)
+publishes a last ``stopping`` frame, stops the thread, restores the signal handlers and closes the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
+from types import FrameType as PyFrame
+from typing import Annotated, Any
+
+import typer
+
+from protocols.bus import Bus, BusClosedError, StreamClass
+from protocols.frames import HealthFrame, HealthStatus
+from protocols.keys import DEFAULT_RIG, RigKeys, validate_name
+from protocols.session import SessionSettings, resolve_settings
+from protocols.zenoh_bus import ZenohBus
+
+__all__ = [
+    "STANDARD_COUNTERS",
+    "CheckConfigOption",
+    "ConnectOption",
+    "Counters",
+    "Figures",
+    "ListenOption",
+    "NodeContext",
+    "NodeOptions",
+    "RigOption",
+    "StopFlag",
+    "ZenohModeOption",
+    "print_config",
+    "run_node",
+    "signals_set_stop",
+]
+
+STANDARD_COUNTERS = ("frames_in", "frames_out", "rejected_frames", "late_inputs", "missing_inputs")
+
+RigOption = Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")]
+ConnectOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect",
+        help="Zenoh endpoint to connect to (repeatable). Env RC_HIL_CONNECT; default tcp/127.0.0.1:7447.",
+    ),
+]
+ListenOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--listen",
+        help="Zenoh endpoint to listen on (peer mode). Env RC_HIL_LISTEN; default tcp/127.0.0.1:0.",
+    ),
+]
+ZenohModeOption = Annotated[
+    str | None,
+    typer.Option(
+        "--zenoh-mode", help="Zenoh session mode: peer or client. Env RC_HIL_ZENOH_MODE; default peer."
+    ),
+]
+CheckConfigOption = Annotated[
+    bool,
+    typer.Option(
+        "--check-config",
+        help="Validate the configuration, print it as JSON and exit 0 without opening a session.",
+    ),
+]
+
+
+@dataclass(frozen=True, slots=True)
+class NodeOptions:
+    """The options every node shares (``--rig --connect --listen --zenoh-mode``).
+
+    ``connect`` / ``listen`` / ``zenoh_mode`` left empty fall back to the environment and then the
+    defaults of :func:`protocols.session.resolve_settings` when :meth:`session_settings` is called.
+    """
+
+    rig: str = DEFAULT_RIG
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    zenoh_mode: str | None = None
+
+    def __post_init__(self) -> None:
+        validate_name(self.rig, "rig")
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                raise ValueError(f"{name} must be a sequence of endpoints, got the string {value!r}")
+            object.__setattr__(self, name, tuple(value))
+
+    @classmethod
+    def from_cli(
+        cls,
+        rig: str = DEFAULT_RIG,
+        connect: Iterable[str] | None = None,
+        listen: Iterable[str] | None = None,
+        zenoh_mode: str | None = None,
+    ) -> NodeOptions:
+        """Build from typer option values (``None`` for an option not given) and validate the session part."""
+        options = cls(rig, tuple(connect or ()), tuple(listen or ()), zenoh_mode)
+        options.session_settings()
+        return options
+
+    @property
+    def keys(self) -> RigKeys:
+        """Key builder of this rig."""
+        return RigKeys(self.rig)
+
+    def session_settings(self, env: Mapping[str, str] | None = None) -> SessionSettings:
+        """Resolve against the environment and defaults (``ValueError`` naming the bad option)."""
+        return resolve_settings(self.connect, self.listen, self.zenoh_mode, env)
+
+    def to_dict(self, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        return {"rig": self.rig, "zenoh": self.session_settings(env).to_dict()}
+
+
+def print_config(config: Mapping[str, Any]) -> None:
+    """Print an effective configuration as indented JSON (what ``--check-config`` shows)."""
+    typer.echo(json.dumps(config, indent=2, sort_keys=True))
+
+
+class StopFlag:
+    """A thread-safe stop flag that reads as a bool: ``while not stop: ...``."""
+
+    __slots__ = ("_event", "reason")
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str = "requested") -> None:
+        """Ask the node loop to end."""
+        if not self._event.is_set():
+            self.reason = reason
+        self._event.set()
+
+    def is_set(self) -> bool:
+        """Whether a stop was requested."""
+        return self._event.is_set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Sleep until stop is requested or ``timeout_s`` passes; returns whether it is set."""
+        return self._event.wait(timeout_s)
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+
+class Counters:
+    """Named non-negative event counters of a node, safe to bump from one thread and read from another.
+
+    Parameters
+    ----------
+    extra
+        Counter names beyond :data:`STANDARD_COUNTERS`; :meth:`add` refuses undeclared names, so a typo
+        is an error instead of a silent new counter.
+    """
+
+    def __init__(self, *extra: str) -> None:
+        self._values: dict[str, int] = dict.fromkeys((*STANDARD_COUNTERS, *extra), 0)
+        self._lock = threading.Lock()
+
+    def add(self, name: str, n: int = 1) -> None:
+        """Add ``n`` (>= 0) to counter ``name``."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        with self._lock:
+            if name not in self._values:
+                raise ValueError(f"name {name!r} is not a declared counter: {sorted(self._values)}")
+            self._values[name] += n
+
+    def __getitem__(self, name: str) -> int:
+        return self._values[name]
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of all counters."""
+        with self._lock:
+            return dict(self._values)
+
+
+class Figures:
+    """Latest finite float figures of a node (latencies, jitter), published with its health."""
+
+    def __init__(self) -> None:
+        self._values: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def set(self, name: str, value: float) -> None:
+        """Set figure ``name`` (a unit-suffixed name such as ``latency_p99_us``)."""
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ValueError(f"figure {name!r} must be finite, got {value!r}")
+        with self._lock:
+            self._values[name] = value
+
+    def snapshot(self) -> dict[str, float]:
+        """A copy of all figures."""
+        with self._lock:
+            return dict(self._values)
+
+
+@dataclass
+class NodeContext:
+    """What :func:`run_node` hands the node body."""
+
+    service: str
+    bus: Bus
+    keys: RigKeys
+    stop: StopFlag
+    counters: Counters
+    figures: Figures
+    status: HealthStatus = HealthStatus.STARTING
+    _health_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _health_publisher: Any = field(default=None, repr=False)
+
+    def set_status(self, status: HealthStatus) -> None:
+        """Change the status reported in the next health frame (published at once)."""
+        self.status = HealthStatus(status)
+        self.publish_health()
+
+    def health_frame(self) -> HealthFrame:
+        """The health frame describing this node now."""
+        return HealthFrame(
+            service=self.service,
+            pid=os.getpid(),
+            timestamp_ns=time.time_ns(),
+            status=self.status,
+            counters=self.counters.snapshot(),
+            figures=self.figures.snapshot(),
+        )
+
+    def publish_health(self) -> None:
+        """Publish one health frame now (no-op once the bus is closed)."""
+        if self._health_publisher is None:
+            return
+        frame = self.health_frame().encode()
+        with self._health_lock, suppress(BusClosedError):
+            self._health_publisher.put(frame)
+
+
+def _health_loop(node: NodeContext, period_s: float, done: threading.Event) -> None:
+    while not done.wait(period_s):
+        node.publish_health()
+
+
+@contextmanager
+def signals_set_stop(stop: StopFlag) -> Iterator[None]:
+    """SIGINT/SIGTERM set ``stop``; a second one raises KeyboardInterrupt. Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: PyFrame | None) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+@contextmanager
+def run_node(
+    service: str,
+    options: NodeOptions,
+    *,
+    bus: Bus | None = None,
+    counters: Counters | None = None,
+    health_period_s: float = 0.5,
+    install_signals: bool = True,
+    stop: StopFlag | None = None,
+    open_bus: Callable[[NodeOptions], Bus] | None = None,
+) -> Iterator[NodeContext]:
+    """Run the body of node ``service`` with signals, bus, liveliness and health taken care of.
+
+    Parameters
+    ----------
+    service
+        Service name (one key chunk), e.g. ``"controller"``.
+    options
+        Shared node options (rig, Zenoh endpoints and mode).
+    bus
+        A bus to use instead of opening one (e.g. an :class:`~protocols.bus.InprocBus`); it is *not*
+        closed on exit, only this node's token and publishers end. ``None`` opens a
+        :class:`~protocols.zenoh_bus.ZenohBus` (or ``open_bus(options)``), closed on every exit path.
+    counters
+        The node's counters (:class:`Counters` with the standard names when ``None``).
+    health_period_s
+        Period of the health frames (> 0).
+    install_signals
+        Install the SIGINT/SIGTERM handlers (only possible in the main thread; ignored elsewhere).
+    stop
+        A stop flag to use (so a test or a runner can stop the node); a new one when ``None``.
+
+    Yields
+    ------
+    NodeContext
+        With ``status`` already ``running``.
+    """
+    validate_name(service, "service")
+    if not health_period_s > 0:
+        raise ValueError(f"health_period_s must be > 0, got {health_period_s!r}")
+    stop = StopFlag() if stop is None else stop
+    with signals_set_stop(stop) if install_signals else _no_signals():
+        owned = bus is None
+        if bus is None:
+            bus = open_bus(options) if open_bus is not None else _open_zenoh_bus(options)
+        done = threading.Event()
+        thread: threading.Thread | None = None
+        token = None
+        node = NodeContext(
+            service=service,
+            bus=bus,
+            keys=options.keys,
+            stop=stop,
+            counters=Counters() if counters is None else counters,
+            figures=Figures(),
+        )
+        try:
+            token = bus.declare_alive(service)
+            node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
+            node.set_status(HealthStatus.RUNNING)
+            thread = threading.Thread(
+                target=_health_loop, args=(node, health_period_s, done), name=f"{service}-health", daemon=True
+            )
+            thread.start()
+            yield node
+        finally:
+            done.set()
+            if thread is not None:
+                thread.join(timeout=2.0)
+            try:
+                node.status = HealthStatus.STOPPING
+                node.publish_health()
+                if token is not None:
+                    token.undeclare()
+            finally:
+                node._health_publisher = None
+                if owned:
+                    bus.close()
+
+
+@contextmanager
+def _no_signals() -> Iterator[None]:
+    yield
+
+
+def _open_zenoh_bus(options: NodeOptions) -> Bus:
+    return ZenohBus.open(options.session_settings(), options.rig)

@@ -1,0 +1,152 @@
+"""Zenoh session configuration from command line and environment: one function, one set of defaults.
+
+Precedence: explicit argument (CLI flag) > environment variable > embedded default.
+
+================  ==========================  =====================================================
+setting           environment                 embedded default
+================  ==========================  =====================================================
+``--connect``     ``RC_HIL_CONNECT``          ``tcp/127.0.0.1:7447`` (the embedded router); repeatable
+                  (comma-separated)
+``--listen``      ``RC_HIL_LISTEN``           peer ``tcp/127.0.0.1:0`` (loopback, free port); client none
+``--zenoh-mode``  ``RC_HIL_ZENOH_MODE``       ``peer``
+================  ==========================  =====================================================
+
+Multicast scouting is always off (discovery goes through the router, never the LAN); gossip scouting is on,
+so peers behind one router learn of each other and connect directly (with gossip off they do not see each
+other). In docker compose, where peers must reach each other across containers, pass
+``--listen tcp/0.0.0.0:0`` (or run nodes with ``--zenoh-mode client``, routed through the router).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_CONNECT",
+    "DEFAULT_PEER_LISTEN",
+    "ENV_CONNECT",
+    "ENV_LISTEN",
+    "ENV_MODE",
+    "SessionSettings",
+    "ZenohMode",
+    "resolve_settings",
+    "validate_endpoint",
+    "zenoh_config",
+]
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
+ENV_CONNECT = "RC_HIL_CONNECT"
+ENV_LISTEN = "RC_HIL_LISTEN"
+ENV_MODE = "RC_HIL_ZENOH_MODE"
+
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
+
+
+class ZenohMode(StrEnum):
+    """Zenoh session mode of a node (routers are started by :mod:`protocols.router`)."""
+
+    PEER = "peer"
+    CLIENT = "client"
+
+
+def validate_endpoint(endpoint: str, parameter: str) -> str:
+    """Check a Zenoh endpoint such as ``tcp/127.0.0.1:7447``; ``ValueError`` naming ``parameter``."""
+    if not isinstance(endpoint, str):
+        raise ValueError(f"{parameter} must be a string endpoint, got {endpoint!r}")
+    match = _ENDPOINT.match(endpoint.strip())
+    if match is None:
+        raise ValueError(
+            f"{parameter} {endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447' "
+            "(protocol tcp, udp, tls, quic, ws or unixsock-stream)"
+        )
+    protocol, address = match.groups()
+    address = address.split("#", 1)[0]  # endpoint metadata/config after '#' is Zenoh's business
+    if protocol != "unixsock-stream":
+        host_port = _HOST_PORT.match(address)
+        if host_port is None or not 0 <= int(host_port.group(2)) <= 65535:
+            raise ValueError(f"{parameter} {endpoint!r}: address must be host:port with port 0..65535")
+    return endpoint.strip()
+
+
+@dataclass(frozen=True, slots=True)
+class SessionSettings:
+    """Effective Zenoh session settings of one node."""
+
+    mode: ZenohMode
+    connect: tuple[str, ...]
+    listen: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready view (for ``--check-config``)."""
+        return {"mode": self.mode.value, "connect": list(self.connect), "listen": list(self.listen)}
+
+
+def _split_env(value: str | None) -> list[str] | None:
+    if value is None or not value.strip():
+        return None
+    return [part.strip() for part in value.split(",") if part.strip()]
+
+
+def resolve_settings(
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    mode: str | None = None,
+    env: Mapping[str, str] | None = None,
+) -> SessionSettings:
+    """Resolve CLI values, environment and defaults into :class:`SessionSettings`.
+
+    Parameters
+    ----------
+    connect, listen
+        Endpoints from ``--connect`` (repeatable) / ``--listen``; ``None`` or empty means "not given".
+    mode
+        ``"peer"`` or ``"client"`` from ``--zenoh-mode``; ``None`` means "not given".
+    env
+        Environment to read (``os.environ`` when ``None``).
+
+    Raises
+    ------
+    ValueError
+        Naming ``connect``, ``listen`` or ``mode`` for a malformed value, or ``listen`` in client mode.
+    """
+    environ = os.environ if env is None else env
+    mode_text = mode if mode is not None else environ.get(ENV_MODE) or ZenohMode.PEER.value
+    try:
+        resolved_mode = ZenohMode(str(mode_text).strip().lower())
+    except ValueError:
+        raise ValueError(f"mode must be 'peer' or 'client', got {mode_text!r}") from None
+    connect_list = list(connect) if connect else _split_env(environ.get(ENV_CONNECT)) or [DEFAULT_CONNECT]
+    listen_given = list(listen) if listen else _split_env(environ.get(ENV_LISTEN))
+    if resolved_mode is ZenohMode.CLIENT and listen_given:
+        raise ValueError(f"listen {listen_given!r} given, but a client session cannot listen; use peer mode")
+    if listen_given is None:
+        listen_given = [DEFAULT_PEER_LISTEN] if resolved_mode is ZenohMode.PEER else []
+    return SessionSettings(
+        mode=resolved_mode,
+        connect=tuple(validate_endpoint(e, "connect") for e in connect_list),
+        listen=tuple(validate_endpoint(e, "listen") for e in listen_given),
+    )
+
+
+def zenoh_config(settings: SessionSettings) -> zenoh.Config:
+    """Build the ``zenoh.Config`` of a node session: mode, endpoints, multicast off, gossip on.
+
+    A peer keeps retrying its connect endpoints in the background (the router may start after it);
+    a client fails to open if no router answers, which is the clear error a client wants.
+    """
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(settings.mode.value))
+    config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "true")
+    return config

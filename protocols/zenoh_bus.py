@@ -1,0 +1,248 @@
+"""The :class:`protocols.bus.Bus` seam over one Zenoh session.
+
+QoS per stream class (chosen on measurements, ``benchmarks/bench_protocols.py``)
+-------------------------------------------------------------------------------
+``CONTROL`` (feedback, command, set-point)
+    ``express=True`` (no batching: each frame leaves at once), ``Priority.REAL_TIME`` (own transmission
+    queue ahead of everything else), ``CongestionControl.BLOCK`` and reliable: a control frame is never
+    silently dropped. A frame that cannot be sent in time shows up as a *late* or *missed* command that
+    the emulator counts, instead of a loss that nobody sees.
+``MONITOR`` (knot, cycle, health)
+    ``Priority.DATA_LOW``, batched (``express=False``), ``CongestionControl.BLOCK``. Knot and cycle frames
+    are the experiment record the monitor writes, so losing them is a wrong result, and they are rare
+    (one per knot / period), so BLOCK cannot hold the control path up: the control path has its own
+    REAL_TIME queue. The low priority keeps them behind control frames when the link is busy.
+
+The measurements behind this (2-core box, shared, loopback, router in between, 64-byte payloads, see the
+benchmark's ``--qos`` comparison in its output) are recorded in the note of issue 3.
+
+Receiving: each inbox is one ``queue.SimpleQueue`` fed by a Zenoh callback that runs directly on the
+Zenoh network thread (``Callback(indirect=False)``): it only wraps the sample and enqueues it, so it never
+blocks the network thread, and ``recv(timeout_s)`` gets a real timeout (a Zenoh ``FifoChannel.recv`` has
+none) which a node loop needs to notice its stop flag.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+import zenoh
+
+from protocols.bus import BusClosedError, Message, StreamClass
+from protocols.keys import DEFAULT_RIG, RigKeys, parse_key
+from protocols.session import SessionSettings, zenoh_config
+
+__all__ = ["DEFAULT_QOS", "QosSettings", "ZenohBus"]
+
+
+@dataclass(frozen=True, slots=True)
+class QosSettings:
+    """Zenoh publisher QoS of one stream class."""
+
+    priority: zenoh.Priority
+    congestion_control: zenoh.CongestionControl
+    express: bool
+
+
+DEFAULT_QOS: Mapping[StreamClass, QosSettings] = {
+    StreamClass.CONTROL: QosSettings(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True),
+    StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=False),
+}
+
+_CLOSED = object()  # sentinel put into an inbox queue to wake its readers on close
+
+
+class _ZenohPublisher:
+    __slots__ = ("_bus", "_key", "_publisher", "stream")
+
+    def __init__(self, bus: ZenohBus, key: str, stream: StreamClass, publisher: zenoh.Publisher) -> None:
+        self._bus = bus
+        self._key = key
+        self._publisher = publisher
+        self.stream = stream
+
+    @property
+    def key(self) -> str:
+        return self._key
+
+    def put(self, payload: bytes) -> None:
+        if self._bus.closed:
+            raise BusClosedError(f"put on {self._key!r} after the bus was closed")
+        self._publisher.put(payload)
+
+
+class _ZenohInbox:
+    def __init__(self, session: zenoh.Session, keys: Sequence[str]) -> None:
+        self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._closed = False
+        put = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+
+        handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._subscribers = [session.declare_subscriber(key, handler) for key in keys]
+
+    def recv(self, timeout_s: float | None) -> Message | None:
+        """Next message, or ``None`` after ``timeout_s`` (``0`` polls) or once the inbox is closed."""
+        try:
+            if timeout_s is not None and timeout_s <= 0:
+                item = self._queue.get_nowait()
+            else:
+                item = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        if item is _CLOSED:
+            self._queue.put(_CLOSED)  # wake the next reader too
+            return None
+        return item  # type: ignore[return-value]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for subscriber in self._subscribers:
+            with contextlib.suppress(zenoh.ZError):  # the session may have closed first
+                subscriber.undeclare()
+        self._queue.put(_CLOSED)
+
+
+class _ZenohToken:
+    def __init__(self, token: zenoh.LivelinessToken) -> None:
+        self._token: zenoh.LivelinessToken | None = token
+
+    def undeclare(self) -> None:
+        token, self._token = self._token, None
+        if token is not None:
+            with contextlib.suppress(zenoh.ZError):  # already gone with its session
+                token.undeclare()
+
+
+class ZenohBus:
+    """:class:`protocols.bus.Bus` over one ``zenoh.Session``.
+
+    Parameters
+    ----------
+    session
+        An open session; :meth:`close` closes it (the bus owns it).
+    rig
+        Rig name for health / liveliness keys.
+    qos
+        QoS per stream class; :data:`DEFAULT_QOS` unless a benchmark compares alternatives.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        rig: str = DEFAULT_RIG,
+        qos: Mapping[StreamClass, QosSettings] = DEFAULT_QOS,
+    ) -> None:
+        self._keys = RigKeys(rig)
+        self._session = session
+        self._qos = dict(qos)
+        self._lock = threading.Lock()
+        self._inboxes: list[_ZenohInbox] = []
+        self._tokens: list[_ZenohToken] = []
+        self.closed = False
+
+    @classmethod
+    def open(
+        cls,
+        settings: SessionSettings,
+        rig: str = DEFAULT_RIG,
+        qos: Mapping[StreamClass, QosSettings] = DEFAULT_QOS,
+    ) -> ZenohBus:
+        """Open a session from :class:`protocols.session.SessionSettings` and wrap it."""
+        keys = RigKeys(rig)  # validate before opening anything
+        return cls(zenoh.open(zenoh_config(settings)), keys.rig, qos)
+
+    @property
+    def keys(self) -> RigKeys:
+        """Key builder of this bus's rig."""
+        return self._keys
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The wrapped session (for Zenoh features outside the seam)."""
+        return self._session
+
+    def _check_open(self, what: str) -> None:
+        if self.closed:
+            raise BusClosedError(f"{what} on a closed bus")
+
+    def publisher(self, key: str, stream: StreamClass) -> _ZenohPublisher:
+        """Declare a publisher on ``key`` with the QoS of ``stream``."""
+        self._check_open("publisher")
+        if not isinstance(stream, StreamClass):
+            raise ValueError(f"stream must be a StreamClass, got {stream!r}")
+        qos = self._qos[stream]
+        publisher = self._session.declare_publisher(
+            key,
+            priority=qos.priority,
+            congestion_control=qos.congestion_control,
+            express=qos.express,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        return _ZenohPublisher(self, key, stream, publisher)
+
+    def inbox(self, keys: Sequence[str]) -> _ZenohInbox:
+        """One FIFO over the key-expressions ``keys`` (one Zenoh subscriber each)."""
+        self._check_open("inbox")
+        if isinstance(keys, str) or not keys:
+            raise ValueError(f"keys must be a non-empty sequence of key-expressions, got {keys!r}")
+        inbox = _ZenohInbox(self._session, list(keys))
+        with self._lock:
+            self._inboxes.append(inbox)
+        return inbox
+
+    def declare_alive(self, service: str) -> _ZenohToken:
+        """Declare the liveliness token ``hil/{rig}/service/{service}/health``."""
+        self._check_open("declare_alive")
+        token = _ZenohToken(self._session.liveliness().declare_token(self._keys.health(service)))
+        with self._lock:
+            self._tokens.append(token)
+        return token
+
+    def alive_services(self, timeout_s: float = 1.0) -> set[str]:
+        """Services of this rig holding a liveliness token (a liveliness query, at most ``timeout_s``)."""
+        self._check_open("alive_services")
+        names: set[str] = set()
+        for reply in self._session.liveliness().get(self._keys.all_health(), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    service = parse_key(str(reply.ok.key_expr)).service
+                except ValueError:
+                    continue  # someone else's token under our prefix: not an rc-hil service
+                if service is not None:
+                    names.add(service)
+        return names
+
+    def close(self) -> None:
+        """Undeclare tokens and subscribers and close the session; idempotent."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            inboxes, self._inboxes = self._inboxes, []
+            tokens, self._tokens = self._tokens, []
+        try:
+            for token in tokens:
+                token.undeclare()
+            for inbox in inboxes:
+                inbox.close()
+        finally:
+            self._session.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
