@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
-from protocols import ControlWord, EncoderScale, StatusWord
+from protocols import EncoderScale, StatusWord
 from services.bridge.linudp import (
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
@@ -438,8 +438,3 @@ class LinUdpEndpoint:
         """Whether the drive's median round trip is longer than ``period_s``."""
         return self.link.too_slow_for(period_s)
 
-
-SAFE_CONTROL_WORD = int(
-    ControlWord.VOLTAGE_ENABLE | ControlWord.QUICK_STOP_N | ControlWord.ABORT_N | ControlWord.FREEZE_N
-)
-"""Switch-on cleared (no current can flow), all active-low stop bits released: what "safe" sends."""
