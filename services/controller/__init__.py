@@ -1,1 +1,11 @@
-"""services/controller"""
+"""Position controller of motor A: P position / PI velocity cascade step object (paper §4) and its node."""
+
+from services.controller.core import CascadeLaw as CascadeLaw
+from services.controller.core import ControllerConfig as ControllerConfig
+from services.controller.core import ControllerError as ControllerError
+from services.controller.core import PositionController as PositionController
+from services.controller.core import SetpointChoice as SetpointChoice
+from services.controller.core import SetpointSelector as SetpointSelector
+from services.controller.core import SetpointStatus as SetpointStatus
+from services.controller.core import VelocityEstimator as VelocityEstimator
+from services.controller.drive_sequencer import DriveSequencer as DriveSequencer

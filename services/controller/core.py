@@ -1,0 +1,462 @@
+"""Position controller of motor A: the velocity/position cascade that, with drive and axis, is G(z).
+
+The paper (§4) controls motor A with "a standard velocity/position cascade control scheme" at Ts = 500 µs,
+with the integral term of the position control loop disabled (footnote 1). Here, per sample k:
+
+.. math::
+
+    v^{d}_k = K_q\\,(q^{r}_k - q_k) + K_{ff}\\,\\dot q^{r}_k, \\qquad
+    i^{d}_k = \\operatorname{sat}_{I_{max}}\\Big(K_v\\,(v^{d}_k - \\hat v_k)
+        + \\tfrac{K_v T_s}{T_i}\\sum_{j\\le k} (v^{d}_j - \\hat v_j)\\Big)
+
+with :math:`q_k` the encoder position, :math:`\\hat v_k` the velocity estimated from the encoder counts by a
+backward difference and a first-order low-pass filter, :math:`K_q` the position-loop gain [1/s], :math:`K_v`
+the velocity-loop gain [A/(m/s)], :math:`T_i` the integral time (integral term off by default) and
+:math:`K_{ff}` the velocity feed-forward (0 by default). The sum stops while the output saturates
+(conditional integration, no wind-up).
+
+:class:`PositionController` is the pure step object of the service: it pairs feedback ``seq = k`` with
+``Setpoint(sample = k)`` (docs/architecture.md, "Sample timing") through :class:`SetpointSelector`, walks the
+drive's state machine with :class:`DriveSequencer`, and answers with ``DriveCommand(seq = k)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from protocols.frames import DriveCommand, DriveFeedback, DriveState, Setpoint
+from services.controller.drive_sequencer import DriveSequencer
+
+__all__ = [
+    "CascadeLaw",
+    "ControllerConfig",
+    "ControllerError",
+    "PositionController",
+    "SetpointChoice",
+    "SetpointSelector",
+    "SetpointStatus",
+    "VelocityEstimator",
+]
+
+
+class ControllerError(ValueError):
+    """An invalid controller or disturbance parameter; the message names the parameter."""
+
+
+def _require(condition: bool, name: str, message: str) -> None:
+    if not condition:
+        raise ControllerError(f"{name}: {message}")
+
+
+def _finite(value: float, name: str) -> None:
+    _require(isinstance(value, int | float) and not isinstance(value, bool), name, "must be a number")
+    _require(math.isfinite(value), name, f"must be finite, got {value!r}")
+
+
+class VelocityEstimator:
+    """Velocity from encoder counts: backward difference followed by an exact first-order low-pass.
+
+    .. math::
+
+        \\hat v_k = \\hat v_{k-1} + (1 - e^{-\\omega_f T_s})
+            \\Big(\\frac{s\\,(n_k - n_{k-1})}{T_s} - \\hat v_{k-1}\\Big)
+
+    with :math:`n_k` the counts and :math:`s` metres per count. The filter is the zero-order-hold
+    discretisation of :math:`\\omega_f/(s + \\omega_f)`.
+
+    Parameters
+    ----------
+    period_s
+        Sample period Ts.
+    metres_per_count
+        Encoder scale.
+    cutoff_rad_s
+        Filter corner :math:`\\omega_f`; ``math.inf`` gives the raw difference.
+    """
+
+    def __init__(self, period_s: float, metres_per_count: float, cutoff_rad_s: float) -> None:
+        _require(period_s > 0.0, "period_s", "must be > 0")
+        _require(metres_per_count > 0.0, "metres_per_count", "must be > 0")
+        _require(cutoff_rad_s > 0.0, "velocity_filter_cutoff_rad_s", "must be > 0")
+        self._m_per_count_per_s = metres_per_count / period_s
+        self._alpha = 1.0 if math.isinf(cutoff_rad_s) else -math.expm1(-cutoff_rad_s * period_s)
+        self._last_counts: int | None = None
+        self.velocity_m_s = 0.0
+
+    def update(self, position_counts: int) -> float:
+        """Take the counts of sample k and return :math:`\\hat v_k` in m/s (0 at the first sample)."""
+        if self._last_counts is not None:
+            raw = (position_counts - self._last_counts) * self._m_per_count_per_s
+            self.velocity_m_s += self._alpha * (raw - self.velocity_m_s)
+        self._last_counts = position_counts
+        return self.velocity_m_s
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and limits of the position controller (motor A).
+
+    The defaults were tuned on the default emulated bench (``plant_emulator.config``: 1 kg, 17 N/A, 1 kHz
+    current loop) with the default spring-damper load on motor B, so that the controlled plant set-point
+    → position has a -3 dB bandwidth of about 63 rad/s as in the paper (§4); see
+    :mod:`services.controller.frequency_response` and ``tests/test_controller_tuning.py``.
+
+    Parameters
+    ----------
+    period_ns
+        Sample period Ts (paper: 500 µs).
+    metres_per_count
+        Encoder scale of drive A (1 µm per count: 1e-6), as in ``protocols.EncoderScale``.
+    position_gain_1_s
+        :math:`K_q`, velocity demand per metre of position error [1/s].
+    velocity_gain_a_s_per_m
+        :math:`K_v`, current per m/s of velocity error [A·s/m].
+    integral_enabled
+        Integral term of the velocity PI; off by default (paper, footnote 1).
+    integral_time_s
+        :math:`T_i` of the PI, used only when ``integral_enabled``.
+    velocity_feedforward
+        :math:`K_{ff}` in [0, 1]: fraction of the set-point velocity added to the velocity demand (0: off).
+    velocity_filter_cutoff_rad_s
+        Corner of the first-order filter on the differenced encoder velocity.
+    current_limit_ma
+        Symmetric limit of the demand current (at most the drive's peak current).
+    setpoint_timeout_samples
+        Samples without any new set-point after which the trajectory stream counts as lost and the drive
+        is quick-stopped (the newest set-point is held until then).
+    """
+
+    period_ns: int = 500_000
+    metres_per_count: float = 1.0e-6
+    position_gain_1_s: float = 86.0
+    velocity_gain_a_s_per_m: float = 10.0
+    integral_enabled: bool = False
+    integral_time_s: float = 0.02
+    velocity_feedforward: float = 0.0
+    velocity_filter_cutoff_rad_s: float = 2000.0
+    current_limit_ma: int = 8000
+    setpoint_timeout_samples: int = 200
+
+    def __post_init__(self) -> None:
+        _require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
+        for name in (
+            "metres_per_count",
+            "position_gain_1_s",
+            "velocity_gain_a_s_per_m",
+            "integral_time_s",
+            "velocity_feedforward",
+        ):
+            _finite(getattr(self, name), name)
+        _require(self.metres_per_count > 0.0, "metres_per_count", "must be > 0")
+        _require(self.position_gain_1_s >= 0.0, "position_gain_1_s", "must be >= 0")
+        _require(self.velocity_gain_a_s_per_m > 0.0, "velocity_gain_a_s_per_m", "must be > 0")
+        _require(self.integral_time_s > 0.0, "integral_time_s", "must be > 0")
+        _require(type(self.integral_enabled) is bool, "integral_enabled", "must be a bool")
+        _require(0.0 <= self.velocity_feedforward <= 1.0, "velocity_feedforward", "must be in [0, 1]")
+        _require(
+            isinstance(self.velocity_filter_cutoff_rad_s, int | float)
+            and not math.isnan(self.velocity_filter_cutoff_rad_s)
+            and self.velocity_filter_cutoff_rad_s > 0.0,
+            "velocity_filter_cutoff_rad_s",
+            "must be > 0 (inf: no filter)",
+        )
+        _require(
+            type(self.current_limit_ma) is int and self.current_limit_ma > 0,
+            "current_limit_ma",
+            "must be an integer > 0",
+        )
+        _require(
+            type(self.setpoint_timeout_samples) is int and self.setpoint_timeout_samples >= 1,
+            "setpoint_timeout_samples",
+            "must be an integer >= 1",
+        )
+
+    @property
+    def period_s(self) -> float:
+        """Sample period Ts in seconds."""
+        return self.period_ns * 1e-9
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of every field (``--check-config`` output, run summaries)."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> ControllerConfig:
+        """Copy with fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+class CascadeLaw:
+    """The P position / PI velocity cascade of one axis, on floats in SI units (see the module docstring).
+
+    Parameters
+    ----------
+    config
+        Gains and limits.
+    """
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self._config = config
+        self._kq = config.position_gain_1_s
+        self._kv = config.velocity_gain_a_s_per_m
+        self._ki = config.velocity_gain_a_s_per_m * config.period_s / config.integral_time_s
+        self._kff = config.velocity_feedforward
+        self._limit_a = config.current_limit_ma * 1e-3
+        self.integral_a = 0.0
+        self.saturated = False
+
+    def reset(self) -> None:
+        """Forget the integral (the drive was not in operation)."""
+        self.integral_a = 0.0
+        self.saturated = False
+
+    def update(
+        self, reference_m: float, reference_velocity_m_s: float, position_m: float, velocity_m_s: float
+    ) -> float:
+        """One sample of the cascade: the limited demand current in A.
+
+        Parameters
+        ----------
+        reference_m, reference_velocity_m_s
+            Set-point position :math:`q^r_k` and velocity :math:`\\dot q^r_k`.
+        position_m, velocity_m_s
+            Measured position :math:`q_k` and estimated velocity :math:`\\hat v_k`.
+        """
+        velocity_demand = self._kq * (reference_m - position_m) + self._kff * reference_velocity_m_s
+        velocity_error = velocity_demand - velocity_m_s
+        current = self._kv * velocity_error
+        if self._config.integral_enabled:
+            candidate = self.integral_a + self._ki * velocity_error
+            unclamped = current + candidate
+            # Conditional integration: only integrate while the output is inside the limit, or unwinding.
+            if abs(unclamped) <= self._limit_a or (candidate * velocity_error < 0.0):
+                self.integral_a = candidate
+            current += self.integral_a
+        self.saturated = abs(current) > self._limit_a
+        return max(-self._limit_a, min(self._limit_a, current))
+
+
+class SetpointStatus(StrEnum):
+    """How the set-point used for a sample was found."""
+
+    EXACT = "exact"
+    """``Setpoint.sample`` equals the feedback ``seq``."""
+    STALE = "stale"
+    """No set-point for this sample: the newest one received is used (real-time mode)."""
+    WAITING = "waiting"
+    """No set-point received yet: the controller holds the position where operation was enabled."""
+    MISSING = "missing"
+    """No set-point for ``setpoint_timeout_samples`` samples: the trajectory stream is lost."""
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointChoice:
+    """The set-point chosen for one sample and how it was found (``setpoint`` is None unless EXACT/STALE)."""
+
+    setpoint: Setpoint | None
+    status: SetpointStatus
+
+
+class SetpointSelector:
+    """Pair feedback ``seq = k`` with ``Setpoint(sample = k)`` (docs/architecture.md, "Sample timing").
+
+    Keeps the last ``depth`` set-points received. For sample k, the one with ``sample == k`` is used if it
+    is there (EXACT); otherwise the newest one is held and counted as stale (STALE), until no set-point at
+    all has been received during ``timeout_samples`` calls of :meth:`select` (MISSING: the trajectory stream
+    is lost).
+    Before the first set-point the status is WAITING.
+
+    Parameters
+    ----------
+    timeout_samples
+        Samples without a fresh set-point after which the stream counts as missing.
+    depth
+        Number of set-points kept (out-of-order arrivals within this window are still matched).
+    """
+
+    def __init__(self, timeout_samples: int, depth: int = 16) -> None:
+        _require(type(timeout_samples) is int and timeout_samples >= 1, "timeout_samples", "must be >= 1")
+        _require(type(depth) is int and depth >= 1, "depth", "must be >= 1")
+        self._timeout = timeout_samples
+        self._recent: deque[Setpoint] = deque(maxlen=depth)
+        self._newest: Setpoint | None = None
+        self._samples_since_receive = 0
+        self.exact = 0
+        """Samples paired with their own set-point."""
+        self.stale = 0
+        """Samples that had to use an older (or newer) set-point."""
+        self.missing = 0
+        """Samples for which the stream counted as lost."""
+        self.received = 0
+        """Set-points offered."""
+
+    def offer(self, setpoint: Setpoint) -> None:
+        """Store a received set-point."""
+        self.received += 1
+        self._samples_since_receive = 0
+        self._recent.append(setpoint)
+        if self._newest is None or setpoint.sample >= self._newest.sample:
+            self._newest = setpoint
+
+    def has(self, sample: int) -> bool:
+        """Whether the set-point for ``sample`` has been received (lockstep waits on this)."""
+        return any(sp.sample == sample for sp in reversed(self._recent))
+
+    @property
+    def started(self) -> bool:
+        """Whether any set-point has been received."""
+        return self._newest is not None
+
+    def select(self, seq: int) -> SetpointChoice:
+        """Choose the set-point for feedback ``seq`` and count how it was found."""
+        waited = self._samples_since_receive
+        self._samples_since_receive += 1
+        for sp in reversed(self._recent):
+            if sp.sample == seq:
+                self.exact += 1
+                return SetpointChoice(sp, SetpointStatus.EXACT)
+        if self._newest is None:
+            return SetpointChoice(None, SetpointStatus.WAITING)
+        if waited > self._timeout:
+            self.missing += 1
+            return SetpointChoice(None, SetpointStatus.MISSING)
+        self.stale += 1
+        return SetpointChoice(self._newest, SetpointStatus.STALE)
+
+
+class PositionController:
+    """Step object of the position controller (motor A): feedback and set-points in, drive command out.
+
+    Per feedback frame ``k`` (:meth:`step`): estimate the velocity from the counts, walk the drive's state
+    machine (:class:`DriveSequencer`), choose the set-point of sample k (:class:`SetpointSelector`) and, when
+    the drive is in operation, compute the demand current of the cascade (:class:`CascadeLaw`).
+
+    Before the first set-point arrives the axis holds the position it had when operation was enabled.
+    While set-points are late the newest one is held with zero velocity feed-forward; when none has come for
+    ``setpoint_timeout_samples`` samples the trajectory stream counts as lost, the drive is quick-stopped
+    and stays stopped until :meth:`acknowledge_fault` (which also acknowledges a drive fault).
+
+    Parameters
+    ----------
+    config
+        Gains, limits and timeouts.
+    """
+
+    def __init__(self, config: ControllerConfig | None = None) -> None:
+        self.config = config if config is not None else ControllerConfig()
+        self._law = CascadeLaw(self.config)
+        self._velocity = VelocityEstimator(
+            self.config.period_s, self.config.metres_per_count, self.config.velocity_filter_cutoff_rad_s
+        )
+        self._m_per_count = self.config.metres_per_count
+        self.selector = SetpointSelector(self.config.setpoint_timeout_samples)
+        self.sequencer = DriveSequencer()
+        self._hold_position_m: float | None = None
+        self._trajectory_lost = False
+        self._shutdown = False
+        self.last_state = int(DriveState.NOT_READY)
+        self.last_position_m = 0.0
+        self.last_reference_m = 0.0
+        self.steps = 0
+        self.saturated_samples = 0
+        self.faults_seen = 0
+
+    # -- commands from the node / operator ------------------------------------------------------------
+    def offer_setpoint(self, setpoint: Setpoint) -> None:
+        """Store a set-point received from the trajectory service."""
+        self.selector.offer(setpoint)
+
+    def has_setpoint(self, sample: int) -> bool:
+        """Whether ``Setpoint(sample=sample)`` has been received (the lockstep wait condition)."""
+        return self.selector.has(sample)
+
+    def acknowledge_fault(self) -> None:
+        """Acknowledge a latched drive fault, or a lost-trajectory stop, and enable the drive again."""
+        self.sequencer.acknowledge_fault()
+        if self._trajectory_lost and not self._shutdown:
+            self._trajectory_lost = False
+            self.sequencer.resume()
+
+    def shutdown(self) -> None:
+        """Quick-stop the drive from the next sample on (the node calls this on SIGINT/SIGTERM)."""
+        self._shutdown = True
+        self.sequencer.request_quick_stop()
+
+    # -- state ----------------------------------------------------------------------------------------
+    @property
+    def trajectory_lost(self) -> bool:
+        """Whether the set-point stream timed out and the drive was quick-stopped for it."""
+        return self._trajectory_lost
+
+    @property
+    def stopped(self) -> bool:
+        """After :meth:`shutdown`: whether the drive reports that it no longer operates."""
+        return self.sequencer.quick_stop_requested and self.last_state != DriveState.OPERATION_ENABLED
+
+    def counters(self) -> dict[str, int]:
+        """Health counters (non-negative ints) for the node's HealthFrame."""
+        return {
+            "steps": self.steps,
+            "setpoints_received": self.selector.received,
+            "setpoints_exact": self.selector.exact,
+            "setpoints_stale": self.selector.stale,
+            "setpoints_missing": self.selector.missing,
+            "trajectory_lost": int(self._trajectory_lost),
+            "saturated_samples": self.saturated_samples,
+            "faults_seen": self.faults_seen,
+            "fault_acknowledges_sent": self.sequencer.acknowledges_sent,
+        }
+
+    # -- the step -------------------------------------------------------------------------------------
+    def step(self, feedback: DriveFeedback) -> DriveCommand:
+        """Answer feedback ``k`` of drive A with ``DriveCommand(seq=k)``.
+
+        Parameters
+        ----------
+        feedback
+            Drive A's feedback of sample k.
+
+        Returns
+        -------
+        DriveCommand
+            Control word and demand current for sample k (zero unless the drive is in operation).
+        """
+        self.steps += 1
+        position_m = feedback.position_counts * self._m_per_count
+        velocity_m_s = self._velocity.update(feedback.position_counts)
+        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
+            self.faults_seen += 1
+        self.last_state = feedback.state
+        self.last_position_m = position_m
+
+        choice = self.selector.select(feedback.seq)
+        if choice.status is SetpointStatus.MISSING and not self._trajectory_lost:
+            self._trajectory_lost = True
+            self.sequencer.request_quick_stop()
+
+        control_word = self.sequencer.control_word(feedback.state)
+        operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
+        if not operating:
+            self._law.reset()
+            self._hold_position_m = None
+            return DriveCommand(seq=feedback.seq, control_word=control_word, demand_current_ma=0)
+
+        if self._hold_position_m is None:
+            self._hold_position_m = position_m
+        if choice.setpoint is None:  # WAITING (MISSING has stopped the drive above)
+            reference_m, reference_velocity = self._hold_position_m, 0.0
+        elif choice.status is SetpointStatus.EXACT:
+            reference_m, reference_velocity = choice.setpoint.position_m, choice.setpoint.velocity_m_s
+        else:  # STALE: hold the newest position, without feed-forward of a velocity no longer current
+            reference_m, reference_velocity = choice.setpoint.position_m, 0.0
+        self.last_reference_m = reference_m
+        current_a = self._law.update(reference_m, reference_velocity, position_m, velocity_m_s)
+        if self._law.saturated:
+            self.saturated_samples += 1
+        return DriveCommand(
+            seq=feedback.seq, control_word=control_word, demand_current_ma=round(current_a * 1000.0)
+        )
