@@ -1,0 +1,296 @@
+"""LinMot-style servo drive: state machine, protections and command watchdog (pure, deterministic).
+
+The drive is driven once per sample by the control word of the latest valid :class:`DriveCommand`
+(zero-order hold) and reports its state in the status word, state, warn word and error code of
+:class:`DriveFeedback`. Current flows only in ``OPERATION_ENABLED``.
+
+State machine (several transitions may follow each other within one sample)::
+
+    SWITCH_ON_DISABLED --VOLTAGE_ENABLE & QUICK_STOP_N & ABORT_N & not SWITCH_ON--> READY_TO_SWITCH_ON
+    READY_TO_SWITCH_ON --SWITCH_ON--> READY_TO_OPERATE --ENABLE_OPERATION--> OPERATION_ENABLED
+    OPERATION_ENABLED  --not ENABLE_OPERATION--> READY_TO_OPERATE --not SWITCH_ON--> READY_TO_SWITCH_ON
+    OPERATION_ENABLED  --not QUICK_STOP_N or not ABORT_N--> QUICK_STOP --both set again--> SWITCH_ON_DISABLED
+    any enabled state  --not VOLTAGE_ENABLE--> SWITCH_ON_DISABLED
+    any state          --fault--> ERROR --rising edge of ERROR_ACKNOWLEDGE--> SWITCH_ON_DISABLED
+
+``SWITCH_ON_DISABLED`` is the switch-on lock: the drive leaves it only after it has seen ``SWITCH_ON``
+low, so neither power-up nor an error acknowledgement can start the motor by itself.
+
+Faults latch until acknowledged, each with its :class:`ErrorCode`:
+
+- ``COMMAND_WATCHDOG``: ``watchdog_samples`` consecutive samples without a valid command (armed by the
+  first valid command). A rejected command counts as missing. ``WarnWord.COMMAND_WATCHDOG`` is raised
+  from the first missing sample on.
+- ``POSITION_OUT_OF_STROKE``: in ``OPERATION_ENABLED``, the encoder position is outside the permitted
+  range and moving further out (so a drive acknowledged outside the range can still be driven back in).
+- ``OVER_CURRENT_I2T``: the filtered squared current exceeds the continuous rating; ``WarnWord.I2T_WARNING``
+  from ``i2t_warning_fraction`` of that limit; the acknowledgement is refused until the filtered value
+  is back below the limit. Demands above the peak current are saturated by the
+  current loop, never passed through.
+
+A quick stop zeroes the current demand (this emulated drive runs in current mode, so it has no internal
+position controller to brake with).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+from protocols.frames import ControlWord, DriveCommand, DriveState, ErrorCode, StatusWord, WarnWord
+from protocols.units import EncoderScale
+
+from .config import DriveConfig
+
+_RUN_BITS = ControlWord.VOLTAGE_ENABLE | ControlWord.QUICK_STOP_N | ControlWord.ABORT_N
+_STOP_BITS = ControlWord.QUICK_STOP_N | ControlWord.ABORT_N
+
+
+class DemandLaw(Protocol):
+    """How a drive turns a valid command into a current demand (the command-mode seam).
+
+    Current mode (:class:`CurrentDemand`) passes the commanded current through; a position-stream mode
+    (a drive-internal position controller fed ``demand_position_counts``) implements the same protocol.
+    """
+
+    def accepts(self, command: DriveCommand) -> bool:
+        """Whether ``command`` is well-formed for this mode (otherwise it counts as missing)."""
+        ...
+
+    def demand_current_ma(self, command: DriveCommand, position_counts: int) -> int:
+        """Current demand in mA for the held ``command`` at the measured ``position_counts``."""
+        ...
+
+
+class CurrentDemand:
+    """Current mode: the command's ``demand_current_ma`` is the demand; a position demand is malformed."""
+
+    def accepts(self, command: DriveCommand) -> bool:
+        """A current-mode command carries no position demand."""
+        return command.demand_position_counts is None
+
+    def demand_current_ma(self, command: DriveCommand, position_counts: int) -> int:
+        """The commanded current, unchanged (saturation happens in the current loop)."""
+        return command.demand_current_ma
+
+
+@dataclass(frozen=True)
+class DriveOutput:
+    """What the drive applies to its motor over the next sample.
+
+    Parameters
+    ----------
+    powered
+        Power stage on (only in ``OPERATION_ENABLED``).
+    demand_current_ma
+        Current demand after gating and saturation at the peak current (0 when not powered).
+    """
+
+    powered: bool
+    demand_current_ma: int
+
+
+class LinMotDrive:
+    """One emulated E2010-style drive.
+
+    Parameters
+    ----------
+    config
+        Current ratings, watchdog length and permitted position range.
+    scale
+        Encoder scale, to express the position range in counts.
+    period_s
+        Sample period Ts (the I²t filter is discretised exactly at Ts).
+    law
+        Command-mode seam; :class:`CurrentDemand` by default.
+
+    Notes
+    -----
+    Call :meth:`apply` once per sample with the command for that sample (``None`` when none valid
+    arrived), then :meth:`observe` with the encoder position and actual current at the end of the sample.
+    """
+
+    def __init__(
+        self,
+        config: DriveConfig,
+        scale: EncoderScale,
+        period_s: float,
+        law: DemandLaw | None = None,
+    ) -> None:
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f"period_s: must be finite and > 0, got {period_s!r}")
+        self.config = config
+        self._law: DemandLaw = law if law is not None else CurrentDemand()
+        self._limit_min_counts = scale.to_counts(config.position_limit_min_m)
+        self._limit_max_counts = scale.to_counts(config.position_limit_max_m)
+        self._i2t_alpha = -math.expm1(-period_s / config.i2t_time_constant_s)
+        self._i2t_limit_a2 = (config.continuous_current_ma * 1e-3) ** 2
+        self._state = DriveState.SWITCH_ON_DISABLED
+        self._error = ErrorCode.NONE
+        self._held: DriveCommand | None = None
+        self._control_word = ControlWord(0)
+        self._armed = False
+        self._missing_run = 0
+        self._i2t_a2 = 0.0
+        self._position_counts: int | None = None
+        self._demand_ma = 0
+        self.rejected = 0
+        self.faults = 0
+
+    # -- state reported in feedback -----------------------------------------------------------------
+    @property
+    def state(self) -> DriveState:
+        """Main state of the state machine."""
+        return self._state
+
+    @property
+    def error_code(self) -> ErrorCode:
+        """Latched error code (``NONE`` unless in ``ERROR``)."""
+        return self._error
+
+    @property
+    def warn_word(self) -> WarnWord:
+        """Active warnings."""
+        warn = WarnWord(0)
+        if self._i2t_a2 >= self.config.i2t_warning_fraction * self._i2t_limit_a2:
+            warn |= WarnWord.I2T_WARNING
+        if self._armed and self._missing_run > 0:
+            warn |= WarnWord.COMMAND_WATCHDOG
+        return warn
+
+    @property
+    def status_word(self) -> StatusWord:
+        """Status word bits derived from the state, the held control word and the warnings."""
+        state = self._state
+        cw = self._control_word
+        word = StatusWord(0)
+        if state == DriveState.OPERATION_ENABLED:
+            word |= StatusWord.OPERATION_ENABLED
+            if self._demand_ma != 0:
+                word |= StatusWord.MOTION_ACTIVE
+        if state in (DriveState.READY_TO_OPERATE, DriveState.OPERATION_ENABLED):
+            word |= StatusWord.SWITCH_ON_ACTIVE
+        if cw & ControlWord.ENABLE_OPERATION:
+            word |= StatusWord.ENABLE_OPERATION
+        if state == DriveState.ERROR:
+            word |= StatusWord.ERROR
+        if cw & ControlWord.VOLTAGE_ENABLE:
+            word |= StatusWord.VOLTAGE_ENABLED
+        if state != DriveState.QUICK_STOP:
+            word |= StatusWord.QUICK_STOP_N
+        if state == DriveState.SWITCH_ON_DISABLED:
+            word |= StatusWord.SWITCH_ON_LOCKED
+        if self.warn_word:
+            word |= StatusWord.WARNING
+        return word
+
+    @property
+    def i2t_fraction(self) -> float:
+        """Filtered squared current as a fraction of the I²t limit (1.0 faults)."""
+        return self._i2t_a2 / self._i2t_limit_a2
+
+    @property
+    def last_demand_ma(self) -> int:
+        """Current demand (mA, after gating and saturation) applied over the last sample."""
+        return self._demand_ma
+
+    @property
+    def held_command(self) -> DriveCommand | None:
+        """The latest valid command (zero-order hold)."""
+        return self._held
+
+    # -- per-sample update ----------------------------------------------------------------------------
+    def apply(self, command: DriveCommand | None) -> DriveOutput:
+        """Take this sample's command (``None``: none valid arrived), run the state machine, give the demand.
+
+        A command the demand law does not accept is counted in :attr:`rejected` and treated as missing.
+        """
+        if command is not None and not self._law.accepts(command):
+            self.rejected += 1
+            command = None
+        if command is None:
+            if self._armed:
+                self._missing_run += 1
+                if self._missing_run >= self.config.watchdog_samples:
+                    self._fault(ErrorCode.COMMAND_WATCHDOG)
+        else:
+            previous = self._control_word
+            self._held = command
+            self._armed = True
+            self._missing_run = 0
+            self._control_word = ControlWord(command.control_word)
+            rising = self._control_word & ~previous
+            # An I²t fault cannot be acknowledged before the motor has cooled below the limit.
+            cooled = self._error != ErrorCode.OVER_CURRENT_I2T or self._i2t_a2 < self._i2t_limit_a2
+            if self._state == DriveState.ERROR and rising & ControlWord.ERROR_ACKNOWLEDGE and cooled:
+                self._state = DriveState.SWITCH_ON_DISABLED
+                self._error = ErrorCode.NONE
+        self._run_transitions()
+        if self._state == DriveState.OPERATION_ENABLED and self._held is not None:
+            position = self._position_counts if self._position_counts is not None else 0
+            peak = self.config.peak_current_ma
+            demand = self._law.demand_current_ma(self._held, position)
+            self._demand_ma = min(max(demand, -peak), peak)
+            return DriveOutput(True, self._demand_ma)
+        self._demand_ma = 0
+        return DriveOutput(False, 0)
+
+    def observe(self, position_counts: int, actual_current_ma: float) -> None:
+        """Take the encoder position and actual current at the end of a sample; check the protections."""
+        previous = self._position_counts
+        self._position_counts = position_counts
+        current_a = actual_current_ma * 1e-3
+        self._i2t_a2 += self._i2t_alpha * (current_a * current_a - self._i2t_a2)
+        if self._i2t_a2 >= self._i2t_limit_a2:
+            self._fault(ErrorCode.OVER_CURRENT_I2T)
+        if self._state == DriveState.OPERATION_ENABLED and previous is not None:
+            above = position_counts > self._limit_max_counts and position_counts > previous
+            below = position_counts < self._limit_min_counts and position_counts < previous
+            if above or below:
+                self._fault(ErrorCode.POSITION_OUT_OF_STROKE)
+
+    def _fault(self, code: ErrorCode) -> None:
+        if self._state != DriveState.ERROR:
+            self._state = DriveState.ERROR
+            self._error = code
+            self._demand_ma = 0
+            self.faults += 1
+
+    def _run_transitions(self) -> None:
+        # Follow transitions until the state is stable; the graph has no cycle under one control word.
+        for _ in range(len(DriveState)):
+            following = self._next_state()
+            if following == self._state:
+                return
+            self._state = following
+
+    def _next_state(self) -> DriveState:
+        state = self._state
+        cw = self._control_word
+        run = (cw & _RUN_BITS) == _RUN_BITS
+        if state == DriveState.ERROR:
+            return state
+        if state == DriveState.QUICK_STOP:
+            return DriveState.SWITCH_ON_DISABLED if (cw & _STOP_BITS) == _STOP_BITS else state
+        if state == DriveState.SWITCH_ON_DISABLED:
+            return DriveState.READY_TO_SWITCH_ON if run and not cw & ControlWord.SWITCH_ON else state
+        if not cw & ControlWord.VOLTAGE_ENABLE:
+            return DriveState.SWITCH_ON_DISABLED
+        if (cw & _STOP_BITS) != _STOP_BITS:
+            if state == DriveState.OPERATION_ENABLED:
+                return DriveState.QUICK_STOP
+            return DriveState.SWITCH_ON_DISABLED
+        switch_on = bool(cw & ControlWord.SWITCH_ON)
+        enable = bool(cw & ControlWord.ENABLE_OPERATION)
+        if state == DriveState.READY_TO_SWITCH_ON:
+            return DriveState.READY_TO_OPERATE if switch_on else state
+        if state == DriveState.READY_TO_OPERATE:
+            if not switch_on:
+                return DriveState.READY_TO_SWITCH_ON
+            return DriveState.OPERATION_ENABLED if enable else state
+        if state == DriveState.OPERATION_ENABLED:
+            if not switch_on:
+                return DriveState.READY_TO_SWITCH_ON
+            return state if enable else DriveState.READY_TO_OPERATE
+        return state

@@ -1,0 +1,186 @@
+"""The emulator step object: two drives on one rigid axis, one feedback frame per drive per sample.
+
+Sample timing (docs/architecture.md, "Sample timing"): ``step`` number k returns ``DriveFeedback(seq=k)``
+for A and B, the state at ``t = k·Ts``. For k ≥ 1 it first advances the axis over ``[(k-1)·Ts, k·Ts)``
+with the latest valid command of each drive (zero-order hold), i.e. the command answering feedback k-1.
+
+Commands handed to ``step`` are everything that arrived for that drive since the previous step, in any
+order. Per drive and sample:
+
+- a command with ``seq == k-1`` is on time; the newest valid command (highest ``seq`` not yet applied) is
+  held and its control word drives the state machine;
+- a command with ``seq < k-1`` is *late* (it missed its deadline); it still counts as a valid command
+  (and is applied if it is the newest) since it is what the controller said last;
+- a command with ``seq > k-1`` answers feedback that was never sent: rejected;
+- once the first valid command of a drive has arrived, every sample without an on-time command is
+  *missed*; a sample without any valid command feeds the drive's watchdog. Frames that failed to decode
+  are reported through ``rejected`` and count as missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+from protocols.frames import U32_MAX, DriveCommand, DriveFeedback
+from protocols.keys import Axis
+
+from .config import EmulatorConfig
+from .drive import DemandLaw, LinMotDrive
+from .physics import AxisState, Encoder, RigidAxis
+
+AXES: tuple[Axis, Axis] = (Axis.A, Axis.B)
+
+
+class PlantEmulator:
+    """Pure step object of the plant: drives A and B plus the rigid axis.
+
+    Parameters
+    ----------
+    config
+        The whole emulator configuration.
+    laws
+        Optional command-mode seam per axis (default: current mode for both).
+
+    Notes
+    -----
+    No clock, no I/O: ``t_ns`` is only stamped into the feedback. Two emulators built from equal
+    configurations and fed equal command sequences return equal feedback sequences.
+    """
+
+    def __init__(self, config: EmulatorConfig, laws: Mapping[Axis, DemandLaw] | None = None) -> None:
+        self.config = config
+        self._axis = RigidAxis(
+            config.axis, config.motor_a, config.motor_b, config.drive_a, config.drive_b, config.substeps
+        )
+        # Each stator has its own encoder; with noise on, their noise is independent (seed, seed + 1).
+        seed = config.encoder.noise_seed
+        self._encoders = {
+            Axis.A: Encoder(config.encoder),
+            Axis.B: Encoder(dataclasses.replace(config.encoder, noise_seed=seed + 1)),
+        }
+        laws = laws or {}
+        scale = self._encoders[Axis.A].scale
+        self.drives: dict[Axis, LinMotDrive] = {
+            Axis.A: LinMotDrive(config.drive_a, scale, config.period_s, laws.get(Axis.A)),
+            Axis.B: LinMotDrive(config.drive_b, scale, config.period_s, laws.get(Axis.B)),
+        }
+        self._period_s = config.period_s
+        self._sample = 0
+        self._last_seq: dict[Axis, int] = {Axis.A: -1, Axis.B: -1}
+        self._counts: dict[str, int] = {}
+        for axis in AXES:
+            suffix = axis.value.lower()
+            for name in ("missed", "late", "rejected"):
+                self._counts[f"{name}_{suffix}"] = 0
+
+    @property
+    def sample(self) -> int:
+        """Index k of the next feedback ``step`` will return."""
+        return self._sample
+
+    @property
+    def axis_state(self) -> AxisState:
+        """True physical state (for tests and monitoring; the controller only sees the encoder)."""
+        return self._axis.state
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Samples produced and per-drive missed/late/rejected command counts, faults latched."""
+        counts = dict(self._counts)
+        counts["samples"] = self._sample
+        for axis in AXES:
+            drive = self.drives[axis]
+            suffix = axis.value.lower()
+            counts[f"rejected_{suffix}"] += drive.rejected
+            counts[f"faults_{suffix}"] = drive.faults
+        return counts
+
+    def step(
+        self,
+        commands: Mapping[Axis, Sequence[DriveCommand]],
+        t_ns: int,
+        rejected: Mapping[Axis, int] | None = None,
+    ) -> dict[Axis, DriveFeedback]:
+        """Produce feedback sample k (advancing the axis over the previous period first when k ≥ 1).
+
+        Parameters
+        ----------
+        commands
+            Per axis, the commands received since the previous step (missing axes: none received).
+        t_ns
+            Time stamp of sample k in nanoseconds (written to ``DriveFeedback.timestamp_ns``).
+        rejected
+            Per axis, command frames received since the previous step that failed to decode.
+
+        Returns
+        -------
+        dict[Axis, DriveFeedback]
+            ``DriveFeedback(seq=k)`` for ``Axis.A`` and ``Axis.B``.
+        """
+        if isinstance(t_ns, bool) or not isinstance(t_ns, int) or t_ns < 0:
+            raise ValueError(f"t_ns: must be a non-negative int, got {t_ns!r}")
+        k = self._sample
+        if k > U32_MAX:
+            raise OverflowError("sample: the u32 feedback sequence number is exhausted")
+        for axis, count in (rejected or {}).items():
+            if count < 0:
+                raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
+            self._counts[f"rejected_{axis.value.lower()}"] += count
+        if k > 0:
+            outputs = {
+                axis: self.drives[axis].apply(self._select(axis, commands.get(axis, ()), k - 1))
+                for axis in AXES
+            }
+            out_a, out_b = outputs[Axis.A], outputs[Axis.B]
+            self._axis.step(
+                out_a.demand_current_ma * 1e-3,
+                out_b.demand_current_ma * 1e-3,
+                self._period_s,
+                powered_a=out_a.powered,
+                powered_b=out_b.powered,
+            )
+        state = self._axis.state
+        currents_ma = {Axis.A: state.current_drive_a_amp * 1e3, Axis.B: state.current_drive_b_amp * 1e3}
+        feedback: dict[Axis, DriveFeedback] = {}
+        for axis in AXES:
+            drive = self.drives[axis]
+            position_counts = self._encoders[axis].read(state.position_m)
+            drive.observe(position_counts, currents_ma[axis])
+            feedback[axis] = DriveFeedback(
+                seq=k,
+                timestamp_ns=t_ns,
+                status_word=int(drive.status_word),
+                state=int(drive.state),
+                warn_word=int(drive.warn_word),
+                error_code=int(drive.error_code),
+                position_counts=position_counts,
+                current_ma=round(currents_ma[axis]),
+                demand_current_ma=drive.last_demand_ma,
+            )
+        self._sample = k + 1
+        return feedback
+
+    def _select(self, axis: Axis, received: Sequence[DriveCommand], expected_seq: int) -> DriveCommand | None:
+        """Newest valid command among ``received`` for the sample answering feedback ``expected_seq``."""
+        suffix = axis.value.lower()
+        newest: DriveCommand | None = None
+        on_time = False
+        for command in received:
+            if command.seq > expected_seq:
+                self._counts[f"rejected_{suffix}"] += 1
+                continue
+            if command.seq == expected_seq:
+                on_time = True
+            else:
+                self._counts[f"late_{suffix}"] += 1
+            if command.seq <= self._last_seq[axis]:
+                continue  # a duplicate, or older than the command already held
+            if newest is None or command.seq > newest.seq:
+                newest = command
+        armed = self._last_seq[axis] >= 0 or newest is not None
+        if armed and not on_time:
+            self._counts[f"missed_{suffix}"] += 1
+        if newest is not None:
+            self._last_seq[axis] = newest.seq
+        return newest
