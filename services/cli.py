@@ -9,6 +9,7 @@ import typer
 from protocols import router as zenoh_router
 from protocols.node import CheckConfigOption, print_config
 from services import __version__
+from services.bridge.cli import app as bridge_app
 
 app = typer.Typer(
     name="rc-hil",
@@ -46,6 +47,9 @@ def router(
         print_config(settings.to_dict())
         return
     raise typer.Exit(zenoh_router.main(settings))
+
+
+app.add_typer(bridge_app, name="bridge")
 
 
 def main() -> None:

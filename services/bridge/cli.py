@@ -1,0 +1,107 @@
+"""``rc-hil bridge``: drive bridges, one subcommand per field bus (``linudp`` so far)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from protocols import Axis
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+from services.bridge.core import BridgeConfig
+from services.bridge.endpoint import CommandMode, LinUdpEndpointConfig, LinUdpLinkConfig
+from services.bridge.linudp import CURRENT_COMMAND_ID, DRIVE_PORT, MASTER_PORT
+from services.bridge.node import BridgeNodeConfig, main
+
+app = typer.Typer(
+    name="bridge",
+    help="Serve the drive keys of one axis from a real drive (swap for the emulator).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+def _command_id(text: str) -> tuple[int, int]:
+    """``"0x38:0"`` -> (0x38, 0x0)."""
+    try:
+        master, sub = (int(part, 0) for part in text.split(":"))
+    except ValueError:
+        raise typer.BadParameter(f"--current-command-id must look like 0x38:0, got {text!r}") from None
+    return master, sub
+
+
+@app.command()
+def linudp(
+    drive_address: Annotated[str, typer.Option("--drive-address", help="Drive IP address or host name.")],
+    drive_port: Annotated[int, typer.Option("--drive-port", help="Drive's LinUDP port.")] = DRIVE_PORT,
+    master_port: Annotated[
+        int, typer.Option("--master-port", help="Local LinUDP master port (0: any free port).")
+    ] = MASTER_PORT,
+    master_host: Annotated[str, typer.Option("--master-host", help="Local address to bind.")] = "0.0.0.0",
+    axis: Annotated[str, typer.Option("--axis", help="Drive keys to serve: A or B.")] = "A",
+    ts_us: Annotated[float, typer.Option("--ts-us", help="Requested cycle Ts in microseconds.")] = 500.0,
+    timeout_us: Annotated[
+        float | None, typer.Option("--timeout-us", help="Per-cycle reply timeout (default: Ts).")
+    ] = None,
+    mode: Annotated[str, typer.Option("--mode", help="current or position-stream.")] = "current",
+    metres_per_count: Annotated[
+        float, typer.Option("--metres-per-count", help="Encoder count of position_counts, in m.")
+    ] = 1e-6,
+    current_command_id: Annotated[
+        str,
+        typer.Option("--current-command-id", help="master:sub ID of the drive's current command (assumed)."),
+    ] = f"0x{CURRENT_COMMAND_ID[0]:02x}:{CURRENT_COMMAND_ID[1]}",
+    demand_current_channel: Annotated[
+        int | None,
+        typer.Option("--demand-current-channel", help="Monitoring channel 1-4 carrying demand mA."),
+    ] = None,
+    command_timeout_samples: Annotated[
+        int, typer.Option("--command-timeout-samples", help="Cycles without a command before going safe.")
+    ] = 20,
+    lost_after_samples: Annotated[
+        int, typer.Option("--lost-after-samples", help="Unanswered cycles before the drive counts as lost.")
+    ] = 10,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Bridge one axis to a LinMot drive over LinUDP V2."""
+    try:
+        command_mode = CommandMode(mode)
+        link = LinUdpLinkConfig(
+            drive_host=drive_address,
+            drive_port=drive_port,
+            master_host=master_host,
+            master_port=master_port,
+            timeout_s=(ts_us if timeout_us is None else timeout_us) * 1e-6,
+        )
+        config = BridgeNodeConfig(
+            endpoint=LinUdpEndpointConfig(
+                link=link,
+                mode=command_mode,
+                metres_per_count=metres_per_count,
+                current_command_id=_command_id(current_command_id),
+                demand_current_channel=demand_current_channel,
+            ),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            bridge=BridgeConfig(command_mode, command_timeout_samples, lost_after_samples),
+            axis=Axis(axis.upper()),
+            period_s=ts_us * 1e-6,
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(config.to_dict())
+        return
+    raise typer.Exit(main(config))
