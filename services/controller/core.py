@@ -106,6 +106,15 @@ class ControllerConfig:
     → position has a -3 dB bandwidth of about 63 rad/s as in the paper (§4); see
     :mod:`services.controller.frequency_response` and ``tests/test_controller_tuning.py``.
 
+    Tuning rationale (a textbook cascade, inner loop about 3-4 times faster than the outer one):
+    :math:`K_v` = 10 A·s/m gives :math:`K_f K_v` = 170 N·s/m of electronic damping; with the load's
+    c = 100 N·s/m and 5 N·s/m of friction on 1 kg the velocity loop's pole sits near 275 rad/s.
+    :math:`K_q` = 86 1/s then gives a position stiffness :math:`K_f K_v K_q` ≈ 14.6 kN/m, a static gain
+    of 14.6/(14.6 + 0.5) ≈ 0.967 against the 500 N/m spring (the static error the paper leaves to RC, with
+    the integral off), and ω_c ≈ 63 rad/s once the current loop, the velocity filter and the sample delay
+    are included (measured: 63.3 rad/s on a 20-point sweep 3..400 rad/s). A 1 cm error asks 146 N, just
+    above the 8 A × 17 N/A = 136 N peak: the limit is reached only on gross errors.
+
     Parameters
     ----------
     period_ns
