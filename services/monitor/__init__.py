@@ -1,1 +1,11 @@
-"""services/monitor"""
+"""Monitor service: accounts every frame of ``hil/{rig}/**``, records it to Rerun, writes the run summary."""
+
+from services.monitor.core import BlockKind as BlockKind
+from services.monitor.core import ColumnBatcher as ColumnBatcher
+from services.monitor.core import ColumnBlock as ColumnBlock
+from services.monitor.core import FrameAccounting as FrameAccounting
+from services.monitor.core import MonitorConfig as MonitorConfig
+from services.monitor.core import MonitorCore as MonitorCore
+from services.monitor.core import RejectReason as RejectReason
+from services.monitor.core import StreamStats as StreamStats
+from services.monitor.core import build_summary as build_summary

@@ -1,0 +1,1024 @@
+"""Monitor core: per-key frame accounting, batching of frames into columns, and the run summary.
+
+Pure and deterministic: frames (or their bytes) and the time ``t_ns`` go in, :class:`ColumnBlock` objects
+come out. No clock, no Rerun, no Zenoh; :mod:`services.monitor.rerun_sink` writes the blocks and
+:mod:`services.monitor.node` owns the bus.
+
+Accounting (per key)
+    ``received`` counts accepted frames; ``gaps`` counts the sequence numbers that never arrived, using the
+    numbering each stream carries: feedback and command ``seq``, set-point ``sample``, knot
+    ``(cycle, knot)``, cycle ``cycle`` (health frames carry none). Every refused frame is counted under
+    its key with a :class:`RejectReason`.
+
+Batching
+    Each accepted frame becomes one row in the buffer of its series group (several entities that share a
+    time index). A group is turned into numpy columns when it holds ``block_rows`` rows, when
+    ``flush_interval_ns`` has passed since the last time flush (so nothing waits longer than that), or on
+    :meth:`MonitorCore.close`.
+
+Rows are indexed by the sample index k (the ``sample`` timeline of the recording, ``time = k * Ts``);
+knot, control-point and cycle rows also carry the ``cycle`` timeline. Frames without a sample index of
+their own (cycle, health) are placed at the newest sample seen so far.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from protocols import (
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    EncoderScale,
+    ErrorCode,
+    Frame,
+    HealthFrame,
+    HealthStatus,
+    KeyKind,
+    KnotFrame,
+    ParsedKey,
+    ProtocolError,
+    Setpoint,
+    decode_any,
+    parse_key,
+)
+
+__all__ = [
+    "TIMING_COUNTERS",
+    "TIMING_FIGURES",
+    "BlockKind",
+    "ColumnBatcher",
+    "ColumnBlock",
+    "FrameAccounting",
+    "MonitorConfig",
+    "MonitorCore",
+    "RejectReason",
+    "SequenceVerdict",
+    "StreamStats",
+    "build_summary",
+]
+
+# HealthFrame names the summary's ``timing`` section is read from (the emulator's health frame). A
+# total counter (``late_commands``) wins; otherwise the per-drive counters (``late_a`` + ``late_b``) add up.
+TIMING_COUNTERS = {"samples": "samples", "late_commands": "late", "missed_commands": "missed"}
+TIMING_FIGURES = {"p50": "latency_us_p50", "p99": "latency_us_p99", "max": "latency_us_max"}
+
+_NO_BLOCKS: tuple[ColumnBlock, ...] = ()
+# Keys that fail to parse are counted one by one up to this many, then under one overflow name, so a
+# fuzzer spraying random keys cannot grow the monitor's memory without bound.
+_MAX_UNKNOWN_KEYS = 256
+_OVERFLOW_KEY = "<other keys>"
+# A sample-indexed stream may jump this far ahead (a real outage) and still be believed.
+_DEFAULT_MAX_JUMP = 1_000_000
+# A jump beyond the window is believed once the next frame continues it within this distance.
+_RESYNC_SPAN = 16
+# Knot and cycle streams advance a few times a second: their windows are correspondingly narrower.
+_KNOT_MAX_JUMP = 10_000
+_CYCLE_MAX_JUMP = 1_000
+# Per-index series (knot errors, control points) and health series are created on first sight; these caps
+# keep a stream of valid but absurd frames from creating an unbounded number of entities.
+_MAX_INDEXED_SERIES = 256
+_MAX_HEALTH_SERIES = 64
+_MAX_SERVICES = 64
+_JOIN_WINDOW = 64
+
+
+class RejectReason(StrEnum):
+    """Why the monitor refused a frame (the key of ``StreamStats.rejected``)."""
+
+    UNKNOWN_KEY = "unknown_key"
+    """The key is not an rc-hil key of this rig."""
+    MALFORMED = "malformed"
+    """:func:`protocols.decode_any` raised :class:`protocols.ProtocolError`."""
+    WRONG_FRAME_TYPE = "wrong_frame_type"
+    """A valid frame of another type than the key carries."""
+    SERVICE_MISMATCH = "service_mismatch"
+    """A health frame whose ``service`` is not the service named by its key."""
+    REPEATED_SEQUENCE = "repeated_sequence"
+    """The same sequence number as the last accepted frame of the key."""
+    STALE_SEQUENCE = "stale_sequence"
+    """A sequence number behind the last accepted frame of the key."""
+    SEQUENCE_JUMP = "sequence_jump"
+    """A sequence number implausibly far from the last accepted one (and not confirmed by the next)."""
+
+
+class SequenceVerdict(StrEnum):
+    """Outcome of checking one sequence number."""
+
+    ACCEPTED = "accepted"
+    RESYNCED = "resynced"
+    REPEATED = "repeated"
+    STALE = "stale"
+    JUMP = "jump"
+
+
+class BlockKind(StrEnum):
+    """What a :class:`ColumnBlock` holds."""
+
+    SCALARS = "scalars"
+    TEXT = "text"
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ColumnBlock:
+    """One block of rows of one entity, ready for ``rr.send_columns``.
+
+    Attributes
+    ----------
+    entity
+        Rerun entity path, e.g. ``"axis_A/feedback/position_m"``.
+    kind
+        :class:`BlockKind`.
+    sample
+        ``(rows,)`` int64 sample index k of every row.
+    values
+        ``(rows,)`` float64 for scalars; ``(rows,)`` object array of ``str`` for text.
+    cycle
+        ``(rows,)`` int64 trajectory cycle of every row, or ``None`` for series without a cycle timeline.
+    levels
+        ``(rows,)`` object array of log levels (``"INFO"``, ``"WARN"``) for text, else ``None``.
+    """
+
+    entity: str
+    kind: BlockKind
+    sample: np.ndarray
+    values: np.ndarray
+    cycle: np.ndarray | None = None
+    levels: np.ndarray | None = None
+
+    @property
+    def rows(self) -> int:
+        """Number of rows in the block."""
+        return int(self.sample.shape[0])
+
+
+@dataclass
+class StreamStats:
+    """Counters of one key: accepted frames, missing sequence numbers, refused frames by reason."""
+
+    received: int = 0
+    gaps: int = 0
+    gap_events: int = 0
+    resyncs: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    last_error: str = ""
+
+    @property
+    def rejected_total(self) -> int:
+        """Refused frames of this key, all reasons."""
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        """The ``streams`` entry of ``summary.json`` for this key."""
+        out: dict[str, Any] = {"received": self.received, "gaps": self.gaps}
+        if self.gap_events:
+            out["gap_events"] = self.gap_events
+        if self.resyncs:
+            out["resyncs"] = self.resyncs
+        if self.rejected:
+            out["rejected"] = dict(sorted(self.rejected.items()))
+            out["last_error"] = self.last_error
+        return out
+
+
+class _Sequence:
+    """Sequence tracker of one key: accepts, finds gaps, refuses repeated, stale and wild numbers.
+
+    Positions are plain ints, or ``(major, minor)`` pairs (cycle, knot) whose minor count per major is
+    learned as the largest minor seen plus one.
+    """
+
+    __slots__ = ("candidate", "last", "max_jump", "minor_count", "pairs")
+
+    def __init__(self, max_jump: int, pairs: bool, minor_count: int | None = None) -> None:
+        self.last: Any = None
+        self.candidate: Any = None
+        self.max_jump = max_jump
+        self.pairs = pairs
+        self.minor_count = minor_count or 1
+
+    def _distance(self, new: Any, old: Any) -> int:
+        if self.pairs:
+            return (new[0] - old[0]) * self.minor_count + (new[1] - old[1])
+        return new - old
+
+    def _take(self, position: Any) -> None:
+        self.last = position
+        self.candidate = None
+        # Learn the minor count only from accepted positions, so a wild knot index cannot distort it.
+        if self.pairs and position[1] + 1 > self.minor_count:
+            self.minor_count = position[1] + 1
+
+    def check(self, position: Any) -> tuple[SequenceVerdict, int]:
+        """Classify ``position``; returns the verdict and the number of positions skipped before it."""
+        last = self.last
+        if last is None:
+            self._take(position)
+            return SequenceVerdict.ACCEPTED, 0
+        step = self._distance(position, last)
+        if 0 < step <= self.max_jump:
+            self._take(position)
+            return SequenceVerdict.ACCEPTED, step - 1
+        if step == 0:
+            return SequenceVerdict.REPEATED, 0
+        if -self.max_jump <= step < 0:
+            return SequenceVerdict.STALE, 0
+        # Far off: believe it only when the next frame continues from it (a restarted producer), so one
+        # wild number from a fuzzer cannot make every later genuine frame look stale.
+        candidate = self.candidate
+        if candidate is not None and 0 < self._distance(position, candidate) <= _RESYNC_SPAN:
+            self._take(position)
+            return SequenceVerdict.RESYNCED, 0
+        self.candidate = position
+        return SequenceVerdict.JUMP, 0
+
+
+_VERDICT_REASON = {
+    SequenceVerdict.REPEATED: RejectReason.REPEATED_SEQUENCE,
+    SequenceVerdict.STALE: RejectReason.STALE_SEQUENCE,
+    SequenceVerdict.JUMP: RejectReason.SEQUENCE_JUMP,
+}
+
+
+class FrameAccounting:
+    """Per-key counts of accepted frames, sequence gaps and refused frames.
+
+    Parameters
+    ----------
+    max_jump
+        Largest forward or backward step of a sequence number that is taken at face value (default
+        1,000,000 samples, about 8 min at Ts = 500 µs). Farther steps are refused until the next frame
+        confirms them (a restarted producer).
+    """
+
+    def __init__(self, max_jump: int = _DEFAULT_MAX_JUMP) -> None:
+        if isinstance(max_jump, bool) or not isinstance(max_jump, int) or max_jump < 1:
+            raise ValueError(f"max_jump must be an integer >= 1, got {max_jump!r}")
+        self._max_jump = max_jump
+        self._stats: dict[str, StreamStats] = {}
+        self._sequences: dict[str, _Sequence] = {}
+        self._unknown_keys = 0
+
+    def stats(self, key: str) -> StreamStats:
+        """Counters of ``key`` (created empty on first use)."""
+        stats = self._stats.get(key)
+        if stats is None:
+            stats = self._stats[key] = StreamStats()
+        return stats
+
+    def accept(
+        self,
+        key: str,
+        position: int | tuple[int, int] | None = None,
+        max_jump: int | None = None,
+        minor_count: int | None = None,
+    ) -> RejectReason | None:
+        """Account one decoded frame of ``key`` at sequence ``position``.
+
+        Parameters
+        ----------
+        key
+            The key the frame arrived on.
+        position
+            Its sequence number (int), ``(cycle, knot)`` for knot frames, or ``None`` for unnumbered
+            streams (health).
+        max_jump
+            Window of this key when it is first seen (default: the accounting's ``max_jump``).
+        minor_count
+            For ``(major, minor)`` positions: minors per major (knots per cycle) when known; otherwise it
+            is learned from the frames, and a gap at the very end of the first cycle is undercounted.
+
+        Returns
+        -------
+        RejectReason or None
+            ``None`` if the frame is accepted (then ``received`` grew and any skipped numbers were added to
+            ``gaps``), else the reason it was refused (already counted).
+        """
+        stats = self._stats.get(key) or self.stats(key)
+        if position is not None:
+            sequence = self._sequences.get(key)
+            if sequence is None:
+                sequence = self._sequences[key] = _Sequence(
+                    max_jump or self._max_jump, isinstance(position, tuple), minor_count
+                )
+            verdict, skipped = sequence.check(position)
+            if verdict is SequenceVerdict.RESYNCED:
+                stats.resyncs += 1
+            elif verdict is not SequenceVerdict.ACCEPTED:
+                reason = _VERDICT_REASON[verdict]
+                stats.rejected[reason] = stats.rejected.get(reason, 0) + 1
+                stats.last_error = f"{reason}: {position!r} after {sequence.last!r}"
+                return reason
+            elif skipped:
+                stats.gaps += skipped
+                stats.gap_events += 1
+        stats.received += 1
+        return None
+
+    def reject(self, key: str, reason: RejectReason, message: str = "") -> None:
+        """Count one refused frame of ``key``; ``message`` is kept as the key's last error."""
+        if key not in self._stats and reason is RejectReason.UNKNOWN_KEY:
+            self._unknown_keys += 1
+            if self._unknown_keys > _MAX_UNKNOWN_KEYS:
+                key = _OVERFLOW_KEY
+        stats = self.stats(key)
+        stats.rejected[reason] = stats.rejected.get(reason, 0) + 1
+        stats.last_error = message or str(reason)
+
+    @property
+    def streams(self) -> dict[str, StreamStats]:
+        """Counters of every key seen, by key."""
+        return dict(self._stats)
+
+    @property
+    def received_total(self) -> int:
+        """Accepted frames over all keys."""
+        return sum(s.received for s in self._stats.values())
+
+    @property
+    def gaps_total(self) -> int:
+        """Missing sequence numbers over all keys."""
+        return sum(s.gaps for s in self._stats.values())
+
+    @property
+    def rejected_total(self) -> int:
+        """Refused frames over all keys."""
+        return sum(s.rejected_total for s in self._stats.values())
+
+
+class _Group:
+    """Row buffer of a set of entities that share their time index."""
+
+    __slots__ = ("cycle", "entities", "kind", "rows")
+
+    def __init__(self, entities: tuple[str, ...], cycle: bool, kind: BlockKind) -> None:
+        self.entities = entities
+        self.cycle = cycle
+        self.kind = kind
+        self.rows: list[tuple[Any, ...]] = []
+
+    def take(self) -> list[ColumnBlock]:
+        rows, self.rows = self.rows, []
+        if self.kind is BlockKind.TEXT:
+            sample = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
+            text = np.array([r[1] for r in rows], dtype=object)
+            levels = np.array([r[2] for r in rows], dtype=object)
+            return [ColumnBlock(self.entities[0], BlockKind.TEXT, sample, text, levels=levels)]
+        table = np.array(rows, dtype=np.float64)
+        sample = table[:, 0].astype(np.int64)
+        first = 1
+        cycle = None
+        if self.cycle:
+            cycle = table[:, 1].astype(np.int64)
+            first = 2
+        return [
+            ColumnBlock(entity, BlockKind.SCALARS, sample, np.ascontiguousarray(table[:, first + i]), cycle)
+            for i, entity in enumerate(self.entities)
+        ]
+
+
+class ColumnBatcher:
+    """Collects rows per series group and hands them out as :class:`ColumnBlock` columns.
+
+    Parameters
+    ----------
+    block_rows
+        A group is emitted as soon as it holds this many rows (default 200, the block size that keeps
+        ``rr.send_columns`` cheap per row).
+    flush_interval_ns
+        :meth:`poll` emits every non-empty group when this long has passed since its last time flush
+        (default 0.5 s), so no row waits longer than that before it reaches the sink.
+    """
+
+    def __init__(self, block_rows: int = 200, flush_interval_ns: int = 500_000_000) -> None:
+        if isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
+            raise ValueError(f"block_rows must be an integer >= 1, got {block_rows!r}")
+        if (
+            isinstance(flush_interval_ns, bool)
+            or not isinstance(flush_interval_ns, int)
+            or flush_interval_ns < 1
+        ):
+            raise ValueError(f"flush_interval_ns must be an integer >= 1, got {flush_interval_ns!r}")
+        self.block_rows = block_rows
+        self.flush_interval_ns = flush_interval_ns
+        self._groups: dict[str, _Group] = {}
+        self._next_flush_ns: int | None = None
+        self.rows_in = 0
+        self.rows_out = 0
+
+    def group(
+        self, name: str, entities: Sequence[str], *, cycle: bool = False, kind: BlockKind = BlockKind.SCALARS
+    ) -> str:
+        """Declare (once) a group of entities sharing a time index; returns ``name``.
+
+        Rows of a scalar group are ``(sample, [cycle,] value_0, value_1, ...)``, one value per entity;
+        rows of a text group are ``(sample, text, level)`` and the group has exactly one entity.
+        """
+        existing = self._groups.get(name)
+        entities = tuple(entities)
+        if existing is not None:
+            if existing.entities != entities or existing.cycle != cycle or existing.kind is not kind:
+                raise ValueError(f"group {name!r} is already declared with other entities or options")
+            return name
+        if not entities:
+            raise ValueError(f"group {name!r}: entities must not be empty")
+        if kind is BlockKind.TEXT and len(entities) != 1:
+            raise ValueError(f"group {name!r}: a text group has exactly one entity, got {len(entities)}")
+        self._groups[name] = _Group(entities, cycle, kind)
+        return name
+
+    def has_group(self, name: str) -> bool:
+        """Whether ``name`` was declared."""
+        return name in self._groups
+
+    def append(self, name: str, row: tuple[Any, ...]) -> Sequence[ColumnBlock]:
+        """Add one row to group ``name``; returns the group's blocks if it is now full, else nothing."""
+        group = self._groups[name]
+        rows = group.rows
+        rows.append(row)
+        self.rows_in += 1
+        if len(rows) >= self.block_rows:
+            self.rows_out += len(rows)
+            return group.take()
+        return _NO_BLOCKS
+
+    def poll(self, t_ns: int) -> Sequence[ColumnBlock]:
+        """Emit every non-empty group if ``flush_interval_ns`` has passed since the last time flush."""
+        if self._next_flush_ns is None:
+            self._next_flush_ns = t_ns + self.flush_interval_ns
+            return _NO_BLOCKS
+        if t_ns < self._next_flush_ns:
+            return _NO_BLOCKS
+        self._next_flush_ns = t_ns + self.flush_interval_ns
+        return self.drain()
+
+    def drain(self) -> list[ColumnBlock]:
+        """Emit every non-empty group now."""
+        blocks: list[ColumnBlock] = []
+        for group in self._groups.values():
+            if group.rows:
+                self.rows_out += len(group.rows)
+                blocks.extend(group.take())
+        return blocks
+
+    @property
+    def pending_rows(self) -> int:
+        """Rows held and not yet emitted."""
+        return sum(len(g.rows) for g in self._groups.values())
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Settings of the monitor core.
+
+    Parameters
+    ----------
+    rig
+        Rig name; frames on keys of another rig are refused as unknown keys.
+    period_ns
+        Sample period Ts (only reported; the sink turns sample indices into ``time``).
+    metres_per_count
+        Encoder scale of the drive feedback (1 µm per count on the paper's bench, §4).
+    block_rows, flush_interval_ns
+        See :class:`ColumnBatcher`.
+    max_jump
+        See :class:`FrameAccounting`.
+    timing_service
+        Service whose health frame supplies the summary's ``timing`` section (the emulator).
+    knots_per_cycle
+        Via-points n per trajectory period, if known: exact knot gap counting from the first cycle on.
+    """
+
+    rig: str = "bench"
+    period_ns: int = 500_000
+    metres_per_count: float = 1e-6
+    block_rows: int = 200
+    flush_interval_ns: int = 500_000_000
+    max_jump: int = _DEFAULT_MAX_JUMP
+    timing_service: str = "emulator"
+    knots_per_cycle: int | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.period_ns, bool) or not isinstance(self.period_ns, int) or self.period_ns <= 0:
+            raise ValueError(f"period_ns must be an integer > 0, got {self.period_ns!r}")
+        EncoderScale(self.metres_per_count)  # raises ValueError naming metres_per_count
+        n = self.knots_per_cycle
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"knots_per_cycle must be an integer >= 1 or None, got {n!r}")
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict for ``--check-config`` and ``summary.json``."""
+        return {
+            "rig": self.rig,
+            "period_ns": self.period_ns,
+            "metres_per_count": self.metres_per_count,
+            "block_rows": self.block_rows,
+            "flush_interval_ns": self.flush_interval_ns,
+            "max_jump": self.max_jump,
+            "timing_service": self.timing_service,
+            "knots_per_cycle": self.knots_per_cycle,
+        }
+
+
+@dataclass
+class _Route:
+    """What the monitor knows about one valid key, cached after its first frame."""
+
+    parsed: ParsedKey
+    handler: Callable[[str, Any, Any], Sequence[ColumnBlock]]
+    frame_type: type[Frame]
+    prefix: str
+
+
+_EVENTS = "events"
+# Health counter names that become an entity path part as they are (others are not plotted).
+_ENTITY_PART = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
+class MonitorCore:
+    """The monitor's step object: bytes or frames of any rc-hil key in, Rerun-ready column blocks out.
+
+    Parameters
+    ----------
+    config
+        :class:`MonitorConfig`.
+
+    Notes
+    -----
+    Series written per axis ``X`` (entity paths):
+
+    - ``axis_X/setpoint/{position_m, velocity_m_s}``, ``axis_X/feedback/{position_m, current_ma,
+      demand_current_ma}``, ``axis_X/command/demand_current_ma``: one row per sample.
+    - ``axis_X/tracking_error_m``: set-point of sample k minus the measured position of sample k.
+    - ``axis_X/drive/{state, status_word, warn_word, error_code}``, ``axis_X/command/control_word``,
+      ``axis_X/setpoint/rc_active``: a row only when the value changes.
+    - ``axis_X/knot/{error_m, target_m, measured_m}`` (one row per knot), ``axis_X/knot_error/kNN`` (the
+      interpolation error q̃_i = q*_i − q_i of via-point NN over cycles, paper Fig. 5),
+      ``axis_X/control_points/pNN`` (control point p^r_NN after each RC update, eq. 8).
+    - ``axis_X/cycle/{via_error_max_m, via_error_rms_m, intersample_error_max_m, rc_active, stable}``.
+    - ``timing/{service}/{counter or figure}`` from health frames, ``monitor/{received, gaps, rejected}``.
+    - ``events``: text log of drive state changes, health status changes and instability reasons.
+    """
+
+    def __init__(self, config: MonitorConfig | None = None) -> None:
+        self.config = config or MonitorConfig()
+        self.accounting = FrameAccounting(self.config.max_jump)
+        self.batcher = ColumnBatcher(self.config.block_rows, self.config.flush_interval_ns)
+        self._scale = self.config.metres_per_count
+        self._routes: dict[str, _Route] = {}
+        self._handlers: dict[
+            KeyKind, tuple[type[Frame], Callable[[str, Any, Any], Sequence[ColumnBlock]]]
+        ] = {
+            KeyKind.FEEDBACK: (DriveFeedback, self._on_feedback),
+            KeyKind.COMMAND: (DriveCommand, self._on_command),
+            KeyKind.SETPOINT: (Setpoint, self._on_setpoint),
+            KeyKind.KNOT: (KnotFrame, self._on_knot),
+            KeyKind.CYCLE: (CycleFrame, self._on_cycle),
+            KeyKind.HEALTH: (HealthFrame, self._on_health),
+        }
+        self.latest_sample = 0
+        self.health: dict[str, HealthFrame] = {}
+        self.cycles: list[CycleFrame] = []
+        self.cycle_axes: list[str] = []
+        self._changes: dict[str, tuple[Any, ...]] = {}
+        self._pending_setpoint: dict[str, dict[int, float]] = {}
+        self._pending_position: dict[str, dict[int, float]] = {}
+        self._next_self_report_ns: int | None = None
+        self._health_series: dict[str, set[str]] = {}
+        self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
+
+    # ----------------------------------------------------------------------------------------- input
+    def step(self, key: str, payload: bytes, t_ns: int) -> list[ColumnBlock]:
+        """Decode and account one message of ``key``; returns the blocks that became ready.
+
+        Parameters
+        ----------
+        key
+            The concrete key the message arrived on.
+        payload
+            The encoded frame.
+        t_ns
+            Monotonic time of arrival (drives the time-based flush only).
+        """
+        route = self._routes.get(key) or self._route(key)
+        if route is None:
+            return self.poll(t_ns)
+        try:
+            frame = decode_any(payload)
+        except ProtocolError as exc:
+            self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+            return self.poll(t_ns)
+        return self._dispatch(key, route, frame, t_ns)
+
+    def step_frame(self, key: str, frame: Frame, t_ns: int) -> list[ColumnBlock]:
+        """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
+        route = self._routes.get(key) or self._route(key)
+        if route is None:
+            return self.poll(t_ns)
+        return self._dispatch(key, route, frame, t_ns)
+
+    def poll(self, t_ns: int) -> list[ColumnBlock]:
+        """Blocks due by time (every ``flush_interval_ns``), plus the monitor's own counters once a second."""
+        out: list[ColumnBlock] = []
+        if self._next_self_report_ns is None or t_ns >= self._next_self_report_ns:
+            self._next_self_report_ns = t_ns + 1_000_000_000
+            out.extend(self._self_report())
+        out.extend(self.batcher.poll(t_ns))
+        return out
+
+    def close(self) -> list[ColumnBlock]:
+        """Every row still held, as blocks (call once at the end of the run)."""
+        out = list(self._self_report())
+        out.extend(self.batcher.drain())
+        return out
+
+    # ----------------------------------------------------------------------------------------- routing
+    def _route(self, key: str) -> _Route | None:
+        try:
+            parsed = parse_key(key)
+        except ValueError as exc:
+            self.accounting.reject(key, RejectReason.UNKNOWN_KEY, str(exc))
+            return None
+        if parsed.rig != self.config.rig:
+            self.accounting.reject(
+                key, RejectReason.UNKNOWN_KEY, f"key {key!r} is not of rig {self.config.rig!r}"
+            )
+            return None
+        frame_type, handler = self._handlers[parsed.kind]
+        prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
+        route = _Route(parsed, handler, frame_type, prefix)
+        self._routes[key] = route
+        return route
+
+    def _dispatch(self, key: str, route: _Route, frame: Frame, t_ns: int) -> list[ColumnBlock]:
+        if type(frame) is not route.frame_type:
+            self.accounting.reject(
+                key,
+                RejectReason.WRONG_FRAME_TYPE,
+                f"{type(frame).__name__} on a {route.parsed.kind.value} key"
+                f" (expects {route.frame_type.__name__})",
+            )
+            return self.poll(t_ns)
+        blocks = route.handler(key, route, frame)
+        due = self.poll(t_ns)
+        if blocks:
+            return [*blocks, *due]
+        return due
+
+    # ----------------------------------------------------------------------------------------- helpers
+    def _changed(self, name: str, value: tuple[Any, ...]) -> bool:
+        if self._changes.get(name) == value:
+            return False
+        self._changes[name] = value
+        return True
+
+    def _event(self, text: str, level: str = "INFO") -> Sequence[ColumnBlock]:
+        return self.batcher.append(_EVENTS, (self.latest_sample, text, level))
+
+    def _ensure(self, name: str, entities: Sequence[str], cycle: bool = False) -> str:
+        if not self.batcher.has_group(name):
+            self.batcher.group(name, entities, cycle=cycle)
+        return name
+
+    def _tracking_error(self, axis_prefix: str, sample: int) -> Sequence[ColumnBlock]:
+        setpoints = self._pending_setpoint.get(axis_prefix)
+        positions = self._pending_position.get(axis_prefix)
+        if not setpoints or not positions:
+            return _NO_BLOCKS
+        reference = setpoints.get(sample)
+        measured = positions.get(sample)
+        if reference is None or measured is None:
+            return _NO_BLOCKS
+        del setpoints[sample], positions[sample]
+        name = self._ensure(f"{axis_prefix}/tracking", (f"{axis_prefix}/tracking_error_m",))
+        return self.batcher.append(name, (sample, reference - measured))
+
+    @staticmethod
+    def _remember(table: dict[int, float], sample: int, value: float) -> None:
+        table[sample] = value
+        if len(table) > _JOIN_WINDOW:
+            oldest = sample - _JOIN_WINDOW // 2
+            for stale in [k for k in table if k < oldest]:
+                del table[stale]
+
+    # ----------------------------------------------------------------------------------------- handlers
+    def _on_feedback(self, key: str, route: _Route, frame: DriveFeedback) -> Sequence[ColumnBlock]:
+        if self.accounting.accept(key, frame.seq) is not None:
+            return _NO_BLOCKS
+        seq = frame.seq
+        if seq > self.latest_sample:
+            self.latest_sample = seq
+        p = route.prefix
+        position_m = frame.position_counts * self._scale
+        name = self._ensure(
+            f"{p}/feedback",
+            (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),
+        )
+        out = list(self.batcher.append(name, (seq, position_m, frame.current_ma, frame.demand_current_ma)))
+        drive = (frame.state, frame.status_word, frame.warn_word, frame.error_code)
+        previous = self._changes.get(f"{p}/drive")
+        if self._changed(f"{p}/drive", drive):
+            name = self._ensure(
+                f"{p}/drive",
+                (
+                    f"{p}/drive/state",
+                    f"{p}/drive/status_word",
+                    f"{p}/drive/warn_word",
+                    f"{p}/drive/error_code",
+                ),
+            )
+            out.extend(self.batcher.append(name, (seq, *drive)))
+            if previous is None or previous[0] != frame.state or previous[3] != frame.error_code:
+                out.extend(self._drive_event(route, frame))
+        if p in self._pending_setpoint:
+            self._remember(self._pending_position.setdefault(p, {}), seq, position_m)
+            out.extend(self._tracking_error(p, seq))
+        return out
+
+    def _drive_event(self, route: _Route, frame: DriveFeedback) -> Sequence[ColumnBlock]:
+        try:
+            state = DriveState(frame.state).name
+        except ValueError:
+            state = str(frame.state)
+        text = f"drive {route.parsed.axis}: {state} at sample {frame.seq}"
+        level = "INFO"
+        if frame.error_code:
+            try:
+                error = ErrorCode(frame.error_code).name
+            except ValueError:
+                error = f"0x{frame.error_code:04x}"
+            text += f", error {error}"
+            level = "WARN"
+        return self._event(text, level)
+
+    def _on_command(self, key: str, route: _Route, frame: DriveCommand) -> Sequence[ColumnBlock]:
+        if self.accounting.accept(key, frame.seq) is not None:
+            return _NO_BLOCKS
+        p = route.prefix
+        name = self._ensure(f"{p}/command", (f"{p}/command/demand_current_ma",))
+        out = list(self.batcher.append(name, (frame.seq, frame.demand_current_ma)))
+        if self._changed(f"{p}/control_word", (frame.control_word,)):
+            name = self._ensure(f"{p}/control_word", (f"{p}/command/control_word",))
+            out.extend(self.batcher.append(name, (frame.seq, frame.control_word)))
+        if frame.demand_position_counts is not None:
+            name = self._ensure(f"{p}/demand_position", (f"{p}/command/demand_position_m",))
+            out.extend(self.batcher.append(name, (frame.seq, frame.demand_position_counts * self._scale)))
+        return out
+
+    def _on_setpoint(self, key: str, route: _Route, frame: Setpoint) -> Sequence[ColumnBlock]:
+        if self.accounting.accept(key, frame.sample) is not None:
+            return _NO_BLOCKS
+        p = route.prefix
+        name = self._ensure(f"{p}/setpoint", (f"{p}/setpoint/position_m", f"{p}/setpoint/velocity_m_s"))
+        out = list(self.batcher.append(name, (frame.sample, frame.position_m, frame.velocity_m_s)))
+        if self._changed(f"{p}/rc_active", (frame.rc_active,)):
+            name = self._ensure(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
+            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, float(frame.rc_active))))
+        self._remember(self._pending_setpoint.setdefault(p, {}), frame.sample, frame.position_m)
+        out.extend(self._tracking_error(p, frame.sample))
+        return out
+
+    def _on_knot(self, key: str, route: _Route, frame: KnotFrame) -> Sequence[ColumnBlock]:
+        position = (frame.cycle, frame.knot)
+        if self.accounting.accept(key, position, _KNOT_MAX_JUMP, self.config.knots_per_cycle) is not None:
+            return _NO_BLOCKS
+        p = route.prefix
+        name = self._ensure(
+            f"{p}/knot", (f"{p}/knot/error_m", f"{p}/knot/target_m", f"{p}/knot/measured_m"), cycle=True
+        )
+        out = list(
+            self.batcher.append(
+                name, (frame.sample, frame.cycle, frame.error_m, frame.target_m, frame.measured_m)
+            )
+        )
+        if frame.knot < _MAX_INDEXED_SERIES:
+            entity = f"{p}/knot_error/k{frame.knot:02d}"
+            name = self._ensure(entity, (entity,), cycle=True)
+            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, frame.error_m)))
+        if 0 <= frame.updated_index < _MAX_INDEXED_SERIES:
+            index = frame.updated_index
+            name = self._ensure(
+                f"{p}/control_points/p{index:02d}", (f"{p}/control_points/p{index:02d}",), cycle=True
+            )
+            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, frame.control_point_after_m)))
+        return out
+
+    def _on_cycle(self, key: str, route: _Route, frame: CycleFrame) -> Sequence[ColumnBlock]:
+        if self.accounting.accept(key, frame.cycle, _CYCLE_MAX_JUMP) is not None:
+            return _NO_BLOCKS
+        self.cycles.append(frame)
+        self.cycle_axes.append(str(route.parsed.axis))
+        p = route.prefix
+        fields_ = ("via_error_max_m", "via_error_rms_m", "intersample_error_max_m", "rc_active", "stable")
+        name = self._ensure(f"{p}/cycle", tuple(f"{p}/cycle/{f}" for f in fields_), cycle=True)
+        row = (
+            self.latest_sample,
+            frame.cycle,
+            frame.via_error_max_m,
+            frame.via_error_rms_m,
+            frame.intersample_error_max_m,
+            float(frame.rc_active),
+            float(frame.stable),
+        )
+        out = list(self.batcher.append(name, row))
+        if not frame.stable:
+            out.extend(
+                self._event(f"axis {route.parsed.axis} cycle {frame.cycle} unstable: {frame.reason}", "WARN")
+            )
+        return out
+
+    def _on_health(self, key: str, route: _Route, frame: HealthFrame) -> Sequence[ColumnBlock]:
+        if frame.service != route.parsed.service:
+            self.accounting.reject(
+                key,
+                RejectReason.SERVICE_MISMATCH,
+                f"health frame of service {frame.service!r} on the key of {route.parsed.service!r}",
+            )
+            return _NO_BLOCKS
+        previous = self.health.get(frame.service)
+        if previous is None and len(self.health) >= _MAX_SERVICES:
+            self.accounting.reject(key, RejectReason.UNKNOWN_KEY, f"more than {_MAX_SERVICES} services")
+            return _NO_BLOCKS
+        self.accounting.accept(key)
+        self.health[frame.service] = frame
+        out: list[ColumnBlock] = []
+        p = route.prefix
+        series = self._health_series.setdefault(frame.service, set())
+        for name_, value in (*frame.counters.items(), *frame.figures.items()):
+            if name_ not in series:
+                if len(series) >= _MAX_HEALTH_SERIES or not _ENTITY_PART.fullmatch(name_):
+                    continue
+                series.add(name_)
+            name = self._ensure(f"{p}/{name_}", (f"{p}/{name_}",))
+            out.extend(self.batcher.append(name, (self.latest_sample, value)))
+        if previous is None or previous.status != frame.status:
+            level = (
+                "INFO"
+                if frame.status in (HealthStatus.STARTING, HealthStatus.RUNNING, HealthStatus.STOPPING)
+                else "WARN"
+            )
+            out.extend(self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level))
+        return out
+
+    def _self_report(self) -> Sequence[ColumnBlock]:
+        acc = self.accounting
+        name = self._ensure("monitor", ("monitor/received", "monitor/gaps", "monitor/rejected"))
+        return self.batcher.append(
+            name, (self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total)
+        )
+
+    # ----------------------------------------------------------------------------------------- summary
+    def counters(self) -> dict[str, int]:
+        """The monitor's own counters (its ``services`` entry of the summary, besides ``pid``)."""
+        acc = self.accounting
+        return {
+            "frames_received": acc.received_total,
+            "gaps": acc.gaps_total,
+            "rejected_frames": acc.rejected_total,
+            "rows_batched": self.batcher.rows_in,
+            "rows_emitted": self.batcher.rows_out,
+        }
+
+    def summary(
+        self, config: Mapping[str, Any], monitor_pid: int | None = None, **extra: Any
+    ) -> dict[str, Any]:
+        """The run summary (``summary.json``) from everything seen so far; see :func:`build_summary`."""
+        monitor = None
+        if monitor_pid is not None:
+            monitor = {"pid": monitor_pid, **self.counters()}
+        return build_summary(
+            config=config,
+            health=self.health,
+            cycles=self.cycles,
+            accounting=self.accounting,
+            timing_service=self.config.timing_service,
+            monitor_entry=monitor,
+            cycle_axes=self.cycle_axes,
+            **extra,
+        )
+
+
+def _timing_count(counters: Mapping[str, int], total: str, per_drive: str) -> int | None:
+    """``counters[total]``, else the sum of the per-drive ``{per_drive}_{axis}`` counters, else None."""
+    if total in counters:
+        return counters[total]
+    parts = [value for name, value in counters.items() if re.fullmatch(rf"{per_drive}_[a-z]", name)]
+    return sum(parts) if parts else None
+
+
+def _finite_or_none(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def build_summary(
+    *,
+    config: Mapping[str, Any],
+    health: Mapping[str, HealthFrame],
+    cycles: Sequence[CycleFrame],
+    accounting: FrameAccounting,
+    timing_service: str = "emulator",
+    monitor_entry: Mapping[str, Any] | None = None,
+    cycle_axes: Sequence[str] | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Assemble ``summary.json`` (whole-loop issue) from health frames, cycle frames and accounting.
+
+    Parameters
+    ----------
+    config
+        Every parameter of the run (copied verbatim under ``"config"``).
+    health
+        Latest :class:`HealthFrame` per service.
+    cycles
+        Every :class:`CycleFrame` accepted, in arrival order.
+    accounting
+        The per-key counters.
+    timing_service
+        Service whose health supplies ``timing``: counters ``samples``, ``late_commands`` (or the
+        per-drive ``late_a``, ``late_b``, ... added up), ``missed_commands`` (or ``missed_a``, ...)
+        and figures ``latency_us_p50``, ``latency_us_p99``, ``latency_us_max`` (``None`` where
+        that service did not report them, e.g. a real drive without the emulator).
+    monitor_entry
+        The monitor's own ``services`` entry (``pid`` and counters), if any.
+    cycle_axes
+        Axis of each cycle frame (added to a cycle entry only when more than one axis reports cycles).
+    **extra
+        Further top-level keys (``recording_id``, ``recordings``, ...).
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``config``, ``services``, ``cycles``, ``stable``, ``stability_reason``, ``timing``,
+        ``streams``, ``rejected_frames``, plus ``extra``.
+    """
+    services: dict[str, dict[str, Any]] = {}
+    for name, frame in sorted(health.items()):
+        services[name] = {
+            "pid": frame.pid,
+            "status": frame.status,
+            **frame.counters,
+            "figures": dict(frame.figures),
+        }
+    if monitor_entry is not None:
+        services["monitor"] = dict(monitor_entry)
+
+    axes = list(cycle_axes) if cycle_axes is not None else []
+    several_axes = len(set(axes)) > 1
+    cycle_rows = []
+    for i, frame in enumerate(cycles):
+        row: dict[str, Any] = {
+            "index": frame.cycle,
+            "rc_active": frame.rc_active,
+            "via_error_max_m": frame.via_error_max_m,
+            "via_error_rms_m": frame.via_error_rms_m,
+            "intersample_error_max_m": frame.intersample_error_max_m,
+            "stable": frame.stable,
+        }
+        if several_axes and i < len(axes):
+            row["axis"] = axes[i]
+        cycle_rows.append(row)
+
+    stable = True
+    reason = ""
+    for frame in cycles:
+        if not frame.stable:
+            stable, reason = False, f"cycle {frame.cycle}: {frame.reason or 'reported unstable'}"
+            break
+    if stable:
+        for name, frame in sorted(health.items()):
+            if frame.status == HealthStatus.UNSTABLE:
+                stable, reason = False, f"service {name} reported {frame.status}"
+                break
+
+    timing_frame = health.get(timing_service)
+    counters = timing_frame.counters if timing_frame is not None else {}
+    figures = timing_frame.figures if timing_frame is not None else {}
+    timing: dict[str, Any] = {
+        name: _timing_count(counters, name, per_drive) for name, per_drive in TIMING_COUNTERS.items()
+    }
+    timing["latency_us"] = {
+        label: _finite_or_none(figures.get(name)) for label, name in TIMING_FIGURES.items()
+    }
+    timing["source"] = timing_service if timing_frame is not None else None
+
+    return {
+        "config": dict(config),
+        "services": services,
+        "cycles": cycle_rows,
+        "stable": stable,
+        "stability_reason": reason,
+        "timing": timing,
+        "streams": {key: stats.as_dict() for key, stats in sorted(accounting.streams.items())},
+        "rejected_frames": accounting.rejected_total,
+        **extra,
+    }

@@ -1,0 +1,432 @@
+"""Monitor core: per-key accounting and gap counting, batching that loses no row, the run summary."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocols import (
+    Axis,
+    ControlWord,
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    HealthFrame,
+    KnotFrame,
+    RigKeys,
+    Setpoint,
+)
+from services.monitor.core import (
+    BlockKind,
+    ColumnBatcher,
+    ColumnBlock,
+    FrameAccounting,
+    MonitorConfig,
+    MonitorCore,
+    RejectReason,
+)
+
+KEYS = RigKeys("bench")
+TS_NS = 500_000
+
+
+def feedback(
+    seq: int, counts: int = 0, state: int = DriveState.OPERATION_ENABLED, error: int = 0
+) -> DriveFeedback:
+    return DriveFeedback(seq, seq * TS_NS, 0, state, 0, error, counts, 10, 12)
+
+
+def knot(cycle: int, index: int, n: int = 20, error_m: float = 1e-3, updated: int = -1) -> KnotFrame:
+    return KnotFrame(
+        cycle, index, (cycle * n + index) * 500, 0.05, 0.05 - error_m, error_m, updated, 0.0, 0.01, True
+    )
+
+
+def health(
+    service: str, counters: dict[str, int], figures: dict[str, float], status: str = "running"
+) -> HealthFrame:
+    return HealthFrame(service, 4242, 1, status, counters, figures)
+
+
+def rows_by_entity(blocks: list[ColumnBlock]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Concatenate the blocks of each entity in emission order: entity -> (samples, values)."""
+    samples: dict[str, list[np.ndarray]] = {}
+    values: dict[str, list[np.ndarray]] = {}
+    for block in blocks:
+        samples.setdefault(block.entity, []).append(block.sample)
+        values.setdefault(block.entity, []).append(block.values)
+    return {e: (np.concatenate(samples[e]), np.concatenate(values[e])) for e in samples}
+
+
+# --------------------------------------------------------------------------------------------- accounting
+def test_in_order_stream_has_no_gaps() -> None:
+    acc = FrameAccounting()
+    for seq in range(1000):
+        assert acc.accept("k", seq) is None
+    stats = acc.stats("k")
+    assert (stats.received, stats.gaps, stats.gap_events, stats.rejected) == (1000, 0, 0, {})
+
+
+def test_gaps_count_every_missing_sequence_number() -> None:
+    rng = np.random.default_rng(7)
+    sent = np.sort(rng.choice(10_000, size=9_000, replace=False)) + 5
+    acc = FrameAccounting()
+    for seq in sent:
+        assert acc.accept("k", int(seq)) is None
+    stats = acc.stats("k")
+    expected_missing = int(sent[-1] - sent[0] + 1 - len(sent))
+    assert stats.received == len(sent)
+    assert stats.gaps == expected_missing
+    assert stats.gap_events == int(np.count_nonzero(np.diff(sent) > 1))
+
+
+def test_repeated_and_stale_numbers_are_rejected_with_reason() -> None:
+    acc = FrameAccounting()
+    for seq in (0, 1, 2, 3):
+        acc.accept("k", seq)
+    assert acc.accept("k", 3) is RejectReason.REPEATED_SEQUENCE
+    assert acc.accept("k", 1) is RejectReason.STALE_SEQUENCE
+    assert acc.accept("k", 4) is None
+    stats = acc.stats("k")
+    assert stats.received == 5
+    assert stats.gaps == 0
+    assert stats.rejected == {"repeated_sequence": 1, "stale_sequence": 1}
+    assert acc.rejected_total == 2
+
+
+def test_one_wild_number_does_not_derail_the_stream_but_a_restart_resyncs() -> None:
+    acc = FrameAccounting(max_jump=1000)
+    for seq in range(100):
+        acc.accept("k", seq)
+    assert acc.accept("k", 4_000_000_000) is RejectReason.SEQUENCE_JUMP
+    for seq in range(100, 200):  # the genuine stream goes on unharmed
+        assert acc.accept("k", seq) is None
+    assert acc.accept("k", 0) is RejectReason.STALE_SEQUENCE
+    # A producer restarted from zero: the first frame is refused, the next one confirms the new numbering.
+    acc2 = FrameAccounting(max_jump=10)
+    for seq in range(1000, 1010):
+        acc2.accept("k", seq)
+    assert acc2.accept("k", 0) is RejectReason.SEQUENCE_JUMP
+    assert acc2.accept("k", 1) is None
+    assert acc2.accept("k", 2) is None
+    stats = acc2.stats("k")
+    assert (stats.received, stats.resyncs, stats.gaps) == (12, 1, 0)
+
+
+@pytest.mark.parametrize(
+    ("dropped", "known_n", "gaps"),
+    [
+        # Learned knot count: exact once the first cycle has shown its last knot.
+        ({(1, 19), (2, 0), (2, 1), (2, 7), (3, 19)}, None, 4),
+        # A drop at the very end of cycle 0 is invisible to learning (n looks like 19) ...
+        ({(0, 19), (1, 0)}, None, 1),
+        # ... and counted when n is given.
+        ({(0, 19), (1, 0)}, 20, 2),
+    ],
+)
+def test_knot_gaps_use_cycle_and_knot_numbering(dropped: set, known_n: int | None, gaps: int) -> None:
+    n = 20
+    order = [(c, i) for c in range(4) for i in range(n)]
+    acc = FrameAccounting()
+    for pos in order:
+        if pos not in dropped:
+            assert acc.accept("knot", pos, minor_count=known_n) is None
+    stats = acc.stats("knot")
+    assert stats.received == len(order) - len(dropped)
+    assert stats.gaps == gaps  # (3, 19), when dropped, is the last and simply never seen
+    assert acc.accept("knot", (2, 3)) is RejectReason.STALE_SEQUENCE
+
+
+def test_unnumbered_frames_are_only_counted() -> None:
+    acc = FrameAccounting()
+    for _ in range(5):
+        assert acc.accept("health") is None
+    assert acc.stats("health").received == 5
+
+
+def test_max_jump_is_validated() -> None:
+    with pytest.raises(ValueError, match="max_jump"):
+        FrameAccounting(max_jump=0)
+
+
+# --------------------------------------------------------------------------------------------- rejection
+def test_bad_frames_are_counted_per_key_with_reason() -> None:
+    core = MonitorCore()
+    rng = np.random.default_rng(1)
+    key = KEYS.feedback(Axis.A)
+    core.step(key, feedback(0).encode(), 0)
+    garbage = 0
+    for _ in range(200):
+        payload = rng.bytes(int(rng.integers(0, 40)))
+        core.step(key, payload, 0)
+        garbage += 1
+    good = feedback(1).encode()
+    core.step(key, good[:-3], 0)  # truncated
+    core.step(key, b"\x93\x02" + good[2:], 0)  # wrong schema version
+    core.step(key, Setpoint(1, 0.0, 0.0, 0, False).encode(), 0)  # another frame type on this key
+    core.step("hil/bench/drive/C/feedback", good, 0)  # no such axis
+    core.step("hil/other/drive/A/feedback", good, 0)  # another rig
+    core.step(KEYS.health("controller"), health("trajectory", {}, {}).encode(), 0)
+    core.step(key, good, 0)
+    streams = core.accounting.streams
+    stats = streams[key]
+    # Random bytes are occasionally valid msgpack but never a valid frame.
+    assert stats.rejected["malformed"] == garbage + 2
+    assert stats.rejected["wrong_frame_type"] == 1
+    assert stats.received == 2
+    assert streams["hil/bench/drive/C/feedback"].rejected == {"unknown_key": 1}
+    assert streams["hil/other/drive/A/feedback"].rejected == {"unknown_key": 1}
+    assert streams[KEYS.health("controller")].rejected == {"service_mismatch": 1}
+    assert core.accounting.rejected_total == garbage + 2 + 1 + 3
+
+
+def test_unknown_keys_are_bounded() -> None:
+    core = MonitorCore()
+    for i in range(1000):
+        core.step(f"hil/bench/junk{i}", b"", 0)
+    assert len(core.accounting.streams) <= 257
+    assert core.accounting.rejected_total == 1000
+
+
+# --------------------------------------------------------------------------------------------- batching
+def test_batcher_emits_full_blocks_and_close_flushes_everything() -> None:
+    batcher = ColumnBatcher(block_rows=50, flush_interval_ns=10**9)
+    batcher.group("g", ("a", "b"))
+    blocks: list[ColumnBlock] = []
+    for k in range(123):
+        blocks.extend(batcher.append("g", (k, 2.0 * k, -k)))
+    assert [b.rows for b in blocks] == [50, 50, 50, 50]  # two full blocks, one per entity each
+    assert batcher.pending_rows == 23
+    blocks.extend(batcher.drain())
+    assert batcher.pending_rows == 0
+    rows = rows_by_entity(blocks)
+    np.testing.assert_array_equal(rows["a"][0], np.arange(123))
+    np.testing.assert_array_equal(rows["a"][1], 2.0 * np.arange(123))
+    np.testing.assert_array_equal(rows["b"][1], -np.arange(123.0))
+
+
+def test_batcher_flushes_on_time() -> None:
+    batcher = ColumnBatcher(block_rows=1000, flush_interval_ns=100)
+    batcher.group("g", ("a",))
+    assert batcher.poll(0) == ()
+    batcher.append("g", (1, 1.0))
+    assert batcher.poll(99) == ()
+    (block,) = batcher.poll(100)
+    assert block.rows == 1
+    assert batcher.poll(150) == ()
+
+
+def test_batcher_rejects_bad_parameters_and_redeclaration() -> None:
+    with pytest.raises(ValueError, match="block_rows"):
+        ColumnBatcher(block_rows=0)
+    with pytest.raises(ValueError, match="flush_interval_ns"):
+        ColumnBatcher(flush_interval_ns=0)
+    batcher = ColumnBatcher()
+    batcher.group("g", ("a",))
+    batcher.group("g", ("a",))  # same declaration: fine
+    with pytest.raises(ValueError, match="already declared"):
+        batcher.group("g", ("a", "b"))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ops=st.lists(
+        st.one_of(
+            st.tuples(st.just("row"), st.sampled_from(["g1", "g2", "g3"]), st.floats(-1e9, 1e9)),
+            st.tuples(st.just("poll"), st.integers(0, 50), st.just(0.0)),
+        ),
+        max_size=300,
+    ),
+    block_rows=st.integers(1, 17),
+)
+def test_batching_loses_no_row_and_keeps_order(ops: list[tuple], block_rows: int) -> None:
+    batcher = ColumnBatcher(block_rows=block_rows, flush_interval_ns=20)
+    for name in ("g1", "g2", "g3"):
+        batcher.group(name, (f"{name}/x",), cycle=name == "g3")
+    sent: dict[str, list[tuple[int, float]]] = {"g1": [], "g2": [], "g3": []}
+    blocks: list[ColumnBlock] = []
+    t_ns = 0
+    for i, (op, arg, value) in enumerate(ops):
+        if op == "row":
+            row = (i, 7, value) if arg == "g3" else (i, value)
+            sent[arg].append((i, value))
+            blocks.extend(batcher.append(arg, row))
+        else:
+            t_ns += arg
+            blocks.extend(batcher.poll(t_ns))
+    blocks.extend(batcher.drain())
+    assert all(b.rows <= block_rows for b in blocks)
+    got = rows_by_entity(blocks)
+    for name, rows in sent.items():
+        if not rows:
+            assert f"{name}/x" not in got
+            continue
+        samples, values = got[f"{name}/x"]
+        assert samples.tolist() == [r[0] for r in rows]
+        assert values.tolist() == [r[1] for r in rows]
+    for block in blocks:
+        assert (block.cycle is not None) == block.entity.startswith("g3")
+
+
+# --------------------------------------------------------------------------------------------- core
+def run_loop(core: MonitorCore, samples: int, drop_feedback: set[int] = frozenset()) -> list[ColumnBlock]:
+    """A synthetic loop: feedback A/B, commands A/B, set-points one ahead, a knot every 50 samples."""
+    blocks: list[ColumnBlock] = []
+    rng = np.random.default_rng(3)
+    positions = rng.integers(-50_000, 50_000, size=samples)
+    for k in range(samples):
+        t_ns = k * TS_NS
+        frames = []
+        if k not in drop_feedback:
+            frames.append((KEYS.feedback(Axis.A), feedback(k, int(positions[k]))))
+        frames += [
+            (KEYS.feedback(Axis.B), feedback(k, -int(positions[k]))),
+            (KEYS.setpoint(Axis.A), Setpoint(k + 1, (k + 1) * 1e-5, 0.0, 0, False)),
+            (KEYS.command(Axis.A), DriveCommand(k, int(ControlWord.operate()), 100, None)),
+            (KEYS.command(Axis.B), DriveCommand(k, int(ControlWord.operate()), -100, None)),
+        ]
+        if k % 50 == 0:
+            frames.append((KEYS.knot(Axis.A), knot(k // 1000, (k // 50) % 20, updated=(k // 50) % 20)))
+        for key, frame in frames:
+            blocks.extend(core.step(key, frame.encode(), t_ns))
+    return blocks
+
+
+def test_core_rows_per_entity_and_tracking_error() -> None:
+    core = MonitorCore(MonitorConfig(metres_per_count=1e-6))
+    n = 2_000
+    dropped = {100, 101, 102, 1500}
+    blocks = run_loop(core, n, drop_feedback=dropped)
+    blocks += core.close()
+    rows = rows_by_entity(blocks)
+    assert rows["axis_A/feedback/position_m"][0].size == n - len(dropped)
+    assert rows["axis_B/feedback/position_m"][0].size == n
+    assert rows["axis_A/setpoint/position_m"][0].size == n
+    assert rows["axis_B/command/demand_current_ma"][0].size == n
+    # The state and the control word never change here: one row each, at the first sample.
+    assert rows["axis_A/drive/state"][1].tolist() == [DriveState.OPERATION_ENABLED]
+    assert rows["axis_A/command/control_word"][1].tolist() == [int(ControlWord.operate())]
+    # Tracking error at sample k pairs set-point k (published with feedback k-1) with feedback k.
+    samples, error = rows["axis_A/tracking_error_m"]
+    expected_samples = [k for k in range(1, n) if k not in dropped]
+    assert samples.tolist() == expected_samples
+    rng = np.random.default_rng(3)
+    positions = rng.integers(-50_000, 50_000, size=n)
+    expected = np.array([k * 1e-5 - positions[k] * 1e-6 for k in expected_samples])
+    np.testing.assert_allclose(error, expected, rtol=0, atol=1e-15)
+    assert rows["axis_A/knot/error_m"][0].size == n // 50
+    assert rows["axis_A/knot_error/k03"][0].size == 2
+    assert rows["axis_A/control_points/p03"][1].tolist() == [0.01, 0.01]
+    stats = core.accounting.streams[KEYS.feedback(Axis.A)]
+    assert (stats.received, stats.gaps, stats.gap_events) == (n - 4, 4, 2)
+    assert core.batcher.pending_rows == 0
+    assert core.batcher.rows_in == core.batcher.rows_out
+
+
+def test_core_time_flush_reaches_slow_series_within_the_interval() -> None:
+    core = MonitorCore(MonitorConfig(flush_interval_ns=200_000_000))
+    core.step(KEYS.knot(Axis.A), knot(0, 0).encode(), 0)
+    emitted = core.poll(150_000_000)
+    assert "axis_A/knot/error_m" not in {b.entity for b in emitted}
+    emitted = core.poll(400_000_000)
+    assert "axis_A/knot/error_m" in {b.entity for b in emitted}
+
+
+def test_drive_fault_and_instability_become_events() -> None:
+    core = MonitorCore()
+    key = KEYS.feedback(Axis.A)
+    core.step(key, feedback(0).encode(), 0)
+    core.step(key, feedback(1, state=DriveState.ERROR, error=1).encode(), 0)
+    core.step(
+        KEYS.cycle(Axis.A), CycleFrame(0, 1.0, 0.5, 1.0, True, False, "via error grew 3 cycles").encode(), 0
+    )
+    events = [b for b in core.close() if b.kind is BlockKind.TEXT]
+    texts = [t for b in events for t in b.values.tolist()]
+    assert any("ERROR" in t and "COMMAND_WATCHDOG" in t for t in texts)
+    assert any("via error grew 3 cycles" in t for t in texts)
+
+
+# --------------------------------------------------------------------------------------------- summary
+REQUIRED_KEYS = {
+    "config",
+    "services",
+    "cycles",
+    "stable",
+    "stability_reason",
+    "timing",
+    "streams",
+    "rejected_frames",
+}
+
+
+def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
+    core = MonitorCore()
+    run_loop(core, 200, drop_feedback={10})
+    emulator = health(
+        "emulator",
+        {"samples": 200, "late_a": 2, "late_b": 1, "missed_a": 0, "missed_b": 4},
+        {"latency_us_p50": 120.0, "latency_us_p99": 480.5, "latency_us_max": 900.0},
+    )
+    core.step(KEYS.health("emulator"), emulator.encode(), 0)
+    core.step(KEYS.health("controller"), health("controller", {"stale_setpoints": 3}, {}).encode(), 0)
+    for c in range(3):
+        frame = CycleFrame(c, 1e-3 / (c + 1), 5e-4 / (c + 1), 2e-3, c > 0, True, "")
+        core.step(KEYS.cycle(Axis.A), frame.encode(), 0)
+    core.step(KEYS.feedback(Axis.A), b"\x00", 0)
+    summary = json.loads(json.dumps(core.summary({"degree": 3}, monitor_pid=77, recording_id="r")))
+    assert summary.keys() >= REQUIRED_KEYS
+    assert summary["config"] == {"degree": 3}
+    assert summary["services"]["emulator"]["pid"] == 4242
+    assert summary["services"]["controller"]["stale_setpoints"] == 3
+    assert summary["services"]["monitor"]["pid"] == 77
+    assert [c["index"] for c in summary["cycles"]] == [0, 1, 2]
+    assert summary["cycles"][1] == {
+        "index": 1,
+        "rc_active": True,
+        "via_error_max_m": 5e-4,
+        "via_error_rms_m": 2.5e-4,
+        "intersample_error_max_m": 2e-3,
+        "stable": True,
+    }
+    assert summary["stable"] is True
+    assert summary["stability_reason"] == ""
+    assert summary["timing"]["samples"] == 200
+    assert summary["timing"]["late_commands"] == 3
+    assert summary["timing"]["missed_commands"] == 4
+    assert summary["timing"]["latency_us"] == {"p50": 120.0, "p99": 480.5, "max": 900.0}
+    assert summary["streams"][KEYS.feedback(Axis.A)]["received"] == 199
+    assert summary["streams"][KEYS.feedback(Axis.A)]["gaps"] == 1
+    assert summary["streams"][KEYS.feedback(Axis.B)] == {"received": 200, "gaps": 0}
+    assert summary["rejected_frames"] == 1
+    assert summary["recording_id"] == "r"
+
+
+def test_summary_reports_the_first_unstable_cycle_and_missing_timing() -> None:
+    core = MonitorCore()
+    core.step(KEYS.cycle(Axis.A), CycleFrame(0, 1e-3, 1e-3, 1e-3, True, True, "").encode(), 0)
+    core.step(KEYS.cycle(Axis.A), CycleFrame(1, 9e-3, 9e-3, 9e-3, True, False, "diverging").encode(), 0)
+    summary = core.summary({})
+    assert summary["stable"] is False
+    assert summary["stability_reason"] == "cycle 1: diverging"
+    assert summary["timing"]["samples"] is None
+    assert summary["timing"]["latency_us"] == {"p50": None, "p99": None, "max": None}
+
+
+def test_summary_unstable_from_health_status() -> None:
+    core = MonitorCore()
+    core.step(KEYS.health("trajectory"), health("trajectory", {}, {}, status="unstable").encode(), 0)
+    summary = core.summary({})
+    assert summary["stable"] is False
+    assert "trajectory" in summary["stability_reason"]
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="period_ns"):
+        MonitorConfig(period_ns=0)
+    with pytest.raises(ValueError, match="metres_per_count"):
+        MonitorConfig(metres_per_count=-1.0)

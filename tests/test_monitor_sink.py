@@ -1,0 +1,236 @@
+"""Monitor Rerun sink: the .rrd read back holds the expected entities and rows, mid-run and after SIGKILL."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import socket
+import time
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from protocols import (
+    Axis,
+    ControlWord,
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    HealthFrame,
+    KnotFrame,
+    RigKeys,
+)
+from protocols import Setpoint as SetpointFrame
+from services.monitor.core import BlockKind, ColumnBlock, MonitorConfig, MonitorCore
+from services.monitor.rerun_sink import (
+    APPLICATION_ID,
+    RerunSink,
+    default_blueprint,
+    existing_recording_id,
+    next_recording_path,
+    recording_paths,
+)
+
+KEYS = RigKeys("bench")
+TS_NS = 500_000
+
+
+@pytest.fixture
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def frames_of_sample(k: int) -> list[tuple[str, object]]:
+    """Every CONTROL frame of sample k, plus a knot every 100 samples and health every 1000."""
+    out: list[tuple[str, object]] = [
+        (KEYS.feedback(Axis.A), DriveFeedback(k, k * TS_NS, 0, 8, 0, 0, 1000 + k, 10, 12)),
+        (KEYS.feedback(Axis.B), DriveFeedback(k, k * TS_NS, 0, 8, 0, 0, 1000 + k, -10, -12)),
+        (KEYS.setpoint(Axis.A), SetpointFrame(k + 1, (1000 + k + 1) * 1e-6, 0.0, k // 2000, False)),
+        (KEYS.command(Axis.A), DriveCommand(k, int(ControlWord.operate()), 12, None)),
+        (KEYS.command(Axis.B), DriveCommand(k, int(ControlWord.operate()), -12, None)),
+    ]
+    if k % 100 == 0:
+        i = (k // 100) % 20
+        out.append((KEYS.knot(Axis.A), KnotFrame(k // 2000, i, k, 0.1, 0.1, 0.0, i, 0.1, 0.1, False)))
+    if k % 1000 == 0:
+        out.append((KEYS.health("emulator"), HealthFrame("emulator", 1, k, "running", {"samples": k}, {})))
+    if k % 2000 == 1999:
+        out.append((KEYS.cycle(Axis.A), CycleFrame(k // 2000, 1e-3, 1e-4, 2e-3, False, True, "")))
+    return out
+
+
+def read_rows(path: Path) -> tuple[Counter[str], set[str]]:
+    """Non-static rows per entity path and the timelines seen, from an .rrd with or without footer."""
+    rows: Counter[str] = Counter()
+    timelines: set[str] = set()
+    with warnings.catch_warnings():
+        # A file whose writer was killed has no footer; Rerun warns that it falls back to a scan.
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        for chunk in rr.chunk.RrdReader(path).stream():
+            if chunk.is_static:
+                continue
+            rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
+            timelines.update(chunk.timeline_names)
+    return rows, timelines
+
+
+def expected_rows(blocks: list[ColumnBlock]) -> Counter[str]:
+    rows: Counter[str] = Counter()
+    for block in blocks:
+        rows[block.entity] += block.rows
+    return rows
+
+
+def test_rrd_holds_every_entity_and_row(tmp_path: Path, free_port: int) -> None:
+    core = MonitorCore(MonitorConfig(block_rows=200))
+    path = next_recording_path(tmp_path)
+    assert path.name == "recording.rrd"
+    blocks: list[ColumnBlock] = []
+    with RerunSink(
+        path, recording_id="run-1", period_ns=TS_NS, grpc_port=free_port, blueprint=default_blueprint()
+    ) as sink:
+        assert sink.url == f"rerun+http://127.0.0.1:{free_port}/proxy"
+        for k in range(4000):
+            for key, frame in frames_of_sample(k):
+                new = core.step(key, frame.encode(), k * TS_NS)
+                blocks.extend(new)
+                sink.write(new)
+        final = core.close()
+        blocks.extend(final)
+        sink.write(final)
+    rows, timelines = read_rows(path)
+    assert rows == expected_rows(blocks)
+    for entity in (
+        "axis_A/setpoint/position_m",
+        "axis_A/feedback/position_m",
+        "axis_B/feedback/current_ma",
+        "axis_A/command/demand_current_ma",
+    ):
+        assert rows[entity] == 4000
+    assert rows["axis_A/tracking_error_m"] == 3999
+    assert rows["axis_A/knot/error_m"] == 40
+    assert sum(v for e, v in rows.items() if e.startswith("axis_A/knot_error/")) == 40
+    assert sum(v for e, v in rows.items() if e.startswith("axis_A/control_points/")) == 40
+    assert rows["axis_A/cycle/via_error_max_m"] == 2
+    assert rows["axis_A/drive/state"] == 1
+    assert rows["timing/emulator/samples"] == 4
+    assert rows["events"] >= 1
+    assert {"sample", "time", "cycle"} <= timelines
+    reader = rr.chunk.RrdReader(path)
+    (entry,) = reader.recordings()
+    assert (entry.application_id, entry.recording_id) == (APPLICATION_ID, "run-1")
+    assert reader.blueprints()  # the default layout travels with the file
+
+
+def test_time_timeline_is_sample_times_period(tmp_path: Path) -> None:
+    path = tmp_path / "recording.rrd"
+    samples = np.arange(10, 20, dtype=np.int64)
+    block = ColumnBlock("x", BlockKind.SCALARS, samples, np.ones(10))
+    with RerunSink(path, recording_id="r", period_ns=TS_NS) as sink:
+        sink.write([block])
+    chunks = [c for c in rr.chunk.RrdReader(path).stream() if c.entity_path == "/x" and not c.is_static]
+    batch = chunks[0].to_record_batch()
+    assert batch.column("sample").to_pylist() == samples.tolist()
+    durations = batch.column("time").cast("int64").to_pylist()
+    assert durations == (samples * TS_NS).tolist()
+
+
+def test_file_is_readable_while_the_sink_is_open(tmp_path: Path) -> None:
+    path = tmp_path / "recording.rrd"
+    sink = RerunSink(path, recording_id="r", period_ns=TS_NS)
+    try:
+        core = MonitorCore()
+        sent: list[ColumnBlock] = []
+        for k in range(900):  # 0.45 s of samples: no time flush yet
+            for key, frame in frames_of_sample(k):
+                new = core.step(key, frame.encode(), k * TS_NS)
+                sent.extend(new)
+                sink.write(new)
+        sink.flush(blocking=True)
+        rows, _ = read_rows(path)
+        assert rows == expected_rows(sent)
+        assert rows["axis_A/feedback/position_m"] == 800  # four full blocks of 200; 100 rows still pending
+    finally:
+        sink.close()
+
+
+def _writer_child(out_dir: str, queue: multiprocessing.Queue) -> None:
+    """Feeds the core and sink like the node does and reports how many rows it has handed to the sink."""
+    core = MonitorCore(MonitorConfig(flush_interval_ns=200_000_000))
+    sink = RerunSink(Path(out_dir) / "recording.rrd", recording_id="killed-run", period_ns=TS_NS)
+    k = 0
+    while True:
+        for key, frame in frames_of_sample(k):
+            blocks = core.step(key, frame.encode(), time.monotonic_ns())
+            if blocks:
+                sink.write(blocks)
+                sink.flush()
+                queue.put(sink.rows_written)
+        k += 1
+        if k % 50 == 0:
+            time.sleep(0.001)
+
+
+def _rows_on_disk(path: Path) -> int:
+    """Rows readable right now; a message the writer is in the middle of appending is not counted."""
+    try:
+        rows, _ = read_rows(path)
+    except Exception:  # the tail of a file being written may be a partial message
+        return -1
+    return sum(rows.values())
+
+
+def test_rrd_is_on_disk_within_a_second_and_survives_sigkill(tmp_path: Path) -> None:
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_writer_child, args=(str(tmp_path), queue), daemon=True)
+    child.start()
+    path = tmp_path / "recording.rrd"
+    try:
+        written = 0
+        while written < 5_000:
+            written = queue.get(timeout=60)
+        # Rows handed to the sink are readable from the file within a second, while the writer runs.
+        deadline = time.monotonic() + 1.0
+        on_disk = _rows_on_disk(path)
+        while on_disk < written and time.monotonic() < deadline:
+            time.sleep(0.02)
+            on_disk = _rows_on_disk(path)
+        assert on_disk >= written
+        os.kill(child.pid, signal.SIGKILL)
+        child.join(timeout=10)
+        assert child.exitcode == -signal.SIGKILL
+        assert _rows_on_disk(path) >= written
+        assert existing_recording_id(tmp_path) == "killed-run"
+        assert next_recording_path(tmp_path).name == "recording-2.rrd"
+    finally:
+        if child.is_alive():
+            child.kill()
+            child.join(timeout=10)
+
+
+def test_recording_paths_order_and_restart_naming(tmp_path: Path) -> None:
+    assert existing_recording_id(tmp_path) is None
+    for name in ("recording.rrd", "recording-10.rrd", "recording-2.rrd", "other.rrd"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in recording_paths(tmp_path)] == [
+        "recording.rrd",
+        "recording-2.rrd",
+        "recording-10.rrd",
+    ]
+    assert next_recording_path(tmp_path).name == "recording-11.rrd"
+    assert existing_recording_id(tmp_path) is None  # empty files are not recordings
+
+
+def test_sink_rejects_bad_parameters(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="period_ns"):
+        RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=0)
+    with pytest.raises(ValueError, match="grpc_port"):
+        RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=TS_NS, grpc_port=70000)
