@@ -1,0 +1,544 @@
+"""Secure deployment option: router authentication (Zenoh user/password) and an access-control list.
+
+Who may put what is derived from :class:`~protocols.keys.RigKeys`, never from hand-written key strings:
+
+=============  ==============================================  ==============================================
+service        may put (ingress ``put``)                       may subscribe to (``declare_subscriber``)
+=============  ==============================================  ==============================================
+emulator       ``drive/A/feedback``, ``drive/B/feedback``      ``drive/A/command``, ``drive/B/command``
+bridge         (same as emulator: the real-drive bridge)       (same as emulator)
+controller     ``drive/A/command``                             ``drive/A/feedback``, ``trajectory/A/setpoint``
+disturbance    ``drive/B/command``                             ``drive/B/feedback``
+trajectory     ``trajectory/{A,B}/{setpoint,knot,cycle}``      ``drive/A/feedback``, ``drive/B/feedback``
+monitor        (nothing)                                       ``hil/{rig}/**``
+launcher       (nothing)                                       ``hil/{rig}/**``
+=============  ==============================================  ==============================================
+
+Every service may also put its own health key ``service/{name}/health``, declare its liveliness token
+there, subscribe to and query every service's health key. The router's ``default_permission`` is
+``deny``: anything not granted above is dropped by the router, in both directions (ingress: what a
+service sends to the router; egress: what the router forwards to a service). The Zenoh user name of a
+service is its service name, so the router knows which grant applies; unauthenticated sessions are
+refused at connection time.
+
+This module is pure (no ``zenoh`` import): it returns plain dicts / JSON5 text and ``(path, value)`` pairs
+that :mod:`protocols.session` and :mod:`protocols.router` insert into a ``zenoh.Config``. The settings
+were verified with zenoh-python 1.10.2 (``tests/test_security.py``); see ``docs/security.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+
+from protocols.keys import Axis, RigKeys, validate_name
+
+__all__ = [
+    "CREDENTIALS_FILE_SUFFIX",
+    "DEFAULT_ROUTER_LISTEN",
+    "DICTIONARY_FILE_NAME",
+    "ENV_CREDENTIALS",
+    "ENV_PASSWORD",
+    "ENV_USER",
+    "ROUTER_CONFIG_FILE_NAME",
+    "Credentials",
+    "Grant",
+    "SecurityFiles",
+    "Service",
+    "access_control_config",
+    "client_config_entries",
+    "credentials_from_env",
+    "credentials_toml",
+    "dictionary_text",
+    "generate_credentials",
+    "load_credentials",
+    "parse_dictionary",
+    "router_config",
+    "router_config_json5",
+    "service_grants",
+    "write_security_files",
+]
+
+ENV_USER = "RC_HIL_ZENOH_USER"
+ENV_PASSWORD = "RC_HIL_ZENOH_PASSWORD"
+ENV_CREDENTIALS = "RC_HIL_ZENOH_CREDENTIALS"
+
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+ROUTER_CONFIG_FILE_NAME = "router.json5"
+DICTIONARY_FILE_NAME = "credentials.txt"
+CREDENTIALS_FILE_SUFFIX = ".credentials.toml"
+
+# 32 random bytes, URL-safe base64 (43 characters of [A-Za-z0-9_-]): no ':' or whitespace, which the
+# zenoh dictionary format (one "user:password" per line) cannot carry.
+_PASSWORD_BYTES = 32
+_SECRET_CHARS = re.compile(r"^[^\s:]+$")
+
+
+class Service(StrEnum):
+    """The identities the access-control list knows; the value is the Zenoh user name and service name."""
+
+    EMULATOR = "emulator"
+    BRIDGE = "bridge"
+    CONTROLLER = "controller"
+    DISTURBANCE = "disturbance"
+    TRAJECTORY = "trajectory"
+    MONITOR = "monitor"
+    LAUNCHER = "launcher"
+
+
+@dataclass(frozen=True, slots=True)
+class Grant:
+    """What one authenticated identity may do on the bus.
+
+    Parameters
+    ----------
+    user
+        Zenoh user name (also the service name on its health key).
+    publishes
+        Key-expressions the identity may put, besides its own health key.
+    subscribes
+        Key-expressions the identity may subscribe to (and the router may forward to it), besides every
+        service's health key.
+    """
+
+    user: str
+    publishes: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        _check_user(self.user, "user")
+        for name in ("publishes", "subscribes"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not all(isinstance(k, str) and k for k in value):
+                raise ValueError(f"{name} must be a sequence of non-empty key-expressions, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+
+
+def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Service)) -> dict[str, Grant]:
+    """Least-privilege grants of the rc-hil services (the table in the module docstring).
+
+    Parameters
+    ----------
+    keys
+        The rig's key builder; every granted key comes from it.
+    services
+        Which identities to include (default: all of :class:`Service`).
+
+    Returns
+    -------
+    dict
+        Service name -> :class:`Grant`.
+
+    Raises
+    ------
+    ValueError
+        If a name in ``services`` is not a :class:`Service`.
+    """
+    drive_feedback = tuple(keys.feedback(axis) for axis in Axis)
+    drive_commands = tuple(keys.command(axis) for axis in Axis)
+    trajectory_out = tuple(
+        key for axis in Axis for key in (keys.setpoint(axis), keys.knot(axis), keys.cycle(axis))
+    )
+    table = {
+        Service.EMULATOR: (drive_feedback, drive_commands),
+        Service.BRIDGE: (drive_feedback, drive_commands),
+        Service.CONTROLLER: ((keys.command(Axis.A),), (keys.feedback(Axis.A), keys.setpoint(Axis.A))),
+        Service.DISTURBANCE: ((keys.command(Axis.B),), (keys.feedback(Axis.B),)),
+        Service.TRAJECTORY: (trajectory_out, drive_feedback),
+        Service.MONITOR: ((), (keys.everything(),)),
+        Service.LAUNCHER: ((), (keys.everything(),)),
+    }
+    grants: dict[str, Grant] = {}
+    for name in services:
+        try:
+            service = Service(name)
+        except ValueError:
+            known = ", ".join(s.value for s in Service)
+            raise ValueError(f"services: {name!r} is not one of {known}") from None
+        publishes, subscribes = table[service]
+        grants[service.value] = Grant(service.value, publishes, subscribes)
+    return grants
+
+
+def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict[str, object]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(dict.fromkeys(key_exprs)),  # de-duplicated, order kept
+    }
+
+
+def access_control_config(keys: RigKeys, grants: Mapping[str, Grant]) -> dict[str, object]:
+    """The router's ``access_control`` block: default deny, one subject and one policy per identity.
+
+    Per identity ``u`` (subject ``usernames: [u]``) the rules allow:
+
+    * ingress ``put`` on ``u``'s publishes and its own health key;
+    * ingress ``declare_subscriber`` on ``u``'s subscribes and every health key;
+    * ingress ``liveliness_token`` on its own health key, ``liveliness_query`` and
+      ``declare_liveliness_subscriber`` on every health key;
+    * egress ``put`` (delivery to ``u``) on ``u``'s subscribes and every health key;
+    * egress ``liveliness_token`` on every health key (liveliness queries and subscribers see tokens);
+    * egress ``declare_subscriber`` on ``hil/{rig}/**``, so a publisher learns of every subscriber that
+      wants its key (a declaration carries no data).
+
+    Everything else (queries, queryables, deletes, other keys) falls to ``default_permission: deny``.
+
+    Parameters
+    ----------
+    keys
+        The rig's key builder.
+    grants
+        Identity -> :class:`Grant`, e.g. from :func:`service_grants`.
+
+    Returns
+    -------
+    dict
+        JSON-ready value of the ``access_control`` config key.
+    """
+    if not grants:
+        raise ValueError("grants must name at least one identity")
+    rules: list[dict[str, object]] = []
+    policies: list[dict[str, object]] = []
+    subjects: list[dict[str, object]] = []
+    all_health = keys.all_health()
+    for name, grant in grants.items():
+        if name != grant.user:
+            raise ValueError(f"grants: key {name!r} differs from its grant's user {grant.user!r}")
+        own_health = keys.health(grant.user)
+        user_rules = [
+            _rule(f"{name}/ingress/put", "ingress", ["put"], [*grant.publishes, own_health]),
+            _rule(
+                f"{name}/ingress/declare_subscriber",
+                "ingress",
+                ["declare_subscriber"],
+                [*grant.subscribes, all_health],
+            ),
+            _rule(f"{name}/ingress/liveliness_token", "ingress", ["liveliness_token"], [own_health]),
+            _rule(
+                f"{name}/ingress/liveliness",
+                "ingress",
+                ["liveliness_query", "declare_liveliness_subscriber"],
+                [all_health],
+            ),
+            _rule(f"{name}/egress/put", "egress", ["put"], [*grant.subscribes, all_health]),
+            _rule(f"{name}/egress/liveliness_token", "egress", ["liveliness_token"], [all_health]),
+            _rule(f"{name}/egress/declare_subscriber", "egress", ["declare_subscriber"], [keys.everything()]),
+        ]
+        rules.extend(user_rules)
+        subjects.append({"id": name, "usernames": [grant.user]})
+        policies.append({"id": name, "rules": [r["id"] for r in user_rules], "subjects": [name]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _check_user(user: object, parameter: str) -> str:
+    validate_name(user, parameter)
+    assert isinstance(user, str)
+    if not _SECRET_CHARS.match(user):
+        raise ValueError(f"{parameter} {user!r} must not contain ':' or whitespace")
+    return user
+
+
+def _check_password(password: object, parameter: str) -> str:
+    if not isinstance(password, str) or not password:
+        raise ValueError(f"{parameter} must be a non-empty string")
+    if not _SECRET_CHARS.match(password):
+        raise ValueError(f"{parameter} must not contain ':' or whitespace")
+    return password
+
+
+@dataclass(frozen=True, slots=True)
+class Credentials:
+    """One identity's Zenoh user name and password (``repr`` hides the password)."""
+
+    user: str
+    password: str = field(repr=False)
+
+    def __post_init__(self) -> None:
+        _check_user(self.user, "user")
+        _check_password(self.password, "password")
+
+
+def generate_credentials(users: Iterable[str]) -> dict[str, Credentials]:
+    """Fresh random credentials, one per user.
+
+    Passwords come from :mod:`secrets` (the OS's cryptographic generator), on purpose not from a seeded
+    generator: they must not be reproducible.
+
+    Raises
+    ------
+    ValueError
+        If ``users`` is empty, repeats a name, or a name is not a valid user name.
+    """
+    names = [_check_user(u, "users") for u in users]
+    if not names:
+        raise ValueError("users must name at least one identity")
+    if len(set(names)) != len(names):
+        raise ValueError(f"users must be distinct, got {names!r}")
+    return {u: Credentials(u, secrets.token_urlsafe(_PASSWORD_BYTES)) for u in names}
+
+
+def dictionary_text(credentials: Iterable[Credentials]) -> str:
+    """The router's ``transport/auth/usrpwd/dictionary_file`` content: one ``user:password`` per line."""
+    lines = [f"{c.user}:{c.password}" for c in credentials]
+    if not lines:
+        raise ValueError("credentials must not be empty")
+    return "\n".join(lines) + "\n"
+
+
+def parse_dictionary(text: str, source: str = "dictionary") -> dict[str, Credentials]:
+    """Parse the zenoh dictionary format (``user:password`` per line; blank lines ignored).
+
+    Raises
+    ------
+    ValueError
+        Naming ``source`` and the line number for a malformed line or a repeated user.
+    """
+    result: dict[str, Credentials] = {}
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        user, sep, password = line.partition(":")
+        if not sep:
+            raise ValueError(f"{source} line {number}: expected 'user:password'")
+        try:
+            creds = Credentials(user, password)
+        except ValueError as exc:
+            raise ValueError(f"{source} line {number}: {exc}") from None
+        if user in result:
+            raise ValueError(f"{source} line {number}: user {user!r} appears twice")
+        result[user] = creds
+    return result
+
+
+def credentials_toml(credentials: Credentials) -> str:
+    """A per-service credentials file (TOML), as read back by :func:`load_credentials`."""
+    # json.dumps gives a valid TOML basic string for these characters (validated ASCII, no quotes needed).
+    return (
+        f"# Zenoh credentials of rc-hil service {credentials.user!r}: keep private (file mode 0600).\n"
+        f"user = {json.dumps(credentials.user)}\n"
+        f"password = {json.dumps(credentials.password)}\n"
+    )
+
+
+def load_credentials(path: str | os.PathLike[str], user: str | None = None) -> Credentials:
+    """Load one identity's credentials from a TOML file (``user``/``password``) or a zenoh dictionary.
+
+    Parameters
+    ----------
+    path
+        A ``.toml`` file with string keys ``user`` and ``password``, or a dictionary file
+        (``user:password`` lines).
+    user
+        Which entry to take from a dictionary with several lines (required then); for TOML, if given it
+        must match the file's ``user``.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and the problem (unreadable, malformed, missing key, unknown user).
+    """
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"credentials file {str(file)!r} cannot be read: {exc}") from None
+    if file.suffix == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"credentials file {str(file)!r} is not valid TOML: {exc}") from None
+        missing = [k for k in ("user", "password") if not isinstance(data.get(k), str)]
+        if missing:
+            raise ValueError(f"credentials file {str(file)!r}: string key(s) {', '.join(missing)} missing")
+        try:
+            creds = Credentials(data["user"], data["password"])
+        except ValueError as exc:
+            raise ValueError(f"credentials file {str(file)!r}: {exc}") from None
+        if user is not None and user != creds.user:
+            raise ValueError(f"credentials file {str(file)!r} is for user {creds.user!r}, not {user!r}")
+        return creds
+    entries = parse_dictionary(text, source=f"credentials file {str(file)!r}")
+    if user is not None:
+        if user not in entries:
+            raise ValueError(f"credentials file {str(file)!r} has no user {user!r}")
+        return entries[user]
+    if len(entries) != 1:
+        raise ValueError(
+            f"credentials file {str(file)!r} has {len(entries)} entries; name the user "
+            f"(${ENV_USER}) to pick one"
+        )
+    return next(iter(entries.values()))
+
+
+def credentials_from_env(env: Mapping[str, str] | None = None) -> Credentials | None:
+    """Client credentials from the environment, or ``None`` when none are configured.
+
+    ``RC_HIL_ZENOH_CREDENTIALS`` (a file for :func:`load_credentials`; ``RC_HIL_ZENOH_USER`` picks the
+    entry of a multi-user dictionary) wins over ``RC_HIL_ZENOH_USER`` + ``RC_HIL_ZENOH_PASSWORD``.
+
+    Raises
+    ------
+    ValueError
+        If only one of user / password is set, or the file is bad.
+    """
+    environ = os.environ if env is None else env
+    path = environ.get(ENV_CREDENTIALS, "").strip()
+    user = environ.get(ENV_USER, "").strip() or None
+    if path:
+        return load_credentials(path, user)
+    password = environ.get(ENV_PASSWORD, "")
+    if user is None and not password:
+        return None
+    if user is None:
+        raise ValueError(f"{ENV_PASSWORD} is set but {ENV_USER} is not")
+    if not password:
+        raise ValueError(f"{ENV_USER} is set but neither {ENV_PASSWORD} nor {ENV_CREDENTIALS} is")
+    return Credentials(user, password)
+
+
+def client_config_entries(credentials: Credentials) -> list[tuple[str, str]]:
+    """``(path, json5 value)`` pairs for ``zenoh.Config.insert_json5`` that authenticate a session.
+
+    A node session in the secure deployment must also be in client mode (see ``docs/security.md``).
+    """
+    return [
+        ("transport/auth/usrpwd/user", json.dumps(credentials.user)),
+        ("transport/auth/usrpwd/password", json.dumps(credentials.password)),
+    ]
+
+
+def router_config(
+    keys: RigKeys,
+    grants: Mapping[str, Grant],
+    dictionary_file: str | os.PathLike[str],
+    listen: Sequence[str] = (DEFAULT_ROUTER_LISTEN,),
+) -> dict[str, object]:
+    """Full router configuration: user/password authentication plus :func:`access_control_config`.
+
+    Usable by the embedded Python router (``zenoh.Config.from_json5``) and by ``zenohd -c`` alike.
+
+    Parameters
+    ----------
+    keys
+        The rig's key builder.
+    grants
+        Identity -> :class:`Grant`.
+    dictionary_file
+        Path of the ``user:password`` file *as the router process sees it* (inside its container).
+    listen
+        Router endpoints.
+    """
+    if isinstance(listen, str) or not listen:
+        raise ValueError(f"listen must be a non-empty sequence of endpoints, got {listen!r}")
+    if not str(dictionary_file):
+        raise ValueError("dictionary_file must be a path")
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}},
+        "access_control": access_control_config(keys, grants),
+    }
+
+
+def router_config_json5(config: Mapping[str, object]) -> str:
+    """Serialise a router config (JSON is valid JSON5) with a header comment."""
+    header = (
+        "// rc-hil router: user/password authentication and access control (see docs/security.md).\n"
+        "// Generated by `rc-hil security init`; regenerate rather than edit by hand.\n"
+    )
+    return header + json.dumps(config, indent=2) + "\n"
+
+
+@dataclass(frozen=True, slots=True)
+class SecurityFiles:
+    """Paths written by :func:`write_security_files`."""
+
+    router_config: Path
+    dictionary: Path
+    credentials: dict[str, Path]
+
+
+def _write_private(path: Path, text: str) -> None:
+    # Created 0600 from the start, so the secret is never readable by others, not even briefly.
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as handle:
+        handle.write(text)
+    os.chmod(path, 0o600)
+
+
+def write_security_files(
+    out_dir: str | os.PathLike[str],
+    keys: RigKeys,
+    services: Iterable[str | Service] = tuple(Service),
+    listen: Sequence[str] = (DEFAULT_ROUTER_LISTEN,),
+    router_dir: str | None = None,
+    overwrite: bool = False,
+) -> SecurityFiles:
+    """Generate fresh credentials and write the router config, dictionary and per-service files.
+
+    Writes ``router.json5``, ``credentials.txt`` (the router's dictionary) and
+    ``<service>.credentials.toml`` per service into ``out_dir`` (secrets with mode 0600).
+
+    Parameters
+    ----------
+    out_dir
+        Output directory (created if missing).
+    keys
+        The rig's key builder.
+    services
+        Identities to create (default: every :class:`Service`).
+    listen
+        Router endpoints written into ``router.json5``.
+    router_dir
+        Directory where the router process will find ``out_dir`` (e.g. a container mount point); the
+        dictionary path in ``router.json5`` is ``router_dir/credentials.txt``. Default: ``out_dir``
+        as an absolute path.
+    overwrite
+        Replace existing files; otherwise an existing file is an error (old credentials stay valid).
+
+    Raises
+    ------
+    FileExistsError
+        If a file exists and ``overwrite`` is false.
+    """
+    directory = Path(out_dir).resolve()
+    grants = service_grants(keys, services)
+    creds = generate_credentials(grants)
+    files = SecurityFiles(
+        router_config=directory / ROUTER_CONFIG_FILE_NAME,
+        dictionary=directory / DICTIONARY_FILE_NAME,
+        credentials={u: directory / f"{u}{CREDENTIALS_FILE_SUFFIX}" for u in creds},
+    )
+    targets = [files.router_config, files.dictionary, *files.credentials.values()]
+    existing = [str(p) for p in targets if p.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"out_dir already has {', '.join(existing)}; pass overwrite to replace them")
+    dictionary_path = (
+        f"{router_dir.rstrip('/')}/{DICTIONARY_FILE_NAME}" if router_dir else str(files.dictionary)
+    )
+    config = router_config(keys, grants, dictionary_path, listen)
+    directory.mkdir(parents=True, exist_ok=True)
+    files.router_config.write_text(router_config_json5(config), encoding="utf-8")
+    _write_private(files.dictionary, dictionary_text(creds.values()))
+    for user, path in files.credentials.items():
+        _write_private(path, credentials_toml(creds[user]))
+    return files
