@@ -531,7 +531,10 @@ def write_security_files(
     targets = [files.router_config, files.dictionary, *files.credentials.values()]
     existing = [str(p) for p in targets if p.exists()]
     if existing and not overwrite:
-        raise FileExistsError(f"out_dir already has {', '.join(existing)}; pass overwrite to replace them")
+        raise FileExistsError(
+            f"out_dir already has {', '.join(existing)}; "
+            "pass overwrite (rc-hil security init --force) to replace them"
+        )
     dictionary_path = (
         f"{router_dir.rstrip('/')}/{DICTIONARY_FILE_NAME}" if router_dir else str(files.dictionary)
     )

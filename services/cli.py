@@ -7,9 +7,12 @@ from typing import Annotated
 import typer
 
 from protocols import router as zenoh_router
+from protocols import security
+from protocols.keys import RigKeys
 from protocols.node import CheckConfigOption, print_config
 from services import __version__
 from services.bridge.cli import app as bridge_app
+from services.monitor.cli import monitor as monitor_command
 
 app = typer.Typer(
     name="rc-hil",
@@ -50,6 +53,48 @@ def router(
 
 
 app.add_typer(bridge_app, name="bridge")
+app.command("monitor")(monitor_command)
+
+security_app = typer.Typer(
+    help="Secure deployment: router authentication and access control (docs/security.md).",
+    no_args_is_help=True,
+)
+app.add_typer(security_app, name="security")
+
+
+@security_app.command("init")
+def security_init(
+    out: Annotated[str, typer.Option("--out", help="Directory for router.json5 and the credential files.")],
+    rig: Annotated[str, typer.Option("--rig", help="Rig name of the keys the ACL covers.")] = "bench",
+    listen: Annotated[
+        list[str] | None,
+        typer.Option("--listen", help="Router endpoint written into router.json5 (repeatable)."),
+    ] = None,
+    service: Annotated[
+        list[str] | None, typer.Option("--service", help="Identity to create (repeatable); default all.")
+    ] = None,
+    router_dir: Annotated[
+        str | None,
+        typer.Option("--router-dir", help="Where the router sees --out (container mount); default --out."),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files (new secrets).")] = False,
+) -> None:
+    """Write fresh random credentials, the router's dictionary and its auth + ACL config."""
+    try:
+        files = security.write_security_files(
+            out,
+            RigKeys(rig),
+            services=service or tuple(security.Service),
+            listen=listen or (security.DEFAULT_ROUTER_LISTEN,),
+            router_dir=router_dir,
+            overwrite=force,
+        )
+    except (ValueError, FileExistsError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo(f"router config: {files.router_config}")
+    typer.echo(f"router dictionary: {files.dictionary}")
+    for user, path in files.credentials.items():
+        typer.echo(f"{user}: {security.ENV_CREDENTIALS}={path}")
 
 
 def main() -> None:

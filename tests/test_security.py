@@ -12,6 +12,8 @@ import json
 import queue
 import socket
 import stat
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -212,6 +214,20 @@ def test_security_files_are_private_and_not_silently_replaced(tmp_path: Path) ->
     inside = write_security_files(tmp_path, KEYS, router_dir="/etc/rc-hil/security", overwrite=True)
     text = inside.router_config.read_text()
     assert '"dictionary_file": "/etc/rc-hil/security/credentials.txt"' in text
+
+
+def test_cli_security_init_writes_a_config_zenoh_accepts(tmp_path: Path) -> None:
+    out = tmp_path / "sec"
+    command = [sys.executable, "-m", "services.cli", "security", "init", "--out", str(out)]
+    listen = ["--listen", "tcp/0.0.0.0:7447", "--router-dir", "/etc/rc-hil/security"]
+    result = subprocess.run([*command, *listen], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert f"{ENV_CREDENTIALS}={out / 'controller.credentials.toml'}" in result.stdout
+    config = zenoh.Config.from_file(str(out / "router.json5"))
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+    again = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert again.returncode != 0 and "--force" in again.stderr
 
 
 # --- the real router on loopback ------------------------------------------------------------------------
