@@ -585,6 +585,7 @@ class MonitorCore:
             KeyKind.HEALTH: (HealthFrame, self._on_health),
         }
         self.latest_sample = 0
+        self.last_feedback_seq: int | None = None
         self.health: dict[str, HealthFrame] = {}
         self.cycles: list[CycleFrame] = []
         self.cycle_axes: list[str] = []
@@ -714,6 +715,7 @@ class MonitorCore:
         if self.accounting.accept(key, frame.seq) is not None:
             return _NO_BLOCKS
         seq = frame.seq
+        self.last_feedback_seq = seq
         if seq > self.latest_sample:
             self.latest_sample = seq
         p = route.prefix

@@ -1,0 +1,104 @@
+"""``rc-hil monitor``: command-line parsing apart from the node (``services.monitor.node.main``)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+from services.monitor.core import MonitorConfig
+from services.monitor.node import MonitorNodeConfig, ViewerMode, main
+
+__all__ = ["monitor"]
+
+
+def _run_config(path: Path | None) -> dict[str, Any]:
+    if path is None:
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--run-config {str(path)!r}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--run-config {str(path)!r}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+def monitor(
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Run directory for recording.rrd and summary.json (default runs/<time>)."),
+    ] = None,
+    viewer: Annotated[
+        ViewerMode, typer.Option("--viewer", help="Live view: none, spawn (native viewer) or web.")
+    ] = ViewerMode.NONE,
+    grpc_port: Annotated[
+        int, typer.Option("--grpc-port", help="Port of the live gRPC stream the monitor hosts (0: none).")
+    ] = 9876,
+    web_port: Annotated[
+        int, typer.Option("--web-port", help="Port of the web viewer (--viewer web).")
+    ] = 9090,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="Stop after feedback of sample N-1 arrived.")
+    ] = None,
+    ts: Annotated[
+        float, typer.Option("--ts", help="Sample period Ts in seconds (the time timeline).")
+    ] = 0.0005,
+    metres_per_count: Annotated[
+        float, typer.Option("--metres-per-count", help="Encoder scale of the feedback, metres per count.")
+    ] = 1e-6,
+    knots_per_cycle: Annotated[
+        int | None, typer.Option("--knots-per-cycle", help="Via-points per period n (exact knot gaps).")
+    ] = None,
+    run_config: Annotated[
+        Path | None, typer.Option("--run-config", help="JSON of the run's parameters for summary.json.")
+    ] = None,
+    recording_id: Annotated[
+        str | None, typer.Option("--recording-id", help="Recording id (default: the run's existing one).")
+    ] = None,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Record every frame of hil/{rig}/** to Rerun, count frames and gaps, write summary.json at the end."""
+    try:
+        period_ns = round(ts * 1e9)
+        if not ts > 0 or period_ns <= 0:
+            raise ValueError(f"--ts must be > 0, got {ts!r}")
+        config = MonitorNodeConfig(
+            out_dir=out if out is not None else Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            monitor=MonitorConfig(
+                rig=rig,
+                period_ns=period_ns,
+                metres_per_count=metres_per_count,
+                knots_per_cycle=knots_per_cycle,
+            ),
+            viewer=viewer,
+            grpc_port=grpc_port or None,
+            web_port=web_port,
+            samples=samples,
+            run_config=_run_config(run_config),
+            recording_id=recording_id,
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(config.to_dict())
+        return
+    raise typer.Exit(main(config))

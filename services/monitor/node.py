@@ -1,0 +1,282 @@
+"""Thin Zenoh node of the monitor: ``hil/{rig}/**`` in, ``recording.rrd`` + ``summary.json`` out.
+
+One inbox over the rig's whole key space feeds :class:`~services.monitor.core.MonitorCore`; the blocks it
+returns go to :class:`~services.monitor.rerun_sink.RerunSink`, which is flushed after every write, so the
+file on disk is never more than the core's flush interval (0.5 s) behind. The node stops on SIGINT/SIGTERM,
+on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes ``summary.json``.
+
+A monitor restarted into a run directory that already holds ``recording.rrd`` writes ``recording-2.rrd``
+(then ``-3`` ...) with the recording id of the first file: the same recording, continued.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import time
+import uuid
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from protocols.bus import Bus
+from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.zenoh_bus import ZenohBus
+from services.monitor.core import MonitorConfig, MonitorCore
+from services.monitor.rerun_sink import (
+    RerunSink,
+    default_blueprint,
+    existing_recording_id,
+    next_recording_path,
+    recording_paths,
+    serve_web_viewer,
+    spawn_viewer,
+)
+
+__all__ = ["SERVICE", "MonitorNodeConfig", "ViewerMode", "main", "run"]
+
+SERVICE = "monitor"
+SUMMARY_NAME = "summary.json"
+_log = logging.getLogger("rc_hil.monitor")
+_OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
+# After a stop request, frames already queued are still taken for at most this long.
+_DRAIN_S = 0.2
+_QUIET_S = 0.02
+_COUNTER_UPDATE_NS = 250_000_000
+
+
+class ViewerMode(StrEnum):
+    """Live view besides the file: none, a native viewer process, or the web viewer for a browser."""
+
+    NONE = "none"
+    SPAWN = "spawn"
+    WEB = "web"
+
+
+@dataclass(frozen=True)
+class MonitorNodeConfig:
+    """Everything ``rc-hil monitor`` needs.
+
+    Parameters
+    ----------
+    out_dir
+        Run directory: ``recording.rrd`` (or ``recording-N.rrd`` on restart) and ``summary.json``.
+    node
+        Shared node options (rig, Zenoh endpoints and mode).
+    monitor
+        The core's settings; its ``rig`` must equal ``node.rig``.
+    viewer
+        :class:`ViewerMode`.
+    grpc_port
+        Port of the live gRPC stream the monitor hosts on 127.0.0.1 (``None``: file only).
+    web_port
+        Port of the web viewer (``viewer == web``).
+    samples
+        Stop once feedback of sample ``samples - 1`` arrived (``None``: run until stopped).
+    run_config
+        Parameters of the whole run, copied into ``summary.json["config"]`` (the monitor's own settings are
+        added under ``"monitor"``).
+    recording_id
+        Recording id; default: that of the run's existing recording, else a new one.
+    server_memory_limit
+        Memory the gRPC server keeps for late viewers.
+    """
+
+    out_dir: Path
+    node: NodeOptions = field(default_factory=NodeOptions)
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    viewer: ViewerMode = ViewerMode.NONE
+    grpc_port: int | None = 9876
+    web_port: int = 9090
+    samples: int | None = None
+    run_config: dict[str, Any] = field(default_factory=dict)
+    recording_id: str | None = None
+    server_memory_limit: str = "256MiB"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        object.__setattr__(self, "viewer", ViewerMode(self.viewer))
+        if self.monitor.rig != self.node.rig:
+            raise ValueError(f"monitor.rig {self.monitor.rig!r} differs from rig {self.node.rig!r}")
+        if self.grpc_port is not None and not 0 < self.grpc_port < 65536:
+            raise ValueError(f"grpc_port must be in 1..65535, got {self.grpc_port!r}")
+        if not 0 < self.web_port < 65536:
+            raise ValueError(f"web_port must be in 1..65535, got {self.web_port!r}")
+        if self.viewer is not ViewerMode.NONE and self.grpc_port is None:
+            raise ValueError(f"viewer {self.viewer.value!r} needs the gRPC stream: give a grpc_port")
+        if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
+            raise ValueError(f"samples must be >= 1, got {self.samples!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config`` and ``summary.json``)."""
+        return {
+            **self.node.to_dict(),
+            "out_dir": str(self.out_dir),
+            "viewer": self.viewer.value,
+            "grpc_port": self.grpc_port,
+            "web_port": self.web_port,
+            "samples": self.samples,
+            "recording_id": self.recording_id,
+            "server_memory_limit": self.server_memory_limit,
+            "core": self.monitor.as_dict(),
+        }
+
+
+def _write_json_atomically(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+class _CounterMirror:
+    """Mirrors the core's totals into the node's health counters (which only take increments)."""
+
+    def __init__(self, node: NodeContext) -> None:
+        self._node = node
+        self._last: dict[str, int] = {}
+
+    def update(self, core: MonitorCore, sink: RerunSink) -> None:
+        acc = core.accounting
+        totals = {
+            "frames_in": acc.received_total + acc.rejected_total,
+            "rejected_frames": acc.rejected_total,
+            "gaps": acc.gaps_total,
+            "missing_inputs": acc.gaps_total,
+            "rows_written": sink.rows_written,
+            "blocks_written": sink.blocks_written,
+        }
+        for name, value in totals.items():
+            delta = value - self._last.get(name, 0)
+            if delta > 0:
+                self._node.counters.add(name, delta)
+            self._last[name] = value
+
+
+def run(
+    config: MonitorNodeConfig,
+    *,
+    bus: Bus | None = None,
+    stop: StopFlag | None = None,
+    install_signals: bool = True,
+    health_period_s: float = 0.5,
+) -> int:
+    """Run the monitor until stopped; writes the recording and ``summary.json``; returns the exit code.
+
+    ``bus`` defaults to a Zenoh bus from ``config.node`` (opened and closed here). The subscription to
+    ``hil/{rig}/**`` exists before the monitor's liveliness token, so "monitor alive" means "recording".
+    """
+    out_dir = config.out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    recording_id = config.recording_id or existing_recording_id(out_dir) or str(uuid.uuid4())
+    path = next_recording_path(out_dir)
+    core = MonitorCore(config.monitor)
+    counters = Counters(*[n for n in _OWN_COUNTERS if n not in STANDARD_COUNTERS])
+    owned = bus is None
+    if bus is None:
+        bus = ZenohBus.open(config.node.session_settings(), config.node.rig)
+    viewer: subprocess.Popen[bytes] | None = None
+    started_ns = time.monotonic_ns()
+    try:
+        inbox = bus.inbox([config.node.keys.everything()])
+        sink = RerunSink(
+            path,
+            recording_id=recording_id,
+            period_ns=config.monitor.period_ns,
+            grpc_port=config.grpc_port,
+            server_memory_limit=config.server_memory_limit,
+            blueprint=default_blueprint(),
+            recording_name=f"rc-hil {config.node.rig} {out_dir.name}",
+        )
+        try:
+            with run_node(
+                SERVICE,
+                config.node,
+                bus=bus,
+                counters=counters,
+                health_period_s=health_period_s,
+                install_signals=install_signals,
+                stop=stop,
+            ) as node:
+                mirror = _CounterMirror(node)
+                if sink.url is not None:
+                    _log.info("live stream at %s", sink.url)
+                    if config.viewer is ViewerMode.SPAWN:
+                        viewer = spawn_viewer(sink.url)
+                    elif config.viewer is ViewerMode.WEB:
+                        _log.info("web viewer at %s", serve_web_viewer(sink.url, config.web_port))
+                _log.info("recording to %s (recording id %s)", path, recording_id)
+                try:
+                    _loop(config, core, sink, inbox, node.stop, mirror)
+                finally:
+                    inbox.close()
+                    sink.write(core.close())
+                    sink.close()
+                    mirror.update(core, sink)
+                stop_reason = node.stop.reason
+        finally:
+            sink.close()
+            inbox.close()
+    finally:
+        if owned:
+            bus.close()
+    summary = core.summary(
+        {**config.run_config, "monitor": config.to_dict()},
+        monitor_pid=os.getpid(),
+        recording_id=recording_id,
+        recordings=[p.name for p in recording_paths(out_dir)],
+        monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
+        stop_reason=stop_reason,
+    )
+    _write_json_atomically(out_dir / SUMMARY_NAME, summary)
+    _log.info("summary written to %s", out_dir / SUMMARY_NAME)
+    if viewer is not None:
+        # The native viewer is the user's window onto the run: it keeps what it received and stays open.
+        _log.info("native viewer (pid %d) left open", viewer.pid)
+    return 0
+
+
+def _loop(
+    config: MonitorNodeConfig,
+    core: MonitorCore,
+    sink: RerunSink,
+    inbox: Any,
+    stop: StopFlag,
+    mirror: _CounterMirror,
+) -> None:
+    last_sample = None if config.samples is None else config.samples - 1
+    next_counters_ns = 0
+    step = core.step
+    drain_until: float | None = None
+    while True:
+        if stop and drain_until is None:
+            drain_until = time.monotonic() + _DRAIN_S
+        if drain_until is not None and time.monotonic() >= drain_until:
+            return
+        # While draining, a short quiet spell (not an empty queue) ends the run: frames published right
+        # after the last one may still be on their way.
+        message = inbox.recv(0.05 if drain_until is None else _QUIET_S)
+        now_ns = time.monotonic_ns()
+        if message is None:
+            if drain_until is not None:
+                return
+            blocks = core.poll(now_ns)
+        else:
+            blocks = step(message.key, message.payload, now_ns)
+        if blocks:
+            sink.write(blocks)
+            sink.flush()
+        if now_ns >= next_counters_ns:
+            mirror.update(core, sink)
+            next_counters_ns = now_ns + _COUNTER_UPDATE_NS
+        seen = core.last_feedback_seq
+        if last_sample is not None and seen is not None and seen >= last_sample and not stop:
+            stop.set("samples")
+
+
+def main(config: MonitorNodeConfig) -> int:
+    """Entry point of ``rc-hil monitor``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return run(config)

@@ -1,0 +1,246 @@
+"""Monitor node: records a stream to .rrd + summary.json, restarts into a new file of the same recording,
+and runs as ``rc-hil monitor`` over real Zenoh against a fake publisher process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import rerun as rr
+
+from protocols import Axis, ControlWord, CycleFrame, DriveCommand, DriveFeedback, KnotFrame, RigKeys, Setpoint
+from protocols.bus import InprocBus, InprocNetwork, stream_class_of
+from protocols.node import NodeOptions, StopFlag
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
+from services.monitor.core import MonitorConfig
+from services.monitor.node import MonitorNodeConfig, run
+
+KEYS = RigKeys("bench")
+TS_NS = 500_000
+REQUIRED_KEYS = {
+    "config",
+    "services",
+    "cycles",
+    "stable",
+    "stability_reason",
+    "timing",
+    "streams",
+    "rejected_frames",
+}
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def loop_frames(k: int, skip_feedback_a: frozenset[int] = frozenset()) -> list[tuple[str, bytes]]:
+    frames: list[tuple[str, object]] = []
+    if k not in skip_feedback_a:
+        frames.append((KEYS.feedback(Axis.A), DriveFeedback(k, k * TS_NS, 0, 8, 0, 0, k, 10, 12)))
+    frames += [
+        (KEYS.feedback(Axis.B), DriveFeedback(k, k * TS_NS, 0, 8, 0, 0, k, -10, -12)),
+        (KEYS.setpoint(Axis.A), Setpoint(k + 1, (k + 1) * 1e-6, 0.0, k // 400, k >= 400)),
+        (KEYS.command(Axis.A), DriveCommand(k, int(ControlWord.operate()), 100, None)),
+        (KEYS.command(Axis.B), DriveCommand(k, int(ControlWord.operate()), -100, None)),
+    ]
+    if k % 20 == 0:
+        i = (k // 20) % 20
+        frames.append((KEYS.knot(Axis.A), KnotFrame(k // 400, i, k, 0.1, 0.1, 0.0, i, 0.1, 0.1, k >= 400)))
+    if k % 400 == 399:
+        frames.append((KEYS.cycle(Axis.A), CycleFrame(k // 400, 1e-3, 5e-4, 2e-3, k >= 400, True, "")))
+    return [(key, frame.encode()) for key, frame in frames]
+
+
+def rows_in(path: Path) -> Counter[str]:
+    rows: Counter[str] = Counter()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        for chunk in rr.chunk.RrdReader(path).stream():
+            if not chunk.is_static:
+                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
+    return rows
+
+
+def run_inproc(out_dir: Path, samples: range, skip: frozenset[int] = frozenset()) -> dict:
+    """Run the node on an in-memory bus in a thread, publish ``samples``, stop it, return the summary."""
+    network = InprocNetwork()
+    stop = StopFlag()
+    config = MonitorNodeConfig(out_dir=out_dir, grpc_port=None, run_config={"degree": 3})
+    thread = threading.Thread(
+        target=run,
+        args=(config,),
+        kwargs={"bus": InprocBus("bench", network), "stop": stop, "install_signals": False},
+        daemon=True,
+    )
+    thread.start()
+    publisher_bus = InprocBus("bench", network)
+    deadline = time.monotonic() + 10
+    while "monitor" not in publisher_bus.alive_services():
+        assert time.monotonic() < deadline, "monitor never became alive"
+        time.sleep(0.01)
+    publishers = {}
+    for k in samples:
+        for key, payload in loop_frames(k, skip):
+            if key not in publishers:
+                publishers[key] = publisher_bus.publisher(key, stream_class_of(key))
+            publishers[key].put(payload)
+    stop.set("test")
+    thread.join(timeout=20)
+    assert not thread.is_alive()
+    return json.loads((out_dir / "summary.json").read_text())
+
+
+def test_node_records_everything_and_writes_the_summary(tmp_path: Path) -> None:
+    summary = run_inproc(tmp_path, range(2000), skip=frozenset({500, 501}))
+    assert summary.keys() >= REQUIRED_KEYS
+    assert summary["config"]["degree"] == 3
+    assert summary["config"]["monitor"]["out_dir"] == str(tmp_path)
+    assert summary["streams"][KEYS.feedback(Axis.A)] == {"received": 1998, "gaps": 2, "gap_events": 1}
+    assert summary["streams"][KEYS.command(Axis.B)] == {"received": 2000, "gaps": 0}
+    assert [c["index"] for c in summary["cycles"]] == [0, 1, 2, 3, 4]
+    assert summary["rejected_frames"] == 0
+    assert summary["services"]["monitor"]["pid"] == os.getpid()
+    assert summary["recordings"] == ["recording.rrd"]
+    rows = rows_in(tmp_path / "recording.rrd")
+    assert rows["axis_A/feedback/position_m"] == 1998
+    assert rows["axis_A/setpoint/position_m"] == 2000
+    assert rows["axis_A/knot/error_m"] == 100
+    assert rows["axis_A/cycle/via_error_max_m"] == 5
+
+
+def test_restarted_node_continues_the_same_recording_in_a_new_file(tmp_path: Path) -> None:
+    first = run_inproc(tmp_path, range(1000))
+    second = run_inproc(tmp_path, range(1000, 1500))
+    assert second["recording_id"] == first["recording_id"]
+    assert second["recordings"] == ["recording.rrd", "recording-2.rrd"]
+    entries = [rr.chunk.RrdReader(tmp_path / name).recordings()[0] for name in second["recordings"]]
+    assert {(e.application_id, e.recording_id) for e in entries} == {("rc-hil", first["recording_id"])}
+    assert rows_in(tmp_path / "recording-2.rrd")["axis_A/feedback/position_m"] == 500
+
+
+def test_node_config_is_validated(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="rig"):
+        MonitorNodeConfig(out_dir=tmp_path, node=NodeOptions(rig="other"), monitor=MonitorConfig(rig="bench"))
+    with pytest.raises(ValueError, match="grpc_port"):
+        MonitorNodeConfig(out_dir=tmp_path, viewer="web", grpc_port=None)
+    with pytest.raises(ValueError, match="samples"):
+        MonitorNodeConfig(out_dir=tmp_path, samples=0)
+
+
+def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "monitor",
+            "--out",
+            str(tmp_path),
+            "--check-config",
+            "--ts",
+            "0.001",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    config = json.loads(result.stdout)
+    assert config["core"]["period_ns"] == 1_000_000
+    assert config["out_dir"] == str(tmp_path)
+    bad = subprocess.run(
+        [sys.executable, "-m", "services.cli", "monitor", "--ts", "-1", "--check-config"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode != 0
+    assert "--ts" in bad.stderr
+
+
+def _stop(process: subprocess.Popen[bytes]) -> int | None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            return process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+            return None
+    return process.returncode
+
+
+@pytest.mark.multiprocess
+def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
+    monitor_log = (tmp_path / "monitor.log").open("wb")
+    monitor = subprocess.Popen(
+        [
+            sys.executable, "-m", "services.cli", "monitor",
+            "--out", str(tmp_path / "run"), "--connect", endpoint, "--grpc-port", str(free_port()),
+            "--samples", "3000",
+        ],
+        stdout=monitor_log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )  # fmt: skip
+    bus = None
+    try:
+        bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
+        deadline = time.monotonic() + 30
+        while "monitor" not in bus.alive_services(timeout_s=0.5):
+            assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
+            assert time.monotonic() < deadline, "monitor never became alive"
+        publishers = {}
+        skipped = frozenset({1000, 2000, 2001})
+        for k in range(3000):
+            for key, payload in loop_frames(k, skipped):
+                if key not in publishers:
+                    publishers[key] = bus.publisher(key, stream_class_of(key))
+                publishers[key].put(payload)
+            if k == 1500:
+                publishers[KEYS.feedback(Axis.A)].put(b"\xc1garbage")
+            if k % 20 == 0:
+                time.sleep(0.001)  # real time would be 10 ms per 20 samples; this is faster
+        # The last feedback A was sample 2999: the monitor stops by itself (--samples 3000).
+        assert monitor.wait(timeout=60) == 0, (tmp_path / "monitor.log").read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        _stop(monitor)
+        _stop(router)
+        monitor_log.close()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary.keys() >= REQUIRED_KEYS
+    streams = summary["streams"]
+    assert streams[KEYS.feedback(Axis.B)] == {"received": 3000, "gaps": 0}
+    assert streams[KEYS.feedback(Axis.A)]["received"] == 2997
+    assert streams[KEYS.feedback(Axis.A)]["gaps"] == 3
+    assert streams[KEYS.feedback(Axis.A)]["rejected"] == {"malformed": 1}
+    assert summary["rejected_frames"] == 1
+    assert streams[KEYS.command(Axis.A)] == {"received": 3000, "gaps": 0}
+    assert summary["stop_reason"] == "samples"
+    rows = rows_in(tmp_path / "run" / "recording.rrd")
+    assert rows["axis_A/feedback/position_m"] == 2997
+    assert rows["axis_B/command/demand_current_ma"] == 3000
