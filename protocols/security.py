@@ -28,6 +28,8 @@ were verified with zenoh-python 1.10.2 (``tests/test_security.py``); see ``docs/
 
 from __future__ import annotations
 
+import datetime
+import ipaddress
 import json
 import os
 import re
@@ -38,26 +40,38 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
 from protocols.keys import Axis, RigKeys, validate_name
 
 __all__ = [
     "CREDENTIALS_FILE_SUFFIX",
     "DEFAULT_ROUTER_LISTEN",
+    "DEFAULT_ROUTER_LISTEN_TLS",
+    "DEFAULT_TLS_HOSTS",
     "DICTIONARY_FILE_NAME",
     "ENV_CREDENTIALS",
     "ENV_PASSWORD",
     "ENV_USER",
     "ROUTER_CONFIG_FILE_NAME",
+    "TLS_DIR_NAME",
+    "ClientTls",
     "Credentials",
     "Grant",
+    "RouterTls",
     "SecurityFiles",
     "Service",
+    "TlsMaterial",
     "access_control_config",
     "client_config_entries",
     "credentials_from_env",
     "credentials_toml",
     "dictionary_text",
     "generate_credentials",
+    "generate_tls_material",
     "load_credentials",
     "parse_dictionary",
     "router_config",
@@ -71,6 +85,10 @@ ENV_PASSWORD = "RC_HIL_ZENOH_PASSWORD"
 ENV_CREDENTIALS = "RC_HIL_ZENOH_CREDENTIALS"
 
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_ROUTER_LISTEN_TLS = "tls/127.0.0.1:7447"
+# Names the router certificate is valid for; clients verify the host they connect to against them.
+DEFAULT_TLS_HOSTS = ("localhost", "127.0.0.1")
+TLS_DIR_NAME = "tls"
 ROUTER_CONFIG_FILE_NAME = "router.json5"
 DICTIONARY_FILE_NAME = "credentials.txt"
 CREDENTIALS_FILE_SUFFIX = ".credentials.toml"
@@ -177,7 +195,9 @@ def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[
     }
 
 
-def access_control_config(keys: RigKeys, grants: Mapping[str, Grant]) -> dict[str, object]:
+def access_control_config(
+    keys: RigKeys, grants: Mapping[str, Grant], require_certificate: bool = False
+) -> dict[str, object]:
     """The router's ``access_control`` block: default deny, one subject and one policy per identity.
 
     Per identity ``u`` (subject ``usernames: [u]``) the rules allow:
@@ -199,6 +219,9 @@ def access_control_config(keys: RigKeys, grants: Mapping[str, Grant]) -> dict[st
         The rig's key builder.
     grants
         Identity -> :class:`Grant`, e.g. from :func:`service_grants`.
+    require_certificate
+        With mutual TLS: a subject matches only if the user name *and* the client certificate's common
+        name are both ``u`` (zenoh ANDs the properties of one subject).
 
     Returns
     -------
@@ -235,7 +258,10 @@ def access_control_config(keys: RigKeys, grants: Mapping[str, Grant]) -> dict[st
             _rule(f"{name}/egress/declare_subscriber", "egress", ["declare_subscriber"], [keys.everything()]),
         ]
         rules.extend(user_rules)
-        subjects.append({"id": name, "usernames": [grant.user]})
+        subject: dict[str, object] = {"id": name, "usernames": [grant.user]}
+        if require_certificate:
+            subject["cert_common_names"] = [grant.user]
+        subjects.append(subject)
         policies.append({"id": name, "rules": [r["id"] for r in user_rules], "subjects": [name]})
     return {
         "enabled": True,
@@ -263,11 +289,36 @@ def _check_password(password: object, parameter: str) -> str:
 
 
 @dataclass(frozen=True, slots=True)
+class ClientTls:
+    """PEM files a client session needs for mutual TLS (paths as the client process sees them)."""
+
+    root_ca_certificate: str
+    connect_certificate: str
+    connect_private_key: str
+
+    def __post_init__(self) -> None:
+        for name in ("root_ca_certificate", "connect_certificate", "connect_private_key"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or not value:
+                raise ValueError(f"tls.{name} must be a non-empty path, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class RouterTls:
+    """PEM files of the router's TLS listener (paths as the router process sees them)."""
+
+    root_ca_certificate: str
+    listen_certificate: str
+    listen_private_key: str
+
+
+@dataclass(frozen=True, slots=True)
 class Credentials:
-    """One identity's Zenoh user name and password (``repr`` hides the password)."""
+    """One identity's Zenoh user name, password (``repr`` hides it) and, with TLS, its certificate."""
 
     user: str
     password: str = field(repr=False)
+    tls: ClientTls | None = None
 
     def __post_init__(self) -> None:
         _check_user(self.user, "user")
@@ -329,12 +380,31 @@ def parse_dictionary(text: str, source: str = "dictionary") -> dict[str, Credent
 
 def credentials_toml(credentials: Credentials) -> str:
     """A per-service credentials file (TOML), as read back by :func:`load_credentials`."""
-    # json.dumps gives a valid TOML basic string for these characters (validated ASCII, no quotes needed).
-    return (
+    # json.dumps gives a valid TOML basic string (TOML basic strings use JSON's escapes).
+    text = (
         f"# Zenoh credentials of rc-hil service {credentials.user!r}: keep private (file mode 0600).\n"
         f"user = {json.dumps(credentials.user)}\n"
         f"password = {json.dumps(credentials.password)}\n"
     )
+    if credentials.tls is not None:
+        text += "\n[tls]\n" + "".join(
+            f"{name} = {json.dumps(getattr(credentials.tls, name))}\n"
+            for name in ("root_ca_certificate", "connect_certificate", "connect_private_key")
+        )
+    return text
+
+
+def _tls_from_toml(table: object, file: Path) -> ClientTls | None:
+    """The optional ``[tls]`` table; relative paths are taken relative to the credentials file."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise ValueError("tls must be a table")
+    names = ("root_ca_certificate", "connect_certificate", "connect_private_key")
+    missing = [n for n in names if not isinstance(table.get(n), str) or not table[n]]
+    if missing:
+        raise ValueError(f"tls: string key(s) {', '.join(missing)} missing")
+    return ClientTls(*(str(file.parent / table[n]) for n in names))  # an absolute path stays as is
 
 
 def load_credentials(path: str | os.PathLike[str], user: str | None = None) -> Credentials:
@@ -343,7 +413,8 @@ def load_credentials(path: str | os.PathLike[str], user: str | None = None) -> C
     Parameters
     ----------
     path
-        A ``.toml`` file with string keys ``user`` and ``password``, or a dictionary file
+        A ``.toml`` file with string keys ``user`` and ``password`` and an optional ``[tls]`` table
+        (``root_ca_certificate``, ``connect_certificate``, ``connect_private_key``), or a dictionary file
         (``user:password`` lines).
     user
         Which entry to take from a dictionary with several lines (required then); for TOML, if given it
@@ -368,8 +439,8 @@ def load_credentials(path: str | os.PathLike[str], user: str | None = None) -> C
         if missing:
             raise ValueError(f"credentials file {str(file)!r}: string key(s) {', '.join(missing)} missing")
         try:
-            creds = Credentials(data["user"], data["password"])
-        except ValueError as exc:
+            creds = Credentials(data["user"], data["password"], _tls_from_toml(data.get("tls"), file))
+        except (TypeError, ValueError) as exc:
             raise ValueError(f"credentials file {str(file)!r}: {exc}") from None
         if user is not None and user != creds.user:
             raise ValueError(f"credentials file {str(file)!r} is for user {creds.user!r}, not {user!r}")
@@ -416,12 +487,23 @@ def credentials_from_env(env: Mapping[str, str] | None = None) -> Credentials | 
 def client_config_entries(credentials: Credentials) -> list[tuple[str, str]]:
     """``(path, json5 value)`` pairs for ``zenoh.Config.insert_json5`` that authenticate a session.
 
-    A node session in the secure deployment must also be in client mode (see ``docs/security.md``).
+    A node session in the secure deployment must also be in client mode (see ``docs/security.md``) and,
+    with TLS, connect to a ``tls/...`` endpoint whose host is named in the router certificate.
     """
-    return [
+    entries = [
         ("transport/auth/usrpwd/user", json.dumps(credentials.user)),
         ("transport/auth/usrpwd/password", json.dumps(credentials.password)),
     ]
+    if credentials.tls is not None:
+        tls = credentials.tls
+        entries += [
+            ("transport/link/tls/root_ca_certificate", json.dumps(tls.root_ca_certificate)),
+            ("transport/link/tls/connect_certificate", json.dumps(tls.connect_certificate)),
+            ("transport/link/tls/connect_private_key", json.dumps(tls.connect_private_key)),
+            # Without enable_mtls the client does not present its certificate at all.
+            ("transport/link/tls/enable_mtls", "true"),
+        ]
+    return entries
 
 
 def router_config(
@@ -429,6 +511,7 @@ def router_config(
     grants: Mapping[str, Grant],
     dictionary_file: str | os.PathLike[str],
     listen: Sequence[str] = (DEFAULT_ROUTER_LISTEN,),
+    tls: RouterTls | None = None,
 ) -> dict[str, object]:
     """Full router configuration: user/password authentication plus :func:`access_control_config`.
 
@@ -443,19 +526,36 @@ def router_config(
     dictionary_file
         Path of the ``user:password`` file *as the router process sees it* (inside its container).
     listen
-        Router endpoints.
+        Router endpoints (all ``tls/...`` when ``tls`` is given).
+    tls
+        Mutual TLS: only ``tls`` links are accepted, every client must present a certificate signed by
+        ``root_ca_certificate``, and the ACL also matches the certificate's common name.
     """
     if isinstance(listen, str) or not listen:
         raise ValueError(f"listen must be a non-empty sequence of endpoints, got {listen!r}")
     if not str(dictionary_file):
         raise ValueError("dictionary_file must be a path")
+    transport: dict[str, object] = {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}}
+    if tls is not None:
+        plain = [e for e in listen if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(f"listen {plain!r}: with TLS every router endpoint must be tls/...")
+        transport["link"] = {
+            "protocols": ["tls"],
+            "tls": {
+                "root_ca_certificate": tls.root_ca_certificate,
+                "listen_certificate": tls.listen_certificate,
+                "listen_private_key": tls.listen_private_key,
+                "enable_mtls": True,
+            },
+        }
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}},
-        "access_control": access_control_config(keys, grants),
+        "transport": transport,
+        "access_control": access_control_config(keys, grants, require_certificate=tls is not None),
     }
 
 
@@ -469,12 +569,159 @@ def router_config_json5(config: Mapping[str, object]) -> str:
 
 
 @dataclass(frozen=True, slots=True)
+class TlsMaterial:
+    """PEM files written by :func:`generate_tls_material` (paths on the machine that generated them)."""
+
+    root_ca_certificate: Path
+    router_certificate: Path
+    router_private_key: Path
+    certificates: dict[str, tuple[Path, Path]]  # user -> (certificate, private key)
+
+
+def _name(common_name: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
+    names: list[x509.GeneralName] = []
+    for host in hosts:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            names.append(x509.DNSName(host))
+    return x509.SubjectAlternativeName(names)
+
+
+def _leaf_certificate(
+    common_name: str,
+    hosts: Sequence[str],
+    server: bool,
+    ca_certificate: x509.Certificate,
+    ca_key: ec.EllipticCurvePrivateKey,
+    not_before: datetime.datetime,
+    not_after: datetime.datetime,
+) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+    authority = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key())
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(ca_certificate.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(not_before)
+        .not_valid_after(not_after)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+        .add_extension(_san(hosts), critical=False)
+        .add_extension(authority, critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    return certificate, key
+
+
+def _certificate_pem(certificate: x509.Certificate) -> str:
+    return certificate.public_bytes(serialization.Encoding.PEM).decode("ascii")
+
+
+def _key_pem(key: ec.EllipticCurvePrivateKey) -> str:
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    ).decode("ascii")
+
+
+def generate_tls_material(
+    directory: str | os.PathLike[str],
+    users: Iterable[str],
+    hosts: Sequence[str] = DEFAULT_TLS_HOSTS,
+    valid_days: int = 365,
+    now: datetime.datetime | None = None,
+) -> TlsMaterial:
+    """Write a fresh private CA, a router certificate and one client certificate per user (EC P-256).
+
+    The CA's private key is not written: it only signs this set. To add an identity or rotate, generate
+    a new set (``rc-hil security init --tls --force``).
+
+    Parameters
+    ----------
+    directory
+        Output directory (created if missing); private keys get mode 0600.
+    users
+        Client identities; each certificate's common name is the user name (the ACL's
+        ``cert_common_names``).
+    hosts
+        DNS names / IP addresses clients use to reach the router (the certificate's subject alternative
+        names; clients verify them).
+    valid_days
+        Validity of every certificate, from ``now``.
+    now
+        Start of validity (default: the current UTC time, minus 5 min of clock-skew margin).
+    """
+    names = [_check_user(u, "users") for u in users]
+    if not names:
+        raise ValueError("users must name at least one identity")
+    if isinstance(hosts, str) or not hosts or not all(isinstance(h, str) and h for h in hosts):
+        raise ValueError(f"hosts must be a non-empty sequence of host names, got {hosts!r}")
+    if not isinstance(valid_days, int) or valid_days < 1:
+        raise ValueError(f"valid_days must be a positive integer, got {valid_days!r}")
+    start = (now or datetime.datetime.now(datetime.UTC)) - datetime.timedelta(minutes=5)
+    end = start + datetime.timedelta(days=valid_days)
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_certificate = (
+        x509.CertificateBuilder()
+        .subject_name(_name("rc-hil private CA"))
+        .issuer_name(_name("rc-hil private CA"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    material = TlsMaterial(
+        root_ca_certificate=out / "ca.pem",
+        router_certificate=out / "router.pem",
+        router_private_key=out / "router-key.pem",
+        certificates={u: (out / f"{u}.pem", out / f"{u}-key.pem") for u in names},
+    )
+    material.root_ca_certificate.write_text(_certificate_pem(ca_certificate), encoding="ascii")
+    leaves = [("router", hosts, True, material.router_certificate, material.router_private_key)]
+    leaves += [(u, [u], False, cert, key) for u, (cert, key) in material.certificates.items()]
+    for common_name, leaf_hosts, server, cert_path, key_path in leaves:
+        certificate, key = _leaf_certificate(
+            common_name, leaf_hosts, server, ca_certificate, ca_key, start, end
+        )
+        cert_path.write_text(_certificate_pem(certificate), encoding="ascii")
+        _write_private(key_path, _key_pem(key))
+    return material
+
+
+@dataclass(frozen=True, slots=True)
 class SecurityFiles:
     """Paths written by :func:`write_security_files`."""
 
     router_config: Path
     dictionary: Path
     credentials: dict[str, Path]
+    tls: TlsMaterial | None = None
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -489,14 +736,17 @@ def write_security_files(
     out_dir: str | os.PathLike[str],
     keys: RigKeys,
     services: Iterable[str | Service] = tuple(Service),
-    listen: Sequence[str] = (DEFAULT_ROUTER_LISTEN,),
-    router_dir: str | None = None,
+    listen: Sequence[str] | None = None,
+    mount_dir: str | None = None,
+    tls: bool = False,
+    tls_hosts: Sequence[str] = DEFAULT_TLS_HOSTS,
     overwrite: bool = False,
 ) -> SecurityFiles:
     """Generate fresh credentials and write the router config, dictionary and per-service files.
 
     Writes ``router.json5``, ``credentials.txt`` (the router's dictionary) and
-    ``<service>.credentials.toml`` per service into ``out_dir`` (secrets with mode 0600).
+    ``<service>.credentials.toml`` per service into ``out_dir``, and with ``tls`` a ``tls/`` directory of
+    PEM files (:func:`generate_tls_material`). Secrets get mode 0600.
 
     Parameters
     ----------
@@ -507,11 +757,16 @@ def write_security_files(
     services
         Identities to create (default: every :class:`Service`).
     listen
-        Router endpoints written into ``router.json5``.
-    router_dir
-        Directory where the router process will find ``out_dir`` (e.g. a container mount point); the
-        dictionary path in ``router.json5`` is ``router_dir/credentials.txt``. Default: ``out_dir``
+        Router endpoints written into ``router.json5`` (default ``tcp/127.0.0.1:7447``, with TLS
+        ``tls/127.0.0.1:7447``).
+    mount_dir
+        Directory where the router and the services see ``out_dir`` (e.g. a container mount point); the
+        paths written into ``router.json5`` and the credential files start with it. Default: ``out_dir``
         as an absolute path.
+    tls
+        Also generate certificates and require mutual TLS (see :func:`router_config`).
+    tls_hosts
+        Host names / addresses the router certificate is valid for (with ``tls``).
     overwrite
         Replace existing files; otherwise an existing file is an error (old credentials stay valid).
 
@@ -522,26 +777,44 @@ def write_security_files(
     """
     directory = Path(out_dir).resolve()
     grants = service_grants(keys, services)
-    creds = generate_credentials(grants)
-    files = SecurityFiles(
-        router_config=directory / ROUTER_CONFIG_FILE_NAME,
-        dictionary=directory / DICTIONARY_FILE_NAME,
-        credentials={u: directory / f"{u}{CREDENTIALS_FILE_SUFFIX}" for u in creds},
-    )
-    targets = [files.router_config, files.dictionary, *files.credentials.values()]
+    if listen is None:
+        listen = (DEFAULT_ROUTER_LISTEN_TLS if tls else DEFAULT_ROUTER_LISTEN,)
+    seen_as = mount_dir.rstrip("/") if mount_dir else str(directory)
+    if not seen_as:
+        raise ValueError("mount_dir must not be '/' or empty")
+    dictionary = directory / DICTIONARY_FILE_NAME
+    credentials = {u: directory / f"{u}{CREDENTIALS_FILE_SUFFIX}" for u in grants}
+    targets = [directory / ROUTER_CONFIG_FILE_NAME, dictionary, *credentials.values()]
+    if tls:
+        targets.append(directory / TLS_DIR_NAME)
     existing = [str(p) for p in targets if p.exists()]
     if existing and not overwrite:
         raise FileExistsError(
             f"out_dir already has {', '.join(existing)}; "
             "pass overwrite (rc-hil security init --force) to replace them"
         )
-    dictionary_path = (
-        f"{router_dir.rstrip('/')}/{DICTIONARY_FILE_NAME}" if router_dir else str(files.dictionary)
-    )
-    config = router_config(keys, grants, dictionary_path, listen)
     directory.mkdir(parents=True, exist_ok=True)
+    material = None
+    router_tls = None
+    client_tls: dict[str, ClientTls | None] = dict.fromkeys(grants)
+    if tls:
+        material = generate_tls_material(directory / TLS_DIR_NAME, grants, tls_hosts)
+
+        def seen(path: Path) -> str:
+            return f"{seen_as}/{path.relative_to(directory)}"
+
+        router_tls = RouterTls(
+            seen(material.root_ca_certificate),
+            seen(material.router_certificate),
+            seen(material.router_private_key),
+        )
+        for user, (cert, key) in material.certificates.items():
+            client_tls[user] = ClientTls(seen(material.root_ca_certificate), seen(cert), seen(key))
+    creds = generate_credentials(grants)
+    config = router_config(keys, grants, f"{seen_as}/{DICTIONARY_FILE_NAME}", listen, router_tls)
+    files = SecurityFiles(directory / ROUTER_CONFIG_FILE_NAME, dictionary, credentials, material)
     files.router_config.write_text(router_config_json5(config), encoding="utf-8")
-    _write_private(files.dictionary, dictionary_text(creds.values()))
-    for user, path in files.credentials.items():
-        _write_private(path, credentials_toml(creds[user]))
+    _write_private(dictionary, dictionary_text(creds.values()))
+    for user, path in credentials.items():
+        _write_private(path, credentials_toml(Credentials(user, creds[user].password, client_tls[user])))
     return files

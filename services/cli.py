@@ -6,12 +6,15 @@ from typing import Annotated
 
 import typer
 
+from plant_emulator.cli import emulator as emulator_command
 from protocols import router as zenoh_router
 from protocols import security
 from protocols.keys import RigKeys
 from protocols.node import CheckConfigOption, print_config
 from services import __version__
 from services.bridge.cli import app as bridge_app
+from services.controller.cli import controller as controller_command
+from services.disturbance.cli import disturbance as disturbance_command
 from services.monitor.cli import monitor as monitor_command
 
 app = typer.Typer(
@@ -54,6 +57,9 @@ def router(
 
 app.add_typer(bridge_app, name="bridge")
 app.command("monitor")(monitor_command)
+app.command("controller")(controller_command)
+app.command("disturbance")(disturbance_command)
+app.command("emulator")(emulator_command)
 
 security_app = typer.Typer(
     help="Secure deployment: router authentication and access control (docs/security.md).",
@@ -73,9 +79,14 @@ def security_init(
     service: Annotated[
         list[str] | None, typer.Option("--service", help="Identity to create (repeatable); default all.")
     ] = None,
-    router_dir: Annotated[
+    mount_dir: Annotated[
         str | None,
-        typer.Option("--router-dir", help="Where the router sees --out (container mount); default --out."),
+        typer.Option("--mount-dir", help="Where router and services see --out (container mount)."),
+    ] = None,
+    tls: Annotated[bool, typer.Option("--tls", help="Also generate certs; require mutual TLS.")] = False,
+    tls_host: Annotated[
+        list[str] | None,
+        typer.Option("--tls-host", help="Router host name/IP clients connect to (repeatable, with --tls)."),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files (new secrets).")] = False,
 ) -> None:
@@ -85,8 +96,10 @@ def security_init(
             out,
             RigKeys(rig),
             services=service or tuple(security.Service),
-            listen=listen or (security.DEFAULT_ROUTER_LISTEN,),
-            router_dir=router_dir,
+            listen=listen,
+            mount_dir=mount_dir,
+            tls=tls,
+            tls_hosts=tls_host or security.DEFAULT_TLS_HOSTS,
             overwrite=force,
         )
     except (ValueError, FileExistsError) as exc:

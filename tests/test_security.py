@@ -26,6 +26,7 @@ from protocols.security import (
     ENV_CREDENTIALS,
     ENV_PASSWORD,
     ENV_USER,
+    ClientTls,
     Credentials,
     Service,
     client_config_entries,
@@ -55,9 +56,9 @@ def _free_port() -> int:
 class Rig:
     """A secured router plus helpers to open client sessions against it; closes everything at the end."""
 
-    def __init__(self, directory: Path, acl: bool = True) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.files = write_security_files(directory, KEYS, listen=[self.endpoint])
+    def __init__(self, directory: Path, acl: bool = True, tls: bool = False) -> None:
+        self.endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{_free_port()}"
+        self.files = write_security_files(directory, KEYS, listen=[self.endpoint], tls=tls)
         if acl:
             config = zenoh.Config.from_file(str(self.files.router_config))
         else:  # control case: the same authentication, no access control
@@ -70,8 +71,11 @@ class Rig:
     def credentials(self, user: str) -> Credentials:
         return load_credentials(self.files.credentials[user])
 
-    def open(self, credentials: Credentials | None, mode: str = "client") -> zenoh.Session:
-        config = zenoh_config(resolve_settings(connect=[self.endpoint], mode=mode, env={}))
+    def open(
+        self, credentials: Credentials | None, mode: str = "client", endpoint: str | None = None
+    ) -> zenoh.Session:
+        settings = resolve_settings(connect=[endpoint or self.endpoint], mode=mode, env={})
+        config = zenoh_config(settings)
         if credentials is not None:
             for path, value in client_config_entries(credentials):
                 config.insert_json5(path, value)
@@ -211,7 +215,7 @@ def test_security_files_are_private_and_not_silently_replaced(tmp_path: Path) ->
     assert {u: load_credentials(p) for u, p in files.credentials.items()} == dictionary
     with pytest.raises(FileExistsError):
         write_security_files(tmp_path, KEYS, services=["controller", "emulator"])
-    inside = write_security_files(tmp_path, KEYS, router_dir="/etc/rc-hil/security", overwrite=True)
+    inside = write_security_files(tmp_path, KEYS, mount_dir="/etc/rc-hil/security", overwrite=True)
     text = inside.router_config.read_text()
     assert '"dictionary_file": "/etc/rc-hil/security/credentials.txt"' in text
 
@@ -219,7 +223,7 @@ def test_security_files_are_private_and_not_silently_replaced(tmp_path: Path) ->
 def test_cli_security_init_writes_a_config_zenoh_accepts(tmp_path: Path) -> None:
     out = tmp_path / "sec"
     command = [sys.executable, "-m", "services.cli", "security", "init", "--out", str(out)]
-    listen = ["--listen", "tcp/0.0.0.0:7447", "--router-dir", "/etc/rc-hil/security"]
+    listen = ["--listen", "tcp/0.0.0.0:7447", "--mount-dir", "/etc/rc-hil/security"]
     result = subprocess.run([*command, *listen], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert f"{ENV_CREDENTIALS}={out / 'controller.credentials.toml'}" in result.stdout
@@ -328,3 +332,90 @@ def test_liveliness_tokens_only_on_the_own_health_key(rig: Rig) -> None:
     assert "controller" in alive
     for declared in (own, spoofed, token):
         declared.undeclare()
+
+
+# --- mutual TLS on top: encrypted links, certificates from the private CA, CN must match the user -------
+
+
+@pytest.fixture(scope="module")
+def tls_rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    secured = Rig(tmp_path_factory.mktemp("security-tls"), tls=True)
+    try:
+        yield secured
+    finally:
+        secured.close()
+
+
+def test_tls_legitimate_controller_commands_drive_a(tls_rig: Rig) -> None:
+    drive = Inbox(tls_rig.client("emulator"), KEYS.command(Axis.A))
+    controller = tls_rig.client("controller")
+    assert _deliver(lambda: controller.put(KEYS.command(Axis.A), b"tls-ctrl"), drive, b"tls-ctrl")
+    monitor = tls_rig.client("monitor")
+    assert _refused(monitor, KEYS.command(Axis.A), drive, b"tls-monitor")
+
+
+def test_tls_refuses_missing_foreign_or_plain_links(tls_rig: Rig, tmp_path: Path) -> None:
+    controller = tls_rig.credentials("controller")
+    with pytest.raises(zenoh.ZError):  # right password, but no client certificate
+        tls_rig.open(Credentials(controller.user, controller.password))
+    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+        tls_rig.open(controller, endpoint=tls_rig.endpoint.replace("tls/", "tcp/"))
+    foreign = write_security_files(tmp_path, KEYS, services=["controller"], tls=True)
+    foreign_tls = load_credentials(foreign.credentials["controller"]).tls
+    assert foreign_tls is not None and controller.tls is not None
+    with pytest.raises(zenoh.ZError):  # a certificate from another CA, common name "controller"
+        tls_rig.open(
+            Credentials(
+                controller.user,
+                controller.password,
+                ClientTls(
+                    controller.tls.root_ca_certificate,
+                    foreign_tls.connect_certificate,
+                    foreign_tls.connect_private_key,
+                ),
+            )
+        )
+    with pytest.raises(zenoh.ZError):  # the client does not trust a router certificate of another CA
+        tls_rig.open(
+            Credentials(
+                controller.user,
+                controller.password,
+                ClientTls(
+                    foreign_tls.root_ca_certificate,
+                    controller.tls.connect_certificate,
+                    controller.tls.connect_private_key,
+                ),
+            )
+        )
+
+
+def test_tls_acl_needs_user_and_certificate_of_the_same_identity(tls_rig: Rig) -> None:
+    drive = Inbox(tls_rig.client("emulator"), KEYS.command(Axis.A))
+    controller = tls_rig.client("controller")
+    assert _deliver(lambda: controller.put(KEYS.command(Axis.A), b"tls-ok"), drive, b"tls-ok")
+    password = tls_rig.credentials("controller")
+    monitor_tls = tls_rig.credentials("monitor").tls
+    # The controller's password with the monitor's certificate: the link opens, the ACL matches nobody.
+    mixed = tls_rig.open(Credentials(password.user, password.password, monitor_tls))
+    assert _refused(mixed, KEYS.command(Axis.A), drive, b"tls-mixed")
+
+
+def test_tls_files_private_keys_and_relative_paths_in_credentials(tmp_path: Path) -> None:
+    files = write_security_files(tmp_path / "a", KEYS, services=["controller"], tls=True)
+    assert files.tls is not None
+    cert, key = files.tls.certificates["controller"]
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    assert stat.S_IMODE(files.tls.router_private_key.stat().st_mode) == 0o600
+    assert load_credentials(files.credentials["controller"]).tls == ClientTls(
+        str(files.tls.root_ca_certificate), str(cert), str(key)
+    )
+    relative = tmp_path / "a" / "rel.toml"
+    relative.write_text(
+        'user = "controller"\npassword = "pw"\n[tls]\nroot_ca_certificate = "tls/ca.pem"\n'
+        'connect_certificate = "tls/controller.pem"\nconnect_private_key = "tls/controller-key.pem"\n'
+    )
+    assert load_credentials(relative).tls == ClientTls(
+        str(files.tls.root_ca_certificate), str(cert), str(key)
+    )
+    with pytest.raises(ValueError, match="listen"):
+        write_security_files(tmp_path / "b", KEYS, listen=["tcp/127.0.0.1:7447"], tls=True)
