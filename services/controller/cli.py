@@ -1,0 +1,95 @@
+"""``rc-hil controller``: the position controller of motor A as its own process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from plant_emulator.config import ConfigError
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+from services.controller.core import ControllerError
+from services.controller.node import ControllerNodeConfig, main
+from services.controller.settings import bench_from_document, controller_config, read_document
+
+
+def controller(
+    mode: Annotated[
+        str, typer.Option("--mode", help="realtime (newest set-point) or lockstep (wait for set-point k).")
+    ] = "realtime",
+    config_file: Annotated[
+        Path | None, typer.Option("--config", help="TOML file: bench tables and a [controller] table.")
+    ] = None,
+    position_gain: Annotated[
+        float | None, typer.Option("--position-gain", help="Position-loop gain Kq [1/s] (default 86).")
+    ] = None,
+    velocity_gain: Annotated[
+        float | None, typer.Option("--velocity-gain", help="Velocity-loop gain Kv [A·s/m] (default 10).")
+    ] = None,
+    integral: Annotated[
+        bool | None,
+        typer.Option("--integral/--no-integral", help="Velocity-loop integral term (off: paper fn. 1)."),
+    ] = None,
+    integral_time: Annotated[
+        float | None, typer.Option("--integral-time", help="Integral time Ti [s] when --integral.")
+    ] = None,
+    velocity_feedforward: Annotated[
+        float | None, typer.Option("--velocity-feedforward", help="Set-point velocity feed-forward 0..1.")
+    ] = None,
+    current_limit_ma: Annotated[
+        int | None, typer.Option("--current-limit-ma", help="Demand-current limit (default: drive peak).")
+    ] = None,
+    setpoint_timeout_samples: Annotated[
+        int | None,
+        typer.Option("--setpoint-timeout-samples", help="Samples without set-points before a quick stop."),
+    ] = None,
+    lockstep_timeout: Annotated[
+        float, typer.Option("--lockstep-timeout", help="Lockstep: longest wait for one set-point [s].")
+    ] = 0.5,
+    acknowledge_fault: Annotated[
+        bool, typer.Option("--acknowledge-fault", help="Acknowledge a latched drive fault found at start.")
+    ] = False,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Position controller of motor A (P position / PI velocity cascade, integral off by default)."""
+    try:
+        if mode not in ("realtime", "lockstep"):
+            raise ControllerError(f"mode: expected realtime or lockstep, got {mode!r}")
+        document = read_document(config_file)
+        config = ControllerNodeConfig(
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            controller=controller_config(
+                bench_from_document(document),
+                document,
+                position_gain_1_s=position_gain,
+                velocity_gain_a_s_per_m=velocity_gain,
+                integral_enabled=integral,
+                integral_time_s=integral_time,
+                velocity_feedforward=velocity_feedforward,
+                current_limit_ma=current_limit_ma,
+                setpoint_timeout_samples=setpoint_timeout_samples,
+            ),
+            lockstep=mode == "lockstep",
+            lockstep_timeout_s=lockstep_timeout,
+            acknowledge_fault=acknowledge_fault,
+        )
+    except (ControllerError, ConfigError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(config.to_dict())
+        return
+    raise typer.Exit(main(config))

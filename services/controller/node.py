@@ -1,0 +1,215 @@
+"""Thin Zenoh node of the position controller: drive A's feedback and set-points in, drive A's commands out.
+
+Per feedback frame k the node calls :meth:`PositionController.step` and publishes ``DriveCommand(seq=k)``
+(docs/architecture.md, "Sample timing"). In lockstep it first waits, bounded by ``lockstep_timeout_s``, for
+``Setpoint(sample=k)`` (a timeout is a counted ``missing_inputs`` and the newest set-point is held); in real
+time it answers at once with the newest set-point (a stale one is counted in ``late_inputs``).
+
+On SIGINT/SIGTERM the controller quick-stops the drive and keeps answering feedback with quick-stop words
+until the drive reports it no longer operates, or ``shutdown_timeout_s`` passes; then the session closes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint
+from protocols.keys import Axis
+from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from services.controller.core import ControllerConfig, ControllerError, PositionController
+
+__all__ = ["ControllerNodeConfig", "main", "run"]
+
+_log = logging.getLogger("rc_hil.controller")
+
+SERVICE = "controller"
+_CORE_COUNTERS = tuple(PositionController().counters())
+_OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order")
+_SYNC_EVERY_S = 0.1
+
+
+@dataclass(frozen=True)
+class ControllerNodeConfig:
+    """Everything ``rc-hil controller`` needs.
+
+    Parameters
+    ----------
+    node
+        Rig and Zenoh options.
+    controller
+        Gains, limits, timeouts of the step object.
+    lockstep
+        Wait (bounded) for the set-point of each feedback sample instead of using the newest one.
+    lockstep_timeout_s
+        Longest wait for one set-point in lockstep.
+    acknowledge_fault
+        Acknowledge a latched drive fault found at start (faults are otherwise never acknowledged).
+    shutdown_timeout_s
+        Longest time spent quick-stopping the drive on exit.
+    """
+
+    node: NodeOptions = field(default_factory=NodeOptions)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    lockstep: bool = False
+    lockstep_timeout_s: float = 0.5
+    acknowledge_fault: bool = False
+    shutdown_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.lockstep_timeout_s > 0.0:
+            raise ControllerError(f"lockstep_timeout_s: must be > 0, got {self.lockstep_timeout_s!r}")
+        if not self.shutdown_timeout_s >= 0.0:
+            raise ControllerError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        return {
+            "service": SERVICE,
+            **self.node.to_dict(),
+            "mode": "lockstep" if self.lockstep else "realtime",
+            "lockstep_timeout_s": self.lockstep_timeout_s,
+            "acknowledge_fault": self.acknowledge_fault,
+            "shutdown_timeout_s": self.shutdown_timeout_s,
+            "controller": self.controller.to_dict(),
+        }
+
+
+class _Loop:
+    """The node body: decode, pair, step, publish; counters mirrored into the node's health."""
+
+    def __init__(self, node: NodeContext, config: ControllerNodeConfig, inbox: Inbox, out: Publisher) -> None:
+        self.node = node
+        self.config = config
+        self.inbox = inbox
+        self.out = out
+        self.core = PositionController(config.controller)
+        if config.acknowledge_fault:
+            self.core.acknowledge_fault()
+        self.pending: deque[DriveFeedback] = deque()
+        self.last_seq = -1
+        self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
+        self._next_sync = 0.0
+        self._setpoint_key = node.keys.setpoint(Axis.A)
+        self._feedback_key = node.keys.feedback(Axis.A)
+
+    def take(self, key: str, payload: bytes) -> None:
+        """Decode one message: set-points go to the core, feedback to ``pending``."""
+        try:
+            if key == self._feedback_key:
+                self.pending.append(DriveFeedback.decode(payload))
+            else:  # the inbox carries exactly the feedback and set-point keys of axis A
+                self.core.offer_setpoint(Setpoint.decode(payload))
+        except ProtocolError:
+            self.node.counters.add("rejected_frames")
+            return
+        self.node.counters.add("frames_in")
+
+    def wait_for_setpoint(self, sample: int) -> None:
+        """Lockstep: take messages until ``Setpoint(sample)`` is there or the timeout passes."""
+        deadline = time.monotonic() + self.config.lockstep_timeout_s
+        while not self.core.has_setpoint(sample):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0 or self.node.stop:
+                self.node.counters.add("lockstep_timeouts")
+                return
+            message = self.inbox.recv(remaining)
+            if message is not None:
+                self.take(message.key, message.payload)
+
+    def answer(self, feedback: DriveFeedback) -> None:
+        """Step the core on one feedback frame and publish its command."""
+        if feedback.seq <= self.last_seq:
+            self.node.counters.add("feedback_out_of_order")
+            return
+        self.last_seq = feedback.seq
+        if self.config.lockstep and not self.core.sequencer.quick_stop_requested:
+            self.wait_for_setpoint(feedback.seq)
+        command = self.core.step(feedback)
+        self.out.put(command.encode())
+        self.node.counters.add("frames_out")
+        self.sync()
+
+    def sync(self, force: bool = False) -> None:
+        """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
+        now = time.monotonic()
+        if not force and now < self._next_sync:
+            return
+        self._next_sync = now + _SYNC_EVERY_S
+        counters = self.core.counters()
+        for name, value in counters.items():
+            delta = value - self._synced[name]
+            if delta > 0:
+                self.node.counters.add(name, delta)
+        stale = counters["setpoints_stale"] - self._synced["setpoints_stale"]
+        missing = counters["setpoints_missing"] - self._synced["setpoints_missing"]
+        if stale > 0:
+            self.node.counters.add("late_inputs", stale)
+        if missing > 0:
+            self.node.counters.add("missing_inputs", missing)
+        self._synced = counters
+        faulted = self.core.last_state == DriveState.ERROR or self.core.trajectory_lost
+        if self.node.stop:
+            status = HealthStatus.STOPPING
+        else:
+            status = HealthStatus.FAULTED if faulted else HealthStatus.RUNNING
+        if status != self.node.status:
+            self.node.set_status(status)
+
+    def serve(self, running: Callable[[], bool]) -> None:
+        """Answer feedback frames while ``running()``."""
+        while running():
+            while self.pending:
+                self.answer(self.pending.popleft())
+            message = self.inbox.recv(0.05)
+            if message is None:
+                self.sync()  # idle: keep the health counters current
+            else:
+                self.take(message.key, message.payload)
+
+
+def run(
+    config: ControllerNodeConfig,
+    *,
+    bus: Bus | None = None,
+    stop: StopFlag | None = None,
+    install_signals: bool = True,
+    health_period_s: float = 0.5,
+) -> int:
+    """Run the controller node until ``stop`` (or SIGINT/SIGTERM), then quick-stop the drive; exit code."""
+    counters = Counters(*[n for n in _CORE_COUNTERS if n not in STANDARD_COUNTERS], *_OWN_COUNTERS)
+    with run_node(
+        SERVICE,
+        config.node,
+        bus=bus,
+        counters=counters,
+        health_period_s=health_period_s,
+        install_signals=install_signals,
+        stop=stop,
+    ) as node:
+        keys = node.keys
+        inbox = node.bus.inbox([keys.feedback(Axis.A), keys.setpoint(Axis.A)])
+        out = node.bus.publisher(keys.command(Axis.A), StreamClass.CONTROL)
+        loop = _Loop(node, config, inbox, out)
+        try:
+            loop.serve(lambda: not node.stop)
+            _log.info("stopping (%s): quick-stopping drive A", node.stop.reason)
+            loop.core.shutdown()
+            node.set_status(HealthStatus.STOPPING)
+            deadline = time.monotonic() + config.shutdown_timeout_s
+            loop.serve(lambda: not loop.core.stopped and time.monotonic() < deadline)
+        finally:
+            loop.sync(force=True)
+            inbox.close()
+    return 0
+
+
+def main(config: ControllerNodeConfig) -> int:
+    """Entry point of ``rc-hil controller``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return run(config)

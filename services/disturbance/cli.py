@@ -1,0 +1,87 @@
+"""``rc-hil disturbance``: the load played by motor B as its own process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from plant_emulator.config import ConfigError
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+from services.controller.core import ControllerError
+from services.controller.settings import bench_from_document, disturbance_config, read_document
+from services.disturbance.node import DisturbanceNodeConfig, main
+
+
+def disturbance(
+    config_file: Annotated[
+        Path | None,
+        typer.Option("--config", help="TOML file: bench tables, [disturbance] and [disturbance.load]."),
+    ] = None,
+    load: Annotated[
+        str | None, typer.Option("--load", help="Load model: spring_damper (default), constant, periodic.")
+    ] = None,
+    stiffness: Annotated[
+        float | None, typer.Option("--stiffness", help="spring_damper: k [N/m] (default 500).")
+    ] = None,
+    damping: Annotated[
+        float | None, typer.Option("--damping", help="spring_damper: c [N·s/m] (default 100).")
+    ] = None,
+    rest_position: Annotated[
+        float | None, typer.Option("--rest-position", help="spring_damper: relaxed position [m] (0).")
+    ] = None,
+    force: Annotated[float | None, typer.Option("--force", help="constant: force [N], + toward +q.")] = None,
+    amplitude: Annotated[float | None, typer.Option("--amplitude", help="periodic: amplitude [N].")] = None,
+    offset: Annotated[float | None, typer.Option("--offset", help="periodic: mean force [N].")] = None,
+    phase: Annotated[float | None, typer.Option("--phase", help="periodic: phase at sample 0 [rad].")] = None,
+    via_points: Annotated[
+        int | None, typer.Option("--via-points", help="periodic: trajectory via-points n (period n·T).")
+    ] = None,
+    knot_span: Annotated[
+        float | None, typer.Option("--knot-span", help="periodic: trajectory knot span T [s].")
+    ] = None,
+    acknowledge_fault: Annotated[
+        bool, typer.Option("--acknowledge-fault", help="Acknowledge a latched drive fault found at start.")
+    ] = False,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Load motor B: spring-damper F = -k q - c q' (paper §4) or a constant / periodic force."""
+    try:
+        document = read_document(config_file)
+        load_values = {
+            "model": load,
+            "stiffness_n_per_m": stiffness,
+            "damping_n_s_per_m": damping,
+            "rest_position_m": rest_position,
+            "value_n": force,
+            "amplitude_n": amplitude,
+            "offset_n": offset,
+            "phase_rad": phase,
+            "via_points": via_points,
+            "knot_span_s": knot_span,
+        }
+        config = DisturbanceNodeConfig(
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            disturbance=disturbance_config(bench_from_document(document), document, load_values),
+            acknowledge_fault=acknowledge_fault,
+        )
+    except (ControllerError, ConfigError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(config.to_dict())
+        return
+    raise typer.Exit(main(config))

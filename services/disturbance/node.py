@@ -1,0 +1,165 @@
+"""Thin Zenoh node of the disturbance service: drive B's feedback in, drive B's commands out.
+
+Per feedback frame k of drive B it calls :meth:`DisturbanceService.step` and publishes
+``DriveCommand(seq=k)`` (docs/architecture.md, "Sample timing", step 4). On SIGINT/SIGTERM it quick-stops
+drive B and answers feedback with quick-stop words until the drive reports it no longer operates, or
+``shutdown_timeout_s`` passes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
+from protocols.keys import Axis
+from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from services.controller.core import ControllerError
+from services.disturbance.core import DisturbanceConfig, DisturbanceService
+
+__all__ = ["DisturbanceNodeConfig", "main", "run"]
+
+_log = logging.getLogger("rc_hil.disturbance")
+
+SERVICE = "disturbance"
+_CORE_COUNTERS = tuple(DisturbanceService().counters())
+_OWN_COUNTERS = ("feedback_out_of_order",)
+_SYNC_EVERY_S = 0.1
+
+
+@dataclass(frozen=True)
+class DisturbanceNodeConfig:
+    """Everything ``rc-hil disturbance`` needs.
+
+    Parameters
+    ----------
+    node
+        Rig and Zenoh options.
+    disturbance
+        Load model and drive B's constants.
+    acknowledge_fault
+        Acknowledge a latched drive-B fault found at start (faults are otherwise never acknowledged).
+    shutdown_timeout_s
+        Longest time spent quick-stopping drive B on exit.
+    """
+
+    node: NodeOptions = field(default_factory=NodeOptions)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    acknowledge_fault: bool = False
+    shutdown_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.shutdown_timeout_s >= 0.0:
+            raise ControllerError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        return {
+            "service": SERVICE,
+            **self.node.to_dict(),
+            "acknowledge_fault": self.acknowledge_fault,
+            "shutdown_timeout_s": self.shutdown_timeout_s,
+            "disturbance": self.disturbance.to_dict(),
+        }
+
+
+class _Loop:
+    def __init__(
+        self, node: NodeContext, config: DisturbanceNodeConfig, inbox: Inbox, out: Publisher
+    ) -> None:
+        self.node = node
+        self.inbox = inbox
+        self.out = out
+        self.core = DisturbanceService(config.disturbance)
+        if config.acknowledge_fault:
+            self.core.acknowledge_fault()
+        self.last_seq = -1
+        self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
+        self._next_sync = 0.0
+
+    def serve(self, running: Callable[[], bool]) -> None:
+        """Answer drive B's feedback frames while ``running()``."""
+        while running():
+            message = self.inbox.recv(0.05)
+            if message is None:
+                self.sync()  # idle: keep the health counters current
+                continue
+            try:
+                feedback = DriveFeedback.decode(message.payload)
+            except ProtocolError:
+                self.node.counters.add("rejected_frames")
+                continue
+            self.node.counters.add("frames_in")
+            if feedback.seq <= self.last_seq:
+                self.node.counters.add("feedback_out_of_order")
+                continue
+            self.last_seq = feedback.seq
+            self.out.put(self.core.step(feedback).encode())
+            self.node.counters.add("frames_out")
+            self.sync()
+
+    def sync(self, force: bool = False) -> None:
+        """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
+        now = time.monotonic()
+        if not force and now < self._next_sync:
+            return
+        self._next_sync = now + _SYNC_EVERY_S
+        counters = self.core.counters()
+        for name, value in counters.items():
+            delta = value - self._synced[name]
+            if delta > 0:
+                self.node.counters.add(name, delta)
+        self._synced = counters
+        if self.node.stop:
+            status = HealthStatus.STOPPING
+        elif self.core.last_state == DriveState.ERROR:
+            status = HealthStatus.FAULTED
+        else:
+            status = HealthStatus.RUNNING
+        if status != self.node.status:
+            self.node.set_status(status)
+
+
+def run(
+    config: DisturbanceNodeConfig,
+    *,
+    bus: Bus | None = None,
+    stop: StopFlag | None = None,
+    install_signals: bool = True,
+    health_period_s: float = 0.5,
+) -> int:
+    """Run the disturbance node until ``stop`` (or SIGINT/SIGTERM), then quick-stop drive B; exit code."""
+    counters = Counters(*[n for n in _CORE_COUNTERS if n not in STANDARD_COUNTERS], *_OWN_COUNTERS)
+    with run_node(
+        SERVICE,
+        config.node,
+        bus=bus,
+        counters=counters,
+        health_period_s=health_period_s,
+        install_signals=install_signals,
+        stop=stop,
+    ) as node:
+        inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
+        out = node.bus.publisher(node.keys.command(Axis.B), StreamClass.CONTROL)
+        loop = _Loop(node, config, inbox, out)
+        try:
+            loop.serve(lambda: not node.stop)
+            _log.info("stopping (%s): quick-stopping drive B", node.stop.reason)
+            loop.core.shutdown()
+            node.set_status(HealthStatus.STOPPING)
+            deadline = time.monotonic() + config.shutdown_timeout_s
+            loop.serve(lambda: not loop.core.stopped and time.monotonic() < deadline)
+        finally:
+            loop.sync(force=True)
+            inbox.close()
+    return 0
+
+
+def main(config: DisturbanceNodeConfig) -> int:
+    """Entry point of ``rc-hil disturbance``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return run(config)
