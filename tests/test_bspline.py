@@ -171,6 +171,39 @@ def test_filter_protocol_errors_and_reset() -> None:
     assert gen.needs_control_point
 
 
+@pytest.mark.parametrize("degree", [1, 3, 6])
+def test_initial_value_is_leading_constant_control_points(degree: int) -> None:
+    n_per, start = 6, -0.37
+    control_points = np.random.default_rng(degree).uniform(-1, 1, 9)
+    gen = BSplineFilter(degree, n_per, initial_value=start)
+    out = [gen.step()]
+    for value in control_points:
+        out.extend(gen.knot(value))
+    padded = generate(np.concatenate([np.full(degree + 1, start), control_points]), degree, n_per)
+    assert np.array_equal(np.array(out[: 9 * n_per]), padded[(degree + 1) * n_per :])
+    assert out[0] == pytest.approx(start, abs=1e-15)
+
+
+def test_state_dict_round_trip_continues_bit_for_bit() -> None:
+    control_points = np.random.default_rng(2).uniform(-1, 1, 12)
+    gen = BSplineFilter(5, 7)
+    out = [gen.step()]
+    for value in control_points[:5]:
+        gen.push(value)
+        out.extend(gen.step() for _ in range(3))
+        out.extend(gen.step() for _ in range(4))
+    gen.push(control_points[5])
+    out.extend(gen.step() for _ in range(2))
+    restored = BSplineFilter(5, 7)
+    restored.load_state_dict(gen.state_dict())
+    out.extend(restored.step() for _ in range(5))
+    for value in control_points[6:]:
+        out.extend(restored.knot(value))
+    assert np.array_equal(np.array(out[: 12 * 7]), generate(control_points, 5, 7))
+    with pytest.raises(ValueError, match="degree"):
+        BSplineFilter(3, 7).load_state_dict(gen.state_dict())
+
+
 def test_pushing_nan_is_rejected() -> None:
     gen = BSplineFilter(3, 4)
     gen.step()

@@ -55,7 +55,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -281,15 +281,19 @@ class BSplineFilter:
         Spline degree :math:`p \\ge 1`.
     samples_per_knot : int
         :math:`N = T / T_s \\ge 1`.
+    initial_value : float
+        Value of the control points before knot 0 (default 0, the zero state of :func:`generate`).
+        With ``c`` the samples are bit-for-bit ``generate([c] * (p + 1) + control_points)[(p + 1) * N:]``,
+        so the output starts at ``c`` and joins the curve smoothly.
     """
 
-    def __init__(self, degree: int, samples_per_knot: int) -> None:
+    def __init__(self, degree: int, samples_per_knot: int, initial_value: float = 0.0) -> None:
         self._p = check_degree(degree)
         self._n = check_positive_int(samples_per_knot, "samples_per_knot")
         self._m_rows = _piece_coefficients(self._p)
         self._tau_array = _phase_table(self._n)
         self._tau = tuple(self._tau_array.tolist())
-        self.reset()
+        self.reset(initial_value)
 
     @property
     def degree(self) -> int:
@@ -325,15 +329,67 @@ class BSplineFilter:
         """True when the next sample starts a knot block and no control point is pending."""
         return self._phase == self._n and self._pending is None
 
-    def reset(self) -> None:
-        """Return to the zero initial state (all past control points zero, next sample is sample 0)."""
-        self._window = [0.0] * (self._p + 1)  # window[l] = p_{i-l}
-        self._coeffs: tuple[float, ...] = (0.0,) * (self._p + 1)
+    def reset(self, initial_value: float = 0.0) -> None:
+        """Return to the initial state: all past control points ``initial_value``, next sample is sample 0."""
+        value = float(initial_value)
+        if not math.isfinite(value):
+            raise ValueError(f"initial_value must be finite, got {initial_value!r}")
+        self._initial_value = value
+        self._window = [value] * (self._p + 1)  # window[lag] = p_{i-lag}
+        self._coeffs: tuple[float, ...] = self._coefficients(self._window)
         self._pending: float | None = None
-        self._phase = self._n - 1  # sample 0 is the last phase of the (all-zero) block of knot -1
+        self._phase = self._n - 1  # sample 0 is the last phase of the block of knot -1
         self._k = 0
         self._knots = 0
         self._last_tau = 1.0
+
+    def state_dict(self) -> dict[str, Any]:
+        """The filter's state as plain Python values (for save/restore of a running service)."""
+        return {
+            "degree": self._p,
+            "samples_per_knot": self._n,
+            "window": list(self._window),
+            "pending": self._pending,
+            "phase": self._phase,
+            "samples_emitted": self._k,
+            "knots_pushed": self._knots,
+            "last_tau": self._last_tau,
+            "initial_value": self._initial_value,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output of a filter with the same degree and samples_per_knot."""
+        if state.get("degree") != self._p or state.get("samples_per_knot") != self._n:
+            raise ValueError(
+                f"state is for degree {state.get('degree')!r}, samples_per_knot "
+                f"{state.get('samples_per_knot')!r}, not {self._p}, {self._n}"
+            )
+        window = as_finite_vector(state["window"], "window").tolist()
+        if len(window) != self._p + 1:
+            raise ValueError(f"window must have {self._p + 1} entries, got {len(window)}")
+        phase = check_positive_int(state["phase"], "phase", minimum=0)
+        if phase > self._n:
+            raise ValueError(f"phase must be <= samples_per_knot, got {phase}")
+        pending = state["pending"]
+        self._window = window
+        self._coeffs = self._coefficients(window)
+        self._pending = None if pending is None else float(pending)
+        self._phase = phase
+        self._k = check_positive_int(state["samples_emitted"], "samples_emitted", minimum=0)
+        self._knots = check_positive_int(state["knots_pushed"], "knots_pushed", minimum=0)
+        self._last_tau = float(state["last_tau"])
+        self._initial_value = float(state["initial_value"])
+
+    def _coefficients(self, window: list[float]) -> tuple[float, ...]:
+        """Polynomial coefficients of the block of ``window`` (same order as :func:`_knot_coefficients`)."""
+        m_rows, p = self._m_rows, self._p
+        coeffs = []
+        for d in range(p + 1):
+            acc = m_rows[0][d] * window[0]
+            for lag in range(1, p + 1):
+                acc = acc + m_rows[lag][d] * window[lag]
+            coeffs.append(acc)
+        return tuple(coeffs)
 
     def push(self, control_point: float) -> None:
         """Give the control point of the next knot (allowed only when :attr:`needs_control_point`)."""
@@ -350,14 +406,7 @@ class BSplineFilter:
         assert self._pending is not None
         self._window = [self._pending, *self._window[:-1]]
         self._pending = None
-        m_rows, window, p = self._m_rows, self._window, self._p
-        coeffs = []
-        for d in range(p + 1):
-            acc = m_rows[0][d] * window[0]
-            for lag in range(1, p + 1):
-                acc = acc + m_rows[lag][d] * window[lag]
-            coeffs.append(acc)
-        self._coeffs = tuple(coeffs)
+        self._coeffs = self._coefficients(self._window)
         self._phase = 0
         self._knots += 1
 

@@ -235,6 +235,10 @@ class RepetitiveUpdater:
         """Statistics of every finished cycle, oldest first."""
         return list(self._history)
 
+    def revert_to_ideal(self) -> None:
+        """Set :math:`p^r = p^*` again, keeping the measurement count, history and schedule."""
+        self._p_r = list(self._p_star.tolist())
+
     def reset(self) -> None:
         """Back to :math:`p^r = p^*`, no measurements, empty history (the schedule is kept)."""
         self._p_r = list(self._p_star.tolist())

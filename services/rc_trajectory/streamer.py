@@ -1,0 +1,428 @@
+"""The RC-trajectory step object: measured position in, set-points and knot/cycle frames out (pure).
+
+Sample timing (docs/architecture.md).  Trajectory sample ``j = seq - origin`` (``origin`` is the first
+feedback ``seq`` seen, 0 in a normal run).  On feedback ``seq`` (sample ``j``, measured position ``y_j``):
+
+1. the inter-sample error ``|ideal_j - y_j|`` is accumulated, where ``ideal`` is the generator driven by
+   the ideal control points :math:`p^*` with the same start and delay;
+2. if ``j = (g + m) N`` the measurement is via-point ``g = c n + i`` and goes to the
+   :class:`~services.rc_trajectory.repetitive.RepetitiveUpdater` (eq. (8)), which corrects control point
+   ``g - r`` for the next period: a :class:`~protocols.frames.KnotFrame` is returned;
+3. if ``j + 1 = ((c + 1) n + m) N`` the period ``c`` (samples ``(c n + m) N .. ((c+1) n + m) N - 1``, from
+   its via-point 0 to just before the next one) ends: a :class:`~protocols.frames.CycleFrame`;
+4. the generator advances to sample ``j + 1`` (pushing control point ``j // N`` at a knot start, after
+   step 2, so an update with ``r + m = n`` lands just in time): :class:`~protocols.frames.Setpoint`
+   ``sample = seq + 1``.
+
+The first call also returns ``Setpoint(sample=seq)`` (sample 0, the start value) before the others.
+A feedback ``seq`` below the expected one (duplicate, reordered) is ignored; one above it means samples
+were lost: the generator catches up, lost via-points count as zero error (no correction from them).
+
+Divergence: while RC is active, when the per-cycle max via-point error has grown in
+``divergence_cycles`` consecutive cycles and exceeds ``divergence_bound_m``, or when the node reports a
+drive fault, the streamer stops modifying control points (and by default reverts to :math:`p^*`, the
+trajectory known to be safe), and every later CycleFrame says ``stable=False`` with the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from protocols.frames import CycleFrame, Frame, HealthStatus, KnotFrame, Setpoint
+from services.rc_trajectory.bspline import BSplineFilter, as_finite_vector, check_degree, check_positive_int
+from services.rc_trajectory.repetitive import (
+    CycleStats,
+    RepetitiveUpdater,
+    StabilityReport,
+    check_positive_float,
+    stability_from_response,
+)
+
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class StreamerConfig:
+    """Configuration of the RC-trajectory streamer.
+
+    Attributes
+    ----------
+    via_points_m : tuple of float, shape (n,)
+        Via-points :math:`q^*_i` in metres, ``n >= 2``.
+    degree : int
+        Odd B-spline degree p.
+    knot_span_s : float
+        Knot span T (a multiple of ``ts_s``).
+    ts_s : float
+        Sample period Ts.
+    gain : float
+        RC gain :math:`K_p` (eq. (8)).
+    r : int
+        FIR half-length (eq. (6)); ``r + m <= n``.
+    rc_start_cycle : int or None
+        Cycle at which RC switches on (paper: 15); ``None`` for never.
+    divergence_bound_m : float
+        Via-point error (m) above which a growing error means divergence.
+    divergence_cycles : int
+        Consecutive cycles of growth required.
+    initial_position_m : float or None
+        Value the trajectory starts from (the control points before knot 0); ``None`` takes the first
+        measured position, so the axis does not jump at start.
+    on_divergence : {"revert", "freeze"}
+        After divergence, go back to :math:`p^*` (safe) or keep the last control points.
+    """
+
+    via_points_m: tuple[float, ...]
+    degree: int = 3
+    knot_span_s: float = 0.25
+    ts_s: float = 5e-4
+    gain: float = 1.0
+    r: int = 4
+    rc_start_cycle: int | None = 15
+    divergence_bound_m: float = 0.005
+    divergence_cycles: int = 3
+    initial_position_m: float | None = 0.0
+    on_divergence: Literal["revert", "freeze"] = "revert"
+    samples_per_knot: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        via = as_finite_vector(self.via_points_m, "via_points_m", min_length=2)
+        object.__setattr__(self, "via_points_m", tuple(via.tolist()))
+        check_degree(self.degree, odd=True)
+        knot_span = check_positive_float(self.knot_span_s, "knot_span_s")
+        ts = check_positive_float(self.ts_s, "ts_s")
+        ratio = knot_span / ts
+        n_per = round(ratio)
+        if n_per < 1 or abs(ratio - n_per) > 1e-9 * ratio:
+            raise ValueError(f"knot_span_s / ts_s must be an integer >= 1, got {knot_span} / {ts} = {ratio}")
+        object.__setattr__(self, "samples_per_knot", n_per)
+        check_positive_float(self.gain, "gain")
+        check_positive_int(self.r, "r", minimum=0)
+        if self.rc_start_cycle is not None:
+            check_positive_int(self.rc_start_cycle, "rc_start_cycle", minimum=0)
+        check_positive_float(self.divergence_bound_m, "divergence_bound_m")
+        check_positive_int(self.divergence_cycles, "divergence_cycles")
+        if self.initial_position_m is not None and not math.isfinite(self.initial_position_m):
+            raise ValueError(f"initial_position_m must be finite or None, got {self.initial_position_m!r}")
+        if self.on_divergence not in ("revert", "freeze"):
+            raise ValueError(f"on_divergence must be 'revert' or 'freeze', got {self.on_divergence!r}")
+        # r + m <= n is checked by the updater with its explanation.
+        RepetitiveUpdater(via, self.degree, self.r, self.gain, start_cycle=None)
+
+    @property
+    def n(self) -> int:
+        """Via-points per period."""
+        return len(self.via_points_m)
+
+    @property
+    def knot_delay(self) -> int:
+        """m = (p + 1) // 2."""
+        return (self.degree + 1) // 2
+
+    @property
+    def period_samples(self) -> int:
+        """Samples per trajectory period, n N."""
+        return self.n * self.samples_per_knot
+
+
+class TrajectoryStreamer:
+    """Pure RC-trajectory step object (no clock, no I/O): see the module docstring for the timing.
+
+    Parameters
+    ----------
+    config : StreamerConfig
+        The trajectory and RC parameters.
+    frequency_response : tuple of arrays (omega_rad_s, response) or None
+        Samples of the controlled plant's :math:`G(e^{j\\omega T_s})`; when given, :attr:`stability` holds
+        the eq. (9) prediction.
+    """
+
+    def __init__(
+        self,
+        config: StreamerConfig,
+        frequency_response: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    ) -> None:
+        self._config = config
+        self._n_per = config.samples_per_knot
+        self._m = config.knot_delay
+        self._n = config.n
+        self._updater = RepetitiveUpdater(
+            config.via_points_m, config.degree, config.r, config.gain, start_cycle=config.rc_start_cycle
+        )
+        self._p_star = self._updater.ideal_control_points.tolist()
+        self._stability: StabilityReport | None = None
+        if frequency_response is not None:
+            omega, response = frequency_response
+            self._stability = stability_from_response(omega, response, config.knot_span_s, config.gain)
+        self._filter = BSplineFilter(config.degree, self._n_per)
+        self._ideal = BSplineFilter(config.degree, self._n_per)
+        self._origin: int | None = None
+        self._next_seq = 0
+        self._filter_sample = 0.0
+        self._ideal_sample = 0.0
+        self._intersample_max = 0.0
+        self._unstable_reason = ""
+        self._growth = 0
+        self._last_active_max: float | None = None
+        self._last_stats: CycleStats | None = None
+        self._counters = {"duplicate_feedback": 0, "lost_feedback": 0, "missed_via_points": 0}
+
+    # --- read-only views ----------------------------------------------------------------------------------
+
+    @property
+    def config(self) -> StreamerConfig:
+        """The configuration."""
+        return self._config
+
+    @property
+    def stability(self) -> StabilityReport | None:
+        """Eq. (9) prediction from the frequency response given at construction, else ``None``."""
+        return self._stability
+
+    @property
+    def control_points(self) -> npt.NDArray[np.float64]:
+        """Current control points :math:`p^r`, shape (n,)."""
+        return self._updater.control_points
+
+    @property
+    def ideal_control_points(self) -> npt.NDArray[np.float64]:
+        """:math:`p^*`, shape (n,)."""
+        return self._updater.ideal_control_points
+
+    @property
+    def unstable_reason(self) -> str:
+        """Why the streamer stopped the RC update ("" while stable)."""
+        return self._unstable_reason
+
+    @property
+    def status(self) -> HealthStatus:
+        """``running`` or ``unstable``."""
+        return HealthStatus.UNSTABLE if self._unstable_reason else HealthStatus.RUNNING
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Duplicate/lost feedback and missed via-point counts."""
+        return dict(self._counters)
+
+    @property
+    def cycle_history(self) -> list[CycleStats]:
+        """Via-point statistics of every finished cycle."""
+        return self._updater.cycle_history
+
+    # --- the step ---------------------------------------------------------------------------------------
+
+    def report_fault(self, reason: str) -> None:
+        """The drive faulted (told by the node): stop modifying control points, report unstable."""
+        self._go_unstable(f"drive fault: {reason}" if reason else "drive fault")
+
+    def step(self, feedback_position_m: float, seq: int) -> list[Frame]:
+        """Handle drive feedback ``seq`` with its measured position; return the frames to publish."""
+        seq = check_positive_int(seq, "seq", minimum=0)
+        measured = float(feedback_position_m)
+        if not math.isfinite(measured):
+            raise ValueError(f"feedback_position_m must be finite, got {feedback_position_m!r}")
+        frames: list[Frame] = []
+        if self._origin is None:
+            self._start(seq, measured)
+            frames.append(self._setpoint(0, self._filter_sample))
+        if seq < self._next_seq:
+            self._counters["duplicate_feedback"] += 1
+            return frames
+        for lost in range(self._next_seq, seq):
+            self._counters["lost_feedback"] += 1
+            self._sample(lost, None, frames, publish=lost == seq - 1)
+        self._sample(seq, measured, frames, publish=True)
+        return frames
+
+    def _start(self, seq: int, measured: float) -> None:
+        start = self._config.initial_position_m
+        initial = measured if start is None else float(start)
+        self._origin = seq
+        self._next_seq = seq
+        self._filter.reset(initial)
+        self._ideal.reset(initial)
+        self._filter_sample = self._filter.step()
+        self._ideal_sample = self._ideal.step()
+
+    def _cycle_of(self, j: int) -> int:
+        return max(0, (j - self._m * self._n_per) // (self._n * self._n_per))
+
+    def _rc_active(self, cycle: int) -> bool:
+        return not self._unstable_reason and self._updater.is_active(cycle)
+
+    def _setpoint(self, j: int, value: float) -> Setpoint:
+        assert self._origin is not None
+        return Setpoint(
+            sample=self._origin + j,
+            position_m=value,
+            velocity_m_s=self._filter.derivative_per_knot() / self._config.knot_span_s,
+            cycle=self._cycle_of(j),
+            rc_active=self._rc_active(self._cycle_of(j)),
+        )
+
+    def _sample(self, seq: int, measured: float | None, frames: list[Frame], publish: bool) -> None:
+        assert self._origin is not None
+        j = seq - self._origin
+        n_per, m, n = self._n_per, self._m, self._n
+        offset = j - m * n_per
+        if measured is not None and offset >= 0:
+            self._intersample_max = max(self._intersample_max, abs(self._ideal_sample - measured))
+        if offset >= 0 and offset % n_per == 0:
+            frames.append(self._via_point(seq, measured))
+        if offset >= 0 and (offset + 1) % (n * n_per) == 0:
+            frames.append(self._cycle_frame((offset + 1) // (n * n_per) - 1))
+        if self._filter.needs_control_point:
+            knot = j // n_per
+            self._filter.push(self._updater.control_point(knot))
+            self._ideal.push(self._p_star[knot % n])
+        self._filter_sample = self._filter.step()
+        self._ideal_sample = self._ideal.step()
+        self._next_seq = seq + 1
+        if publish:
+            frames.append(self._setpoint(j + 1, self._filter_sample))
+
+    def _via_point(self, seq: int, measured: float | None) -> KnotFrame:
+        if measured is None:
+            self._counters["missed_via_points"] += 1
+            # A lost measurement must not drive a correction: feed the target (zero error).
+            measured = self._config.via_points_m[self._updater.measurements % self._n]
+        update = self._updater.feed(measured)
+        if update.cycle_stats is not None:
+            self._last_stats = update.cycle_stats
+            self._check_divergence(update.cycle_stats)
+        return KnotFrame(
+            cycle=update.cycle,
+            knot=update.knot,
+            sample=seq,
+            target_m=update.target_m,
+            measured_m=update.measured_m,
+            error_m=update.error_m,
+            updated_index=update.updated_index,
+            control_point_before_m=update.control_point_before_m,
+            control_point_after_m=update.control_point_after_m,
+            rc_active=update.rc_active,
+        )
+
+    def _check_divergence(self, stats: CycleStats) -> None:
+        if self._unstable_reason or not stats.rc_active:
+            self._growth = 0
+            self._last_active_max = None
+            return
+        last = self._last_active_max
+        self._growth = self._growth + 1 if last is not None and stats.via_error_max_m > last else 0
+        self._last_active_max = stats.via_error_max_m
+        bound = self._config.divergence_bound_m
+        if self._growth >= self._config.divergence_cycles and stats.via_error_max_m > bound:
+            self._go_unstable(
+                f"via-point error grew over {self._growth} consecutive cycles to "
+                f"{stats.via_error_max_m:.6g} m > divergence bound {bound:.6g} m (cycle {stats.cycle})"
+            )
+
+    def _go_unstable(self, reason: str) -> None:
+        if self._unstable_reason:
+            return
+        self._unstable_reason = reason
+        self._updater.switch_off(self._updater.measurements // self._n)
+        if self._config.on_divergence == "revert":
+            self._updater.revert_to_ideal()
+
+    def _cycle_frame(self, cycle: int) -> CycleFrame:
+        stats = self._last_stats if self._last_stats and self._last_stats.cycle == cycle else None
+        frame = CycleFrame(
+            cycle=cycle,
+            via_error_max_m=stats.via_error_max_m if stats else 0.0,
+            via_error_rms_m=stats.via_error_rms_m if stats else 0.0,
+            intersample_error_max_m=self._intersample_max,
+            rc_active=stats.rc_active if stats else False,
+            stable=not self._unstable_reason,
+            reason=self._unstable_reason,
+        )
+        self._intersample_max = 0.0
+        return frame
+
+    # --- save / restore ---------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a restarted service needs to resume (JSON-serialisable plain values)."""
+        cfg = self._config
+        return {
+            "version": STATE_VERSION,
+            "config": {
+                "via_points_m": list(cfg.via_points_m),
+                "degree": cfg.degree,
+                "samples_per_knot": cfg.samples_per_knot,
+                "r": cfg.r,
+            },
+            "origin": self._origin,
+            "next_seq": self._next_seq,
+            "filter": self._filter.state_dict(),
+            "ideal": self._ideal.state_dict(),
+            "filter_sample": self._filter_sample,
+            "ideal_sample": self._ideal_sample,
+            "updater": self._updater.state_dict(),
+            "intersample_max_m": self._intersample_max,
+            "unstable_reason": self._unstable_reason,
+            "growth": self._growth,
+            "last_active_max_m": self._last_active_max,
+            "last_stats": None if self._last_stats is None else dataclasses.asdict(self._last_stats),
+            "counters": dict(self._counters),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Resume from :meth:`state_dict` output saved with the same via-points, degree, N and r."""
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"state version {state.get('version')!r} is not {STATE_VERSION}")
+        cfg = self._config
+        expected = {
+            "via_points_m": list(cfg.via_points_m),
+            "degree": cfg.degree,
+            "samples_per_knot": cfg.samples_per_knot,
+            "r": cfg.r,
+        }
+        for key, value in expected.items():
+            if state["config"].get(key) != value:
+                raise ValueError(f"saved state has a different {key}; it cannot resume this trajectory")
+        self._updater.load_state_dict(state["updater"])
+        self._filter.load_state_dict(state["filter"])
+        self._ideal.load_state_dict(state["ideal"])
+        self._origin = state["origin"]
+        self._next_seq = int(state["next_seq"])
+        self._filter_sample = float(state["filter_sample"])
+        self._ideal_sample = float(state["ideal_sample"])
+        self._intersample_max = float(state["intersample_max_m"])
+        self._unstable_reason = str(state["unstable_reason"])
+        self._growth = int(state["growth"])
+        last = state["last_active_max_m"]
+        self._last_active_max = None if last is None else float(last)
+        self._counters = {key: int(value) for key, value in state["counters"].items()}
+        stats = state["last_stats"]
+        self._last_stats = None if stats is None else CycleStats(**stats)
+        if self._unstable_reason:
+            self._updater.switch_off(self._updater.measurements // self._n)
+
+
+def default_via_points(n: int = 20, stroke_m: tuple[float, float] = (0.0, 0.1)) -> tuple[float, ...]:
+    """A built-in cyclic profile of ``n`` via-points inside the stroke (10 %..90 % of it).
+
+    Two harmonics, so the path has a fast and a slow part and visits both ends of the stroke.
+    """
+    n = check_positive_int(n, "n", minimum=2)
+    low, high = float(stroke_m[0]), float(stroke_m[1])
+    if not (math.isfinite(low) and math.isfinite(high) and high > low):
+        raise ValueError(f"stroke_m must be a finite (low, high) with high > low, got {stroke_m!r}")
+    phase = 2 * math.pi * np.arange(n) / n
+    shape = 0.7 * np.sin(phase) + 0.3 * np.sin(2 * phase + 0.6)
+    shape = (shape - shape.min()) / (shape.max() - shape.min())
+    return tuple((low + (0.1 + 0.8 * shape) * (high - low)).tolist())
+
+
+def via_points_tuple(values: Sequence[float] | npt.ArrayLike) -> tuple[float, ...]:
+    """Finite 1-D via-points as a tuple of floats (raises ``ValueError`` naming ``via_points_m``)."""
+    return tuple(as_finite_vector(values, "via_points_m", min_length=2).tolist())
