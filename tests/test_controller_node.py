@@ -278,7 +278,17 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
             assert all(p.poll() is None for p in procs), "a service exited before going alive"
         pub_fb = {axis: session.declare_publisher(KEYS.feedback(axis)) for axis in (Axis.A, Axis.B)}
         pub_sp = session.declare_publisher(KEYS.setpoint(Axis.A))
-        for k in range(10):
+        # The services subscribe just after going alive: repeat sample 0 until both answered it.
+        deadline = time.monotonic() + 30.0
+        while True:
+            pub_sp.put(setpoint(0, 0.001).encode())
+            for axis in (Axis.A, Axis.B):
+                pub_fb[axis].put(feedback(0, 0).encode())
+            with arrived:
+                if arrived.wait_for(lambda: got["A"] and got["B"], timeout=0.05):
+                    break
+            assert time.monotonic() < deadline, "the services never answered"
+        for k in range(1, 10):
             pub_sp.put(setpoint(k, 0.001).encode())
             for axis in (Axis.A, Axis.B):
                 pub_fb[axis].put(feedback(k, 0).encode())
@@ -286,11 +296,14 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
                 assert arrived.wait_for(lambda k=k: len(got["A"]) > k and len(got["B"]) > k, timeout=WAIT_S)
         assert [c.seq for c in got["A"]] == list(range(10)) == [c.seq for c in got["B"]]
         assert all(c.demand_current_ma > 0 for c in got["A"])  # toward the 1 mm set-point
+        signalled = time.monotonic()
         for proc in procs:
             proc.send_signal(signal.SIGTERM)
         for proc in procs:
-            _, stderr = proc.communicate(timeout=5.0)  # exits within the 2 s contract, plus start-up slack
+            _, stderr = proc.communicate(timeout=5.0)
             assert proc.returncode == 0, stderr
+        # Contract: exit within 2 s of the signal (quick-stop phase, at most 0.5 s, and session close).
+        assert time.monotonic() - signalled < 2.0
         for sub in subs:
             sub.undeclare()
     finally:
