@@ -9,8 +9,9 @@ order. Per drive and sample:
 
 - a command with ``seq == k-1`` is on time; the newest valid command (highest ``seq`` not yet applied) is
   held and its control word drives the state machine;
-- a command with ``seq < k-1`` is *late* (it missed its deadline); it still counts as a valid command
-  (and is applied if it is the newest) since it is what the controller said last;
+- a command with ``seq < k-1`` newer than the held one is *late* (it missed its deadline); it still
+  counts as a valid command (and is applied if it is the newest) since it is what the controller said
+  last; one not newer than the held command (a duplicate) is *stale* and ignored;
 - a command with ``seq > k-1`` answers feedback that was never sent: rejected;
 - once the first valid command of a drive has arrived, every sample without an on-time command is
   *missed*; a sample without any valid command feeds the drive's watchdog. Frames that failed to decode
@@ -71,7 +72,7 @@ class PlantEmulator:
         self._counts: dict[str, int] = {}
         for axis in AXES:
             suffix = axis.value.lower()
-            for name in ("missed", "late", "rejected"):
+            for name in ("missed", "late", "stale", "rejected"):
                 self._counts[f"{name}_{suffix}"] = 0
 
     @property
@@ -170,12 +171,16 @@ class PlantEmulator:
             if command.seq > expected_seq:
                 self._counts[f"rejected_{suffix}"] += 1
                 continue
+            if command.seq <= self._last_seq[axis]:
+                # Older than the command already held: a duplicate (e.g. an answer to a repeated
+                # feedback), or late behind a newer one; either way it changes nothing.
+                if command.seq < expected_seq:
+                    self._counts[f"stale_{suffix}"] += 1
+                continue
             if command.seq == expected_seq:
                 on_time = True
             else:
                 self._counts[f"late_{suffix}"] += 1
-            if command.seq <= self._last_seq[axis]:
-                continue  # a duplicate, or older than the command already held
             if newest is None or command.seq > newest.seq:
                 newest = command
         armed = self._last_seq[axis] >= 0 or newest is not None

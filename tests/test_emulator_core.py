@@ -83,9 +83,13 @@ def test_zero_order_hold_missed_late_and_future_commands_are_counted() -> None:
     assert fb[Axis.A].demand_current_ma == 1500, "the newest valid command wins"
     c = emu.counters
     assert c["late_a"] == 2 and c["late_b"] == 0
-    assert c["missed_a"] == 2 and c["missed_b"] == 3
+    fb = emu.step({Axis.A: [on_time, DriveCommand(6, OPERATE, 1200, None)], Axis.B: []}, 7)
+    assert fb[Axis.A].demand_current_ma == 1200
+    c = emu.counters
+    assert c["stale_a"] == 1 and c["late_a"] == 2, "a repeated, already applied command is only stale"
+    assert c["missed_a"] == 2 and c["missed_b"] == 4
     assert c["rejected_b"] == 1, "a command for a feedback never sent is rejected"
-    assert c["samples"] == 7
+    assert c["samples"] == 8
 
 
 def test_decode_failures_reported_by_the_node_count_as_rejected_and_missing() -> None:

@@ -1,0 +1,100 @@
+"""``rc-hil emulator``: command-line parsing only; the node is :func:`plant_emulator.node.main`."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+
+from .config import ConfigError, EmulatorConfig, load_config
+from .node import EmulatorNodeConfig, RunMode, config_with_period, main
+
+
+def build_config(
+    *,
+    mode: str = RunMode.REALTIME.value,
+    ts_s: float | None = None,
+    config_file: Path | None = None,
+    samples: int | None = None,
+    duration_s: float | None = None,
+    startup_timeout_s: float = 30.0,
+    node: NodeOptions | None = None,
+) -> EmulatorNodeConfig:
+    """Validate command-line values into an :class:`EmulatorNodeConfig` (raises ``ConfigError``).
+
+    ``--ts`` overrides the file's ``period_ns``; ``--duration`` is rounded up to whole samples.
+    """
+    try:
+        run_mode = RunMode(mode)
+    except ValueError:
+        raise ConfigError(f"mode: must be 'realtime' or 'lockstep', got {mode!r}") from None
+    emulator = load_config(config_file) if config_file is not None else EmulatorConfig()
+    emulator = config_with_period(emulator, ts_s)
+    if samples is not None and duration_s is not None:
+        raise ConfigError("samples/duration: give at most one of --samples and --duration")
+    if duration_s is not None:
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise ConfigError(f"duration: must be a positive number of seconds, got {duration_s!r}")
+        samples = math.ceil(duration_s / emulator.period_s - 1e-9)
+    return EmulatorNodeConfig(
+        emulator=emulator,
+        node=node or NodeOptions(),
+        mode=run_mode,
+        samples=samples,
+        startup_timeout_s=startup_timeout_s,
+    )
+
+
+def emulator(
+    mode: Annotated[str, typer.Option("--mode", help="Timing: realtime or lockstep.")] = "realtime",
+    ts: Annotated[
+        float | None, typer.Option("--ts", help="Sample period Ts in seconds (default 0.0005 or the file's).")
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="TOML file overriding the bench defaults.")
+    ] = None,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="Publish this many samples, then exit (default: forever).")
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Run this many seconds of samples, then exit.")
+    ] = None,
+    startup_timeout: Annotated[
+        float, typer.Option("--startup-timeout", help="Lockstep: longest wait (s) for the first commands.")
+    ] = 30.0,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """Emulate the bench: two LinMot-style drives on one rigid axis, feedback every Ts."""
+    try:
+        node_config = build_config(
+            mode=mode,
+            ts_s=ts,
+            config_file=config,
+            samples=samples,
+            duration_s=duration,
+            startup_timeout_s=startup_timeout,
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+        )
+    except ValueError as exc:  # ConfigError is a ValueError
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(node_config.to_dict())
+        return
+    raise typer.Exit(main(node_config))

@@ -1,0 +1,360 @@
+"""``rc-hil emulator``: the thin Zenoh node around :class:`~plant_emulator.emulator.PlantEmulator`.
+
+It publishes ``DriveFeedback`` for drives A and B every sample on ``hil/{rig}/drive/{axis}/feedback`` and
+reads ``DriveCommand`` from ``hil/{rig}/drive/{axis}/command`` (docs/architecture.md, "Sample timing").
+
+Real-time mode
+    Sample k leaves at ``start + k·Ts`` (deadlines from the start time, so errors never accumulate). The
+    loop waits in the inbox (receiving commands) until ``spin_ns`` before the deadline, then polls the
+    inbox in a busy loop up to the deadline for precision. Measured: wake-up jitter (actual - deadline),
+    the latency from publishing feedback k to receiving command k, late and missed commands, overruns
+    (a wake-up more than one period late). Feedback ``timestamp_ns`` is the nominal sample instant in
+    wall-clock (``time.time_ns``) nanoseconds.
+Lockstep mode
+    Sample k+1 is computed only after both commands for sample k arrived, or after
+    ``lockstep_timeout_s`` (a counted timeout; the missing command is then a miss for the drive's
+    watchdog). Until the first commands arrive, sample 0 is re-published every 0.1 s (peers may subscribe
+    late), for at most ``startup_timeout_s``. ``timestamp_ns`` is ``k·Ts``: the stream depends only on
+    the configuration and the commands, so two runs with deterministic peers are identical.
+
+Health frames (~2 Hz, service ``emulator``) carry the counters and the figures
+``jitter_{p50,p99,max}_us``, ``latency_{p50,p99,max}_us``, ``period_mean_us`` and ``samples_per_s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.frames import DriveCommand, DriveState, HealthStatus, ProtocolError
+from protocols.keys import Axis
+from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
+
+from .config import ConfigError, EmulatorConfig
+from .emulator import AXES, PlantEmulator
+from .timing import DurationHistogram
+
+SERVICE = "emulator"
+
+_CORE_COUNTERS = tuple(
+    f"{name}_{axis.value.lower()}"
+    for name in ("missed", "late", "stale", "rejected", "faults")
+    for axis in AXES
+)
+EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
+"""Counters beyond :data:`protocols.node.STANDARD_COUNTERS` in the emulator's health frames."""
+
+_LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
+_STARTUP_REPUBLISH_S = 0.1
+
+
+class RunMode(StrEnum):
+    """How the emulator paces the samples."""
+
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
+
+@dataclass(frozen=True)
+class EmulatorNodeConfig:
+    """Everything ``rc-hil emulator`` runs with.
+
+    Parameters
+    ----------
+    emulator
+        Bench, drive and timing configuration (``period_ns`` is Ts).
+    node
+        Rig and Zenoh session options shared by every node.
+    mode
+        Real-time or lockstep pacing.
+    samples
+        Number of feedback samples to publish, ``None`` to run until stopped.
+    startup_timeout_s
+        Lockstep: longest wait for the first commands (sample 0) before running on regardless.
+    health_period_s
+        Period of the health frames.
+    """
+
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+    node: NodeOptions = field(default_factory=NodeOptions)
+    mode: RunMode = RunMode.REALTIME
+    samples: int | None = None
+    startup_timeout_s: float = 30.0
+    health_period_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mode", RunMode(self.mode))
+        if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
+            raise ConfigError(f"samples: must be >= 1 (or None to run forever), got {self.samples!r}")
+        if not self.startup_timeout_s > 0:
+            raise ConfigError(f"startup_timeout_s: must be > 0, got {self.startup_timeout_s!r}")
+        if not self.health_period_s > 0:
+            raise ConfigError(f"health_period_s: must be > 0, got {self.health_period_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        return {
+            "service": SERVICE,
+            "mode": self.mode.value,
+            "samples": self.samples,
+            "startup_timeout_s": self.startup_timeout_s,
+            "health_period_s": self.health_period_s,
+            "emulator": self.emulator.to_dict(),
+            "node": self.node.to_dict(),
+        }
+
+
+class _Loop:
+    """The node body: receives commands, steps the emulator, publishes feedback, keeps the figures."""
+
+    def __init__(self, config: EmulatorNodeConfig, node: NodeContext) -> None:
+        self.config = config
+        self.node = node
+        self.emulator = PlantEmulator(config.emulator)
+        keys = node.keys
+        self.inbox: Inbox = node.bus.inbox([keys.command(axis) for axis in AXES])
+        self.publishers: dict[Axis, Publisher] = {
+            axis: node.bus.publisher(keys.feedback(axis), StreamClass.CONTROL) for axis in AXES
+        }
+        self.axis_of_key = {keys.command(axis): axis for axis in AXES}
+        self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
+        self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
+        self.jitter = DurationHistogram()
+        self.latency = DurationHistogram()
+        self._sent_seq = [-1] * _LATENCY_RING
+        self._sent_ns = [0] * _LATENCY_RING
+        self._synced: dict[str, int] = {}
+        self._first_wake_ns: int | None = None
+        self._last_wake_ns = 0
+        self._started_ns = time.monotonic_ns()
+        self._faulted = False
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def take(self, payload: bytes, key: str, now_ns: int) -> tuple[Axis, DriveCommand] | None:
+        """Decode one received command; a frame that fails to decode counts as rejected (and missing)."""
+        self.node.counters.add("frames_in")
+        axis = self.axis_of_key.get(key)
+        if axis is None:
+            return None
+        try:
+            command = DriveCommand.decode(payload)
+        except ProtocolError:
+            self.rejected[axis] += 1
+            self.node.counters.add("rejected_frames")
+            return None
+        slot = command.seq % _LATENCY_RING
+        if self._sent_seq[slot] == command.seq:
+            self.latency.add(now_ns - self._sent_ns[slot])
+        self.pending[axis].append(command)
+        return axis, command
+
+    def drain(self, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
+        """Wait up to ``timeout_s`` for one message and take it; ``None`` if none or not a command."""
+        message = self.inbox.recv(timeout_s)
+        if message is None:
+            return None
+        return self.take(message.payload, message.key, time.monotonic_ns())
+
+    # -- one sample -------------------------------------------------------------------------------------
+    def step_and_publish(self, t_ns: int) -> dict[Axis, bytes]:
+        """Step the emulator with everything received, publish both feedback frames (A then B)."""
+        feedback = self.emulator.step(self.pending, t_ns, self.rejected)
+        self.pending = {axis: [] for axis in AXES}
+        self.rejected = dict.fromkeys(AXES, 0)
+        encoded = {axis: feedback[axis].encode() for axis in AXES}
+        for axis in AXES:
+            self.publishers[axis].put(encoded[axis])
+        sent_ns = time.monotonic_ns()
+        seq = feedback[Axis.A].seq
+        slot = seq % _LATENCY_RING
+        self._sent_seq[slot] = seq
+        self._sent_ns[slot] = sent_ns
+        self.node.counters.add("frames_out", len(AXES))
+        faulted = any(frame.state == DriveState.ERROR for frame in feedback.values())
+        if faulted != self._faulted:
+            self._faulted = faulted
+            self.node.set_status(HealthStatus.FAULTED if faulted else HealthStatus.RUNNING)
+        return encoded
+
+    def republish(self, encoded: Mapping[Axis, bytes]) -> None:
+        for axis in AXES:
+            self.publishers[axis].put(encoded[axis])
+        self.node.counters.add("frames_out", len(AXES))
+
+    def note_wake(self, wake_ns: int, deadline_ns: int) -> None:
+        lateness = wake_ns - deadline_ns
+        self.jitter.add(lateness)
+        if lateness > self.config.emulator.period_ns:
+            self.node.counters.add("overruns")
+        if self._first_wake_ns is None:
+            self._first_wake_ns = wake_ns
+        self._last_wake_ns = wake_ns
+
+    def publish_figures(self) -> None:
+        """Move the core's counters and the timing figures into the node's health."""
+        counts = self.emulator.counters
+        totals = {name: counts[name] for name in _CORE_COUNTERS}
+        totals["samples"] = counts["samples"]
+        totals["late_inputs"] = counts["late_a"] + counts["late_b"]
+        totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
+        for name, value in totals.items():
+            delta = value - self._synced.get(name, 0)
+            if delta > 0:
+                self.node.counters.add(name, delta)
+            self._synced[name] = value
+        figures = self.node.figures
+        for name, value in {**self.jitter.summary_us("jitter"), **self.latency.summary_us("latency")}.items():
+            figures.set(name, value)
+        samples = counts["samples"]
+        if self._first_wake_ns is not None and self.jitter.count > 1:
+            mean_ns = (self._last_wake_ns - self._first_wake_ns) / (self.jitter.count - 1)
+            figures.set("period_mean_us", mean_ns / 1e3)
+        elapsed_s = (time.monotonic_ns() - self._started_ns) / 1e9
+        if elapsed_s > 0:
+            figures.set("samples_per_s", samples / elapsed_s)
+
+    def summary(self) -> dict[str, Any]:
+        """Counters and figures at the end of the run (printed as JSON by the CLI)."""
+        self.publish_figures()
+        return {"counters": self.node.counters.snapshot(), "figures": self.node.figures.snapshot()}
+
+    # -- pacing -----------------------------------------------------------------------------------------
+    def _done(self, k: int) -> bool:
+        return bool(self.node.stop) or (self.config.samples is not None and k >= self.config.samples)
+
+    def run_realtime(self) -> None:
+        period_ns = self.config.emulator.period_ns
+        spin_ns = self.config.emulator.timing.spin_ns
+        start_ns = time.monotonic_ns() + period_ns
+        wall_start_ns = time.time_ns() + period_ns
+        k = 0
+        while not self._done(k):
+            deadline_ns = start_ns + k * period_ns
+            while True:
+                remaining_ns = deadline_ns - spin_ns - time.monotonic_ns()
+                if remaining_ns <= 0:
+                    break
+                self.drain(remaining_ns / 1e9)
+            while (now_ns := time.monotonic_ns()) < deadline_ns:
+                self.drain(0.0)
+            self.note_wake(now_ns, deadline_ns)
+            self.step_and_publish(wall_start_ns + k * period_ns)
+            k += 1
+
+    def run_lockstep(self) -> None:
+        period_ns = self.config.emulator.period_ns
+        k = 0
+        while not self._done(k):
+            encoded = self.step_and_publish(k * period_ns)
+            k += 1
+            if self._done(k):
+                break
+            self._await_commands(k - 1, encoded, startup=(k == 1))
+
+    def _await_commands(self, seq: int, encoded: Mapping[Axis, bytes], *, startup: bool) -> None:
+        """Lockstep: wait (bounded) until commands with ``seq`` arrived for both drives."""
+        have = {axis: any(c.seq == seq for c in self.pending[axis]) for axis in AXES}
+        limit_s = self.config.startup_timeout_s if startup else self.config.emulator.timing.lockstep_timeout_s
+        deadline = time.monotonic() + limit_s
+        next_republish = time.monotonic() + _STARTUP_REPUBLISH_S
+        while not all(have.values()):
+            if self.node.stop:
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                self.node.counters.add("lockstep_timeouts")
+                return
+            wait_s = deadline - now
+            if startup:
+                if now >= next_republish:
+                    self.republish(encoded)
+                    next_republish = now + _STARTUP_REPUBLISH_S
+                wait_s = min(wait_s, max(next_republish - now, 0.0))
+            # Bounded by the stop check too: a stop request ends the wait within 0.1 s.
+            taken = self.drain(min(wait_s, 0.1))
+            if taken is not None and taken[1].seq == seq:
+                have[taken[0]] = True
+
+
+def run(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
+    """Run the emulator loop on an already set-up node context until done or stopped.
+
+    Returns
+    -------
+    dict
+        ``{"counters": ..., "figures": ...}`` at the end of the run.
+    """
+    loop = _Loop(config, node)
+    done = threading.Event()
+
+    def refresh_figures() -> None:
+        # Percentiles cost ~0.1 ms: computed here, off the sample loop, so they never delay a sample.
+        while not done.wait(config.health_period_s):
+            loop.publish_figures()
+
+    thread = threading.Thread(target=refresh_figures, name=f"{SERVICE}-figures", daemon=True)
+    thread.start()
+    try:
+        if config.mode is RunMode.LOCKSTEP:
+            loop.run_lockstep()
+        else:
+            loop.run_realtime()
+    finally:
+        done.set()
+        thread.join(timeout=2.0)
+        loop.inbox.close()
+    return loop.summary()
+
+
+def main(
+    config: EmulatorNodeConfig,
+    *,
+    bus: Bus | None = None,
+    stop: StopFlag | None = None,
+    print_summary: bool = True,
+) -> int:
+    """Entry point of ``rc-hil emulator``: run until ``samples`` are published or SIGINT/SIGTERM.
+
+    Parameters
+    ----------
+    config
+        Node configuration.
+    bus
+        A bus to use (tests: :class:`~protocols.bus.InprocBus`); a Zenoh bus from ``config.node`` if None.
+    stop
+        Stop flag a test or runner can set.
+    print_summary
+        Print the final counters and figures as one JSON line on stdout.
+
+    Returns
+    -------
+    int
+        Process exit status (0).
+    """
+    counters = Counters(*EXTRA_COUNTERS)
+    with run_node(
+        SERVICE, config.node, bus=bus, counters=counters, health_period_s=config.health_period_s, stop=stop
+    ) as node:
+        summary = run(config, node)
+    if print_summary:
+        print(
+            json.dumps({"service": SERVICE, "mode": config.mode.value, **summary}, sort_keys=True), flush=True
+        )
+    return 0
+
+
+def config_with_period(config: EmulatorConfig, period_s: float | None) -> EmulatorConfig:
+    """``config`` with Ts replaced by ``period_s`` seconds (a whole number of nanoseconds), if given."""
+    if period_s is None:
+        return config
+    period_ns = round(period_s * 1e9)
+    if not (period_s > 0 and abs(period_ns - period_s * 1e9) < 1e-3):
+        raise ConfigError(f"ts: must be a positive whole number of nanoseconds in seconds, got {period_s!r}")
+    return dataclasses.replace(config, period_ns=period_ns)

@@ -1,0 +1,104 @@
+"""Timing statistics of the emulator node (pure: values are passed in, no clock is read here)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class DurationHistogram:
+    """Distribution of non-negative durations in two tiers of fixed bins: O(1) to add, cheap percentiles.
+
+    Fine bins of ``fine_ns`` cover ``[0, fine_range_ns)``, coarse bins of ``coarse_ns`` cover
+    ``[fine_range_ns, coarse_range_ns)``; longer durations land in the last bin. Percentiles are the upper
+    edge of the bin they fall in (so at most one bin width pessimistic), capped at the exact maximum.
+
+    Parameters
+    ----------
+    fine_ns, fine_range_ns
+        Width and extent of the fine tier (default 1 µs up to 10 ms).
+    coarse_ns, coarse_range_ns
+        Width and extent of the coarse tier (default 100 µs up to 1 s).
+    """
+
+    def __init__(
+        self,
+        fine_ns: int = 1_000,
+        fine_range_ns: int = 10_000_000,
+        coarse_ns: int = 100_000,
+        coarse_range_ns: int = 1_000_000_000,
+    ) -> None:
+        if not 0 < fine_ns <= fine_range_ns:
+            raise ValueError(f"fine_ns: must be in (0, fine_range_ns], got {fine_ns}")
+        if not (coarse_ns > 0 and fine_range_ns < coarse_range_ns):
+            raise ValueError(f"coarse_ns, coarse_range_ns: invalid ({coarse_ns}, {coarse_range_ns})")
+        self._fine_ns = fine_ns
+        self._fine_range_ns = fine_range_ns
+        self._coarse_ns = coarse_ns
+        self._n_fine = fine_range_ns // fine_ns
+        n_coarse = -(-(coarse_range_ns - fine_range_ns) // coarse_ns)
+        self._bins = np.zeros(self._n_fine + n_coarse + 1, dtype=np.int64)
+        self._last = self._bins.size - 1
+        self._count = 0
+        self._max_ns = 0
+        self._sum_ns = 0
+
+    @property
+    def count(self) -> int:
+        """Durations added so far."""
+        return self._count
+
+    @property
+    def max_ns(self) -> int:
+        """Largest duration added (0 if none)."""
+        return self._max_ns
+
+    @property
+    def mean_ns(self) -> float:
+        """Mean of the durations added (0.0 if none)."""
+        return self._sum_ns / self._count if self._count else 0.0
+
+    def add(self, duration_ns: int) -> None:
+        """Add one duration; negative values count as 0."""
+        value = max(int(duration_ns), 0)
+        if value < self._fine_range_ns:
+            index = value // self._fine_ns
+        else:
+            index = min(self._n_fine + (value - self._fine_range_ns) // self._coarse_ns, self._last)
+        self._bins[index] += 1
+        self._count += 1
+        self._sum_ns += value
+        if value > self._max_ns:
+            self._max_ns = value
+
+    def _upper_edge_ns(self, index: int) -> int:
+        if index >= self._last:
+            return self._max_ns  # the overflow bin has no upper edge
+        if index < self._n_fine:
+            return (index + 1) * self._fine_ns
+        return self._fine_range_ns + (index - self._n_fine + 1) * self._coarse_ns
+
+    def percentile_ns(self, q: float) -> float:
+        """Upper edge of the bin holding the ``q``-quantile, ``0 < q <= 1``; capped at the maximum."""
+        return self._percentiles_ns((q,))[0]
+
+    def _percentiles_ns(self, qs: tuple[float, ...]) -> list[float]:
+        for q in qs:
+            if not 0.0 < q <= 1.0:
+                raise ValueError(f"q: must be in (0, 1], got {q}")
+        if self._count == 0:
+            return [0.0] * len(qs)
+        cumulative = np.cumsum(self._bins)
+        ranks = np.ceil(np.asarray(qs) * self._count)
+        indices = np.searchsorted(cumulative, ranks)
+        return [float(min(self._upper_edge_ns(int(i)), self._max_ns)) for i in indices]
+
+    def summary_us(self, prefix: str) -> dict[str, float]:
+        """``{prefix}_p50_us``, ``{prefix}_p99_us`` and ``{prefix}_max_us`` (empty while no value)."""
+        if self._count == 0:
+            return {}
+        p50, p99 = self._percentiles_ns((0.5, 0.99))
+        return {
+            f"{prefix}_p50_us": p50 / 1e3,
+            f"{prefix}_p99_us": p99 / 1e3,
+            f"{prefix}_max_us": self._max_ns / 1e3,
+        }
