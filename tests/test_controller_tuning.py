@@ -20,11 +20,13 @@ from protocols.keys import Axis
 from services.controller.core import ControllerConfig, PositionController
 from services.controller.frequency_response import (
     EmulatedBenchLoop,
+    FrequencyResponse,
     cutoff_frequency,
     measure_frequency_response,
     single_bin_response,
 )
 from services.disturbance.core import DisturbanceService
+from services.rc_trajectory.frequency_response import load_frequency_response
 
 TS_NS = 500_000
 
@@ -135,3 +137,15 @@ def test_default_tuning_gives_the_papers_bandwidth() -> None:
     assert np.all(gain <= gain[0] * 1.01)
     counters = loop.emulator.counters
     assert counters["faults_a"] == 0 and counters["faults_b"] == 0
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".npz"])
+def test_saved_response_is_what_the_trajectory_service_loads(tmp_path, suffix: str) -> None:
+    omega = np.geomspace(1.0, 300.0, 30)
+    measured = FrequencyResponse(omega, 63.0 / (1j * omega + 63.0), 63.0)
+    path = tmp_path / f"g{suffix}"
+    measured.save(path)
+    omega_back, response_back = load_frequency_response(path)
+    np.testing.assert_array_equal(omega_back, omega)
+    np.testing.assert_allclose(response_back, measured.response, rtol=1e-15)
+    assert FrequencyResponse.load(path).omega_c_rad_s == pytest.approx(63.0, rel=5e-3)

@@ -36,6 +36,7 @@ from protocols.frames import DriveFeedback, DriveState, Setpoint
 from protocols.keys import Axis
 from services.controller.core import ControllerConfig, ControllerError, PositionController
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
+from services.rc_trajectory.frequency_response import load_frequency_response, save_frequency_response
 
 __all__ = [
     "EmulatedBenchLoop",
@@ -43,6 +44,7 @@ __all__ = [
     "SampleLoop",
     "cutoff_frequency",
     "default_omegas",
+    "measure_emulated_bench",
     "measure_frequency_response",
     "single_bin_response",
 ]
@@ -89,20 +91,17 @@ class FrequencyResponse:
         """Unwrapped phase of :math:`G`, shape ``(m,)``."""
         return np.unwrap(np.angle(self.response))
 
-    def to_csv(self, path: str | Path) -> None:
-        """Write ``omega_rad_s,re,im`` rows (with a header) to ``path``."""
-        table = np.column_stack([self.omega_rad_s, self.response.real, self.response.imag])
-        np.savetxt(path, table, delimiter=",", header="omega_rad_s,re,im", comments="")
+    def save(self, path: str | Path) -> None:
+        """Write the response as CSV (``omega_rad_s,re,im``) or ``.npz``, by suffix: the file format the
+        trajectory service loads for its eq. (9) prediction
+        (:func:`services.rc_trajectory.frequency_response.save_frequency_response`)."""
+        save_frequency_response(path, self.omega_rad_s, self.response)
 
     @classmethod
-    def from_csv(cls, path: str | Path) -> FrequencyResponse:
-        """Read a file written by :meth:`to_csv` (the cutoff is recomputed)."""
-        table = np.atleast_2d(np.loadtxt(path, delimiter=",", skiprows=1))
-        if table.shape[1] != 3:
-            raise ControllerError(f"{path}: expected 3 columns omega_rad_s,re,im, got {table.shape[1]}")
-        omega = table[:, 0]
-        response = table[:, 1] + 1j * table[:, 2]
-        return cls(omega, response, cutoff_frequency(omega, response))
+    def load(cls, path: str | Path, drop_db: float = 3.0) -> FrequencyResponse:
+        """Read a file written by :meth:`save` (the cutoff is recomputed)."""
+        omega, response = load_frequency_response(path)
+        return cls(omega, response, cutoff_frequency(omega, response, drop_db))
 
 
 def default_omegas(low_rad_s: float = 3.0, high_rad_s: float = 400.0, count: int = 24) -> np.ndarray:
@@ -337,3 +336,22 @@ class EmulatedBenchLoop:
             self.step(start_m + speed * j * self.period_s, speed)
         for _ in range(settle_samples):
             self.step(position_m, 0.0)
+
+
+def measure_emulated_bench(
+    emulator: EmulatorConfig | None = None,
+    controller: ControllerConfig | None = None,
+    disturbance: DisturbanceConfig | None = None,
+    omegas_rad_s: Sequence[float] | np.ndarray | None = None,
+    amplitude_m: float = 0.005,
+    offset_m: float = 0.05,
+) -> FrequencyResponse:
+    """The controlled plant's response on the emulated bench, in-process (:class:`EmulatedBenchLoop`).
+
+    With every argument left at its default this measures the default tuning: ω_c ≈ 63 rad/s (paper §4).
+    ``omegas_rad_s`` defaults to :func:`default_omegas` (24 points, 3..400 rad/s, about 40k samples).
+    """
+    loop = EmulatedBenchLoop(emulator, controller, disturbance)
+    loop.enable(offset_m)
+    omegas = default_omegas() if omegas_rad_s is None else omegas_rad_s
+    return measure_frequency_response(loop, omegas, amplitude_m=amplitude_m, offset_m=offset_m)
