@@ -419,3 +419,22 @@ def test_tls_files_private_keys_and_relative_paths_in_credentials(tmp_path: Path
     )
     with pytest.raises(ValueError, match="listen"):
         write_security_files(tmp_path / "b", KEYS, listen=["tcp/127.0.0.1:7447"], tls=True)
+
+
+# --- the committed deployment examples stay in sync with the generator ---------------------------------
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy" / "security"
+
+
+def test_example_router_config_is_what_init_writes_for_compose(tmp_path: Path) -> None:
+    files = write_security_files(tmp_path, KEYS, listen=["tcp/[::]:7447"], mount_dir="/etc/rc-hil/security")
+    assert (DEPLOY / "router.example.json5").read_text() == files.router_config.read_text()
+
+
+def test_compose_override_gives_each_service_only_its_own_credentials() -> None:
+    text = (DEPLOY / "docker-compose.security.yml").read_text()
+    assert 'command: ["-c", "/etc/rc-hil/security/router.json5"]' in text
+    for service in ("emulator", "controller", "disturbance", "trajectory", "monitor"):
+        mounted = f"/etc/rc-hil/security/{service}.credentials.toml"
+        assert f"{ENV_CREDENTIALS}: {mounted}" in text
+        assert f"./deploy/security/local/{service}.credentials.toml:{mounted}:ro" in text
