@@ -235,6 +235,13 @@ class RepetitiveUpdater:
         """Statistics of every finished cycle, oldest first."""
         return list(self._history)
 
+    def set_control_points(self, control_points_m: npt.ArrayLike) -> None:
+        """Replace :math:`p^r` (e.g. with values learned by an earlier run), shape (n,)."""
+        values = as_finite_vector(control_points_m, "control_points_m")
+        if values.size != self._n:
+            raise ValueError(f"control_points_m must have n = {self._n} entries, got {values.size}")
+        self._p_r = values.tolist()
+
     def revert_to_ideal(self) -> None:
         """Set :math:`p^r = p^*` again, keeping the measurement count, history and schedule."""
         self._p_r = list(self._p_star.tolist())

@@ -197,6 +197,11 @@ class TrajectoryStreamer:
         return self._updater.ideal_control_points
 
     @property
+    def next_seq(self) -> int | None:
+        """The feedback seq expected next (``None`` before the first one)."""
+        return None if self._origin is None else self._next_seq
+
+    @property
     def unstable_reason(self) -> str:
         """Why the streamer stopped the RC update ("" while stable)."""
         return self._unstable_reason
@@ -375,8 +380,15 @@ class TrajectoryStreamer:
             "counters": dict(self._counters),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Resume from :meth:`state_dict` output saved with the same via-points, degree, N and r."""
+    def restore_control_points(self, state: dict[str, Any]) -> None:
+        """Take only the learned control points of a saved state (the timing starts afresh).
+
+        For a restart where the sample numbering did not continue (the drive or emulator restarted too).
+        """
+        self._check_saved_config(state)
+        self._updater.set_control_points(state["updater"]["control_points_m"])
+
+    def _check_saved_config(self, state: dict[str, Any]) -> None:
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"state version {state.get('version')!r} is not {STATE_VERSION}")
         cfg = self._config
@@ -389,6 +401,10 @@ class TrajectoryStreamer:
         for key, value in expected.items():
             if state["config"].get(key) != value:
                 raise ValueError(f"saved state has a different {key}; it cannot resume this trajectory")
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Resume from :meth:`state_dict` output saved with the same via-points, degree, N and r."""
+        self._check_saved_config(state)
         self._updater.load_state_dict(state["updater"])
         self._filter.load_state_dict(state["filter"])
         self._ideal.load_state_dict(state["ideal"])

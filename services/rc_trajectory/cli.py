@@ -1,0 +1,99 @@
+"""``rc-hil trajectory``: the RC-trajectory streamer as its own process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from protocols.keys import DEFAULT_RIG
+from protocols.node import (
+    CheckConfigOption,
+    ConnectOption,
+    ListenOption,
+    NodeOptions,
+    RigOption,
+    ZenohModeOption,
+    print_config,
+)
+from services.rc_trajectory.node import TrajectoryNodeConfig, main, read_via_points, stroke_check
+from services.rc_trajectory.streamer import StreamerConfig, default_via_points
+
+
+def trajectory(
+    via_points: Annotated[
+        Path | None,
+        typer.Option("--via-points", help="CSV/TOML file of via-points [m] (default: built-in n = 20)."),
+    ] = None,
+    via_count: Annotated[int, typer.Option("--via-count", help="n of the built-in via-points.")] = 20,
+    stroke_min: Annotated[float, typer.Option("--stroke-min", help="Stroke lower end [m].")] = 0.0,
+    stroke_max: Annotated[float, typer.Option("--stroke-max", help="Stroke upper end [m].")] = 0.1,
+    degree: Annotated[int, typer.Option("--degree", help="Odd B-spline degree p.")] = 3,
+    knot_span: Annotated[float, typer.Option("--knot-span", help="Knot span T [s].")] = 0.25,
+    ts: Annotated[float, typer.Option("--ts", help="Sample period Ts [s].")] = 5e-4,
+    gain: Annotated[float, typer.Option("--gain", help="RC gain Kp (eq. 8).")] = 1.0,
+    r: Annotated[int, typer.Option("--r", help="FIR interpolator half-length r (eq. 6).")] = 4,
+    rc_start_cycle: Annotated[
+        int, typer.Option("--rc-start-cycle", help="Cycle at which RC switches on (paper: 15).")
+    ] = 15,
+    no_rc: Annotated[bool, typer.Option("--no-rc", help="Never switch RC on (plain B-spline).")] = False,
+    divergence_bound: Annotated[
+        float, typer.Option("--divergence-bound", help="Via-point error [m] that, growing, is divergence.")
+    ] = 0.005,
+    divergence_cycles: Annotated[
+        int, typer.Option("--divergence-cycles", help="Consecutive cycles of growth for divergence.")
+    ] = 3,
+    initial_position: Annotated[
+        float | None,
+        typer.Option("--initial-position", help="Start value [m]; default: the first measured position."),
+    ] = None,
+    on_divergence: Annotated[
+        str, typer.Option("--on-divergence", help="revert (to p*, safe) or freeze the control points.")
+    ] = "revert",
+    frequency_response: Annotated[
+        Path | None,
+        typer.Option("--frequency-response", help="omega_rad_s,re,im CSV or .npz of G for the eq. 9 check."),
+    ] = None,
+    state_file: Annotated[
+        Path | None, typer.Option("--state-file", help="JSON file to save/restore the control points.")
+    ] = None,
+    metres_per_count: Annotated[
+        float, typer.Option("--metres-per-count", help="Drive A encoder scale [m/count].")
+    ] = 1e-6,
+    rig: RigOption = DEFAULT_RIG,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_mode: ZenohModeOption = None,
+    check_config: CheckConfigOption = False,
+) -> None:
+    """RC-trajectory streamer: B-spline set-points for motor A, control points learned every period."""
+    try:
+        stroke = (stroke_min, stroke_max)
+        via = read_via_points(via_points) if via_points is not None else default_via_points(via_count, stroke)
+        stroke_check(via, stroke)
+        config = TrajectoryNodeConfig(
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            streamer=StreamerConfig(
+                via_points_m=via,
+                degree=degree,
+                knot_span_s=knot_span,
+                ts_s=ts,
+                gain=gain,
+                r=r,
+                rc_start_cycle=None if no_rc else rc_start_cycle,
+                divergence_bound_m=divergence_bound,
+                divergence_cycles=divergence_cycles,
+                initial_position_m=initial_position,
+                on_divergence=on_divergence,  # type: ignore[arg-type]
+            ),
+            metres_per_count=metres_per_count,
+            frequency_response_file=frequency_response,
+            state_file=state_file,
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        print_config(config.to_dict())
+        return
+    raise typer.Exit(main(config))

@@ -1,0 +1,306 @@
+"""Thin Zenoh node of the RC-trajectory service: drive A's feedback in, set-points and knot/cycle frames out.
+
+Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node converts the position to metres,
+calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1)`` on the
+set-point key (control stream), knot and cycle frames on theirs (monitor stream).  A feedback frame in
+the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it stops the
+RC update); the health status turns ``unstable`` with the streamer.
+
+With ``state_file`` the learned control points and the timing are written (atomically) after every
+period and read at start, so a restarted service resumes.  If the sample numbering did not continue
+(``seq`` below the saved one, or more than ``resume_max_gap_periods`` periods later) only the control
+points are taken.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocols.bus import Bus, Publisher, StreamClass
+from protocols.frames import (
+    CycleFrame,
+    DriveFeedback,
+    DriveState,
+    HealthStatus,
+    KnotFrame,
+    ProtocolError,
+    Setpoint,
+)
+from protocols.keys import Axis
+from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.units import EncoderScale
+from services.rc_trajectory.frequency_response import load_frequency_response
+from services.rc_trajectory.repetitive import stability_from_response
+from services.rc_trajectory.streamer import (
+    StreamerConfig,
+    TrajectoryStreamer,
+    default_via_points,
+    via_points_tuple,
+)
+
+__all__ = ["TrajectoryNodeConfig", "main", "read_via_points", "run"]
+
+_log = logging.getLogger("rc_hil.trajectory")
+
+SERVICE = "trajectory"
+_COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
+
+
+def read_via_points(path: str | Path) -> tuple[float, ...]:
+    """Via-points in metres from a file.
+
+    * ``.toml``: ``via_points_m = [...]`` at the top level or in a ``[trajectory]`` table;
+    * otherwise CSV/text: numbers separated by commas or new lines; a first line that is not a number
+      (a header such as ``position_m``) is skipped.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"via_points file {path} does not exist")
+    if path.suffix == ".toml":
+        with path.open("rb") as handle:
+            document = tomllib.load(handle)
+        table = document.get("trajectory", document)
+        if "via_points_m" not in table:
+            raise ValueError(f"via_points file {path}: no via_points_m array (top level or [trajectory])")
+        return via_points_tuple(table["via_points_m"])
+    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    values: list[float] = []
+    for number, line in enumerate(lines):
+        for cell in (c.strip() for c in line.split(",") if c.strip()):
+            try:
+                values.append(float(cell))
+            except ValueError:
+                if number == 0:
+                    break  # header line
+                raise ValueError(
+                    f"via_points file {path}, line {number + 1}: {cell!r} is not a number"
+                ) from None
+    return via_points_tuple(values)
+
+
+@dataclass(frozen=True)
+class TrajectoryNodeConfig:
+    """Everything ``rc-hil trajectory`` needs.
+
+    Parameters
+    ----------
+    node
+        Rig and Zenoh options.
+    streamer
+        Trajectory and RC parameters.
+    metres_per_count
+        Drive A's encoder scale.
+    frequency_response_file
+        Measured frequency response of the controlled plant (``omega_rad_s,re,im`` CSV or ``.npz``,
+        see :mod:`services.rc_trajectory.frequency_response`) for the eq. (9) prediction at start.
+    state_file
+        JSON file for save/restore of the learned control points (``None``: no persistence).
+    resume_max_gap_periods
+        Largest gap in feedback numbering (periods) bridged by a full resume.
+    """
+
+    node: NodeOptions = field(default_factory=NodeOptions)
+    streamer: StreamerConfig = field(
+        default_factory=lambda: StreamerConfig(via_points_m=default_via_points())
+    )
+    metres_per_count: float = 1e-6
+    frequency_response_file: Path | None = None
+    state_file: Path | None = None
+    resume_max_gap_periods: int = 10
+
+    def __post_init__(self) -> None:
+        EncoderScale(self.metres_per_count)  # ValueError naming metres_per_count
+        if self.frequency_response_file is not None:
+            load_frequency_response(self.frequency_response_file)  # fail at start, not mid-run
+        if isinstance(self.resume_max_gap_periods, bool) or self.resume_max_gap_periods < 0:
+            raise ValueError(f"resume_max_gap_periods must be >= 0, got {self.resume_max_gap_periods!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        streamer = asdict(self.streamer)
+        streamer["via_points_m"] = list(self.streamer.via_points_m)
+        return {
+            "service": SERVICE,
+            **self.node.to_dict(),
+            "metres_per_count": self.metres_per_count,
+            "frequency_response_file": None
+            if self.frequency_response_file is None
+            else str(self.frequency_response_file),
+            "state_file": None if self.state_file is None else str(self.state_file),
+            "resume_max_gap_periods": self.resume_max_gap_periods,
+            "streamer": streamer,
+            "eq9_prediction": self._prediction(),
+        }
+
+    def _prediction(self) -> dict[str, Any] | None:
+        if self.frequency_response_file is None:
+            return None
+        omega, response = load_frequency_response(self.frequency_response_file)
+        report = stability_from_response(omega, response, self.streamer.knot_span_s, self.streamer.gain)
+        return {
+            "omega0_rad_s": report.omega0_rad_s,
+            "gain_max": report.gain_max,
+            "phase_min_rad": report.phase_min_rad,
+            "margin": report.margin,
+            "stable": report.stable,
+        }
+
+
+def _write_state(path: Path, state: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(state))
+    os.replace(tmp, path)
+
+
+class _Loop:
+    """Decode feedback, step the streamer, publish; counters and status mirrored into the health."""
+
+    def __init__(
+        self, node: NodeContext, config: TrajectoryNodeConfig, publishers: dict[type, Publisher]
+    ) -> None:
+        self.node = node
+        self.config = config
+        self.publishers = publishers
+        response = None
+        if config.frequency_response_file is not None:
+            response = load_frequency_response(config.frequency_response_file)
+        self.streamer = TrajectoryStreamer(config.streamer, frequency_response=response)
+        self.scale = EncoderScale(config.metres_per_count)
+        self.saved: dict[str, Any] | None = None
+        if config.state_file is not None and config.state_file.is_file():
+            self.saved = json.loads(config.state_file.read_text())
+        self.synced = dict.fromkeys(self.streamer.counters, 0)
+        self.faulted = False
+        report = self.streamer.stability
+        if report is not None:
+            self.node.figures.set("eq9_margin", report.margin)
+            _log.info(
+                "eq. (9) prediction: G_wc = %.4g exp(j %.4g rad), |Kp G_wc - 1| = %.4g -> %s",
+                report.gain_max,
+                report.phase_min_rad,
+                report.margin,
+                "stable" if report.stable else "NOT guaranteed stable",
+            )
+
+    def resume(self, seq: int) -> None:
+        """At the first feedback: resume the saved state, or take only its control points."""
+        state, self.saved = self.saved, None
+        if state is None:
+            return
+        gap = seq - int(state["next_seq"])
+        if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
+            self.streamer.load_state_dict(state)
+            _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
+        else:
+            self.streamer.restore_control_points(state)
+            _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
+
+    def answer(self, feedback: DriveFeedback) -> None:
+        if self.saved is not None:
+            self.resume(feedback.seq)
+        if not self.faulted and (feedback.state == DriveState.ERROR or feedback.error_code != 0):
+            self.faulted = True
+            self.node.counters.add("drive_faults")
+            self.streamer.report_fault(f"error code 0x{feedback.error_code:04x} at seq {feedback.seq}")
+        frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
+        for frame in frames:
+            self.publishers[type(frame)].put(frame.encode())
+            self.node.counters.add("frames_out")
+            if isinstance(frame, KnotFrame):
+                self.node.counters.add("knots")
+            elif isinstance(frame, CycleFrame):
+                self.cycle_done(frame)
+        self.sync()
+
+    def cycle_done(self, frame: CycleFrame) -> None:
+        self.node.counters.add("cycles")
+        self.node.figures.set("via_error_max_m", frame.via_error_max_m)
+        self.node.figures.set("via_error_rms_m", frame.via_error_rms_m)
+        self.node.figures.set("intersample_error_max_m", frame.intersample_error_max_m)
+        if not frame.stable and self.node.status != HealthStatus.UNSTABLE:
+            _log.warning("RC update stopped: %s", frame.reason)
+        if self.config.state_file is not None:
+            _write_state(self.config.state_file, self.streamer.state_dict())
+
+    def sync(self) -> None:
+        counters = self.streamer.counters
+        for name, value in counters.items():
+            if value > self.synced[name]:
+                self.node.counters.add(name, value - self.synced[name])
+        self.synced = counters
+        status = self.streamer.status
+        if status != self.node.status and not self.node.stop:
+            self.node.set_status(status)
+
+    def serve(self, running: Callable[[], bool], inbox: Any) -> None:
+        while running():
+            message = inbox.recv(0.05)
+            if message is None:
+                continue
+            try:
+                feedback = DriveFeedback.decode(message.payload)
+            except ProtocolError:
+                self.node.counters.add("rejected_frames")
+                continue
+            self.node.counters.add("frames_in")
+            self.answer(feedback)
+
+
+def run(
+    config: TrajectoryNodeConfig,
+    *,
+    bus: Bus | None = None,
+    stop: StopFlag | None = None,
+    install_signals: bool = True,
+    health_period_s: float = 0.5,
+) -> int:
+    """Run the trajectory node until ``stop`` (or SIGINT/SIGTERM); exit code."""
+    with run_node(
+        SERVICE,
+        config.node,
+        bus=bus,
+        counters=Counters(*_COUNTERS),
+        health_period_s=health_period_s,
+        install_signals=install_signals,
+        stop=stop,
+    ) as node:
+        keys = node.keys
+        inbox = node.bus.inbox([keys.feedback(Axis.A)])
+        publishers: dict[type, Publisher] = {
+            Setpoint: node.bus.publisher(keys.setpoint(Axis.A), StreamClass.CONTROL),
+            KnotFrame: node.bus.publisher(keys.knot(Axis.A), StreamClass.MONITOR),
+            CycleFrame: node.bus.publisher(keys.cycle(Axis.A), StreamClass.MONITOR),
+        }
+        loop = _Loop(node, config, publishers)
+        try:
+            loop.serve(lambda: not node.stop, inbox)
+        finally:
+            loop.sync()
+            if config.state_file is not None and loop.streamer.next_seq is not None:
+                _write_state(config.state_file, loop.streamer.state_dict())
+            inbox.close()
+    return 0
+
+
+def main(config: TrajectoryNodeConfig) -> int:
+    """Entry point of ``rc-hil trajectory``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return run(config)
+
+
+def stroke_check(via_points_m: tuple[float, ...], stroke_m: tuple[float, float]) -> None:
+    """Raise ``ValueError`` if a via-point lies outside the stroke."""
+    low, high = stroke_m
+    via = np.asarray(via_points_m)
+    if not (math.isfinite(low) and math.isfinite(high)) or np.any(via < low) or np.any(via > high):
+        raise ValueError(f"via_points_m must lie inside the stroke [{low}, {high}] m")

@@ -1,0 +1,270 @@
+"""The trajectory node over the in-memory bus in a thread, and the ``rc-hil trajectory`` command line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocols.bus import InprocBus, InprocNetwork, StreamClass
+from protocols.frames import (
+    CycleFrame,
+    DriveFeedback,
+    DriveState,
+    ErrorCode,
+    Frame,
+    HealthFrame,
+    KnotFrame,
+    Setpoint,
+    decode_any,
+)
+from protocols.keys import Axis, RigKeys
+from protocols.node import NodeOptions, StopFlag
+from services.rc_trajectory.node import TrajectoryNodeConfig, read_via_points, run
+from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
+
+KEYS = RigKeys("bench")
+WAIT_S = 5.0
+STREAMER = StreamerConfig(
+    via_points_m=default_via_points(20), knot_span_s=0.01, ts_s=5e-4, rc_start_cycle=1, initial_position_m=0.0
+)
+
+
+def feedback(seq: int, position_m: float, state: DriveState = DriveState.OPERATION_ENABLED) -> DriveFeedback:
+    return DriveFeedback(
+        seq=seq,
+        timestamp_ns=seq * 500_000,
+        status_word=0,
+        state=int(state),
+        warn_word=0,
+        error_code=int(ErrorCode.POSITION_LAG) if state == DriveState.ERROR else 0,
+        position_counts=round(position_m * 1e6),
+        current_ma=0,
+        demand_current_ma=0,
+    )
+
+
+class Peer:
+    """Fake emulator: publishes drive A feedback, collects the node's frames."""
+
+    def __init__(self, bus: InprocBus) -> None:
+        self.feedback = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
+        self.frames = bus.inbox([KEYS.setpoint(Axis.A), KEYS.knot(Axis.A), KEYS.cycle(Axis.A)])
+        self.health = bus.inbox([KEYS.all_health()])
+
+    def until_setpoint(self, sample: int) -> list[Frame]:
+        """Frames up to and including ``Setpoint(sample)``."""
+        out: list[Frame] = []
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            message = self.frames.recv(0.5)
+            if message is None:
+                continue
+            frame = decode_any(message.payload)
+            out.append(frame)
+            if isinstance(frame, Setpoint) and frame.sample == sample:
+                return out
+        raise AssertionError(f"no Setpoint({sample}) within the bound")
+
+    def wait_health(self, predicate: object) -> HealthFrame:
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            message = self.health.recv(0.1)
+            if message is not None:
+                frame = HealthFrame.decode(message.payload)
+                if frame.service == "trajectory" and predicate(frame):  # type: ignore[operator]
+                    return frame
+        raise AssertionError("no matching health frame")
+
+
+@pytest.fixture
+def network() -> Iterator[InprocNetwork]:
+    yield InprocNetwork()
+
+
+def start(config: TrajectoryNodeConfig, network: InprocNetwork) -> tuple[threading.Thread, StopFlag]:
+    stop = StopFlag()
+    thread = threading.Thread(
+        target=run,
+        args=(config,),
+        kwargs={
+            "bus": InprocBus("bench", network),
+            "stop": stop,
+            "install_signals": False,
+            "health_period_s": 0.05,
+        },
+        daemon=True,
+    )
+    thread.start()
+    return thread, stop
+
+
+def handshake(peer: Peer, seq: int, position_m: float) -> list[Frame]:
+    """Repeat feedback ``seq`` until the node answers (it subscribes just after going alive)."""
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        peer.feedback.put(feedback(seq, position_m).encode())
+        message = peer.frames.recv(0.02)
+        if message is not None:
+            first = Setpoint.decode(message.payload)
+            return [first, *peer.until_setpoint(seq + 1)]
+    raise AssertionError("the node never answered")
+
+
+def drive(peer: Peer, reference: TrajectoryStreamer, first: int, last: int, sp: float) -> tuple[list, list]:
+    """Feedback first..last-1 with the position = the previous set-point (a one-sample-lag plant)."""
+    got: list[Frame] = []
+    want: list[Frame] = []
+    for k in range(first, last):
+        measured = round(sp * 1e6) * 1e-6
+        peer.feedback.put(feedback(k, sp).encode())
+        want.extend(reference.step(measured, k))
+        frames = peer.until_setpoint(k + 1)
+        got.extend(frames)
+        sp = frames[-1].position_m
+    return got, want
+
+
+def test_node_streams_the_step_objects_frames(network: InprocNetwork, tmp_path: Path) -> None:
+    state_file = tmp_path / "state.json"
+    config = TrajectoryNodeConfig(node=NodeOptions(), streamer=STREAMER, state_file=state_file)
+    thread, stop = start(config, network)
+    peer = Peer(InprocBus("bench", network))
+    reference = TrajectoryStreamer(STREAMER)
+    try:
+        frames = handshake(peer, 0, 0.0)
+        assert frames == reference.step(0.0, 0)
+        got, want = drive(peer, reference, 1, 900, frames[-1].position_m)
+        assert got == want
+        assert any(isinstance(f, CycleFrame) for f in got) and sum(isinstance(f, KnotFrame) for f in got) > 20
+        health = peer.wait_health(lambda h: h.counters["cycles"] >= 1 and h.counters["frames_in"] >= 900)
+        assert health.status == "running" and health.counters["knots"] == sum(
+            isinstance(f, KnotFrame) for f in got
+        )
+        assert state_file.is_file()
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+    saved = json.loads(state_file.read_text())
+    assert saved["next_seq"] == 900
+
+    # A restarted node resumes from the saved state exactly where the reference is.
+    thread, stop = start(config, network)
+    try:
+        last_sp = got[-1].position_m
+        peer.feedback.put(feedback(900, last_sp).encode())
+        want = reference.step(round(last_sp * 1e6) * 1e-6, 900)
+        deadline = time.monotonic() + WAIT_S
+        while True:  # the first feedback may be sent before the new node subscribed: resend it
+            message = peer.frames.recv(0.05)
+            if message is not None:
+                break
+            assert time.monotonic() < deadline
+            peer.feedback.put(feedback(900, last_sp).encode())
+        resumed = [decode_any(message.payload)]
+        if not (isinstance(resumed[0], Setpoint) and resumed[0].sample == 901):
+            resumed += peer.until_setpoint(901)
+        assert resumed == want
+        first = resumed[-1]
+        got, want = drive(peer, reference, 901, 1300, first.position_m)
+        assert got == want
+        assert not np.array_equal(reference.control_points, reference.ideal_control_points)  # RC learned
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+
+
+def test_a_faulted_drive_makes_the_service_unstable(network: InprocNetwork) -> None:
+    thread, stop = start(TrajectoryNodeConfig(node=NodeOptions(), streamer=STREAMER), network)
+    peer = Peer(InprocBus("bench", network))
+    try:
+        sp = handshake(peer, 0, 0.0)[-1].position_m
+        for k in range(1, 5):
+            peer.feedback.put(feedback(k, sp).encode())
+            sp = peer.until_setpoint(k + 1)[-1].position_m
+        peer.feedback.put(feedback(5, sp, DriveState.ERROR).encode())
+        peer.until_setpoint(6)
+        health = peer.wait_health(lambda h: h.status == "unstable")
+        assert health.counters["drive_faults"] == 1
+        for k in range(6, 440):
+            peer.feedback.put(feedback(k, sp).encode())
+            frames = peer.until_setpoint(k + 1)
+            cycles = [f for f in frames if isinstance(f, CycleFrame)]
+            if cycles:
+                assert not cycles[0].stable and "drive fault" in cycles[0].reason
+                break
+        else:
+            raise AssertionError("no cycle frame")
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+
+
+def test_via_point_files(tmp_path: Path) -> None:
+    csv = tmp_path / "via.csv"
+    csv.write_text("position_m\n0.01\n0.05\n0.09\n0.05\n")
+    assert read_via_points(csv) == (0.01, 0.05, 0.09, 0.05)
+    row = tmp_path / "row.csv"
+    row.write_text("0.01, 0.02, 0.03\n")
+    assert read_via_points(row) == (0.01, 0.02, 0.03)
+    toml = tmp_path / "via.toml"
+    toml.write_text("[trajectory]\nvia_points_m = [0.02, 0.04, 0.06]\n")
+    assert read_via_points(toml) == (0.02, 0.04, 0.06)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0.01\nabc\n")
+    with pytest.raises(ValueError, match="line 2"):
+        read_via_points(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        read_via_points(tmp_path / "none.csv")
+
+
+def rc_hil(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", "trajectory", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:
+    via = tmp_path / "via.toml"
+    via.write_text("via_points_m = [0.02, 0.04, 0.08, 0.06, 0.03, 0.05, 0.07, 0.01]\n")
+    response = tmp_path / "g.csv"
+    omega = np.linspace(0.0, 200.0, 50)
+    g = 1.0 / (1.0 + 1j * omega / 63.0)
+    np.savetxt(
+        response,
+        np.column_stack([omega, g.real, g.imag]),
+        delimiter=",",
+        header="omega_rad_s,re,im",
+        comments="",
+    )
+    result = rc_hil(
+        "--via-points", str(via), "--degree", "5", "--r", "3", "--knot-span", "0.25",
+        "--frequency-response", str(response), "--check-config",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    config = json.loads(result.stdout)
+    assert config["streamer"]["via_points_m"] == [0.02, 0.04, 0.08, 0.06, 0.03, 0.05, 0.07, 0.01]
+    assert config["streamer"]["samples_per_knot"] == 500
+    assert config["eq9_prediction"]["stable"] is True
+    assert config["eq9_prediction"]["omega0_rad_s"] == pytest.approx(2 * np.pi / 0.25)
+
+
+def test_bad_options_are_rejected_naming_the_parameter() -> None:
+    result = rc_hil("--degree", "4", "--check-config")
+    assert result.returncode != 0 and "degree" in result.stderr
+    result = rc_hil("--r", "30", "--check-config")
+    assert result.returncode != 0 and "r + m" in result.stderr
+    assert "--rc-start-cycle" in rc_hil("--help").stdout
