@@ -43,8 +43,24 @@ from protocols.units import EncoderScale
 
 from .config import DriveConfig
 
-_RUN_BITS = ControlWord.VOLTAGE_ENABLE | ControlWord.QUICK_STOP_N | ControlWord.ABORT_N
-_STOP_BITS = ControlWord.QUICK_STOP_N | ControlWord.ABORT_N
+# Plain ints: IntFlag arithmetic costs microseconds per operation, and this runs every sample.
+_CW_SWITCH_ON = int(ControlWord.SWITCH_ON)
+_CW_VOLTAGE = int(ControlWord.VOLTAGE_ENABLE)
+_CW_ENABLE = int(ControlWord.ENABLE_OPERATION)
+_CW_ACK = int(ControlWord.ERROR_ACKNOWLEDGE)
+_STOP_BITS = int(ControlWord.QUICK_STOP_N | ControlWord.ABORT_N)
+_RUN_BITS = _CW_VOLTAGE | _STOP_BITS
+_SW_OPERATION_ENABLED = int(StatusWord.OPERATION_ENABLED)
+_SW_MOTION_ACTIVE = int(StatusWord.MOTION_ACTIVE)
+_SW_SWITCH_ON_ACTIVE = int(StatusWord.SWITCH_ON_ACTIVE)
+_SW_ENABLE_OPERATION = int(StatusWord.ENABLE_OPERATION)
+_SW_ERROR = int(StatusWord.ERROR)
+_SW_VOLTAGE_ENABLED = int(StatusWord.VOLTAGE_ENABLED)
+_SW_QUICK_STOP_N = int(StatusWord.QUICK_STOP_N)
+_SW_SWITCH_ON_LOCKED = int(StatusWord.SWITCH_ON_LOCKED)
+_SW_WARNING = int(StatusWord.WARNING)
+_WW_I2T = int(WarnWord.I2T_WARNING)
+_WW_WATCHDOG = int(WarnWord.COMMAND_WATCHDOG)
 
 
 class DemandLaw(Protocol):
@@ -126,10 +142,11 @@ class LinMotDrive:
         self._limit_max_counts = scale.to_counts(config.position_limit_max_m)
         self._i2t_alpha = -math.expm1(-period_s / config.i2t_time_constant_s)
         self._i2t_limit_a2 = (config.continuous_current_ma * 1e-3) ** 2
+        self._i2t_warn_a2 = config.i2t_warning_fraction * self._i2t_limit_a2
         self._state = DriveState.SWITCH_ON_DISABLED
         self._error = ErrorCode.NONE
         self._held: DriveCommand | None = None
-        self._control_word = ControlWord(0)
+        self._control_word = 0
         self._armed = False
         self._missing_run = 0
         self._i2t_a2 = 0.0
@@ -150,39 +167,39 @@ class LinMotDrive:
         return self._error
 
     @property
-    def warn_word(self) -> WarnWord:
-        """Active warnings."""
-        warn = WarnWord(0)
-        if self._i2t_a2 >= self.config.i2t_warning_fraction * self._i2t_limit_a2:
-            warn |= WarnWord.I2T_WARNING
+    def warn_word(self) -> int:
+        """Active warnings (:class:`WarnWord` bits)."""
+        warn = 0
+        if self._i2t_a2 >= self._i2t_warn_a2:
+            warn |= _WW_I2T
         if self._armed and self._missing_run > 0:
-            warn |= WarnWord.COMMAND_WATCHDOG
+            warn |= _WW_WATCHDOG
         return warn
 
     @property
-    def status_word(self) -> StatusWord:
-        """Status word bits derived from the state, the held control word and the warnings."""
+    def status_word(self) -> int:
+        """Status word (:class:`StatusWord` bits) from the state, the held control word and the warnings."""
         state = self._state
         cw = self._control_word
-        word = StatusWord(0)
+        word = 0
         if state == DriveState.OPERATION_ENABLED:
-            word |= StatusWord.OPERATION_ENABLED
+            word |= _SW_OPERATION_ENABLED | _SW_SWITCH_ON_ACTIVE
             if self._demand_ma != 0:
-                word |= StatusWord.MOTION_ACTIVE
-        if state in (DriveState.READY_TO_OPERATE, DriveState.OPERATION_ENABLED):
-            word |= StatusWord.SWITCH_ON_ACTIVE
-        if cw & ControlWord.ENABLE_OPERATION:
-            word |= StatusWord.ENABLE_OPERATION
-        if state == DriveState.ERROR:
-            word |= StatusWord.ERROR
-        if cw & ControlWord.VOLTAGE_ENABLE:
-            word |= StatusWord.VOLTAGE_ENABLED
+                word |= _SW_MOTION_ACTIVE
+        elif state == DriveState.READY_TO_OPERATE:
+            word |= _SW_SWITCH_ON_ACTIVE
+        elif state == DriveState.ERROR:
+            word |= _SW_ERROR
+        elif state == DriveState.SWITCH_ON_DISABLED:
+            word |= _SW_SWITCH_ON_LOCKED
+        if cw & _CW_ENABLE:
+            word |= _SW_ENABLE_OPERATION
+        if cw & _CW_VOLTAGE:
+            word |= _SW_VOLTAGE_ENABLED
         if state != DriveState.QUICK_STOP:
-            word |= StatusWord.QUICK_STOP_N
-        if state == DriveState.SWITCH_ON_DISABLED:
-            word |= StatusWord.SWITCH_ON_LOCKED
+            word |= _SW_QUICK_STOP_N
         if self.warn_word:
-            word |= StatusWord.WARNING
+            word |= _SW_WARNING
         return word
 
     @property
@@ -219,11 +236,11 @@ class LinMotDrive:
             self._held = command
             self._armed = True
             self._missing_run = 0
-            self._control_word = ControlWord(command.control_word)
+            self._control_word = command.control_word
             rising = self._control_word & ~previous
             # An I²t fault cannot be acknowledged before the motor has cooled below the limit.
             cooled = self._error != ErrorCode.OVER_CURRENT_I2T or self._i2t_a2 < self._i2t_limit_a2
-            if self._state == DriveState.ERROR and rising & ControlWord.ERROR_ACKNOWLEDGE and cooled:
+            if self._state == DriveState.ERROR and rising & _CW_ACK and cooled:
                 self._state = DriveState.SWITCH_ON_DISABLED
                 self._error = ErrorCode.NONE
         self._run_transitions()
@@ -274,15 +291,15 @@ class LinMotDrive:
         if state == DriveState.QUICK_STOP:
             return DriveState.SWITCH_ON_DISABLED if (cw & _STOP_BITS) == _STOP_BITS else state
         if state == DriveState.SWITCH_ON_DISABLED:
-            return DriveState.READY_TO_SWITCH_ON if run and not cw & ControlWord.SWITCH_ON else state
-        if not cw & ControlWord.VOLTAGE_ENABLE:
+            return DriveState.READY_TO_SWITCH_ON if run and not cw & _CW_SWITCH_ON else state
+        if not cw & _CW_VOLTAGE:
             return DriveState.SWITCH_ON_DISABLED
         if (cw & _STOP_BITS) != _STOP_BITS:
             if state == DriveState.OPERATION_ENABLED:
                 return DriveState.QUICK_STOP
             return DriveState.SWITCH_ON_DISABLED
-        switch_on = bool(cw & ControlWord.SWITCH_ON)
-        enable = bool(cw & ControlWord.ENABLE_OPERATION)
+        switch_on = bool(cw & _CW_SWITCH_ON)
+        enable = bool(cw & _CW_ENABLE)
         if state == DriveState.READY_TO_SWITCH_ON:
             return DriveState.READY_TO_OPERATE if switch_on else state
         if state == DriveState.READY_TO_OPERATE:

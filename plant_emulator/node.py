@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import threading
 import time
 from collections.abc import Mapping
@@ -53,6 +54,7 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
+_SWITCH_INTERVAL_S = 50e-6
 
 
 class RunMode(StrEnum):
@@ -230,6 +232,16 @@ class _Loop:
         return bool(self.node.stop) or (self.config.samples is not None and k >= self.config.samples)
 
     def run_realtime(self) -> None:
+        # The spin phase holds the GIL; Zenoh's callback thread (which queues arriving commands) would
+        # wait up to the default 5 ms switch interval for it. A short interval bounds that wait.
+        previous_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(previous_interval_s, _SWITCH_INTERVAL_S))
+        try:
+            self._run_realtime()
+        finally:
+            sys.setswitchinterval(previous_interval_s)
+
+    def _run_realtime(self) -> None:
         period_ns = self.config.emulator.period_ns
         spin_ns = self.config.emulator.timing.spin_ns
         start_ns = time.monotonic_ns() + period_ns
