@@ -17,6 +17,8 @@ Semantics both implementations share
   (``0`` polls, ``None`` waits until a message arrives or the inbox/bus is closed).
 * ``declare_alive(service)`` holds a liveliness token on ``hil/{rig}/service/{service}/health`` until
   the token is undeclared or the bus is closed; ``alive_services()`` lists the services holding one.
+* ``Publisher.wait_matched(timeout_s)`` waits until some inbox matches the key (start-up ordering
+  without sleeps); it returns ``False`` on timeout.
 * ``close()`` is idempotent and ends every inbox wait; a closed bus refuses new declarations.
 """
 
@@ -91,6 +93,8 @@ class Publisher(Protocol):
     def key(self) -> str: ...
 
     def put(self, payload: bytes) -> None: ...
+
+    def wait_matched(self, timeout_s: float) -> bool: ...
 
 
 class Inbox(Protocol):
@@ -243,6 +247,12 @@ class _InprocPublisher:
         if not isinstance(payload, bytes | bytearray | memoryview):
             raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
         self._bus.network._deliver(self._key, bytes(payload))
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Whether an inbox matches this key (in memory there is nothing to wait for)."""
+        chunks = self._key.split("/")
+        with self._bus.network._lock:
+            return any(_match(pattern, chunks) for pattern, _ in self._bus.network._subscriptions)
 
 
 class _InprocInbox:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import queue
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -52,7 +53,7 @@ class QosSettings:
 
 DEFAULT_QOS: Mapping[StreamClass, QosSettings] = {
     StreamClass.CONTROL: QosSettings(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True),
-    StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=False),
+    StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=True),
 }
 
 _CLOSED = object()  # sentinel put into an inbox queue to wake its readers on close
@@ -75,6 +76,15 @@ class _ZenohPublisher:
         if self._bus.closed:
             raise BusClosedError(f"put on {self._key!r} after the bus was closed")
         self._publisher.put(payload)
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait until at least one subscriber matches this key (Zenoh matching status); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not self._publisher.matching_status:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
 
 
 class _ZenohInbox:

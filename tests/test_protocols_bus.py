@@ -1,0 +1,147 @@
+"""InprocBus semantics (the fake every unit test uses) and key-expression matching against Zenoh's own."""
+
+import threading
+import time
+
+import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocols import Axis, RigKeys
+from protocols.bus import (
+    BusClosedError,
+    InprocBus,
+    InprocNetwork,
+    Message,
+    StreamClass,
+    key_expr_matches,
+    stream_class_of,
+)
+
+KEYS = RigKeys("bench")
+
+
+def test_put_reaches_matching_inboxes_only() -> None:
+    with InprocBus() as bus:
+        feedback_a = bus.inbox([KEYS.feedback(Axis.A)])
+        everything = bus.inbox([KEYS.everything()])
+        command = bus.inbox([KEYS.command(Axis.A)])
+        bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL).put(b"fb")
+        assert feedback_a.recv(0) == Message(KEYS.feedback(Axis.A), b"fb")
+        assert everything.recv(0) == Message(KEYS.feedback(Axis.A), b"fb")
+        assert command.recv(0) is None
+
+
+def test_inbox_over_several_keys_is_one_fifo_in_publication_order() -> None:
+    with InprocBus() as bus:
+        inbox = bus.inbox([KEYS.feedback(Axis.A), KEYS.setpoint(Axis.A)])
+        fb = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
+        sp = bus.publisher(KEYS.setpoint(Axis.A), StreamClass.CONTROL)
+        for i in range(5):
+            fb.put(bytes([i]))
+            sp.put(bytes([100 + i]))
+        got = [inbox.recv(0) for _ in range(10)]
+        assert [m.payload[0] for m in got if m is not None] == [v for i in range(5) for v in (i, 100 + i)]
+        assert inbox.recv(0) is None
+
+
+def test_peers_on_one_network_hear_each_other() -> None:
+    network = InprocNetwork()
+    with InprocBus(network=network) as a, InprocBus(network=network) as b:
+        inbox = b.inbox([KEYS.command(Axis.B)])
+        a.publisher(KEYS.command(Axis.B), StreamClass.CONTROL).put(b"x")
+        assert inbox.recv(0) == Message(KEYS.command(Axis.B), b"x")
+    with InprocBus() as other:
+        lonely = other.inbox([KEYS.command(Axis.B)])
+        InprocBus().publisher(KEYS.command(Axis.B), StreamClass.CONTROL).put(b"y")
+        assert lonely.recv(0) is None
+
+
+def test_recv_times_out_and_wakes_on_put_from_another_thread() -> None:
+    with InprocBus() as bus:
+        inbox = bus.inbox([KEYS.knot(Axis.A)])
+        t0 = time.monotonic()
+        assert inbox.recv(0.05) is None
+        assert time.monotonic() - t0 >= 0.04
+        publisher = bus.publisher(KEYS.knot(Axis.A), StreamClass.MONITOR)
+        timer = threading.Timer(0.02, publisher.put, args=(b"k",))
+        timer.start()
+        try:
+            assert inbox.recv(5.0) == Message(KEYS.knot(Axis.A), b"k")
+        finally:
+            timer.join()
+
+
+def test_close_wakes_a_blocked_reader_and_is_idempotent() -> None:
+    bus = InprocBus()
+    inbox = bus.inbox([KEYS.cycle(Axis.A)])
+    result: list[object] = []
+    reader = threading.Thread(target=lambda: result.append(inbox.recv(None)))
+    reader.start()
+    time.sleep(0.01)
+    bus.close()
+    reader.join(timeout=2.0)
+    assert not reader.is_alive() and result == [None]
+    bus.close()
+    with pytest.raises(BusClosedError):
+        bus.inbox([KEYS.cycle(Axis.A)])
+
+
+def test_put_after_close_raises() -> None:
+    bus = InprocBus()
+    publisher = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
+    bus.close()
+    with pytest.raises(BusClosedError):
+        publisher.put(b"late")
+
+
+def test_liveliness_tokens_follow_declare_undeclare_and_close() -> None:
+    network = InprocNetwork()
+    observer = InprocBus(network=network)
+    node = InprocBus(network=network)
+    token = node.declare_alive("controller")
+    node.declare_alive("emulator")
+    InprocBus("other-rig", network=network).declare_alive("monitor")
+    assert observer.alive_services() == {"controller", "emulator"}
+    token.undeclare()
+    token.undeclare()
+    assert observer.alive_services() == {"emulator"}
+    node.close()
+    assert observer.alive_services() == set()
+
+
+def test_publisher_and_inbox_reject_bad_keys() -> None:
+    with InprocBus() as bus:
+        with pytest.raises(ValueError, match="key"):
+            bus.publisher("hil/bench/**", StreamClass.CONTROL)
+        with pytest.raises(ValueError, match="key"):
+            bus.publisher("hil//x", StreamClass.CONTROL)
+        with pytest.raises(ValueError, match="keys"):
+            bus.inbox("hil/bench/**")  # a string, not a sequence of key-expressions
+        with pytest.raises(ValueError, match="keys"):
+            bus.inbox(["hil/b$*"])
+        with pytest.raises(ValueError, match="stream"):
+            bus.publisher(KEYS.feedback(Axis.A), "control")  # type: ignore[arg-type]
+
+
+def test_stream_class_of_every_key_kind() -> None:
+    for axis in Axis:
+        for key in (KEYS.feedback(axis), KEYS.command(axis), KEYS.setpoint(axis)):
+            assert stream_class_of(key) is StreamClass.CONTROL
+        for key in (KEYS.knot(axis), KEYS.cycle(axis)):
+            assert stream_class_of(key) is StreamClass.MONITOR
+    assert stream_class_of(KEYS.health("x")) is StreamClass.MONITOR
+
+
+CHUNK = st.sampled_from(["a", "b", "c"])
+PATTERN_CHUNK = st.sampled_from(["a", "b", "*", "**"])
+
+
+@given(st.lists(PATTERN_CHUNK, min_size=1, max_size=5), st.lists(CHUNK, min_size=1, max_size=5))
+@settings(max_examples=400, deadline=None)
+def test_key_expr_matching_agrees_with_zenoh(pattern: list[str], key: list[str]) -> None:
+    expr = "/".join(pattern)
+    concrete = "/".join(key)
+    reference = zenoh.KeyExpr.autocanonize(expr).includes(zenoh.KeyExpr(concrete))  # same meaning, canon form
+    assert key_expr_matches(expr, concrete) == reference

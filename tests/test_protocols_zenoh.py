@@ -1,0 +1,203 @@
+"""Real Zenoh on loopback: two-process pub/sub through an embedded router, liveliness, SIGTERM shutdown."""
+
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from protocols import Axis, DriveFeedback, DriveState, HealthFrame, HealthStatus
+from protocols.bus import StreamClass
+from protocols.router import RouterSettings, open_router
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
+
+pytestmark = pytest.mark.multiprocess
+
+ROOT = Path(__file__).resolve().parents[1]
+N_FRAMES = 200
+
+PUBLISHER = textwrap.dedent(
+    """
+    import sys
+    import time
+    from protocols import Axis, DriveFeedback, DriveState
+    from protocols.bus import StreamClass
+    from protocols.session import resolve_settings
+    from protocols.zenoh_bus import ZenohBus
+
+    PROBE = 0xFFFF_FFFF
+
+    with ZenohBus.open(resolve_settings([sys.argv[1]], None, sys.argv[3], env={})) as bus:
+        publisher = bus.publisher(bus.keys.feedback(Axis.A), StreamClass.CONTROL)
+        if not publisher.wait_matched(20.0):
+            sys.exit(3)
+        # Probe until the listener confirms one arrived: the route is settled end to end (in peer mode
+        # frames sent while the direct peer link comes up can be lost, matching status or not).
+        while "listener" not in bus.alive_services(0.2):
+            publisher.put(DriveFeedback(PROBE, 0, 0, 0, 0, 0, 0, 0, 0).encode())
+        for k in range(int(sys.argv[2])):
+            frame = DriveFeedback(k, 1000 * k, 1, DriveState.OPERATION_ENABLED, 0, 0, -k, k, k)
+            publisher.put(frame.encode())
+        deadline = time.monotonic() + 20  # stay up until the listener has all: closing drops frames in flight
+        while "done" not in bus.alive_services(0.5):
+            if time.monotonic() > deadline:
+                sys.exit(4)
+    """
+)
+
+NODE = textwrap.dedent(
+    """
+    import sys
+    from protocols import Axis
+    from protocols.node import NodeOptions, run_node
+
+    def main() -> int:
+        options = NodeOptions.from_cli("bench", [sys.argv[1]], None, "peer")
+        with run_node("demo", options, health_period_s=0.1) as node:
+            inbox = node.bus.inbox([node.keys.feedback(Axis.A)])
+            print("ready", flush=True)
+            while not node.stop:
+                inbox.recv(0.1)
+        return 0
+
+    sys.exit(main())
+    """
+)
+
+
+def free_endpoint() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def start(code: str, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-c", code, *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def finish(proc: subprocess.Popen[str], timeout_s: float) -> tuple[int, str]:
+    """Wait for ``proc`` (killing it after ``timeout_s``), close its pipes; return status and stderr."""
+    try:
+        _, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return proc.returncode, err
+
+
+@pytest.fixture
+def endpoint() -> Iterator[str]:
+    endpoint = free_endpoint()
+    router = open_router(RouterSettings((endpoint,)))
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def bus(endpoint: str) -> Iterator[ZenohBus]:
+    with ZenohBus.open(resolve_settings([endpoint], None, "peer", env={})) as bus:
+        yield bus
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_two_process_pub_sub_delivers_every_frame_in_order(endpoint: str, bus: ZenohBus, mode: str) -> None:
+    inbox = bus.inbox([bus.keys.feedback(Axis.A)])
+    child = start(PUBLISHER, endpoint, str(N_FRAMES), mode)
+    try:
+        received = []
+        listening = False
+        deadline = time.monotonic() + 30
+        while len(received) < N_FRAMES and time.monotonic() < deadline:
+            message = inbox.recv(0.5)
+            if message is None:
+                continue
+            assert message.key == "hil/bench/drive/A/feedback"
+            frame = DriveFeedback.decode(message.payload)
+            if frame.seq == 0xFFFF_FFFF:
+                if not listening:
+                    bus.declare_alive("listener")
+                    listening = True
+                continue
+            received.append(frame)
+        bus.declare_alive("done")
+    finally:
+        status, err = finish(child, 20)
+    assert status == 0, err
+    assert [f.seq for f in received] == list(range(N_FRAMES))
+    assert received[7] == DriveFeedback(7, 7000, 1, DriveState.OPERATION_ENABLED, 0, 0, -7, 7, 7)
+
+
+def test_local_publisher_reaches_local_inbox_and_close_is_idempotent(endpoint: str) -> None:
+    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer", env={}))
+    inbox = bus.inbox([bus.keys.everything()])
+    publisher = bus.publisher(bus.keys.knot(Axis.B), StreamClass.MONITOR)
+    assert publisher.wait_matched(5.0)
+    publisher.put(b"\x01")
+    message = inbox.recv(5.0)
+    assert message is not None and message.key == "hil/bench/trajectory/B/knot"
+    bus.close()
+    bus.close()
+    assert inbox.recv(0.5) is None
+
+
+def test_node_exits_zero_within_2_s_of_sigterm_and_leaves_cleanly(endpoint: str, bus: ZenohBus) -> None:
+    health = bus.inbox([bus.keys.health("demo")])
+    node = start(NODE, endpoint)
+    try:
+        assert node.stdout is not None
+        assert node.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + 10
+        while "demo" not in bus.alive_services(0.5):
+            assert time.monotonic() < deadline, "node's liveliness token never appeared"
+        node.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        node.wait(timeout=5)
+        elapsed_s = time.monotonic() - t0
+    finally:
+        status, err = finish(node, 5)
+    assert status == 0, err
+    assert elapsed_s < 2.0
+    statuses = []
+    while (message := health.recv(0.5)) is not None:
+        statuses.append(HealthFrame.decode(message.payload).status)
+    assert statuses[0] == HealthStatus.RUNNING and statuses[-1] == HealthStatus.STOPPING
+    deadline = time.monotonic() + 5
+    while "demo" in bus.alive_services(0.5):
+        assert time.monotonic() < deadline, "node's liveliness token outlived it"
+
+
+def test_router_command_exits_zero_on_sigint_and_sigterm() -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        endpoint = free_endpoint()
+        router = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert router.stdout is not None
+            assert router.stdout.readline().strip() == f"rc-hil router ready: {endpoint}"
+            with ZenohBus.open(resolve_settings([endpoint], None, "client", env={})) as client:
+                # a client session only opens when the router answers
+                assert client.alive_services(0.5) == set()
+            router.send_signal(sig)
+            router.wait(timeout=5)
+        finally:
+            status, err = finish(router, 5)
+        assert status == 0, err
