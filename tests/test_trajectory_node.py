@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -268,3 +270,82 @@ def test_bad_options_are_rejected_naming_the_parameter() -> None:
     result = rc_hil("--r", "30", "--check-config")
     assert result.returncode != 0 and "r + m" in result.stderr
     assert "--rc-start-cycle" in rc_hil("--help").stdout
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.mark.multiprocess
+def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
+    from protocols import router as zenoh_router
+    from protocols.session import resolve_settings
+    from protocols.zenoh_bus import ZenohBus
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    router = zenoh_router.open_router(zenoh_router.RouterSettings.from_cli([endpoint]))
+    proc = None
+    bus = None
+    try:
+        options = ["--zenoh-mode", "client", "--connect", endpoint, "--knot-span", "0.01"]
+        options += ["--rc-start-cycle", "1", "--initial-position", "0"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "trajectory", *options],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        bus = ZenohBus.open(resolve_settings(connect=[endpoint], mode="client", env={}))
+        frames = bus.inbox([KEYS.setpoint(Axis.A), KEYS.knot(Axis.A), KEYS.cycle(Axis.A)])
+        publisher = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
+        deadline = time.monotonic() + 30.0
+        while "trajectory" not in bus.alive_services(timeout_s=1.0):
+            assert time.monotonic() < deadline and proc.poll() is None, "the service never went alive"
+        reference = TrajectoryStreamer(
+            StreamerConfig(via_points_m=default_via_points(20), knot_span_s=0.01, rc_start_cycle=1)
+        )
+        want = reference.step(0.0, 0)
+        got: list[Frame] = []
+        while not got:  # it subscribes just after going alive: repeat sample 0 until answered
+            publisher.put(feedback(0, 0.0).encode())
+            message = frames.recv(0.05)
+            if message is not None:
+                got.append(decode_any(message.payload))
+            assert time.monotonic() < deadline, "the service never answered"
+        while not (isinstance(got[-1], Setpoint) and got[-1].sample == 1):
+            message = frames.recv(WAIT_S)
+            assert message is not None
+            got.append(decode_any(message.payload))
+        for k in range(1, 120):
+            sp = got[-1].position_m
+            publisher.put(feedback(k, sp).encode())
+            want.extend(reference.step(round(sp * 1e6) * 1e-6, k))
+            while True:
+                message = frames.recv(WAIT_S)
+                assert message is not None, f"no answer to feedback {k}"
+                got.append(decode_any(message.payload))
+                if isinstance(got[-1], Setpoint) and got[-1].sample == k + 1:
+                    break
+        # Set-points and monitor frames travel on different keys and priorities: compare per kind.
+        want_knots = [f for f in want if isinstance(f, KnotFrame)]
+        while sum(isinstance(f, KnotFrame) for f in got) < len(want_knots):
+            message = frames.recv(WAIT_S)
+            assert message is not None, "knot frames missing"
+            got.append(decode_any(message.payload))
+        assert [f for f in got if isinstance(f, Setpoint)] == [f for f in want if isinstance(f, Setpoint)]
+        assert [f for f in got if isinstance(f, KnotFrame)] == want_knots and len(want_knots) == 4
+        signalled = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=5.0)
+        assert proc.returncode == 0, stderr
+        assert time.monotonic() - signalled < 2.0
+    finally:
+        if proc is not None:
+            if proc.poll() is None:
+                proc.kill()
+            proc.communicate(timeout=5.0)
+        if bus is not None:
+            bus.close()
+        router.close()
