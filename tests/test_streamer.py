@@ -213,8 +213,10 @@ def test_lost_and_duplicate_feedback() -> None:
     for k in [*range(0, 95), *range(100, 900)]:  # 95..99 lost; via-point instant 2*20*... covered below
         frames.extend(streamer.step(0.05, k))
     assert streamer.step(0.05, 500) == []  # an old seq is ignored
+    repeat = streamer.step(0.05, 899)  # the last one again: same set-point, nothing else
+    assert repeat == [f for f in frames if isinstance(f, Setpoint) and f.sample == 900]
     assert streamer.counters["lost_feedback"] == 5
-    assert streamer.counters["duplicate_feedback"] == 1
+    assert streamer.counters["duplicate_feedback"] == 2
     by_sample = {f.sample: f.position_m for f in of_type(frames, Setpoint)}
     expected = {f.sample: f.position_m for f in of_type(reference, Setpoint)}
     assert set(expected) - set(by_sample) == {96, 97, 98, 99}
@@ -230,6 +232,7 @@ def test_first_feedback_sets_the_origin() -> None:
     streamer = TrajectoryStreamer(config())
     frames = streamer.step(0.0, 1000)
     assert [f.sample for f in frames] == [1000, 1001]
+    assert streamer.step(0.0, 1000) == frames  # lockstep re-publishes sample 0 until it is answered
     assert frames[0].position_m == 0.0 and frames[1].position_m > 0.0
     knots = of_type(run_more(streamer, delay_gain, 1001, 100), KnotFrame)
     assert knots[0].sample == 1000 + 2 * 20 and knots[0].knot == 0

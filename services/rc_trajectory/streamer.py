@@ -15,8 +15,9 @@ feedback ``seq`` seen, 0 in a normal run).  On feedback ``seq`` (sample ``j``, m
    ``sample = seq + 1``.
 
 The first call also returns ``Setpoint(sample=seq)`` (sample 0, the start value) before the others.
-A feedback ``seq`` below the expected one (duplicate, reordered) is ignored; one above it means samples
-were lost: the generator catches up, lost via-points count as zero error (no correction from them).
+A repeat of the last feedback ``seq`` gets the same set-points again (no knot/cycle frames): lockstep
+re-publishes sample 0 until it is answered.  An older ``seq`` is ignored; one above the expected means
+samples were lost: the generator catches up, lost via-points count as zero error (no correction from them).
 
 Divergence: while RC is active, when the per-cycle max via-point error has grown in
 ``divergence_cycles`` consecutive cycles and exceeds ``divergence_bound_m``, or when the node reports a
@@ -172,6 +173,7 @@ class TrajectoryStreamer:
         self._growth = 0
         self._last_active_max: float | None = None
         self._last_stats: CycleStats | None = None
+        self._last_setpoints: tuple[Setpoint, ...] = ()
         self._counters = {"duplicate_feedback": 0, "lost_feedback": 0, "missed_via_points": 0}
 
     # --- read-only views ----------------------------------------------------------------------------------
@@ -237,13 +239,16 @@ class TrajectoryStreamer:
         if self._origin is None:
             self._start(seq, measured)
             frames.append(self._setpoint(0, self._filter_sample))
-        if seq < self._next_seq:
+        elif seq < self._next_seq:
             self._counters["duplicate_feedback"] += 1
-            return frames
+            # A repeat of the last feedback (lockstep re-publishes sample 0 until answered) gets the same
+            # set-points again, in case the first answer reached nobody; older ones get nothing.
+            return list(self._last_setpoints) if seq == self._next_seq - 1 else []
         for lost in range(self._next_seq, seq):
             self._counters["lost_feedback"] += 1
             self._sample(lost, None, frames, publish=lost == seq - 1)
         self._sample(seq, measured, frames, publish=True)
+        self._last_setpoints = tuple(f for f in frames if isinstance(f, Setpoint))
         return frames
 
     def _start(self, seq: int, measured: float) -> None:
