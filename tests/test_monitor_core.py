@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -196,10 +198,12 @@ def test_unknown_keys_are_bounded() -> None:
 # --------------------------------------------------------------------------------------------- batching
 def test_batcher_emits_full_blocks_and_close_flushes_everything() -> None:
     batcher = ColumnBatcher(block_rows=50, flush_interval_ns=10**9)
-    batcher.group("g", ("a", "b"))
+    group = batcher.group("g", ("a", "b"))
+    assert batcher.poll(0) == []
     blocks: list[ColumnBlock] = []
     for k in range(123):
-        blocks.extend(batcher.append("g", (k, 2.0 * k, -k)))
+        group.append((k, 2.0 * k, -k))
+        blocks.extend(batcher.poll(1))
     assert [b.rows for b in blocks] == [50, 50, 50, 50]  # two full blocks, one per entity each
     assert batcher.pending_rows == 23
     blocks.extend(batcher.drain())
@@ -213,12 +217,12 @@ def test_batcher_emits_full_blocks_and_close_flushes_everything() -> None:
 def test_batcher_flushes_on_time() -> None:
     batcher = ColumnBatcher(block_rows=1000, flush_interval_ns=100)
     batcher.group("g", ("a",))
-    assert batcher.poll(0) == ()
+    assert batcher.poll(0) == []
     batcher.append("g", (1, 1.0))
-    assert batcher.poll(99) == ()
+    assert batcher.poll(99) == []
     (block,) = batcher.poll(100)
     assert block.rows == 1
-    assert batcher.poll(150) == ()
+    assert batcher.poll(150) == []
 
 
 def test_batcher_rejects_bad_parameters_and_redeclaration() -> None:
@@ -227,8 +231,8 @@ def test_batcher_rejects_bad_parameters_and_redeclaration() -> None:
     with pytest.raises(ValueError, match="flush_interval_ns"):
         ColumnBatcher(flush_interval_ns=0)
     batcher = ColumnBatcher()
-    batcher.group("g", ("a",))
-    batcher.group("g", ("a",))  # same declaration: fine
+    group = batcher.group("g", ("a",))
+    assert batcher.group("g", ("a",)) is group  # same declaration: the same group
     with pytest.raises(ValueError, match="already declared"):
         batcher.group("g", ("a", "b"))
 
@@ -255,7 +259,7 @@ def test_batching_loses_no_row_and_keeps_order(ops: list[tuple], block_rows: int
         if op == "row":
             row = (i, 7, value) if arg == "g3" else (i, value)
             sent[arg].append((i, value))
-            blocks.extend(batcher.append(arg, row))
+            batcher.append(arg, row)
         else:
             t_ns += arg
             blocks.extend(batcher.poll(t_ns))
@@ -430,3 +434,13 @@ def test_config_is_validated() -> None:
         MonitorConfig(period_ns=0)
     with pytest.raises(ValueError, match="metres_per_count"):
         MonitorConfig(metres_per_count=-1.0)
+
+
+def test_core_imports_neither_zenoh_nor_rerun() -> None:
+    code = (
+        "import sys, services.monitor.core; print(sorted(m for m in ('zenoh', 'rerun') if m in sys.modules))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert result.stdout.strip() == "[]"

@@ -170,8 +170,7 @@ def _writer_child(out_dir: str, queue: multiprocessing.Queue) -> None:
         for key, frame in frames_of_sample(k):
             blocks = core.step(key, frame.encode(), time.monotonic_ns())
             if blocks:
-                sink.write(blocks)
-                sink.flush()
+                sink.write(blocks)  # no explicit flush: Rerun's writer must get it to disk by itself
                 queue.put(sink.rows_written)
         k += 1
         if k % 50 == 0:

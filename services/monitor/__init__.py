@@ -7,5 +7,6 @@ from services.monitor.core import FrameAccounting as FrameAccounting
 from services.monitor.core import MonitorConfig as MonitorConfig
 from services.monitor.core import MonitorCore as MonitorCore
 from services.monitor.core import RejectReason as RejectReason
+from services.monitor.core import SeriesGroup as SeriesGroup
 from services.monitor.core import StreamStats as StreamStats
 from services.monitor.core import build_summary as build_summary

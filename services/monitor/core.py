@@ -62,6 +62,7 @@ __all__ = [
     "MonitorCore",
     "RejectReason",
     "SequenceVerdict",
+    "SeriesGroup",
     "StreamStats",
     "build_summary",
 ]
@@ -71,7 +72,6 @@ __all__ = [
 TIMING_COUNTERS = {"samples": "samples", "late_commands": "late", "missed_commands": "missed"}
 TIMING_FIGURES = {"p50": "latency_us_p50", "p99": "latency_us_p99", "max": "latency_us_max"}
 
-_NO_BLOCKS: tuple[ColumnBlock, ...] = ()
 # Keys that fail to parse are counted one by one up to this many, then under one overflow name, so a
 # fuzzer spraying random keys cannot grow the monitor's memory without bound.
 _MAX_UNKNOWN_KEYS = 256
@@ -354,18 +354,33 @@ class FrameAccounting:
         return sum(s.rejected_total for s in self._stats.values())
 
 
-class _Group:
-    """Row buffer of a set of entities that share their time index."""
+class SeriesGroup:
+    """Row buffer of entities that share one time index; full buffers go to the batcher's ready list.
 
-    __slots__ = ("cycle", "entities", "kind", "rows")
+    Rows of a scalar group are ``(sample, [cycle,] value_0, value_1, ...)``, one value per entity; rows of
+    a text group are ``(sample, text, level)``.
+    """
 
-    def __init__(self, entities: tuple[str, ...], cycle: bool, kind: BlockKind) -> None:
+    __slots__ = ("_batcher", "cycle", "entities", "kind", "rows")
+
+    def __init__(
+        self, batcher: ColumnBatcher, entities: tuple[str, ...], cycle: bool, kind: BlockKind
+    ) -> None:
+        self._batcher = batcher
         self.entities = entities
         self.cycle = cycle
         self.kind = kind
         self.rows: list[tuple[Any, ...]] = []
 
+    def append(self, row: tuple[Any, ...]) -> None:
+        """Add one row; a full group is turned into blocks at once."""
+        rows = self.rows
+        rows.append(row)
+        if len(rows) >= self._batcher.block_rows:
+            self._batcher._emit(self)
+
     def take(self) -> list[ColumnBlock]:
+        """The held rows as one block per entity (empties the group)."""
         rows, self.rows = self.rows, []
         if self.kind is BlockKind.TEXT:
             sample = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
@@ -391,11 +406,11 @@ class ColumnBatcher:
     Parameters
     ----------
     block_rows
-        A group is emitted as soon as it holds this many rows (default 200, the block size that keeps
-        ``rr.send_columns`` cheap per row).
+        A group becomes blocks as soon as it holds this many rows (default 200, the block size that keeps
+        ``rr.send_columns`` cheap per row); :meth:`poll` hands them out.
     flush_interval_ns
-        :meth:`poll` emits every non-empty group when this long has passed since its last time flush
-        (default 0.5 s), so no row waits longer than that before it reaches the sink.
+        :meth:`poll` also emits every non-empty group when this long has passed since its last time
+        flush (default 0.5 s), so no row waits longer than that before it reaches the sink.
     """
 
     def __init__(self, block_rows: int = 200, flush_interval_ns: int = 500_000_000) -> None:
@@ -409,69 +424,65 @@ class ColumnBatcher:
             raise ValueError(f"flush_interval_ns must be an integer >= 1, got {flush_interval_ns!r}")
         self.block_rows = block_rows
         self.flush_interval_ns = flush_interval_ns
-        self._groups: dict[str, _Group] = {}
+        self._groups: dict[str, SeriesGroup] = {}
+        self._ready: list[ColumnBlock] = []
         self._next_flush_ns: int | None = None
-        self.rows_in = 0
         self.rows_out = 0
 
     def group(
         self, name: str, entities: Sequence[str], *, cycle: bool = False, kind: BlockKind = BlockKind.SCALARS
-    ) -> str:
-        """Declare (once) a group of entities sharing a time index; returns ``name``.
-
-        Rows of a scalar group are ``(sample, [cycle,] value_0, value_1, ...)``, one value per entity;
-        rows of a text group are ``(sample, text, level)`` and the group has exactly one entity.
-        """
+    ) -> SeriesGroup:
+        """Declare (once) a group of entities sharing a time index; returns it (the same one again)."""
         existing = self._groups.get(name)
         entities = tuple(entities)
         if existing is not None:
             if existing.entities != entities or existing.cycle != cycle or existing.kind is not kind:
                 raise ValueError(f"group {name!r} is already declared with other entities or options")
-            return name
+            return existing
         if not entities:
             raise ValueError(f"group {name!r}: entities must not be empty")
         if kind is BlockKind.TEXT and len(entities) != 1:
             raise ValueError(f"group {name!r}: a text group has exactly one entity, got {len(entities)}")
-        self._groups[name] = _Group(entities, cycle, kind)
-        return name
+        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind)
+        return group
 
-    def has_group(self, name: str) -> bool:
-        """Whether ``name`` was declared."""
-        return name in self._groups
+    def append(self, name: str, row: tuple[Any, ...]) -> None:
+        """Add one row to the declared group ``name`` (see :class:`SeriesGroup`)."""
+        self._groups[name].append(row)
 
-    def append(self, name: str, row: tuple[Any, ...]) -> Sequence[ColumnBlock]:
-        """Add one row to group ``name``; returns the group's blocks if it is now full, else nothing."""
-        group = self._groups[name]
-        rows = group.rows
-        rows.append(row)
-        self.rows_in += 1
-        if len(rows) >= self.block_rows:
-            self.rows_out += len(rows)
-            return group.take()
-        return _NO_BLOCKS
+    def _emit(self, group: SeriesGroup) -> None:
+        self.rows_out += len(group.rows)
+        self._ready.extend(group.take())
 
-    def poll(self, t_ns: int) -> Sequence[ColumnBlock]:
-        """Emit every non-empty group if ``flush_interval_ns`` has passed since the last time flush."""
-        if self._next_flush_ns is None:
+    def poll(self, t_ns: int) -> list[ColumnBlock]:
+        """Blocks of full groups, plus every non-empty group once ``flush_interval_ns`` has passed."""
+        next_flush = self._next_flush_ns
+        if next_flush is None:
             self._next_flush_ns = t_ns + self.flush_interval_ns
-            return _NO_BLOCKS
-        if t_ns < self._next_flush_ns:
-            return _NO_BLOCKS
-        self._next_flush_ns = t_ns + self.flush_interval_ns
-        return self.drain()
+        elif t_ns >= next_flush:
+            self._next_flush_ns = t_ns + self.flush_interval_ns
+            return self.drain()
+        if not self._ready:
+            return []
+        ready, self._ready = self._ready, []
+        return ready
 
     def drain(self) -> list[ColumnBlock]:
-        """Emit every non-empty group now."""
-        blocks: list[ColumnBlock] = []
+        """Every row held, as blocks, now."""
         for group in self._groups.values():
             if group.rows:
-                self.rows_out += len(group.rows)
-                blocks.extend(group.take())
-        return blocks
+                self._emit(group)
+        ready, self._ready = self._ready, []
+        return ready
+
+    @property
+    def rows_in(self) -> int:
+        """Rows appended so far."""
+        return self.rows_out + self.pending_rows
 
     @property
     def pending_rows(self) -> int:
-        """Rows held and not yet emitted."""
+        """Rows held and not yet emitted (blocks ready but not yet handed out count as emitted)."""
         return sum(len(g.rows) for g in self._groups.values())
 
 
@@ -528,19 +539,27 @@ class MonitorConfig:
         }
 
 
-@dataclass
 class _Route:
-    """What the monitor knows about one valid key, cached after its first frame."""
+    """One valid key: its handler, its series groups and the per-key state, set up on its first frame."""
 
-    parsed: ParsedKey
-    handler: Callable[[str, Any, Any], Sequence[ColumnBlock]]
-    frame_type: type[Frame]
-    prefix: str
+    __slots__ = ("axis", "frame_type", "groups", "handler", "kind", "last", "parsed", "prefix")
+
+    def __init__(self, parsed: ParsedKey, frame_type: type[Frame], handler: Callable[..., None]) -> None:
+        self.parsed = parsed
+        self.kind = parsed.kind
+        self.axis = parsed.axis
+        self.frame_type = frame_type
+        self.handler = handler
+        self.prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
+        self.groups: dict[str, SeriesGroup] = {}
+        self.last: Any = None  # last change-only value (drive words, control word, rc_active)
 
 
 _EVENTS = "events"
 # Health counter names that become an entity path part as they are (others are not plotted).
 _ENTITY_PART = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_SELF_REPORT_NS = 1_000_000_000
+_OK_STATUSES = frozenset({HealthStatus.STARTING, HealthStatus.RUNNING, HealthStatus.STOPPING})
 
 
 class MonitorCore:
@@ -574,9 +593,7 @@ class MonitorCore:
         self.batcher = ColumnBatcher(self.config.block_rows, self.config.flush_interval_ns)
         self._scale = self.config.metres_per_count
         self._routes: dict[str, _Route] = {}
-        self._handlers: dict[
-            KeyKind, tuple[type[Frame], Callable[[str, Any, Any], Sequence[ColumnBlock]]]
-        ] = {
+        self._handlers: dict[KeyKind, tuple[type[Frame], Callable[..., None]]] = {
             KeyKind.FEEDBACK: (DriveFeedback, self._on_feedback),
             KeyKind.COMMAND: (DriveCommand, self._on_command),
             KeyKind.SETPOINT: (Setpoint, self._on_setpoint),
@@ -589,12 +606,15 @@ class MonitorCore:
         self.health: dict[str, HealthFrame] = {}
         self.cycles: list[CycleFrame] = []
         self.cycle_axes: list[str] = []
-        self._changes: dict[str, tuple[Any, ...]] = {}
+        # Tracking-error join per axis prefix: set-point and measured position by sample index.
         self._pending_setpoint: dict[str, dict[int, float]] = {}
         self._pending_position: dict[str, dict[int, float]] = {}
+        self._tracking: dict[str, SeriesGroup] = {}
         self._next_self_report_ns: int | None = None
-        self._health_series: dict[str, set[str]] = {}
-        self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
+        self._events = self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
+        self._monitor = self.batcher.group(
+            "monitor", ("monitor/received", "monitor/gaps", "monitor/rejected")
+        )
 
     # ----------------------------------------------------------------------------------------- input
     def step(self, key: str, payload: bytes, t_ns: int) -> list[ColumnBlock]:
@@ -610,36 +630,35 @@ class MonitorCore:
             Monotonic time of arrival (drives the time-based flush only).
         """
         route = self._routes.get(key) or self._route(key)
-        if route is None:
-            return self.poll(t_ns)
-        try:
-            frame = decode_any(payload)
-        except ProtocolError as exc:
-            self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
-            return self.poll(t_ns)
-        return self._dispatch(key, route, frame, t_ns)
+        if route is not None:
+            try:
+                frame = decode_any(payload)
+            except ProtocolError as exc:
+                self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+            else:
+                self._dispatch(key, route, frame)
+        return self.poll(t_ns)
 
     def step_frame(self, key: str, frame: Frame, t_ns: int) -> list[ColumnBlock]:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
         route = self._routes.get(key) or self._route(key)
-        if route is None:
-            return self.poll(t_ns)
-        return self._dispatch(key, route, frame, t_ns)
+        if route is not None:
+            self._dispatch(key, route, frame)
+        return self.poll(t_ns)
 
     def poll(self, t_ns: int) -> list[ColumnBlock]:
-        """Blocks due by time (every ``flush_interval_ns``), plus the monitor's own counters once a second."""
-        out: list[ColumnBlock] = []
-        if self._next_self_report_ns is None or t_ns >= self._next_self_report_ns:
-            self._next_self_report_ns = t_ns + 1_000_000_000
-            out.extend(self._self_report())
-        out.extend(self.batcher.poll(t_ns))
-        return out
+        """Blocks that are ready: full ones, all held rows every ``flush_interval_ns``, and once a second
+        the monitor's own counters."""
+        due = self._next_self_report_ns
+        if due is None or t_ns >= due:
+            self._next_self_report_ns = t_ns + _SELF_REPORT_NS
+            self._self_report()
+        return self.batcher.poll(t_ns)
 
     def close(self) -> list[ColumnBlock]:
         """Every row still held, as blocks (call once at the end of the run)."""
-        out = list(self._self_report())
-        out.extend(self.batcher.drain())
-        return out
+        self._self_report()
+        return self.batcher.drain()
 
     # ----------------------------------------------------------------------------------------- routing
     def _route(self, key: str) -> _Route | None:
@@ -654,53 +673,70 @@ class MonitorCore:
             )
             return None
         frame_type, handler = self._handlers[parsed.kind]
-        prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
-        route = _Route(parsed, handler, frame_type, prefix)
+        route = _Route(parsed, frame_type, handler)
+        p = route.prefix
+        group = self.batcher.group
+        if parsed.kind is KeyKind.FEEDBACK:
+            route.groups["main"] = group(
+                f"{p}/feedback",
+                (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),
+            )
+            route.groups["drive"] = group(
+                f"{p}/drive",
+                (
+                    f"{p}/drive/state",
+                    f"{p}/drive/status_word",
+                    f"{p}/drive/warn_word",
+                    f"{p}/drive/error_code",
+                ),
+            )
+        elif parsed.kind is KeyKind.COMMAND:
+            route.groups["main"] = group(f"{p}/command", (f"{p}/command/demand_current_ma",))
+            route.groups["control_word"] = group(f"{p}/control_word", (f"{p}/command/control_word",))
+            route.groups["position"] = group(f"{p}/demand_position", (f"{p}/command/demand_position_m",))
+        elif parsed.kind is KeyKind.SETPOINT:
+            route.groups["main"] = group(
+                f"{p}/setpoint", (f"{p}/setpoint/position_m", f"{p}/setpoint/velocity_m_s")
+            )
+            route.groups["rc_active"] = group(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
+            self._pending_setpoint.setdefault(p, {})
+            self._pending_position.setdefault(p, {})
+            self._tracking[p] = group(f"{p}/tracking", (f"{p}/tracking_error_m",))
+        elif parsed.kind is KeyKind.KNOT:
+            route.groups["main"] = group(
+                f"{p}/knot", (f"{p}/knot/error_m", f"{p}/knot/target_m", f"{p}/knot/measured_m"), cycle=True
+            )
+        elif parsed.kind is KeyKind.CYCLE:
+            fields_ = ("via_error_max_m", "via_error_rms_m", "intersample_error_max_m", "rc_active", "stable")
+            route.groups["main"] = group(f"{p}/cycle", tuple(f"{p}/cycle/{f}" for f in fields_), cycle=True)
         self._routes[key] = route
         return route
 
-    def _dispatch(self, key: str, route: _Route, frame: Frame, t_ns: int) -> list[ColumnBlock]:
+    def _dispatch(self, key: str, route: _Route, frame: Frame) -> None:
         if type(frame) is not route.frame_type:
             self.accounting.reject(
                 key,
                 RejectReason.WRONG_FRAME_TYPE,
-                f"{type(frame).__name__} on a {route.parsed.kind.value} key"
-                f" (expects {route.frame_type.__name__})",
+                f"{type(frame).__name__} on a {route.kind.value} key (expects {route.frame_type.__name__})",
             )
-            return self.poll(t_ns)
-        blocks = route.handler(key, route, frame)
-        due = self.poll(t_ns)
-        if blocks:
-            return [*blocks, *due]
-        return due
+            return
+        route.handler(key, route, frame)
 
     # ----------------------------------------------------------------------------------------- helpers
-    def _changed(self, name: str, value: tuple[Any, ...]) -> bool:
-        if self._changes.get(name) == value:
-            return False
-        self._changes[name] = value
-        return True
+    def _event(self, text: str, level: str = "INFO") -> None:
+        self._events.append((self.latest_sample, text, level))
 
-    def _event(self, text: str, level: str = "INFO") -> Sequence[ColumnBlock]:
-        return self.batcher.append(_EVENTS, (self.latest_sample, text, level))
-
-    def _ensure(self, name: str, entities: Sequence[str], cycle: bool = False) -> str:
-        if not self.batcher.has_group(name):
-            self.batcher.group(name, entities, cycle=cycle)
-        return name
-
-    def _tracking_error(self, axis_prefix: str, sample: int) -> Sequence[ColumnBlock]:
-        setpoints = self._pending_setpoint.get(axis_prefix)
-        positions = self._pending_position.get(axis_prefix)
-        if not setpoints or not positions:
-            return _NO_BLOCKS
-        reference = setpoints.get(sample)
-        measured = positions.get(sample)
-        if reference is None or measured is None:
-            return _NO_BLOCKS
-        del setpoints[sample], positions[sample]
-        name = self._ensure(f"{axis_prefix}/tracking", (f"{axis_prefix}/tracking_error_m",))
-        return self.batcher.append(name, (sample, reference - measured))
+    def _indexed(self, route: _Route, family: str, index: int) -> SeriesGroup | None:
+        """The per-index group ``{prefix}/{family}/{letter}NN`` (None beyond the cap)."""
+        if index >= _MAX_INDEXED_SERIES:
+            return None
+        name = f"{family}{index}"
+        group = route.groups.get(name)
+        if group is None:
+            letter = "k" if family == "knot_error" else "p"
+            entity = f"{route.prefix}/{family}/{letter}{index:02d}"
+            group = route.groups[name] = self.batcher.group(entity, (entity,), cycle=True)
+        return group
 
     @staticmethod
     def _remember(table: dict[int, float], sample: int, value: float) -> None:
@@ -710,47 +746,42 @@ class MonitorCore:
             for stale in [k for k in table if k < oldest]:
                 del table[stale]
 
+    def _join(self, prefix: str, sample: int) -> None:
+        """Tracking error of ``sample`` once both its set-point and its measured position are known."""
+        setpoints = self._pending_setpoint[prefix]
+        positions = self._pending_position[prefix]
+        if sample in setpoints and sample in positions:
+            self._tracking[prefix].append((sample, setpoints.pop(sample) - positions.pop(sample)))
+
     # ----------------------------------------------------------------------------------------- handlers
-    def _on_feedback(self, key: str, route: _Route, frame: DriveFeedback) -> Sequence[ColumnBlock]:
-        if self.accounting.accept(key, frame.seq) is not None:
-            return _NO_BLOCKS
+    def _on_feedback(self, key: str, route: _Route, frame: DriveFeedback) -> None:
         seq = frame.seq
+        if self.accounting.accept(key, seq) is not None:
+            return
         self.last_feedback_seq = seq
         if seq > self.latest_sample:
             self.latest_sample = seq
-        p = route.prefix
         position_m = frame.position_counts * self._scale
-        name = self._ensure(
-            f"{p}/feedback",
-            (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),
-        )
-        out = list(self.batcher.append(name, (seq, position_m, frame.current_ma, frame.demand_current_ma)))
+        groups = route.groups
+        groups["main"].append((seq, position_m, frame.current_ma, frame.demand_current_ma))
         drive = (frame.state, frame.status_word, frame.warn_word, frame.error_code)
-        previous = self._changes.get(f"{p}/drive")
-        if self._changed(f"{p}/drive", drive):
-            name = self._ensure(
-                f"{p}/drive",
-                (
-                    f"{p}/drive/state",
-                    f"{p}/drive/status_word",
-                    f"{p}/drive/warn_word",
-                    f"{p}/drive/error_code",
-                ),
-            )
-            out.extend(self.batcher.append(name, (seq, *drive)))
+        previous = route.last
+        if drive != previous:
+            route.last = drive
+            groups["drive"].append((seq, *drive))
             if previous is None or previous[0] != frame.state or previous[3] != frame.error_code:
-                out.extend(self._drive_event(route, frame))
-        if p in self._pending_setpoint:
-            self._remember(self._pending_position.setdefault(p, {}), seq, position_m)
-            out.extend(self._tracking_error(p, seq))
-        return out
+                self._drive_event(route, frame)
+        prefix = route.prefix
+        if prefix in self._pending_position:
+            self._remember(self._pending_position[prefix], seq, position_m)
+            self._join(prefix, seq)
 
-    def _drive_event(self, route: _Route, frame: DriveFeedback) -> Sequence[ColumnBlock]:
+    def _drive_event(self, route: _Route, frame: DriveFeedback) -> None:
         try:
             state = DriveState(frame.state).name
         except ValueError:
             state = str(frame.state)
-        text = f"drive {route.parsed.axis}: {state} at sample {frame.seq}"
+        text = f"drive {route.axis}: {state} at sample {frame.seq}"
         level = "INFO"
         if frame.error_code:
             try:
@@ -759,123 +790,96 @@ class MonitorCore:
                 error = f"0x{frame.error_code:04x}"
             text += f", error {error}"
             level = "WARN"
-        return self._event(text, level)
+        self._event(text, level)
 
-    def _on_command(self, key: str, route: _Route, frame: DriveCommand) -> Sequence[ColumnBlock]:
-        if self.accounting.accept(key, frame.seq) is not None:
-            return _NO_BLOCKS
-        p = route.prefix
-        name = self._ensure(f"{p}/command", (f"{p}/command/demand_current_ma",))
-        out = list(self.batcher.append(name, (frame.seq, frame.demand_current_ma)))
-        if self._changed(f"{p}/control_word", (frame.control_word,)):
-            name = self._ensure(f"{p}/control_word", (f"{p}/command/control_word",))
-            out.extend(self.batcher.append(name, (frame.seq, frame.control_word)))
+    def _on_command(self, key: str, route: _Route, frame: DriveCommand) -> None:
+        seq = frame.seq
+        if self.accounting.accept(key, seq) is not None:
+            return
+        groups = route.groups
+        groups["main"].append((seq, frame.demand_current_ma))
+        if frame.control_word != route.last:
+            route.last = frame.control_word
+            groups["control_word"].append((seq, frame.control_word))
         if frame.demand_position_counts is not None:
-            name = self._ensure(f"{p}/demand_position", (f"{p}/command/demand_position_m",))
-            out.extend(self.batcher.append(name, (frame.seq, frame.demand_position_counts * self._scale)))
-        return out
+            groups["position"].append((seq, frame.demand_position_counts * self._scale))
 
-    def _on_setpoint(self, key: str, route: _Route, frame: Setpoint) -> Sequence[ColumnBlock]:
-        if self.accounting.accept(key, frame.sample) is not None:
-            return _NO_BLOCKS
-        p = route.prefix
-        name = self._ensure(f"{p}/setpoint", (f"{p}/setpoint/position_m", f"{p}/setpoint/velocity_m_s"))
-        out = list(self.batcher.append(name, (frame.sample, frame.position_m, frame.velocity_m_s)))
-        if self._changed(f"{p}/rc_active", (frame.rc_active,)):
-            name = self._ensure(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
-            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, float(frame.rc_active))))
-        self._remember(self._pending_setpoint.setdefault(p, {}), frame.sample, frame.position_m)
-        out.extend(self._tracking_error(p, frame.sample))
-        return out
+    def _on_setpoint(self, key: str, route: _Route, frame: Setpoint) -> None:
+        sample = frame.sample
+        if self.accounting.accept(key, sample) is not None:
+            return
+        groups = route.groups
+        groups["main"].append((sample, frame.position_m, frame.velocity_m_s))
+        if frame.rc_active is not route.last:
+            route.last = frame.rc_active
+            groups["rc_active"].append((sample, frame.cycle, float(frame.rc_active)))
+        prefix = route.prefix
+        self._remember(self._pending_setpoint[prefix], sample, frame.position_m)
+        self._join(prefix, sample)
 
-    def _on_knot(self, key: str, route: _Route, frame: KnotFrame) -> Sequence[ColumnBlock]:
+    def _on_knot(self, key: str, route: _Route, frame: KnotFrame) -> None:
         position = (frame.cycle, frame.knot)
         if self.accounting.accept(key, position, _KNOT_MAX_JUMP, self.config.knots_per_cycle) is not None:
-            return _NO_BLOCKS
-        p = route.prefix
-        name = self._ensure(
-            f"{p}/knot", (f"{p}/knot/error_m", f"{p}/knot/target_m", f"{p}/knot/measured_m"), cycle=True
-        )
-        out = list(
-            self.batcher.append(
-                name, (frame.sample, frame.cycle, frame.error_m, frame.target_m, frame.measured_m)
-            )
-        )
-        if frame.knot < _MAX_INDEXED_SERIES:
-            entity = f"{p}/knot_error/k{frame.knot:02d}"
-            name = self._ensure(entity, (entity,), cycle=True)
-            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, frame.error_m)))
-        if 0 <= frame.updated_index < _MAX_INDEXED_SERIES:
-            index = frame.updated_index
-            name = self._ensure(
-                f"{p}/control_points/p{index:02d}", (f"{p}/control_points/p{index:02d}",), cycle=True
-            )
-            out.extend(self.batcher.append(name, (frame.sample, frame.cycle, frame.control_point_after_m)))
-        return out
+            return
+        sample, cycle = frame.sample, frame.cycle
+        route.groups["main"].append((sample, cycle, frame.error_m, frame.target_m, frame.measured_m))
+        group = self._indexed(route, "knot_error", frame.knot)
+        if group is not None:
+            group.append((sample, cycle, frame.error_m))
+        if frame.updated_index >= 0:
+            group = self._indexed(route, "control_points", frame.updated_index)
+            if group is not None:
+                group.append((sample, cycle, frame.control_point_after_m))
 
-    def _on_cycle(self, key: str, route: _Route, frame: CycleFrame) -> Sequence[ColumnBlock]:
+    def _on_cycle(self, key: str, route: _Route, frame: CycleFrame) -> None:
         if self.accounting.accept(key, frame.cycle, _CYCLE_MAX_JUMP) is not None:
-            return _NO_BLOCKS
+            return
         self.cycles.append(frame)
-        self.cycle_axes.append(str(route.parsed.axis))
-        p = route.prefix
-        fields_ = ("via_error_max_m", "via_error_rms_m", "intersample_error_max_m", "rc_active", "stable")
-        name = self._ensure(f"{p}/cycle", tuple(f"{p}/cycle/{f}" for f in fields_), cycle=True)
-        row = (
-            self.latest_sample,
-            frame.cycle,
-            frame.via_error_max_m,
-            frame.via_error_rms_m,
-            frame.intersample_error_max_m,
-            float(frame.rc_active),
-            float(frame.stable),
-        )
-        out = list(self.batcher.append(name, row))
-        if not frame.stable:
-            out.extend(
-                self._event(f"axis {route.parsed.axis} cycle {frame.cycle} unstable: {frame.reason}", "WARN")
+        self.cycle_axes.append(str(route.axis))
+        route.groups["main"].append(
+            (
+                self.latest_sample,
+                frame.cycle,
+                frame.via_error_max_m,
+                frame.via_error_rms_m,
+                frame.intersample_error_max_m,
+                float(frame.rc_active),
+                float(frame.stable),
             )
-        return out
+        )
+        if not frame.stable:
+            self._event(f"axis {route.axis} cycle {frame.cycle} unstable: {frame.reason}", "WARN")
 
-    def _on_health(self, key: str, route: _Route, frame: HealthFrame) -> Sequence[ColumnBlock]:
+    def _on_health(self, key: str, route: _Route, frame: HealthFrame) -> None:
         if frame.service != route.parsed.service:
             self.accounting.reject(
                 key,
                 RejectReason.SERVICE_MISMATCH,
                 f"health frame of service {frame.service!r} on the key of {route.parsed.service!r}",
             )
-            return _NO_BLOCKS
+            return
         previous = self.health.get(frame.service)
         if previous is None and len(self.health) >= _MAX_SERVICES:
             self.accounting.reject(key, RejectReason.UNKNOWN_KEY, f"more than {_MAX_SERVICES} services")
-            return _NO_BLOCKS
+            return
         self.accounting.accept(key)
         self.health[frame.service] = frame
-        out: list[ColumnBlock] = []
-        p = route.prefix
-        series = self._health_series.setdefault(frame.service, set())
-        for name_, value in (*frame.counters.items(), *frame.figures.items()):
-            if name_ not in series:
-                if len(series) >= _MAX_HEALTH_SERIES or not _ENTITY_PART.fullmatch(name_):
+        groups = route.groups
+        for name, value in (*frame.counters.items(), *frame.figures.items()):
+            group = groups.get(name)
+            if group is None:
+                if len(groups) >= _MAX_HEALTH_SERIES or not _ENTITY_PART.fullmatch(name):
                     continue
-                series.add(name_)
-            name = self._ensure(f"{p}/{name_}", (f"{p}/{name_}",))
-            out.extend(self.batcher.append(name, (self.latest_sample, value)))
+                entity = f"{route.prefix}/{name}"
+                group = groups[name] = self.batcher.group(entity, (entity,))
+            group.append((self.latest_sample, value))
         if previous is None or previous.status != frame.status:
-            level = (
-                "INFO"
-                if frame.status in (HealthStatus.STARTING, HealthStatus.RUNNING, HealthStatus.STOPPING)
-                else "WARN"
-            )
-            out.extend(self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level))
-        return out
+            level = "INFO" if frame.status in _OK_STATUSES else "WARN"
+            self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level)
 
-    def _self_report(self) -> Sequence[ColumnBlock]:
+    def _self_report(self) -> None:
         acc = self.accounting
-        name = self._ensure("monitor", ("monitor/received", "monitor/gaps", "monitor/rejected"))
-        return self.batcher.append(
-            name, (self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total)
-        )
+        self._monitor.append((self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total))
 
     # ----------------------------------------------------------------------------------------- summary
     def counters(self) -> dict[str, int]:
@@ -890,12 +894,20 @@ class MonitorCore:
         }
 
     def summary(
-        self, config: Mapping[str, Any], monitor_pid: int | None = None, **extra: Any
+        self,
+        config: Mapping[str, Any],
+        monitor_pid: int | None = None,
+        monitor_counters: Mapping[str, int] | None = None,
+        **extra: Any,
     ) -> dict[str, Any]:
-        """The run summary (``summary.json``) from everything seen so far; see :func:`build_summary`."""
+        """The run summary (``summary.json``) from everything seen so far; see :func:`build_summary`.
+
+        ``monitor_pid`` (and ``monitor_counters``, e.g. the sink's) make the monitor's own ``services``
+        entry.
+        """
         monitor = None
         if monitor_pid is not None:
-            monitor = {"pid": monitor_pid, **self.counters()}
+            monitor = {"pid": monitor_pid, **self.counters(), **(monitor_counters or {})}
         return build_summary(
             config=config,
             health=self.health,

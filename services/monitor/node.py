@@ -1,9 +1,10 @@
 """Thin Zenoh node of the monitor: ``hil/{rig}/**`` in, ``recording.rrd`` + ``summary.json`` out.
 
 One inbox over the rig's whole key space feeds :class:`~services.monitor.core.MonitorCore`; the blocks it
-returns go to :class:`~services.monitor.rerun_sink.RerunSink`, which is flushed after every write, so the
-file on disk is never more than the core's flush interval (0.5 s) behind. The node stops on SIGINT/SIGTERM,
-on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes ``summary.json``.
+returns go to :class:`~services.monitor.rerun_sink.RerunSink`, flushed (non-blocking) every 0.25 s, so the
+file on disk trails the stream by at most the core's flush interval (0.5 s) plus that. The node stops on
+SIGINT/SIGTERM, on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes
+``summary.json``.
 
 A monitor restarted into a run directory that already holds ``recording.rrd`` writes ``recording-2.rrd``
 (then ``-3`` ...) with the recording id of the first file: the same recording, continued.
@@ -225,6 +226,7 @@ def run(
     summary = core.summary(
         {**config.run_config, "monitor": config.to_dict()},
         monitor_pid=os.getpid(),
+        monitor_counters={"rows_written": sink.rows_written, "blocks_written": sink.blocks_written},
         recording_id=recording_id,
         recordings=[p.name for p in recording_paths(out_dir)],
         monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
@@ -267,8 +269,10 @@ def _loop(
             blocks = step(message.key, message.payload, now_ns)
         if blocks:
             sink.write(blocks)
-            sink.flush()
         if now_ns >= next_counters_ns:
+            # Rerun's writer reaches the disk within milliseconds by itself; the explicit non-blocking
+            # flush only bounds it (a flush per write cost ~1 ms on a busy box).
+            sink.flush()
             mirror.update(core, sink)
             next_counters_ns = now_ns + _COUNTER_UPDATE_NS
         seen = core.last_feedback_seq

@@ -1,0 +1,319 @@
+"""CPU use of the monitor on a synthetic 2 kHz stream of every key (target: < 25 % of one core).
+
+Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by default). Measurements:
+
+1. ``core``: in this process, frames paced in real time at 1/Ts through ``MonitorCore.step`` (decode,
+   accounting, batching) into ``RerunSink`` (file + hosted gRPC server). CPU = process CPU time (all
+   threads, Rerun's included) over wall time; the pacing loop's own cost is included, so it is an upper
+   bound.
+2. ``zenoh``: ``rc-hil router`` and ``rc-hil monitor`` as separate processes; this process publishes the
+   same stream over Zenoh. CPU = the monitor process's utime + stime (``/proc/<pid>/stat``) over the
+   publishing time; the frame counts come from its ``summary.json``.
+3. ``zenoh-floor``: the same, with a child that only takes every message from the protocols inbox: the
+   cost of receiving 10,000 frames/s in Python at all, which the monitor cannot go below.
+
+Per sample the stream holds feedback A and B, set-point A, commands A and B (5 frames); a knot frame every
+N = T/Ts samples (T = 0.25 s), a cycle frame every n = 20 knots, and 6 health frames every 0.5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from protocols import (
+    Axis,
+    ControlWord,
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    HealthFrame,
+    KnotFrame,
+    RigKeys,
+    Setpoint,
+)
+from protocols.bus import stream_class_of
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
+from services.monitor.core import MonitorCore
+from services.monitor.rerun_sink import RerunSink, default_blueprint
+
+KEYS = RigKeys("bench")
+SERVICES = ("emulator", "controller", "disturbance", "trajectory", "router", "launcher")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+_SETTLE_S = 0.5
+
+
+def synthetic_stream(
+    samples: int, period_ns: int, knot_samples: int = 500, n: int = 20
+) -> list[list[tuple[str, bytes]]]:
+    """Encoded frames of each sample, in publication order."""
+    rng = np.random.default_rng(0)
+    noise = rng.integers(-3, 4, size=samples)
+    operate = int(ControlWord.operate())
+    health_every = max(1, round(0.5e9 / period_ns))
+    out = []
+    for k in range(samples):
+        t_ns = k * period_ns
+        position = int(50_000 * np.sin(2 * np.pi * k / (n * knot_samples))) + int(noise[k])
+        frames: list[tuple[str, object]] = [
+            (
+                KEYS.feedback(Axis.A),
+                DriveFeedback(k, t_ns, 0x37, DriveState.OPERATION_ENABLED, 0, 0, position, 800, 810),
+            ),
+            (
+                KEYS.feedback(Axis.B),
+                DriveFeedback(k, t_ns, 0x37, DriveState.OPERATION_ENABLED, 0, 0, position, -90, -95),
+            ),
+            (KEYS.setpoint(Axis.A), Setpoint(k + 1, position * 1e-6, 0.01, k // (n * knot_samples), True)),
+            (KEYS.command(Axis.A), DriveCommand(k, operate, 810, None)),
+            (KEYS.command(Axis.B), DriveCommand(k, operate, -95, None)),
+        ]
+        if k % knot_samples == 0:
+            cycle, knot = divmod(k // knot_samples, n)
+            frames.append(
+                (KEYS.knot(Axis.A), KnotFrame(cycle, knot, k, 0.05, 0.0499, 1e-4, knot, 0.05, 0.0501, True))
+            )
+            if knot == n - 1:
+                frames.append((KEYS.cycle(Axis.A), CycleFrame(cycle, 1e-4, 5e-5, 2e-4, True, True, "")))
+        if k % health_every == 0:
+            for service in SERVICES:
+                counters = {"frames_in": k, "frames_out": k, "samples": k, "late_a": 0, "missed_a": 0}
+                figures = {"latency_us_p50": 120.0, "latency_us_p99": 400.0, "latency_us_max": 900.0}
+                frames.append(
+                    (KEYS.health(service), HealthFrame(service, 1, t_ns, "running", counters, figures))
+                )
+        out.append([(key, frame.encode()) for key, frame in frames])
+    return out
+
+
+def paced(stream: list[list[tuple[str, bytes]]], period_ns: int, handle) -> float:
+    """Hand every sample's frames to ``handle`` at its due time; returns the wall time used (s)."""
+    start = time.monotonic_ns()
+    for k, frames in enumerate(stream):
+        due = start + k * period_ns
+        now = time.monotonic_ns()
+        if due - now > 1_000_000:
+            time.sleep((due - now - 500_000) * 1e-9)
+        for key, payload in frames:
+            handle(key, payload)
+    return (time.monotonic_ns() - start) * 1e-9
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def bench_pacing(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
+    """The pacing loop alone (a handler that does nothing): the part of ``core`` that is not the monitor."""
+
+    def handle(key: str, payload: bytes) -> None:
+        return None
+
+    cpu0 = time.process_time()
+    wall = paced(stream, period_ns, handle)
+    cpu = time.process_time() - cpu0
+    return {"wall_s": wall, "cpu_s": cpu, "cpu_percent": 100 * cpu / wall}
+
+
+def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
+    core = MonitorCore()
+    sink = RerunSink(
+        out_dir / "recording.rrd",
+        recording_id="bench",
+        period_ns=period_ns,
+        grpc_port=free_port(),
+        blueprint=default_blueprint(),
+    )
+
+    def handle(key: str, payload: bytes) -> None:
+        blocks = core.step(key, payload, time.monotonic_ns())
+        if blocks:
+            sink.write(blocks)
+
+    cpu0 = time.process_time()
+    wall = paced(stream, period_ns, handle)
+    sink.write(core.close())
+    sink.close()
+    cpu = time.process_time() - cpu0
+    frames = sum(len(f) for f in stream)
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "cpu_percent": 100 * cpu / wall,
+        "frames_per_s": frames / wall,
+        "rows_per_s": sink.rows_written / wall,
+        "send_columns_calls_per_s": sink.blocks_written / wall,
+        "gaps": core.accounting.gaps_total,
+        "rejected": core.accounting.rejected_total,
+    }
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
+
+
+def drain_only(endpoint: str) -> int:
+    """Child of ``zenoh-floor``: the protocols inbox on ``hil/bench/**``, taking messages, nothing else."""
+    bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
+    inbox = bus.inbox([KEYS.everything()])
+    bus.declare_alive("monitor")
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    received = 0
+    while not stop:
+        if inbox.recv(0.05) is not None:
+            received += 1
+    bus.close()
+    print(received)
+    return 0
+
+
+def _publish_to(
+    child_argv: list[str],
+    endpoint: str,
+    stream: list[list[tuple[str, bytes]]],
+    period_ns: int,
+    log_path: Path,
+) -> tuple[float, float, str]:
+    """Start ``child_argv`` (a monitor), wait until it is alive, publish ``stream``.
+
+    Returns wall time and child CPU time in seconds, and the child's output.
+    """
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--listen", endpoint], stdout=subprocess.DEVNULL
+    )
+    log = log_path.open("wb")
+    child = subprocess.Popen(child_argv, stdout=log, stderr=subprocess.STDOUT)
+    bus = None
+    try:
+        bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
+        deadline = time.monotonic() + 60
+        while "monitor" not in bus.alive_services(timeout_s=0.5):
+            if child.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("monitor did not come up: " + log_path.read_text())
+        publishers = {}
+        for frames in stream:
+            for key, _ in frames:
+                if key not in publishers:
+                    publishers[key] = bus.publisher(key, stream_class_of(key))
+
+        def handle(key: str, payload: bytes) -> None:
+            publishers[key].put(payload)
+
+        cpu0 = _cpu_s(child.pid)
+        wall = paced(stream, period_ns, handle)
+        time.sleep(_SETTLE_S)  # the last frames reach the monitor before the CPU reading
+        cpu = _cpu_s(child.pid) - cpu0
+        child.send_signal(signal.SIGTERM)
+        child.wait(timeout=30)
+    finally:
+        if bus is not None:
+            bus.close()
+        for process in (child, router):
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+                try:
+                    process.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+        log.close()
+    return wall, cpu, log_path.read_text()
+
+
+def bench_zenoh_floor(
+    stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path
+) -> dict[str, float]:
+    """CPU of merely receiving the stream through the protocols inbox (no decoding, no Rerun)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, str(Path(__file__).resolve()), "--drain-only", endpoint]
+    wall, cpu, out = _publish_to(argv, endpoint, stream, period_ns, out_dir / "floor.log")
+    received = int(out.strip().splitlines()[-1])
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "cpu_percent": 100 * cpu / (wall + _SETTLE_S),
+        "frames_received": received,
+    }
+
+
+def bench_zenoh(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
+    """``rc-hil monitor`` as its own process, fed over Zenoh through an embedded router."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = out_dir / "zenoh"
+    argv = [sys.executable, "-m", "services.cli", "monitor", "--out", str(run_dir), "--connect", endpoint]
+    argv += ["--grpc-port", str(free_port())]
+    wall, cpu, _ = _publish_to(argv, endpoint, stream, period_ns, out_dir / "monitor.log")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    streams = summary["streams"]
+    monitor = summary["services"]["monitor"]
+    own = {k for k in streams if k == KEYS.health("monitor")}
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "cpu_percent": 100 * cpu / (wall + _SETTLE_S),
+        "frames_sent": sum(len(f) for f in stream),
+        "frames_received": sum(s["received"] for k, s in streams.items() if k not in own),
+        "frames_per_s": sum(len(f) for f in stream) / wall,
+        "rows_per_s": monitor["rows_written"] / wall,
+        "send_columns_calls_per_s": monitor["blocks_written"] / wall,
+        "gaps": sum(s["gaps"] for s in streams.values()),
+        "rejected": summary["rejected_frames"],
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="Stream length in seconds of real time.")
+    parser.add_argument("--ts", type=float, default=0.0005, help="Sample period Ts in seconds.")
+    parser.add_argument("--only", choices=tuple(BENCHES), help="Run one measurement only.")
+    parser.add_argument("--drain-only", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.drain_only:
+        return drain_only(args.drain_only)
+    period_ns = round(args.ts * 1e9)
+    samples = round(args.seconds / args.ts)
+    stream = synthetic_stream(samples, period_ns)
+    print(f"stream: {samples} samples at {1e9 / period_ns:.0f} Hz, {sum(len(f) for f in stream)} frames")
+    with tempfile.TemporaryDirectory(prefix="bench_monitor_") as tmp:
+        for name, (bench, what) in BENCHES.items():
+            if args.only not in (None, name):
+                continue
+            result = bench(stream, period_ns, Path(tmp))
+            print(f"\n[{name}] {what}")
+            for key, value in result.items():
+                text = f"{value:12.1f}" if isinstance(value, float) else f"{value:12d}"
+                print(f"  {key:26s} {text}")
+            if name in ("core", "zenoh"):
+                verdict = "OK" if result["cpu_percent"] < 25 else "ABOVE TARGET"
+                print(f"  monitor CPU {result['cpu_percent']:.1f} % of one core (target < 25 %): {verdict}")
+    return 0
+
+
+BENCHES = {
+    "pacing": (bench_pacing, "the pacing loop alone (included in [core])"),
+    "core": (bench_core, "MonitorCore + RerunSink (file + gRPC server) in this process"),
+    "zenoh-floor": (bench_zenoh_floor, "receiving only: protocols inbox, no decode, no Rerun (own process)"),
+    "zenoh": (bench_zenoh, "rc-hil monitor in its own process, over Zenoh (router + publisher here)"),
+}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
