@@ -265,3 +265,18 @@ def test_position_stream_mode_sends_position_in_tenth_microns(drives) -> None:
     motion = drive.requests[1].motion_command
     assert motion is not None and motion.header.command_id == POSITION_STREAM_ID
     assert motion.int32_parameter(0) == -25_000  # -2500 counts x 1 um = -25 000 x 0.1 um
+
+
+def test_demands_beyond_the_linudp_range_are_saturated_not_sent_wrapped(drives) -> None:
+    drive = drives(echoing_drive)
+    ep = endpoint(drive.port, CommandMode.CURRENT)
+    ep.open()
+    try:
+        ep.exchange(DriveDemand(RUN))
+        ep.exchange(DriveDemand(RUN | (1 << 14), demand_current_ma=-51_203))  # bit 14: no LinMot meaning here
+    finally:
+        ep.close()
+    motion = drive.requests[1].motion_command
+    assert motion is not None and motion.int16_parameter(0) == -(2**15)
+    assert drive.requests[1].control_word == 0x000F
+    assert ep.counters()["saturated"] == 1 and ep.counters()["unmapped"] == 1

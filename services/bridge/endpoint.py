@@ -37,6 +37,7 @@ from services.bridge.linudp import (
     position_stream,
 )
 from services.bridge.mapping import (
+    CONTROL_WORD_BITS,
     PositionScale,
     control_word_to_linudp,
     state_from_linudp,
@@ -46,6 +47,9 @@ from services.bridge.mapping import (
 log = logging.getLogger(__name__)
 
 _RECV_BYTES = 2048
+_I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+_MAPPED_CONTROL_BITS = sum(int(frame_bit) for frame_bit, _ in CONTROL_WORD_BITS)
 
 
 class CommandMode(StrEnum):
@@ -343,7 +347,8 @@ class LinUdpEndpoint:
     count, which the drive ignores [MC 4.1.1.3], so it holds its last set-point (zero-order hold).
     Motion commands are sent only while the drive reports operation enabled (a LinMot drive faults on a
     motion command in another state). Extra counters: ``unconfirmed`` (the state var did not echo the
-    count of the last motion command), ``unmapped`` (a reply whose bits or state have no frame meaning).
+    count of the last motion command), ``unmapped`` (control-word bits or a reply with no counterpart),
+    ``saturated`` (a demand beyond the LinUDP field range, clamped: i16 mA, i32 0.1 um).
     """
 
     def __init__(self, config: LinUdpEndpointConfig) -> None:
@@ -354,7 +359,7 @@ class LinUdpEndpoint:
         self._last_motion: MotionCommand | None = None
         self._enabled = False
         self._commanded_current_ma = 0
-        self._extra = {"unconfirmed": 0, "unmapped": 0}
+        self._extra = {"unconfirmed": 0, "unmapped": 0, "saturated": 0}
 
     def open(self) -> None:
         """Open the UDP link."""
@@ -378,25 +383,33 @@ class LinUdpEndpoint:
         if self.config.mode is CommandMode.CURRENT:
             if demand.new or self._last_motion is None:
                 self._count = next_count(self._count)
-                self._commanded_current_ma = demand.demand_current_ma
-                self._last_motion = current_command(
-                    self._count, demand.demand_current_ma, self.config.current_command_id
-                )
+                current_ma = min(max(demand.demand_current_ma, _I16_MIN), _I16_MAX)
+                if current_ma != demand.demand_current_ma:
+                    self._extra["saturated"] += 1  # LinUDP carries i16 mA; the drive saturates far below
+                self._commanded_current_ma = current_ma
+                self._last_motion = current_command(self._count, current_ma, self.config.current_command_id)
             return self._last_motion
         if demand.demand_position_counts is None:
             return self._last_motion
         if demand.new or self._last_motion is None:
             self._count = next_count(self._count)
-            units = self.scale.counts_to_linudp(demand.demand_position_counts)
+            try:
+                units = self.scale.counts_to_linudp(demand.demand_position_counts)
+            except LinUdpError:
+                self._extra["saturated"] += 1
+                units = _I32_MAX if demand.demand_position_counts > 0 else _I32_MIN
             self._last_motion = position_stream(self._count, units)
         return self._last_motion
 
     def exchange(self, demand: DriveDemand) -> DriveReading | None:
         """One LinUDP cycle: send the demand, return the mapped reply or ``None`` on timeout."""
         motion = self._motion(demand)
+        control_word = demand.control_word & _MAPPED_CONTROL_BITS
+        if control_word != demand.control_word:
+            self._extra["unmapped"] += 1  # bits with no LinMot meaning are dropped, never sent
         request = Request(
             response_mask=FEEDBACK_RESPONSE,
-            control_word=control_word_to_linudp(demand.control_word),
+            control_word=control_word_to_linudp(control_word),
             motion_command=motion,
         )
         response = self.link.exchange(request)
@@ -437,4 +450,3 @@ class LinUdpEndpoint:
     def too_slow_for(self, period_s: float) -> bool:
         """Whether the drive's median round trip is longer than ``period_s``."""
         return self.link.too_slow_for(period_s)
-

@@ -46,6 +46,7 @@ _COUNTER_SOURCES: dict[str, tuple[str, str]] = {
     "drive_stale": ("endpoint", "stale"),
     "drive_unconfirmed": ("endpoint", "unconfirmed"),
     "drive_unmapped": ("endpoint", "unmapped"),
+    "drive_saturated": ("endpoint", "saturated"),
 }
 _OWN_COUNTERS = ("overruns",)
 
