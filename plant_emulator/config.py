@@ -16,6 +16,8 @@ A TOML file overrides any subset of the defaults::
     peak_current_ma = 6000
 
 Unknown sections or keys are rejected with :class:`ConfigError` naming the offending key.
+``plant_emulator/bench.toml`` spells out every default, marked fact or assumption (a test keeps it equal
+to the defaults).
 """
 
 from __future__ import annotations

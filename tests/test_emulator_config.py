@@ -66,3 +66,8 @@ def test_unreadable_or_invalid_toml_file_is_a_config_error(tmp_path: Path) -> No
     bad.write_text("[axis\n")
     with pytest.raises(ConfigError, match="invalid TOML"):
         load_config(bad)
+
+
+def test_shipped_bench_file_spells_out_exactly_the_defaults() -> None:
+    path = Path(__file__).resolve().parents[1] / "plant_emulator" / "bench.toml"
+    assert load_config(path) == EmulatorConfig()
