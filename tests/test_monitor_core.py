@@ -187,6 +187,23 @@ def test_bad_frames_are_counted_per_key_with_reason() -> None:
     assert core.accounting.rejected_total == garbage + 2 + 1 + 3
 
 
+def test_identical_repeats_are_duplicates_not_rejections() -> None:
+    core = MonitorCore()
+    key = KEYS.feedback(Axis.A)
+    first = feedback(0, counts=5).encode()
+    for _ in range(4):  # lockstep re-publishes sample 0 until it is answered
+        core.step(key, first, 0)
+    core.step(key, feedback(0, counts=6).encode(), 0)  # same seq, other content: refused
+    core.step(key, feedback(1).encode(), 0)
+    core.step(key, feedback(1).encode(), 0)
+    core.step_frame(key, feedback(2), 0)
+    core.step_frame(key, feedback(2), 0)
+    stats = core.accounting.streams[key]
+    assert (stats.received, stats.duplicates, stats.rejected) == (3, 5, {"repeated_sequence": 1})
+    rows = rows_by_entity(core.close())
+    assert rows["axis_A/feedback/position_m"][0].tolist() == [0, 1, 2]
+
+
 def test_unknown_keys_are_bounded() -> None:
     core = MonitorCore()
     for i in range(1000):

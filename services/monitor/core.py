@@ -8,7 +8,9 @@ Accounting (per key)
     ``received`` counts accepted frames; ``gaps`` counts the sequence numbers that never arrived, using the
     numbering each stream carries: feedback and command ``seq``, set-point ``sample``, knot
     ``(cycle, knot)``, cycle ``cycle`` (health frames carry none). Every refused frame is counted under
-    its key with a :class:`RejectReason`.
+    its key with a :class:`RejectReason`. A byte-identical repeat of the key's last accepted frame is a
+    retransmission (lockstep re-publishes a sample until it is answered): counted as ``duplicates``,
+    neither recorded again nor refused; a repeated sequence number with other content is refused.
 
 Batching
     Each accepted frame becomes one row in the buffer of its series group (several entities that share a
@@ -168,6 +170,7 @@ class StreamStats:
     gaps: int = 0
     gap_events: int = 0
     resyncs: int = 0
+    duplicates: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     last_error: str = ""
 
@@ -183,6 +186,8 @@ class StreamStats:
             out["gap_events"] = self.gap_events
         if self.resyncs:
             out["resyncs"] = self.resyncs
+        if self.duplicates:
+            out["duplicates"] = self.duplicates
         if self.rejected:
             out["rejected"] = dict(sorted(self.rejected.items()))
             out["last_error"] = self.last_error
@@ -542,10 +547,27 @@ class MonitorConfig:
 class _Route:
     """One valid key: its handler, its series groups and the per-key state, set up on its first frame."""
 
-    __slots__ = ("axis", "frame_type", "groups", "handler", "kind", "last", "parsed", "prefix")
+    __slots__ = (
+        "axis",
+        "frame_type",
+        "groups",
+        "handler",
+        "kind",
+        "last",
+        "last_accepted",
+        "parsed",
+        "prefix",
+        "stats",
+    )
 
-    def __init__(self, parsed: ParsedKey, frame_type: type[Frame], handler: Callable[..., None]) -> None:
+    def __init__(
+        self, parsed: ParsedKey, frame_type: type[Frame], handler: Callable[..., None], stats: StreamStats
+    ) -> None:
         self.parsed = parsed
+        self.stats = stats
+        # The last accepted frame (its bytes, or the frame itself in process): an identical repeat is a
+        # retransmission (lockstep re-publishes a sample until it is answered), not a bad frame.
+        self.last_accepted: object = None
         self.kind = parsed.kind
         self.axis = parsed.axis
         self.frame_type = frame_type
@@ -631,19 +653,25 @@ class MonitorCore:
         """
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            try:
-                frame = decode_any(payload)
-            except ProtocolError as exc:
-                self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+            if payload == route.last_accepted:
+                route.stats.duplicates += 1
             else:
-                self._dispatch(key, route, frame)
+                try:
+                    frame = decode_any(payload)
+                except ProtocolError as exc:
+                    self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+                else:
+                    self._dispatch(key, route, frame, payload)
         return self.poll(t_ns)
 
     def step_frame(self, key: str, frame: Frame, t_ns: int) -> list[ColumnBlock]:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            self._dispatch(key, route, frame)
+            if frame == route.last_accepted:
+                route.stats.duplicates += 1
+            else:
+                self._dispatch(key, route, frame, frame)
         return self.poll(t_ns)
 
     def poll(self, t_ns: int) -> list[ColumnBlock]:
@@ -673,7 +701,7 @@ class MonitorCore:
             )
             return None
         frame_type, handler = self._handlers[parsed.kind]
-        route = _Route(parsed, frame_type, handler)
+        route = _Route(parsed, frame_type, handler, self.accounting.stats(key))
         p = route.prefix
         group = self.batcher.group
         if parsed.kind is KeyKind.FEEDBACK:
@@ -712,7 +740,7 @@ class MonitorCore:
         self._routes[key] = route
         return route
 
-    def _dispatch(self, key: str, route: _Route, frame: Frame) -> None:
+    def _dispatch(self, key: str, route: _Route, frame: Frame, original: object) -> None:
         if type(frame) is not route.frame_type:
             self.accounting.reject(
                 key,
@@ -720,7 +748,10 @@ class MonitorCore:
                 f"{type(frame).__name__} on a {route.kind.value} key (expects {route.frame_type.__name__})",
             )
             return
+        received = route.stats.received
         route.handler(key, route, frame)
+        if route.stats.received != received:
+            route.last_accepted = original
 
     # ----------------------------------------------------------------------------------------- helpers
     def _event(self, text: str, level: str = "INFO") -> None:
