@@ -212,6 +212,26 @@ def test_a_faulted_drive_makes_the_service_unstable(network: InprocNetwork) -> N
     assert not thread.is_alive()
 
 
+def test_a_fault_latched_before_the_drive_operated_is_not_divergence(network: InprocNetwork) -> None:
+    thread, stop = start(TrajectoryNodeConfig(node=NodeOptions(), streamer=STREAMER), network)
+    peer = Peer(InprocBus("bench", network))
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while peer.frames.recv(0.02) is None:  # start-up: the drive still holds an old fault
+            peer.feedback.put(feedback(0, 0.0, DriveState.ERROR).encode())
+            assert time.monotonic() < deadline
+        peer.until_setpoint(1)
+        for k in range(1, 4):
+            peer.feedback.put(feedback(k, 0.0, DriveState.ERROR).encode())
+            peer.until_setpoint(k + 1)
+        health = peer.wait_health(lambda h: h.counters["frames_in"] >= 4)
+        assert health.status == "running" and health.counters["drive_faults"] == 0
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+
+
 def test_via_point_files(tmp_path: Path) -> None:
     csv = tmp_path / "via.csv"
     csv.write_text("position_m\n0.01\n0.05\n0.09\n0.05\n")

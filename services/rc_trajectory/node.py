@@ -4,7 +4,7 @@ Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node conve
 calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1)`` on the
 set-point key (control stream), knot and cycle frames on theirs (monitor stream).  A feedback frame in
 the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it stops the
-RC update); the health status turns ``unstable`` with the streamer.
+RC update) once the drive has operated; the health status turns ``unstable`` with the streamer.
 
 With ``state_file`` the learned control points and the timing are written (atomically) after every
 period and read at start, so a restarted service resumes.  If the sample numbering did not continue
@@ -181,6 +181,7 @@ class _Loop:
             self.saved = json.loads(config.state_file.read_text())
         self.synced = dict.fromkeys(self.streamer.counters, 0)
         self.faulted = False
+        self.operating = False
         report = self.streamer.stability
         if report is not None:
             self.node.figures.set("eq9_margin", report.margin)
@@ -208,7 +209,12 @@ class _Loop:
     def answer(self, feedback: DriveFeedback) -> None:
         if self.saved is not None:
             self.resume(feedback.seq)
-        if not self.faulted and (feedback.state == DriveState.ERROR or feedback.error_code != 0):
+        if feedback.state == DriveState.OPERATION_ENABLED:
+            self.operating = True
+        # A fault latched before the drive first operated (start-up) is the controller's business; one
+        # while operating ends the RC update.
+        fault = feedback.state == DriveState.ERROR or feedback.error_code != 0
+        if self.operating and fault and not self.faulted:
             self.faulted = True
             self.node.counters.add("drive_faults")
             self.streamer.report_fault(f"error code 0x{feedback.error_code:04x} at seq {feedback.seq}")
