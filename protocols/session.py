@@ -11,6 +11,11 @@ setting           environment                 embedded default
 ``--zenoh-mode``  ``RC_HIL_ZENOH_MODE``       ``peer``
 ================  ==========================  =====================================================
 
+With credentials in the environment (``RC_HIL_ZENOH_CREDENTIALS`` or ``RC_HIL_ZENOH_USER`` +
+``RC_HIL_ZENOH_PASSWORD``, see :mod:`protocols.security` and docs/security.md) the session authenticates
+to the router and defaults to client mode; asking for peer mode then is an error, because in the secure
+deployment all traffic must pass the router's access control.
+
 Multicast scouting is always off (discovery goes through the router, never the LAN); gossip scouting is on,
 so peers behind one router learn of each other and connect directly (with gossip off they do not see each
 other). In docker compose, where peers must reach each other across containers, pass
@@ -27,6 +32,8 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import zenoh
+
+from protocols.security import Credentials, client_config_entries, credentials_from_env
 
 __all__ = [
     "DEFAULT_CONNECT",
@@ -84,10 +91,19 @@ class SessionSettings:
     mode: ZenohMode
     connect: tuple[str, ...]
     listen: tuple[str, ...]
+    credentials: Credentials | None = None
 
     def to_dict(self) -> dict[str, object]:
-        """JSON-ready view (for ``--check-config``)."""
-        return {"mode": self.mode.value, "connect": list(self.connect), "listen": list(self.listen)}
+        """JSON-ready view (for ``--check-config``); shows the user name, never the password."""
+        view: dict[str, object] = {
+            "mode": self.mode.value,
+            "connect": list(self.connect),
+            "listen": list(self.listen),
+        }
+        if self.credentials is not None:
+            view["user"] = self.credentials.user
+            view["tls"] = self.credentials.tls is not None
+        return view
 
 
 def _split_env(value: str | None) -> list[str] | None:
@@ -116,14 +132,21 @@ def resolve_settings(
     Raises
     ------
     ValueError
-        Naming ``connect``, ``listen`` or ``mode`` for a malformed value, or ``listen`` in client mode.
+        Naming ``connect``, ``listen`` or ``mode`` for a malformed value, ``listen`` in client mode, or
+        ``mode`` peer together with credentials.
     """
     environ = os.environ if env is None else env
-    mode_text = mode if mode is not None else environ.get(ENV_MODE) or ZenohMode.PEER.value
+    credentials = credentials_from_env(environ)
+    default_mode = ZenohMode.PEER if credentials is None else ZenohMode.CLIENT
+    mode_text = mode if mode is not None else environ.get(ENV_MODE) or default_mode.value
     try:
         resolved_mode = ZenohMode(str(mode_text).strip().lower())
     except ValueError:
         raise ValueError(f"mode must be 'peer' or 'client', got {mode_text!r}") from None
+    if credentials is not None and resolved_mode is not ZenohMode.CLIENT:
+        raise ValueError(
+            f"mode {resolved_mode.value!r} with Zenoh credentials: an authenticated session must be a client"
+        )
     connect_list = list(connect) if connect else _split_env(environ.get(ENV_CONNECT)) or [DEFAULT_CONNECT]
     listen_given = list(listen) if listen else _split_env(environ.get(ENV_LISTEN))
     if resolved_mode is ZenohMode.CLIENT and listen_given:
@@ -134,6 +157,7 @@ def resolve_settings(
         mode=resolved_mode,
         connect=tuple(validate_endpoint(e, "connect") for e in connect_list),
         listen=tuple(validate_endpoint(e, "listen") for e in listen_given),
+        credentials=credentials,
     )
 
 
@@ -149,4 +173,7 @@ def zenoh_config(settings: SessionSettings) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "true")
+    if settings.credentials is not None:
+        for path, value in client_config_entries(settings.credentials):
+            config.insert_json5(path, value)
     return config

@@ -1,10 +1,11 @@
 """Zenoh session settings: CLI > environment > defaults, clear errors, and the config actually built."""
 
 import json
+from pathlib import Path
 
 import pytest
 
-from protocols.router import DEFAULT_ROUTER_LISTEN, RouterSettings, router_config
+from protocols.router import DEFAULT_ROUTER_LISTEN, RouterSettings, listen_endpoints, router_config
 from protocols.session import (
     DEFAULT_CONNECT,
     DEFAULT_PEER_LISTEN,
@@ -73,3 +74,36 @@ def test_router_config_listens_on_loopback_by_default() -> None:
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(ValueError, match=r"^listen"):
         RouterSettings.from_cli(["nope"])
+
+
+CREDENTIALS_ENV = {"RC_HIL_ZENOH_USER": "controller", "RC_HIL_ZENOH_PASSWORD": "s3cret-Pa55word-long-enough"}
+
+
+def test_credentials_make_an_authenticated_client_session() -> None:
+    try:
+        settings = resolve_settings(["tcp/127.0.0.1:7447"], env=CREDENTIALS_ENV)
+    except ValueError as exc:  # the password rules live in protocols.security; show them if they bite
+        pytest.fail(f"credentials rejected: {exc}")
+    assert settings.mode is ZenohMode.CLIENT and settings.listen == ()
+    view = settings.to_dict()
+    assert view["user"] == "controller" and "s3cret" not in json.dumps(view)
+    config = zenoh_config(settings)
+    assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "controller"
+    with pytest.raises(ValueError, match=r"^mode 'peer' with Zenoh credentials"):
+        resolve_settings(mode="peer", env=CREDENTIALS_ENV)
+
+
+def test_router_config_file_is_the_base_and_listen_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "router.json5"
+    path.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7601"] }, adminspace: { enabled: false } }\n')
+    from_file = RouterSettings.from_cli(None, path)
+    assert listen_endpoints(router_config(from_file)) == ["tcp/127.0.0.1:7601"]
+    assert from_file.to_dict() == {"mode": "router", "listen": [], "config_file": str(path)}
+    overridden = RouterSettings.from_cli(["tcp/127.0.0.1:7602"], path)
+    assert listen_endpoints(router_config(overridden)) == ["tcp/127.0.0.1:7602"]
+    assert json.loads(router_config(overridden).get_json("mode")) == "router"
+    with pytest.raises(ValueError, match=r"^config_file"):
+        RouterSettings.from_cli(None, tmp_path / "missing.json5")
+    (tmp_path / "bad.json5").write_text("{ this is not json5")
+    with pytest.raises(ValueError, match=r"^config_file"):
+        router_config(RouterSettings.from_cli(None, tmp_path / "bad.json5"))
