@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
@@ -9,7 +10,9 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from protocols import ControlWord, DriveState, StatusWord
+from protocols import Axis, ControlWord, DriveFeedback, DriveState, HealthFrame, HealthStatus, StatusWord
+from protocols.bus import InprocBus, InprocNetwork
+from protocols.node import StopFlag
 from services.bridge.endpoint import (
     CommandMode,
     DriveDemand,
@@ -26,6 +29,7 @@ from services.bridge.linudp import (
     Request,
     Response,
 )
+from services.bridge.node import BridgeNodeConfig, run
 
 Handler = Callable[[Request, tuple[str, int], socket.socket], None]
 
@@ -280,3 +284,54 @@ def test_demands_beyond_the_linudp_range_are_saturated_not_sent_wrapped(drives) 
     assert motion is not None and motion.int16_parameter(0) == -(2**15)
     assert drive.requests[1].control_word == 0x000F
     assert ep.counters()["saturated"] == 1 and ep.counters()["unmapped"] == 1
+
+
+# --- node: a drive slower than Ts ----------------------------------------------------------------
+
+
+def test_node_warns_and_reports_when_the_drive_is_slower_than_ts(drives, caplog) -> None:
+    def slow(request: Request, addr: tuple[str, int], sock: socket.socket) -> None:
+        time.sleep(0.003)  # answers in ~3 ms, the bridge asks for Ts = 1 ms
+        echoing_drive(request, addr, sock)
+
+    drive = drives(slow)
+    network = InprocNetwork()
+    bridge_bus, probe = InprocBus(network=network), InprocBus(network=network)
+    link = LinUdpLinkConfig(
+        "127.0.0.1", drive_port=drive.port, master_host="127.0.0.1", master_port=0, timeout_s=0.02
+    )
+    config = BridgeNodeConfig(endpoint=LinUdpEndpointConfig(link), period_s=0.001)
+    health_inbox = probe.inbox([probe.keys.health(config.service)])
+    feedback_inbox = probe.inbox([probe.keys.feedback(Axis.A)])
+    stop = StopFlag()
+    thread = threading.Thread(
+        target=run,
+        args=(config,),
+        kwargs={"bus": bridge_bus, "stop": stop, "install_signals": False, "health_period_s": 0.05},
+    )
+    with caplog.at_level(logging.WARNING, logger="services.bridge.node"):
+        thread.start()
+        try:
+            frame = None
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                message = health_inbox.recv(0.2)
+                if message is None:
+                    continue
+                frame = HealthFrame.decode(message.payload)
+                if frame.figures.get("too_slow") == 1.0:
+                    break
+            assert frame is not None and frame.figures.get("too_slow") == 1.0
+            assert frame.status == HealthStatus.UNSTABLE
+            assert frame.figures["round_trip_p50_us"] > 1000.0
+            assert frame.figures["period_mean_us"] > 2000.0  # the achieved cycle, not the requested one
+            assert frame.figures["requested_period_us"] == pytest.approx(1000.0)
+            seqs = []
+            while (message := feedback_inbox.recv(0)) is not None:
+                seqs.append(DriveFeedback.decode(message.payload).seq)
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        finally:
+            stop.set()
+            thread.join(timeout=5)
+    assert not thread.is_alive()
+    assert any("slower than the requested Ts" in record.getMessage() for record in caplog.records)

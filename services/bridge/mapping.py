@@ -51,6 +51,8 @@ STATUS_WORD_BITS: tuple[tuple[StatusWord, LinMotStatusWord], ...] = (
     (StatusWord.HOMED, LinMotStatusWord.HOMED),
     (StatusWord.FATAL_ERROR, LinMotStatusWord.FATAL_ERROR),
     (StatusWord.MOTION_ACTIVE, LinMotStatusWord.MOTION_ACTIVE),
+    (StatusWord.RANGE_INDICATOR_1, LinMotStatusWord.RANGE_INDICATOR_1),
+    (StatusWord.RANGE_INDICATOR_2, LinMotStatusWord.RANGE_INDICATOR_2),
 )
 
 # LinMot main states without a DriveState member, mapped to the nearest one.
@@ -87,8 +89,7 @@ def control_word_from_linudp(control_word: int) -> int:
 
 
 def status_word_from_linudp(status_word: int) -> int:
-    """LinMot status word -> ``protocols.StatusWord``; range-indicator bits 14-15 are dropped."""
-    status_word &= ~int(LinMotStatusWord.RANGE_INDICATOR_1 | LinMotStatusWord.RANGE_INDICATOR_2)
+    """LinMot status word -> ``protocols.StatusWord``."""
     return _translate(status_word, _reverse(STATUS_WORD_BITS), "LinUDP status word")
 
 
