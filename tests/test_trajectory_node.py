@@ -29,8 +29,9 @@ from protocols.frames import (
 )
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
-from services.rc_trajectory.node import TrajectoryNodeConfig, read_via_points, run
+from services.rc_trajectory.node import TrajectoryNodeConfig, run
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
+from services.rc_trajectory.viapoints import load_via_points
 
 KEYS = RigKeys("bench")
 WAIT_S = 5.0
@@ -235,19 +236,19 @@ def test_a_fault_latched_before_the_drive_operated_is_not_divergence(network: In
 def test_via_point_files(tmp_path: Path) -> None:
     csv = tmp_path / "via.csv"
     csv.write_text("position_m\n0.01\n0.05\n0.09\n0.05\n")
-    assert read_via_points(csv) == (0.01, 0.05, 0.09, 0.05)
+    assert load_via_points(csv) == (0.01, 0.05, 0.09, 0.05)
     row = tmp_path / "row.csv"
     row.write_text("0.01, 0.02, 0.03\n")
-    assert read_via_points(row) == (0.01, 0.02, 0.03)
+    assert load_via_points(row) == (0.01, 0.02, 0.03)
     toml = tmp_path / "via.toml"
     toml.write_text("[trajectory]\nvia_points_m = [0.02, 0.04, 0.06]\n")
-    assert read_via_points(toml) == (0.02, 0.04, 0.06)
+    assert load_via_points(toml) == (0.02, 0.04, 0.06)
     bad = tmp_path / "bad.csv"
     bad.write_text("0.01\nabc\n")
     with pytest.raises(ValueError, match="line 2"):
-        read_via_points(bad)
+        load_via_points(bad)
     with pytest.raises(ValueError, match="does not exist"):
-        read_via_points(tmp_path / "none.csv")
+        load_via_points(tmp_path / "none.csv")
 
 
 def rc_hil(*args: str) -> subprocess.CompletedProcess[str]:
@@ -287,8 +288,11 @@ def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None
 def test_bad_options_are_rejected_naming_the_parameter() -> None:
     result = rc_hil("--degree", "4", "--check-config")
     assert result.returncode != 0 and "degree" in result.stderr
-    result = rc_hil("--r", "30", "--check-config")
+    result = rc_hil("--fir-half-length", "30", "--check-config")
     assert result.returncode != 0 and "r + m" in result.stderr
+    result = rc_hil("--rc-start", "2", "--r", "3", "--check-config")  # the launcher's spellings
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["streamer"]["rc_start_cycle"] == 2
     assert "--rc-start-cycle" in rc_hil("--help").stdout
 
 

@@ -17,8 +17,9 @@ from protocols.node import (
     ZenohModeOption,
     print_config,
 )
-from services.rc_trajectory.node import TrajectoryNodeConfig, main, read_via_points, stroke_check
-from services.rc_trajectory.streamer import StreamerConfig, default_via_points
+from services.rc_trajectory.node import TrajectoryNodeConfig, main, stroke_check
+from services.rc_trajectory.streamer import StreamerConfig
+from services.rc_trajectory.viapoints import default_via_points, load_via_points
 
 
 def trajectory(
@@ -33,9 +34,11 @@ def trajectory(
     knot_span: Annotated[float, typer.Option("--knot-span", help="Knot span T [s].")] = 0.25,
     ts: Annotated[float, typer.Option("--ts", help="Sample period Ts [s].")] = 5e-4,
     gain: Annotated[float, typer.Option("--gain", help="RC gain Kp (eq. 8).")] = 1.0,
-    r: Annotated[int, typer.Option("--r", help="FIR interpolator half-length r (eq. 6).")] = 4,
+    r: Annotated[
+        int, typer.Option("--r", "--fir-half-length", help="FIR interpolator half-length r (eq. 6).")
+    ] = 4,
     rc_start_cycle: Annotated[
-        int, typer.Option("--rc-start-cycle", help="Cycle at which RC switches on (paper: 15).")
+        int, typer.Option("--rc-start-cycle", "--rc-start", help="Cycle at which RC switches on (paper: 15).")
     ] = 15,
     no_rc: Annotated[bool, typer.Option("--no-rc", help="Never switch RC on (plain B-spline).")] = False,
     divergence_bound: Annotated[
@@ -70,7 +73,7 @@ def trajectory(
     """RC-trajectory streamer: B-spline set-points for motor A, control points learned every period."""
     try:
         stroke = (stroke_min, stroke_max)
-        via = read_via_points(via_points) if via_points is not None else default_via_points(via_count, stroke)
+        via = load_via_points(via_points) if via_points is not None else default_via_points(via_count, stroke)
         stroke_check(via, stroke)
         config = TrajectoryNodeConfig(
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),

@@ -18,7 +18,6 @@ import json
 import logging
 import math
 import os
-import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -45,47 +44,14 @@ from services.rc_trajectory.streamer import (
     StreamerConfig,
     TrajectoryStreamer,
     default_via_points,
-    via_points_tuple,
 )
 
-__all__ = ["TrajectoryNodeConfig", "main", "read_via_points", "run"]
+__all__ = ["TrajectoryNodeConfig", "main", "run"]
 
 _log = logging.getLogger("rc_hil.trajectory")
 
 SERVICE = "trajectory"
 _COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
-
-
-def read_via_points(path: str | Path) -> tuple[float, ...]:
-    """Via-points in metres from a file.
-
-    * ``.toml``: ``via_points_m = [...]`` at the top level or in a ``[trajectory]`` table;
-    * otherwise CSV/text: numbers separated by commas or new lines; a first line that is not a number
-      (a header such as ``position_m``) is skipped.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"via_points file {path} does not exist")
-    if path.suffix == ".toml":
-        with path.open("rb") as handle:
-            document = tomllib.load(handle)
-        table = document.get("trajectory", document)
-        if "via_points_m" not in table:
-            raise ValueError(f"via_points file {path}: no via_points_m array (top level or [trajectory])")
-        return via_points_tuple(table["via_points_m"])
-    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    values: list[float] = []
-    for number, line in enumerate(lines):
-        for cell in (c.strip() for c in line.split(",") if c.strip()):
-            try:
-                values.append(float(cell))
-            except ValueError:
-                if number == 0:
-                    break  # header line
-                raise ValueError(
-                    f"via_points file {path}, line {number + 1}: {cell!r} is not a number"
-                ) from None
-    return via_points_tuple(values)
 
 
 @dataclass(frozen=True)
