@@ -51,7 +51,6 @@ does not change the fixed point, which the internal model of eq. (8) drives to z
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
@@ -688,16 +687,3 @@ def smallest_r(
         if value <= tolerance:
             return r
     raise ValueError(f"tolerance {tolerance} not reached with r <= r_max = {r_max}")
-
-
-def apply_fir_periodic(errors: Sequence[float] | npt.ArrayLike, h: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Circular convolution :math:`\\tilde p_i = \\sum_{k=-r}^{r} h(k)\\, \\tilde q_{(i-k) \\bmod n}`."""
-    e = as_finite_vector(errors, "errors")
-    taps = as_finite_vector(h, "h")
-    if taps.size % 2 == 0:
-        raise ValueError(f"h must have odd length 2r + 1, got {taps.size}")
-    r = taps.size // 2
-    out = np.zeros_like(e)
-    for j, k in enumerate(range(-r, r + 1)):
-        out += taps[j] * np.roll(e, k)
-    return out
