@@ -81,7 +81,7 @@ def _answer(bus: ZenohBus, stop: threading.Event) -> None:
         inbox.close()
 
 
-def zenoh_run(mode: str, seconds: float) -> dict[str, Any]:
+def zenoh_run(mode: str, seconds: float, config: str | None = None) -> dict[str, Any]:
     """Run ``rc-hil emulator --mode MODE`` for ``seconds`` of samples against this process's answers."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_router(RouterSettings((endpoint,)))
@@ -92,6 +92,8 @@ def zenoh_run(mode: str, seconds: float) -> dict[str, Any]:
             thread.start()
             samples = round(seconds / 500e-6)
             args = ["--connect", endpoint, "--mode", mode, "--samples", str(samples)]
+            if config is not None:
+                args += ["--config", config]
             started = time.monotonic()
             result = subprocess.run(
                 [sys.executable, "-m", "services.cli", "emulator", *args],
@@ -116,11 +118,15 @@ def main() -> None:
     parser.add_argument(
         "--seconds", type=float, default=5.0, help="Duration of each Zenoh run (sample time)."
     )
+    parser.add_argument("--config", default=None, help="Emulator TOML passed to rc-hil emulator --config.")
     args = parser.parse_args()
+    with open("/proc/loadavg") as handle:
+        load = handle.read().split()[:3]
     report = {
+        "load_average_1_5_15": load,
         "step_cost_us": {str(n): round(step_cost_us(n), 1) for n in (5, 10, 20)},
-        "realtime": zenoh_run("realtime", args.seconds),
-        "lockstep": zenoh_run("lockstep", args.seconds),
+        "realtime": zenoh_run("realtime", args.seconds, args.config),
+        "lockstep": zenoh_run("lockstep", args.seconds, args.config),
     }
     print(json.dumps(report, indent=2, sort_keys=True))
 
