@@ -92,7 +92,7 @@ def synthetic_stream(
         if k % health_every == 0:
             for service in SERVICES:
                 counters = {"frames_in": k, "frames_out": k, "samples": k, "late_a": 0, "missed_a": 0}
-                figures = {"latency_us_p50": 120.0, "latency_us_p99": 400.0, "latency_us_max": 900.0}
+                figures = {"latency_p50_us": 120.0, "latency_p99_us": 400.0, "latency_max_us": 900.0}
                 frames.append(
                     (KEYS.health(service), HealthFrame(service, 1, t_ns, "running", counters, figures))
                 )

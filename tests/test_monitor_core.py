@@ -391,7 +391,7 @@ def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
     emulator = health(
         "emulator",
         {"samples": 200, "late_a": 2, "late_b": 1, "missed_a": 0, "missed_b": 4},
-        {"latency_us_p50": 120.0, "latency_us_p99": 480.5, "latency_us_max": 900.0},
+        {"latency_p50_us": 120.0, "latency_p99_us": 480.5, "latency_max_us": 900.0},
     )
     core.step(KEYS.health("emulator"), emulator.encode(), 0)
     core.step(KEYS.health("controller"), health("controller", {"stale_setpoints": 3}, {}).encode(), 0)

@@ -15,6 +15,7 @@ import warnings
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rerun as rr
 
@@ -28,6 +29,7 @@ from services.monitor.node import MonitorNodeConfig, run
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
+TRACE_FIELDS = {"sample", "setpoint_m", "position_m", "knot_cycle", "knot_index", "knot_error_m"}
 REQUIRED_KEYS = {
     "config",
     "services",
@@ -114,6 +116,16 @@ def test_node_records_everything_and_writes_the_summary(tmp_path: Path) -> None:
     assert summary["rejected_frames"] == 0
     assert summary["services"]["monitor"]["pid"] == os.getpid()
     assert summary["recordings"] == ["recording.rrd"]
+    # trace.npz carries the fields of the launcher's RunTrace (docs/architecture.md).
+    with np.load(tmp_path / summary["trace"]) as trace:
+        assert set(trace.files) == TRACE_FIELDS
+        expected = [k for k in range(1, 2000) if k not in (500, 501)]
+        assert trace["sample"].tolist() == expected
+        np.testing.assert_allclose(trace["setpoint_m"], np.array(expected) * 1e-6, rtol=0, atol=1e-18)
+        np.testing.assert_allclose(trace["position_m"], np.array(expected) * 1e-6, rtol=0, atol=1e-18)
+        assert trace["knot_index"].tolist() == [(k // 20) % 20 for k in range(0, 2000, 20)]
+        assert trace["knot_cycle"].tolist() == [k // 400 for k in range(0, 2000, 20)]
+        assert trace["knot_error_m"].shape == (100,)
     rows = rows_in(tmp_path / "recording.rrd")
     assert rows["axis_A/feedback/position_m"] == 1998
     assert rows["axis_A/setpoint/position_m"] == 2000

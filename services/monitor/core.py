@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import re
+from array import array
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from protocols import (
+    Axis,
     CycleFrame,
     DriveCommand,
     DriveFeedback,
@@ -72,7 +74,7 @@ __all__ = [
 # HealthFrame names the summary's ``timing`` section is read from (the emulator's health frame). A
 # total counter (``late_commands``) wins; otherwise the per-drive counters (``late_a`` + ``late_b``) add up.
 TIMING_COUNTERS = {"samples": "samples", "late_commands": "late", "missed_commands": "missed"}
-TIMING_FIGURES = {"p50": "latency_us_p50", "p99": "latency_us_p99", "max": "latency_us_max"}
+TIMING_FIGURES = {"p50": "latency_p50_us", "p99": "latency_p99_us", "max": "latency_max_us"}
 
 # Keys that fail to parse are counted one by one up to this many, then under one overflow name, so a
 # fuzzer spraying random keys cannot grow the monitor's memory without bound.
@@ -511,6 +513,12 @@ class MonitorConfig:
         Service whose health frame supplies the summary's ``timing`` section (the emulator).
     knots_per_cycle
         Via-points n per trajectory period, if known: exact knot gap counting from the first cycle on.
+    trace_axis
+        Axis whose set-point, position and knot errors are kept for :meth:`MonitorCore.trace_arrays`
+        (``None``: no trace).
+    trace_max_samples
+        Samples kept in the trace at most (24 bytes each; the default is 20 min at 2 kHz), so memory stays
+        bounded on a long soak; the recording always has everything.
     """
 
     rig: str = "bench"
@@ -521,6 +529,8 @@ class MonitorConfig:
     max_jump: int = _DEFAULT_MAX_JUMP
     timing_service: str = "emulator"
     knots_per_cycle: int | None = None
+    trace_axis: str | None = "A"
+    trace_max_samples: int = 2_400_000
 
     def __post_init__(self) -> None:
         if isinstance(self.period_ns, bool) or not isinstance(self.period_ns, int) or self.period_ns <= 0:
@@ -529,6 +539,10 @@ class MonitorConfig:
         n = self.knots_per_cycle
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise ValueError(f"knots_per_cycle must be an integer >= 1 or None, got {n!r}")
+        if self.trace_axis is not None:
+            Axis(self.trace_axis)  # ValueError names the bad value
+        if isinstance(self.trace_max_samples, bool) or self.trace_max_samples < 0:
+            raise ValueError(f"trace_max_samples must be >= 0, got {self.trace_max_samples!r}")
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for ``--check-config`` and ``summary.json``."""
@@ -541,6 +555,8 @@ class MonitorConfig:
             "max_jump": self.max_jump,
             "timing_service": self.timing_service,
             "knots_per_cycle": self.knots_per_cycle,
+            "trace_axis": self.trace_axis,
+            "trace_max_samples": self.trace_max_samples,
         }
 
 
@@ -632,6 +648,13 @@ class MonitorCore:
         self._pending_setpoint: dict[str, dict[int, float]] = {}
         self._pending_position: dict[str, dict[int, float]] = {}
         self._tracking: dict[str, SeriesGroup] = {}
+        axis = self.config.trace_axis
+        self._trace_prefix = None if axis is None else f"axis_{Axis(axis).value}"
+        self._trace_sample = array("q")
+        self._trace_setpoint = array("d")
+        self._trace_position = array("d")
+        self._trace_knot = (array("q"), array("q"), array("d"))
+        self.trace_truncated = False
         self._next_self_report_ns: int | None = None
         self._events = self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
         self._monitor = self.batcher.group(
@@ -782,7 +805,15 @@ class MonitorCore:
         setpoints = self._pending_setpoint[prefix]
         positions = self._pending_position[prefix]
         if sample in setpoints and sample in positions:
-            self._tracking[prefix].append((sample, setpoints.pop(sample) - positions.pop(sample)))
+            reference, measured = setpoints.pop(sample), positions.pop(sample)
+            self._tracking[prefix].append((sample, reference - measured))
+            if prefix == self._trace_prefix:
+                if len(self._trace_sample) < self.config.trace_max_samples:
+                    self._trace_sample.append(sample)
+                    self._trace_setpoint.append(reference)
+                    self._trace_position.append(measured)
+                else:
+                    self.trace_truncated = True
 
     # ----------------------------------------------------------------------------------------- handlers
     def _on_feedback(self, key: str, route: _Route, frame: DriveFeedback) -> None:
@@ -854,6 +885,11 @@ class MonitorCore:
             return
         sample, cycle = frame.sample, frame.cycle
         route.groups["main"].append((sample, cycle, frame.error_m, frame.target_m, frame.measured_m))
+        if route.prefix == self._trace_prefix:
+            cycles, knots, errors = self._trace_knot
+            cycles.append(cycle)
+            knots.append(frame.knot)
+            errors.append(frame.error_m)
         group = self._indexed(route, "knot_error", frame.knot)
         if group is not None:
             group.append((sample, cycle, frame.error_m))
@@ -911,6 +947,27 @@ class MonitorCore:
     def _self_report(self) -> None:
         acc = self.accounting
         self._monitor.append((self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total))
+
+    # ----------------------------------------------------------------------------------------- trace
+    def trace_arrays(self) -> dict[str, np.ndarray]:
+        """The trace axis's signals for the run plots (``trace.npz``, fields of the launcher's RunTrace).
+
+        Returns
+        -------
+        dict
+            ``sample`` ``(k,)`` int64, ``setpoint_m`` and ``position_m`` ``(k,)`` float64 for every sample
+            whose set-point and measured position both arrived; ``knot_cycle``, ``knot_index`` ``(j,)``
+            int64 and ``knot_error_m`` ``(j,)`` float64 (q̃_i = q*_i − q_i) for every accepted knot frame.
+        """
+        cycles, knots, errors = self._trace_knot
+        return {
+            "sample": np.frombuffer(self._trace_sample, dtype=np.int64).copy(),
+            "setpoint_m": np.frombuffer(self._trace_setpoint, dtype=np.float64).copy(),
+            "position_m": np.frombuffer(self._trace_position, dtype=np.float64).copy(),
+            "knot_cycle": np.frombuffer(cycles, dtype=np.int64).copy(),
+            "knot_index": np.frombuffer(knots, dtype=np.int64).copy(),
+            "knot_error_m": np.frombuffer(errors, dtype=np.float64).copy(),
+        }
 
     # ----------------------------------------------------------------------------------------- summary
     def counters(self) -> dict[str, int]:
@@ -991,7 +1048,7 @@ def build_summary(
     timing_service
         Service whose health supplies ``timing``: counters ``samples``, ``late_commands`` (or the
         per-drive ``late_a``, ``late_b``, ... added up), ``missed_commands`` (or ``missed_a``, ...)
-        and figures ``latency_us_p50``, ``latency_us_p99``, ``latency_us_max`` (``None`` where
+        and figures ``latency_p50_us``, ``latency_p99_us``, ``latency_max_us`` (``None`` where
         that service did not report them, e.g. a real drive without the emulator).
     monitor_entry
         The monitor's own ``services`` entry (``pid`` and counters), if any.

@@ -23,6 +23,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from protocols.bus import Bus
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from protocols.zenoh_bus import ZenohBus
@@ -41,6 +43,7 @@ __all__ = ["SERVICE", "MonitorNodeConfig", "ViewerMode", "main", "run"]
 
 SERVICE = "monitor"
 SUMMARY_NAME = "summary.json"
+TRACE_NAME = "trace.npz"
 _log = logging.getLogger("rc_hil.monitor")
 _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
 # After a stop request, frames already queued are still taken for at most this long.
@@ -129,6 +132,13 @@ class MonitorNodeConfig:
 def _write_json_atomically(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _write_trace(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``trace.npz`` for the run plots; written to a temporary name first so a reader never sees half."""
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
 
 
@@ -223,6 +233,7 @@ def run(
     finally:
         if owned:
             bus.close()
+    _write_trace(out_dir / TRACE_NAME, core.trace_arrays())
     summary = core.summary(
         {**config.run_config, "monitor": config.to_dict()},
         monitor_pid=os.getpid(),
@@ -231,6 +242,8 @@ def run(
         recordings=[p.name for p in recording_paths(out_dir)],
         monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
         stop_reason=stop_reason,
+        trace=TRACE_NAME,
+        trace_truncated=core.trace_truncated,
     )
     _write_json_atomically(out_dir / SUMMARY_NAME, summary)
     _log.info("summary written to %s", out_dir / SUMMARY_NAME)
