@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner, Result
 
 from protocols.bus import InprocBus, InprocNetwork, StreamClass
 from protocols.frames import (
@@ -29,6 +30,7 @@ from protocols.frames import (
 )
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
+from services.cli import app as cli_app
 from services.rc_trajectory.node import TrajectoryNodeConfig, run
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 from services.rc_trajectory.viapoints import load_via_points
@@ -251,13 +253,9 @@ def test_via_point_files(tmp_path: Path) -> None:
         load_via_points(tmp_path / "none.csv")
 
 
-def rc_hil(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", "trajectory", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def rc_hil(*args: str) -> Result:
+    """``rc-hil trajectory ARGS`` in-process (the console command itself is tested in test_package)."""
+    return CliRunner().invoke(cli_app, ["trajectory", *args])
 
 
 def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:
@@ -277,7 +275,7 @@ def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None
         "--via-points", str(via), "--degree", "5", "--r", "3", "--knot-span", "0.25",
         "--frequency-response", str(response), "--check-config",
     )  # fmt: skip
-    assert result.returncode == 0, result.stderr
+    assert result.exit_code == 0, result.output
     config = json.loads(result.stdout)
     assert config["streamer"]["via_points_m"] == [0.02, 0.04, 0.08, 0.06, 0.03, 0.05, 0.07, 0.01]
     assert config["streamer"]["samples_per_knot"] == 500
@@ -287,11 +285,11 @@ def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None
 
 def test_bad_options_are_rejected_naming_the_parameter() -> None:
     result = rc_hil("--degree", "4", "--check-config")
-    assert result.returncode != 0 and "degree" in result.stderr
+    assert result.exit_code != 0 and "degree" in result.output
     result = rc_hil("--fir-half-length", "30", "--check-config")
-    assert result.returncode != 0 and "r + m" in result.stderr
+    assert result.exit_code != 0 and "r + m" in result.output
     result = rc_hil("--rc-start", "2", "--r", "3", "--check-config")  # the launcher's spellings
-    assert result.returncode == 0, result.stderr
+    assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["streamer"]["rc_start_cycle"] == 2
     assert "--rc-start-cycle" in rc_hil("--help").stdout
 
