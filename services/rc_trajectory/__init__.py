@@ -17,3 +17,6 @@ from services.rc_trajectory.repetitive import stability_from_response as stabili
 from services.rc_trajectory.repetitive import (
     stability_from_transfer_function as stability_from_transfer_function,
 )
+from services.rc_trajectory.streamer import StreamerConfig as StreamerConfig
+from services.rc_trajectory.streamer import TrajectoryStreamer as TrajectoryStreamer
+from services.rc_trajectory.streamer import default_via_points as default_via_points
