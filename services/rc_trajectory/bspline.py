@@ -643,8 +643,8 @@ class FirApproximation:
 def fir_approximation_error(degree: int, r: int) -> FirApproximation:
     """Error of :func:`interpolation_fir` with half-length ``r`` against the exact interpolation.
 
-    Computed on bi-infinite sequences (the limit of large n; for finite periodic n the tails wrap and the
-    error is no larger for ``2r + 1 <= n``).
+    Computed on bi-infinite sequences (the limit of large n).  The periodic circulants of eq. (3) gave the
+    same via-point error wherever checked (n = 9 ... 96, the tests compare n = 96 with dense matrices).
     """
     p = check_degree(degree, odd=True)
     r = check_positive_int(r, "r", minimum=0)
