@@ -24,7 +24,7 @@ BRIDGE = [sys.executable, "-m", "services.cli", "bridge", "linudp"]
 
 
 def test_check_config_prints_the_effective_configuration() -> None:
-    args = [*BRIDGE, "--drive-address", "192.0.2.7", "--mode", "position-stream", "--ts-us", "1000"]
+    args = [*BRIDGE, "--drive-address", "192.0.2.7", "--command-mode", "position-stream", "--ts-us", "1000"]
     result = subprocess.run([*args, "--check-config"], capture_output=True, text=True, timeout=60, check=True)
     config = json.loads(result.stdout)
     assert config["service"] == "bridge-a"
@@ -41,7 +41,7 @@ def test_check_config_prints_the_effective_configuration() -> None:
 
 @pytest.mark.parametrize(
     ("flag", "value", "message"),
-    [("--mode", "torque", "torque"), ("--demand-current-channel", "5", "demand_current_channel")],
+    [("--command-mode", "torque", "torque"), ("--demand-current-channel", "5", "demand_current_channel")],
 )
 def test_bad_options_are_named(flag: str, value: str, message: str) -> None:
     args = [*BRIDGE, "--drive-address", "127.0.0.1", flag, value, "--check-config"]

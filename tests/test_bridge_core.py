@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
 from protocols import ControlWord, DriveCommand, DriveState, ErrorCode, StatusWord
@@ -103,3 +106,14 @@ def test_drive_that_stops_answering_is_reported_and_latched() -> None:
 def test_config_validation() -> None:
     with pytest.raises(ValueError, match="lost_after_samples"):
         BridgeConfig(lost_after_samples=0)
+
+
+def test_bridge_cores_and_the_face_do_not_import_zenoh() -> None:
+    code = (
+        "import sys, services.bridge.core, services.bridge.endpoint, services.bridge.linudp, "
+        "services.bridge.mapping, plant_emulator.linudp_face; print('zenoh' in sys.modules)"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert result.stdout.strip() == "False"

@@ -52,7 +52,9 @@ def linudp(
     timeout_us: Annotated[
         float | None, typer.Option("--timeout-us", help="Per-cycle reply timeout (default: Ts).")
     ] = None,
-    mode: Annotated[str, typer.Option("--mode", help="current or position-stream.")] = "current",
+    command_mode: Annotated[
+        str, typer.Option("--command-mode", help="current or position-stream (how the loop closes).")
+    ] = "current",
     metres_per_count: Annotated[
         float, typer.Option("--metres-per-count", help="Encoder count of position_counts, in m.")
     ] = 1e-6,
@@ -78,7 +80,7 @@ def linudp(
 ) -> None:
     """Bridge one axis to a LinMot drive over LinUDP V2."""
     try:
-        command_mode = CommandMode(mode)
+        mode = CommandMode(command_mode)
         link = LinUdpLinkConfig(
             drive_host=drive_address,
             drive_port=drive_port,
@@ -89,13 +91,13 @@ def linudp(
         config = BridgeNodeConfig(
             endpoint=LinUdpEndpointConfig(
                 link=link,
-                mode=command_mode,
+                mode=mode,
                 metres_per_count=metres_per_count,
                 current_command_id=_command_id(current_command_id),
                 demand_current_channel=demand_current_channel,
             ),
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
-            bridge=BridgeConfig(command_mode, command_timeout_samples, lost_after_samples),
+            bridge=BridgeConfig(mode, command_timeout_samples, lost_after_samples),
             axis=Axis(axis.upper()),
             period_s=ts_us * 1e-6,
         )
