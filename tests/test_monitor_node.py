@@ -256,3 +256,71 @@ def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Pat
     rows = rows_in(tmp_path / "run" / "recording.rrd")
     assert rows["axis_A/feedback/position_m"] == 2997
     assert rows["axis_B/command/demand_current_ma"] == 3000
+
+
+def _start_monitor(out_dir: Path, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
+    argv = [sys.executable, "-m", "services.cli", "monitor", "--out", str(out_dir), "--connect", endpoint]
+    with log.open("ab") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(
+            [*argv, "--grpc-port", str(free_port())], stdout=out, stderr=subprocess.STDOUT
+        )
+
+
+def _wait_alive(bus: ZenohBus, process: subprocess.Popen[bytes], log: Path) -> None:
+    deadline = time.monotonic() + 30
+    while "monitor" not in bus.alive_services(timeout_s=0.5):
+        assert process.poll() is None, log.read_text()
+        assert time.monotonic() < deadline, "monitor never became alive"
+
+
+@pytest.mark.multiprocess
+def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_recording(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    run_dir, log = tmp_path / "run", tmp_path / "monitor.log"
+    first = _start_monitor(run_dir, endpoint, log)
+    second = None
+    bus = None
+    try:
+        bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
+        _wait_alive(bus, first, log)
+        publishers = {}
+
+        def publish(samples: range) -> None:
+            for k in samples:
+                for key, payload in loop_frames(k):
+                    if key not in publishers:
+                        publishers[key] = bus.publisher(key, stream_class_of(key))
+                    publishers[key].put(payload)
+                if k % 20 == 0:
+                    time.sleep(0.001)
+
+        publish(range(2000))
+        time.sleep(1.5)  # the monitor's on-disk file may trail by up to a second: this is that promise
+        first.kill()
+        first.wait(timeout=10)
+        rows = rows_in(run_dir / "recording.rrd")
+        assert rows["axis_A/feedback/position_m"] == 2000
+        second = _start_monitor(run_dir, endpoint, log)
+        _wait_alive(bus, second, log)
+        publish(range(2000, 3000))
+        assert _stop(second) == 0, log.read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        _stop(first)
+        if second is not None:
+            _stop(second)
+        _stop(router)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["recordings"] == ["recording.rrd", "recording-2.rrd"]
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")  # the killed monitor's file
+        (first_entry,) = rr.chunk.RrdReader(run_dir / "recording.rrd").recordings()
+    assert summary["recording_id"] == first_entry.recording_id
+    assert rows_in(run_dir / "recording-2.rrd")["axis_A/feedback/position_m"] == 1000
+    assert summary["streams"][KEYS.feedback(Axis.A)] == {"received": 1000, "gaps": 0}

@@ -248,8 +248,12 @@ def run(
     _write_json_atomically(out_dir / SUMMARY_NAME, summary)
     _log.info("summary written to %s", out_dir / SUMMARY_NAME)
     if viewer is not None:
-        # The native viewer is the user's window onto the run: it keeps what it received and stays open.
-        _log.info("native viewer (pid %d) left open", viewer.pid)
+        code = viewer.poll()
+        if code is None:
+            # The native viewer is the user's window onto the run: it keeps what it received, stays open.
+            _log.info("native viewer (pid %d) left open", viewer.pid)
+        else:
+            _log.warning("native viewer exited early with code %d (no display?)", code)
     return 0
 
 
