@@ -54,7 +54,7 @@ QOS_CHOICES: dict[str, QosSettings] = {
     "REAL_TIME, BLOCK, express (chosen)": DEFAULT_QOS[StreamClass.CONTROL],
 }
 MONITOR_CHOICES: dict[str, QosSettings] = {
-    "monitor DATA_LOW, DROP": QosSettings(P.DATA_LOW, CC.DROP, express=False),
+    "monitor DATA_LOW, DROP": QosSettings(P.DATA_LOW, CC.DROP, express=True),
     "monitor DATA_LOW, BLOCK (chosen)": DEFAULT_QOS[StreamClass.MONITOR],
 }
 
@@ -107,10 +107,10 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def pong(endpoint: str, qos_name: str) -> None:
+def pong(endpoint: str, qos_name: str, mode: str) -> None:
     """Child: answer every command with a feedback frame on the same QoS; count knot frames."""
     qos = {StreamClass.CONTROL: QOS_CHOICES[qos_name], StreamClass.MONITOR: DEFAULT_QOS[StreamClass.MONITOR]}
-    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer"), "bench", qos)
+    bus = ZenohBus.open(resolve_settings([endpoint], None, mode, env={}), "bench", qos)
     try:
         keys = bus.keys
         commands = bus.inbox([keys.command(Axis.A)])
@@ -143,7 +143,7 @@ def flood(endpoint: str, monitor_name: str, rate_hz: int) -> None:
         StreamClass.CONTROL: DEFAULT_QOS[StreamClass.CONTROL],
         StreamClass.MONITOR: MONITOR_CHOICES[monitor_name],
     }
-    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer"), "bench", qos)
+    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer", env={}), "bench", qos)
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     sent = 0
@@ -167,11 +167,14 @@ def flood(endpoint: str, monitor_name: str, rate_hz: int) -> None:
 END_SEQ = 0xFFFF_FFFF
 
 
-def ping_pong(endpoint: str, qos_name: str, monitor_name: str | None, n: int, rate_hz: int) -> str:
-    child = subprocess.Popen([sys.executable, __file__, "--pong", endpoint, qos_name])
+def ping_pong(
+    endpoint: str, qos_name: str, monitor_name: str | None, n: int, rate_hz: int, mode: str
+) -> tuple[float, float, int, str]:
+    """One run: (p50 us, p99 us, lost round trips, knot delivery text)."""
+    child = subprocess.Popen([sys.executable, __file__, "--pong", endpoint, qos_name, mode])
     flooder = None
     bus = ZenohBus.open(
-        resolve_settings([endpoint], None, "peer"),
+        resolve_settings([endpoint], None, mode, env={}),
         "bench",
         {**DEFAULT_QOS, StreamClass.CONTROL: QOS_CHOICES[qos_name]},
     )
@@ -234,36 +237,70 @@ def ping_pong(endpoint: str, qos_name: str, monitor_name: str | None, n: int, ra
                     proc.kill()
                     proc.wait()
     q = statistics.quantiles(rtts, n=100)
-    flood_text = f", knots {received_knots}/{sent_knots} arrived" if monitor_name else ""
-    return f"p50 {q[49]:7.1f} us  p99 {q[98]:7.1f} us  lost {lost}{flood_text}"
+    flood_text = f"{received_knots}/{sent_knots}" if monitor_name else ""
+    return q[49], q[98], lost, flood_text
 
 
-def bench_zenoh(n: int, rate_hz: int) -> None:
+RUNS: list[tuple[str, str, str | None, str]] = [
+    # (label, control QoS, monitor QoS of a concurrent knot flood or None, session mode)
+    ("control zenoh-default, peer", "zenoh-default (DATA, DROP, batched)", None, "peer"),
+    ("control REAL_TIME BLOCK batched, peer", "REAL_TIME, BLOCK, batched", None, "peer"),
+    ("control chosen, peer", "REAL_TIME, BLOCK, express (chosen)", None, "peer"),
+    ("control chosen, client (via router)", "REAL_TIME, BLOCK, express (chosen)", None, "client"),
+    (
+        "control zenoh-default + flood, monitor DROP",
+        "zenoh-default (DATA, DROP, batched)",
+        "monitor DATA_LOW, DROP",
+        "peer",
+    ),
+    (
+        "control chosen + flood, monitor DROP",
+        "REAL_TIME, BLOCK, express (chosen)",
+        "monitor DATA_LOW, DROP",
+        "peer",
+    ),
+    (
+        "control chosen + flood, monitor BLOCK (chosen)",
+        "REAL_TIME, BLOCK, express (chosen)",
+        "monitor DATA_LOW, BLOCK (chosen)",
+        "peer",
+    ),
+]
+
+
+def bench_zenoh(n: int, rate_hz: int, repeats: int) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(RouterSettings((endpoint,)))
+    results: dict[str, list[tuple[float, float, int, str]]] = {label: [] for label, *_ in RUNS}
     try:
         print(
-            f"\nZenoh ping-pong, 2 processes + embedded router on {endpoint}, {n} round trips, "
-            f"{os.cpu_count()} CPUs"
+            f"\nZenoh ping-pong: 2 processes + embedded router on {endpoint}; {n} round trips per run, "
+            f"{repeats} interleaved rounds, {os.cpu_count()} CPUs; flood: 3rd process, {rate_hz} knots/s"
         )
-        for qos_name in QOS_CHOICES:
-            print(f"  control {qos_name:<38} {ping_pong(endpoint, qos_name, None, n, rate_hz)}")
-        chosen = "REAL_TIME, BLOCK, express (chosen)"
-        default = "zenoh-default (DATA, DROP, batched)"
-        for control in (default, chosen):
-            for monitor_name in MONITOR_CHOICES:
-                label = f"{control.split(' (')[0]} + {rate_hz}/s knots, {monitor_name}"
-                print(
-                    f"  control {label}\n  {'':<46} {ping_pong(endpoint, control, monitor_name, n, rate_hz)}"
-                )
+        for _ in range(repeats):  # interleaved, so a load change on the shared box hits every setting alike
+            for label, control, monitor, mode in RUNS:
+                results[label].append(ping_pong(endpoint, control, monitor, n, rate_hz, mode))
     finally:
         router.close()
+    print(f"  {'setting':<50}{'p50 us (runs)':>24}{'p99 us (runs)':>28}  lost  knots arrived/sent")
+    for label, runs in results.items():
+        p50 = "/".join(f"{r[0]:.0f}" for r in runs)
+        p99 = "/".join(f"{r[1]:.0f}" for r in runs)
+        knots = " ".join(r[3] for r in runs)
+        print(f"  {label:<50}{p50:>24}{p99:>28}  {sum(r[2] for r in runs):>4}  {knots}")
+    print("  medians:")
+    for label, runs in results.items():
+        print(
+            f"  {label:<50} p50 {statistics.median(r[0] for r in runs):7.0f} us"
+            f"  p99 {statistics.median(r[1] for r in runs):7.0f} us"
+        )
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer iterations")
-    parser.add_argument("--pong", nargs=2, metavar=("ENDPOINT", "QOS"), help=argparse.SUPPRESS)
+    parser.add_argument("--pong", nargs=3, metavar=("ENDPOINT", "QOS", "MODE"), help=argparse.SUPPRESS)
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds of every setting")
     parser.add_argument("--flood", nargs=3, metavar=("ENDPOINT", "QOS", "RATE"), help=argparse.SUPPRESS)
     parser.add_argument("--codec-only", action="store_true", help="only the frame codec costs")
     parser.add_argument("--flood-rate", type=int, default=20_000, help="monitor frames per second")
@@ -276,7 +313,7 @@ def main() -> int:
         return 0
     bench_codec(2_000 if args.quick else 20_000)
     if not args.codec_only:
-        bench_zenoh(300 if args.quick else 3_000, args.flood_rate)
+        bench_zenoh(300 if args.quick else 2_000, args.flood_rate, 1 if args.quick else args.repeats)
     return 0
 
 

@@ -273,87 +273,107 @@ def _check_key(frame: object, name: str, key: object) -> None:
         raise _fail(frame, name, "map keys must be non-empty strings of at most 128 characters", key)
 
 
-def _validate(frame: Frame) -> None:
-    """Check and normalise every field of ``frame`` in place (object.__setattr__: frames are frozen)."""
-    setattr_ = object.__setattr__
-    for name, kind, lo, hi, choices in frame._SPEC:
-        value = getattr(frame, name)
-        if kind in (_INT, _ENUM) or (kind == _OPT_INT and value is not None):
-            if type(value) is not int:
-                value = _as_int(frame, name, value)
-                setattr_(frame, name, value)
-            if value < lo or value > hi:
-                raise _fail(frame, name, f"expected an integer in [{lo}, {hi}]", value)
-            if kind == _ENUM and value not in choices:
-                raise _fail(frame, name, "not a known value", value)
-        elif kind == _FLOAT:
-            if type(value) is not float:
-                value = _as_float(frame, name, value)
-                setattr_(frame, name, value)
-            if not math.isfinite(value):
-                raise _fail(frame, name, "expected a finite float", value)
-        elif kind == _BOOL:
-            if type(value) is not bool:
-                raise _fail(frame, name, "expected a bool", value)
-        elif kind == _STR:
-            if type(value) is not str:
-                if not isinstance(value, str):
-                    raise _fail(frame, name, "expected a string", value)
-                value = str(value.value) if isinstance(value, StrEnum) else str.__str__(value)
-                setattr_(frame, name, value)
-            if len(value) > hi:
-                raise _fail(frame, name, f"expected at most {hi} characters", len(value))
-            if choices is not None and value not in choices:
-                raise _fail(frame, name, f"expected one of {sorted(choices)}", value)
-        elif kind in (_COUNTERS, _FIGURES):
-            if not isinstance(value, Mapping):
-                raise _fail(frame, name, "expected a map", value)
-            if len(value) > _MAX_MAP_LEN:
-                raise _fail(frame, name, f"expected at most {_MAX_MAP_LEN} entries", len(value))
-            clean: dict[str, int | float] = {}
-            for key, item in value.items():
-                _check_key(frame, name, key)
-                entry = f"{name}[{key!r}]"
-                if kind == _COUNTERS:
-                    if type(item) is not int:
-                        item = _as_int(frame, entry, item)
-                    if item < lo or item > hi:
-                        raise _fail(frame, entry, "expected a count in [0, 2**64 - 1]", item)
-                else:
-                    if type(item) is not float:
-                        item = _as_float(frame, entry, item)
-                    if not math.isfinite(item):
-                        raise _fail(frame, entry, "expected a finite float", item)
-                clean[key] = item
-            setattr_(frame, name, clean)
+def _check_field(frame: object, name: str, kind: int, lo: int, hi: int, choices: Any, value: object) -> Any:
+    """The complete rule for one field: return ``value`` normalised, or raise ProtocolError naming it.
+
+    The per-class validators compiled by :func:`_compile_validator` only call this when their inline
+    fast check (exact type, in range) fails, so every message and coercion rule lives here.
+    """
+    if kind in (_INT, _ENUM) or (kind == _OPT_INT and value is not None):
+        if type(value) is not int:
+            value = _as_int(frame, name, value)
+        if value < lo or value > hi:  # type: ignore[operator]
+            raise _fail(frame, name, f"expected an integer in [{lo}, {hi}]", value)
+        if kind == _ENUM and value not in choices:
+            raise _fail(frame, name, "not a known value", value)
+        return value
+    if kind == _FLOAT:
+        if type(value) is not float:
+            value = _as_float(frame, name, value)
+        if not math.isfinite(value):  # type: ignore[arg-type]
+            raise _fail(frame, name, "expected a finite float", value)
+        return value
+    if kind == _BOOL:
+        if type(value) is not bool:
+            raise _fail(frame, name, "expected a bool", value)
+        return value
+    if kind == _STR:
+        if type(value) is not str:
+            if not isinstance(value, str):
+                raise _fail(frame, name, "expected a string", value)
+            value = str(value.value) if isinstance(value, StrEnum) else str.__str__(value)
+        if len(value) > hi:
+            raise _fail(frame, name, f"expected at most {hi} characters", len(value))
+        if choices is not None and value not in choices:
+            raise _fail(frame, name, f"expected one of {sorted(choices)}", value)
+        return value
+    if kind in (_COUNTERS, _FIGURES):
+        if not isinstance(value, Mapping):
+            raise _fail(frame, name, "expected a map", value)
+        if len(value) > _MAX_MAP_LEN:
+            raise _fail(frame, name, f"expected at most {_MAX_MAP_LEN} entries", len(value))
+        clean: dict[str, int | float] = {}
+        for key, item in value.items():
+            _check_key(frame, name, key)
+            entry = f"{name}[{key!r}]"
+            if kind == _COUNTERS:
+                clean[key] = _check_field(frame, entry, _INT, lo, hi, None, item)
+            else:
+                clean[key] = _check_field(frame, entry, _FLOAT, 0, 0, None, item)
+        return clean
+    return value  # _OPT_INT holding None: the marked "absent" value
+
+
+def _compile_validator(specs: tuple[tuple[str, int, int, int, Any], ...]) -> Callable[[Any], None]:
+    """Build a ``__post_init__`` with one straight-line fast check per field (no loop, no getattr).
+
+    Decoding is on every control sample's path, so the common case (exact type, in range) costs a type
+    test and two compares per field; anything else goes to :func:`_check_field`, which normalises or
+    raises. Frames are frozen, hence ``object.__setattr__`` for a normalised value.
+    """
+    lines = ["def __post_init__(self):"]
+    namespace: dict[str, Any] = {"_set": object.__setattr__, "_check": _check_field}
+    for i, (name, kind, lo, hi, choices) in enumerate(specs):
+        namespace[f"spec{i}"] = (name, kind, lo, hi, choices)
+        namespace[f"choices{i}"] = choices
+        fix = f"_set(self, {name!r}, _check(self, *spec{i}, v))"
+        lines.append(f"    v = self.{name}")
+        if kind == _INT:
+            lines.append(f"    if type(v) is not int or v < {lo} or v > {hi}: {fix}")
+        elif kind == _ENUM:
+            lines.append(f"    if type(v) is not int or v not in choices{i}: {fix}")
         elif kind == _OPT_INT:
-            pass  # None is the marked "absent" value
+            lines.append(f"    if v is not None and (type(v) is not int or v < {lo} or v > {hi}): {fix}")
+        elif kind == _FLOAT:
+            lines.append(f"    if type(v) is not float or v - v != 0.0: {fix}")  # v - v is nan for nan/inf
+        elif kind == _BOOL:
+            lines.append(f"    if type(v) is not bool: {fix}")
+        else:
+            lines.append(f"    {fix}")
+    exec("\n".join(lines), namespace)  # source built only from field names and int literals above
+    return namespace["__post_init__"]  # type: ignore[no-any-return]
 
 
 F = TypeVar("F", bound="Frame")
 
 _PACK = msgpack.packb
+# msgpack's unpackb bounds every length by len(data) already (capped at MAX_FRAME_BYTES before the call),
+# and passing keyword arguments costs more than the whole unpack of a feedback frame, so none are passed:
+# defaults are raw=False (str), strict_map_key=True, arrays as lists.
 _UNPACK = msgpack.unpackb
-_UNPACK_LIMITS = {
-    "max_str_len": _MAX_STR_LEN * 4,
-    "max_bin_len": 0,
-    "max_array_len": 64,
-    "max_map_len": _MAX_MAP_LEN,
-    "max_ext_len": 0,
-}
 
 
-def _unpack(data: object) -> tuple[Any, ...]:
+def _unpack(data: object) -> list[Any]:
     """msgpack bytes -> the field tuple, checking size, array shape, schema version and leaving the tag."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise ProtocolError(f"frame: expected bytes, got {type(data).__name__}")
     if len(data) > MAX_FRAME_BYTES:
         raise ProtocolError(f"frame: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
     try:
-        obj = _UNPACK(data, use_list=False, raw=False, **_UNPACK_LIMITS)
+        obj = _UNPACK(data)
     except Exception as exc:  # msgpack raises a zoo of types on corrupt input; all mean the same here
         raise ProtocolError(f"frame: not a valid msgpack message ({type(exc).__name__}: {exc})") from None
-    if type(obj) is not tuple:
+    if type(obj) is not list:
         raise ProtocolError(f"frame: expected a msgpack array, got {type(obj).__name__}")
     if len(obj) < 2:
         raise ProtocolError("frame: expected [schema_version, frame_type, ...], got fewer than 2 elements")
@@ -373,8 +393,8 @@ class Frame:
     _GET: ClassVar[Callable[[Any], tuple[Any, ...]]]
     _HEADER: ClassVar[tuple[int, int]]
 
-    def __post_init__(self) -> None:
-        _validate(self)
+    def __post_init__(self) -> None:  # replaced per class by _compile_validator
+        raise NotImplementedError
 
     def encode(self) -> bytes:
         """Encode as ``[SCHEMA_VERSION, frame_type, *fields]`` in msgpack."""
@@ -397,7 +417,7 @@ class Frame:
         return cls._from_values(obj)
 
     @classmethod
-    def _from_values(cls: type[F], obj: tuple[Any, ...]) -> F:
+    def _from_values(cls: type[F], obj: list[Any]) -> F:
         names = cls._NAMES
         if len(obj) != len(names) + 2:
             got = len(obj) - 2
@@ -416,6 +436,7 @@ def _frame(frame_type: FrameType) -> Callable[[type[F]], type[F]]:
         specs = tuple((f.name, *f.metadata["kind"]) for f in fields(cls))  # type: ignore[arg-type]
         cls.frame_type = frame_type
         cls._SPEC = specs
+        cls.__post_init__ = _compile_validator(specs)  # type: ignore[method-assign]
         cls._NAMES = tuple(s[0] for s in specs)
         cls._GET = operator.attrgetter(*cls._NAMES)
         cls._HEADER = (SCHEMA_VERSION, int(frame_type))
