@@ -26,8 +26,11 @@ Byte layouts and their sources: :mod:`services.bridge.linudp`.
 
 from __future__ import annotations
 
+import argparse
 import selectors
+import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -36,6 +39,7 @@ from dataclasses import dataclass, field
 from protocols import Axis, DriveCommand, DriveFeedback, DriveState, EncoderScale, StatusWord
 from services.bridge.linudp import (
     CURRENT_COMMAND_ID,
+    DRIVE_PORT,
     NO_OPERATION_ID,
     POSITION_STREAM_ID,
     LinUdpError,
@@ -52,7 +56,17 @@ from services.bridge.mapping import (
     status_word_to_linudp,
 )
 
+from .config import EmulatorConfig
 from .emulator import PlantEmulator
+
+__all__ = [
+    "AxisFace",
+    "LinUdpFace",
+    "LinUdpFaceConfig",
+    "PositionStreamDemand",
+    "main",
+    "run_realtime",
+]
 
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 
@@ -411,10 +425,32 @@ def run_realtime(
     return k
 
 
-__all__ = [
-    "AxisFace",
-    "LinUdpFace",
-    "LinUdpFaceConfig",
-    "PositionStreamDemand",
-    "run_realtime",
-]
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m plant_emulator.linudp_face``: the emulator behind a LinUDP face, no Zenoh.
+
+    For trying ``rc-hil bridge linudp`` against the emulator by hand; axis B gets no commands.
+    """
+    parser = argparse.ArgumentParser(prog="python -m plant_emulator.linudp_face", description=main.__doc__)
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=DRIVE_PORT, help="LinUDP port of drive A")
+    parser.add_argument("--period-us", type=float, default=500.0)
+    parser.add_argument("--position-stream", action="store_true", help="emulate the drive's position loop")
+    args = parser.parse_args(argv)
+    period_s = args.period_us * 1e-6
+    config = EmulatorConfig(period_ns=round(period_s * 1e9))
+    laws = {Axis.A: PositionStreamDemand(period_s=period_s)} if args.position_stream else None
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with LinUdpFace(LinUdpFaceConfig(ports={Axis.A: args.port}, host=args.host)) as face:
+            print(f"linudp face ready: {face.address(Axis.A)}", flush=True)
+            samples = run_realtime(PlantEmulator(config, laws), face, stop)
+            print(f"samples={samples} {face.counters()}", flush=True)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
