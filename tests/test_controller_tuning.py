@@ -22,6 +22,7 @@ from services.controller.frequency_response import (
     EmulatedBenchLoop,
     FrequencyResponse,
     cutoff_frequency,
+    harmonic_convergence,
     measure_frequency_response,
     single_bin_response,
 )
@@ -149,3 +150,20 @@ def test_saved_response_is_what_the_trajectory_service_loads(tmp_path, suffix: s
     np.testing.assert_array_equal(omega_back, omega)
     np.testing.assert_allclose(response_back, measured.response, rtol=1e-15)
     assert FrequencyResponse.load(path).omega_c_rad_s == pytest.approx(63.0, rel=5e-3)
+
+
+def test_harmonic_convergence_closed_forms() -> None:
+    omega = np.linspace(0.0, 2000.0, 20001)
+    # An ideal plant: Kp = 1 cancels every harmonic in one cycle; a static gain g leaves |1 - g|.
+    np.testing.assert_allclose(
+        harmonic_convergence(omega, np.ones_like(omega, dtype=complex), 0.25), 0.0, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        harmonic_convergence(omega, np.full(omega.shape, 0.8 + 0j), 0.25), 0.2, atol=1e-12
+    )
+    # A pure delay of one knot T shifts the knot samples by one: G_eff = exp(-j theta), so 2 |sin(theta/2)|.
+    knot = 0.05
+    delay = np.exp(-1j * omega * knot)
+    theta = 2 * np.pi * np.arange(20) / 20
+    got = harmonic_convergence(omega, delay, knot, aliases=3)
+    np.testing.assert_allclose(got, 2 * np.abs(np.sin(theta / 2)), atol=2e-3)

@@ -44,6 +44,7 @@ __all__ = [
     "SampleLoop",
     "cutoff_frequency",
     "default_omegas",
+    "harmonic_convergence",
     "measure_emulated_bench",
     "measure_frequency_response",
     "single_bin_response",
@@ -182,6 +183,69 @@ def cutoff_frequency(
     x0, x1 = math.log(omega[i - 1]), math.log(omega[i])
     y0, y1 = magnitude_db[i - 1], magnitude_db[i]
     return float(math.exp(x0 + (level - y0) * (x1 - x0) / (y1 - y0)))
+
+
+def harmonic_convergence(
+    omega_rad_s: np.ndarray,
+    response: np.ndarray,
+    knot_span_s: float,
+    degree: int = 3,
+    via_points: int = 20,
+    gain: float = 1.0,
+    aliases: int = 6,
+) -> np.ndarray:
+    r"""Cycle-to-cycle error factor of each via-point harmonic under RC, from a measured G (a prediction).
+
+    Eq. (9) is a sufficient condition taken over :math:`\omega \le \omega_0 = 2\pi/T`; this evaluates the
+    loop per harmonic instead. Control points act on the via-points through the B-spline kernel
+    :math:`\operatorname{sinc}^{p+1}` (the ZOH staircase and p filters M(s)) and the plant, sampled at the
+    knots, so for harmonic :math:`\theta_k = 2\pi k/n` (rad per knot) the aliases add up:
+
+    .. math::
+
+        G_{eff}(\theta) = \frac{\sum_l G(j(\theta + 2\pi l)/T)\,
+            \operatorname{sinc}^{p+1}(\theta/2\pi + l)}{\sum_l \operatorname{sinc}^{p+1}(\theta/2\pi + l)},
+        \qquad \lambda_k = |1 - K_p\,G_{eff}(\theta_k)|
+
+    (the denominator is :math:`A_p(e^{j\theta})`, which the FIR H of eq. (6) inverts, to within its
+    approximation). The error of harmonic k is multiplied by about :math:`\lambda_k` per cycle: RC
+    converges when every :math:`\lambda_k < 1`.
+
+    Parameters
+    ----------
+    omega_rad_s, response
+        Measured :math:`G(e^{j\omega T_s})`, shape ``(m,)``; linearly interpolated, 0 above the last
+        frequency, the first gain below the first.
+    knot_span_s
+        T.
+    degree
+        B-spline degree p.
+    via_points
+        n.
+    gain
+        :math:`K_p`.
+    aliases
+        Alias terms :math:`|l| \le` ``aliases`` in the sum.
+
+    Returns
+    -------
+    numpy.ndarray
+        :math:`\lambda_k`, shape ``(n,)``.
+    """
+    omega = np.asarray(omega_rad_s, dtype=float)
+    g = np.asarray(response, dtype=complex)
+    theta = 2.0 * np.pi * np.arange(via_points) / via_points
+    numerator = np.zeros(via_points, dtype=complex)
+    denominator = np.zeros(via_points)
+    for alias in range(-aliases, aliases + 1):
+        x = theta + 2.0 * np.pi * alias
+        kernel = np.sinc(x / (2.0 * np.pi)) ** (degree + 1)
+        w = np.abs(x) / knot_span_s
+        g_w = np.interp(w, omega, g.real, right=0.0) + 1j * np.interp(w, omega, g.imag, right=0.0)
+        g_w = np.where(x < 0.0, np.conj(g_w), g_w)  # G(-jw) = conj G(jw) for a real system
+        numerator += g_w * kernel
+        denominator += kernel
+    return np.abs(1.0 - gain * numerator / denominator)
 
 
 def measure_frequency_response(
