@@ -1,5 +1,7 @@
 """InprocBus semantics (the fake every unit test uses) and key-expression matching against Zenoh's own."""
 
+import subprocess
+import sys
 import threading
 import time
 
@@ -145,3 +147,11 @@ def test_key_expr_matching_agrees_with_zenoh(pattern: list[str], key: list[str])
     concrete = "/".join(key)
     reference = zenoh.KeyExpr.autocanonize(expr).includes(zenoh.KeyExpr(concrete))  # same meaning, canon form
     assert key_expr_matches(expr, concrete) == reference
+
+
+def test_wire_contract_and_bus_seam_import_without_zenoh() -> None:
+    code = (
+        "import sys, protocols, protocols.bus, protocols.frames, protocols.keys, protocols.units\n"
+        "sys.exit(int('zenoh' in sys.modules))"
+    )
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
