@@ -1,0 +1,112 @@
+"""Typer front end of ``rc-hil up``: parse the options, build a :class:`RunConfig`, run it."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.launcher.run_config import RunConfig, TimingMode, Transport, Viewer
+from services.rc_trajectory.viapoints import load_via_points
+
+
+def default_out_dir() -> Path:
+    """``runs/<UTC timestamp>``, the default run directory."""
+    return Path("runs") / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+
+
+def up(
+    mode: Annotated[
+        TimingMode, typer.Option("--mode", help="realtime: paced at Ts; lockstep: as fast as the loop.")
+    ] = (TimingMode.REALTIME),
+    transport: Annotated[
+        Transport, typer.Option("--transport", help="zenoh: one OS process per service; inproc: one process.")
+    ] = Transport.ZENOH,
+    cycles: Annotated[int | None, typer.Option("--cycles", help="Periods to run (default 20).")] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option("--duration", help="Seconds of trajectory time to run instead of --cycles."),
+    ] = None,
+    degree: Annotated[int, typer.Option("--degree", help="B-spline degree p.")] = 3,
+    knot_span: Annotated[float, typer.Option("--knot-span", help="Knot span T in seconds.")] = 0.25,
+    ts: Annotated[float, typer.Option("--ts", help="Sample period Ts in seconds.")] = 0.0005,
+    gain: Annotated[float, typer.Option("--gain", help="Repetitive gain Kp (eq. 8).")] = 1.0,
+    rc_start: Annotated[int, typer.Option("--rc-start", help="Cycle at which RC switches on.")] = 15,
+    fir_half_length: Annotated[int, typer.Option("--fir-half-length", help="r of the FIR H(z) (eq. 6).")] = 4,
+    via_points: Annotated[
+        Path | None, typer.Option("--via-points", help="CSV or TOML file of n via-points in metres.")
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="TOML file for the bench and the controller.")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run directory (default runs/<timestamp>).")
+    ] = None,
+    connect: Annotated[
+        list[str] | None, typer.Option("--connect", help="Use this Zenoh router instead of the embedded one.")
+    ] = None,
+    viewer: Annotated[
+        Viewer, typer.Option("--viewer", help="Live Rerun view: none, spawn or web.")
+    ] = Viewer.NONE,
+    no_emulator: Annotated[
+        bool, typer.Option("--no-emulator", help="Leave the drive keys to a real drive endpoint (bridge).")
+    ] = False,
+    rig: Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")] = "bench",
+    router_listen: Annotated[
+        str, typer.Option("--router-listen", help="Endpoint of the embedded router.")
+    ] = "tcp/127.0.0.1:7447",
+    check_config: Annotated[
+        bool, typer.Option("--check-config", help="Print the run configuration as JSON and exit.")
+    ] = False,
+) -> None:
+    """Run the whole loop: router, emulator, controller, disturbance, trajectory and monitor."""
+    from services.launcher.inproc import run_inproc
+    from services.launcher.up import LaunchError, run_zenoh
+
+    try:
+        n_via_points = len(load_via_points(via_points)) if via_points is not None else 20
+        run_config = RunConfig(
+            out_dir=out if out is not None else default_out_dir(),
+            mode=mode,
+            transport=transport,
+            cycles=cycles if cycles is not None or duration is not None else 20,
+            duration_s=duration,
+            degree=degree,
+            knot_span_s=knot_span,
+            ts_s=ts,
+            gain=gain,
+            rc_start_cycle=rc_start,
+            fir_half_length=fir_half_length,
+            via_points_file=via_points,
+            config_file=config,
+            connect=tuple(connect or ()),
+            router_listen=router_listen,
+            viewer=viewer,
+            no_emulator=no_emulator,
+            rig=rig,
+            n_via_points=n_via_points,
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if check_config:
+        typer.echo(json.dumps(run_config.as_dict(), indent=2, sort_keys=True))
+        return
+    if transport is Transport.INPROC:
+        if no_emulator or connect:
+            raise typer.BadParameter(
+                "--transport inproc runs every step object in this process: "
+                "--no-emulator and --connect need --transport zenoh"
+            )
+        outcome = run_inproc(run_config)
+    else:
+        try:
+            outcome = run_zenoh(run_config)
+        except LaunchError as exc:
+            typer.secho(f"rc-hil up failed: {exc}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(1) from None
+    typer.echo(f"run directory: {outcome.out_dir}")
+    if outcome.interrupted:
+        raise typer.Exit(130)

@@ -1,0 +1,116 @@
+"""The parameters of one ``rc-hil up`` run, validated once and shared by every service it starts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+
+class TimingMode(StrEnum):
+    """How the emulator paces the loop."""
+
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
+
+class Transport(StrEnum):
+    """How the services talk: separate processes over Zenoh, or step objects in one process."""
+
+    ZENOH = "zenoh"
+    INPROC = "inproc"
+
+
+class Viewer(StrEnum):
+    """What the monitor does for a live view besides writing the recording."""
+
+    NONE = "none"
+    SPAWN = "spawn"
+    WEB = "web"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs; ``as_dict()`` goes verbatim into ``summary.json["config"]``."""
+
+    out_dir: Path
+    mode: TimingMode = TimingMode.REALTIME
+    transport: Transport = Transport.ZENOH
+    cycles: int | None = 20
+    duration_s: float | None = None
+    degree: int = 3
+    knot_span_s: float = 0.25
+    ts_s: float = 0.0005
+    gain: float = 1.0
+    rc_start_cycle: int = 15
+    fir_half_length: int = 4
+    via_points_file: Path | None = None
+    config_file: Path | None = None
+    connect: tuple[str, ...] = ()
+    router_listen: str = "tcp/127.0.0.1:7447"
+    viewer: Viewer = Viewer.NONE
+    no_emulator: bool = False
+    rig: str = "bench"
+    n_via_points: int = 20
+
+    def __post_init__(self) -> None:
+        if self.degree < 1:
+            raise ValueError(f"degree must be >= 1, got {self.degree}")
+        if not (math.isfinite(self.ts_s) and self.ts_s > 0):
+            raise ValueError(f"ts_s must be a positive finite number, got {self.ts_s}")
+        if not (math.isfinite(self.knot_span_s) and self.knot_span_s > 0):
+            raise ValueError(f"knot_span_s must be a positive finite number, got {self.knot_span_s}")
+        ratio = self.knot_span_s / self.ts_s
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ValueError(
+                f"knot_span_s / ts_s must be a whole number of samples per knot (eq. 1), "
+                f"got {self.knot_span_s} / {self.ts_s} = {ratio}"
+            )
+        if (self.cycles is None) == (self.duration_s is None):
+            raise ValueError("give exactly one of cycles or duration_s")
+        if self.cycles is not None and self.cycles < 1:
+            raise ValueError(f"cycles must be >= 1, got {self.cycles}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration_s must be a positive finite number, got {self.duration_s}")
+        if not (math.isfinite(self.gain) and self.gain > 0):
+            raise ValueError(f"gain must be a positive finite number, got {self.gain}")
+        if self.rc_start_cycle < 0:
+            raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
+
+    @property
+    def samples_per_knot(self) -> int:
+        """N = T / Ts (eq. 1)."""
+        return round(self.knot_span_s / self.ts_s)
+
+    @property
+    def samples_per_cycle(self) -> int:
+        return self.samples_per_knot * self.n_via_points
+
+    @property
+    def total_samples(self) -> int:
+        """Samples the emulator runs: whole cycles, or the duration rounded up to a sample."""
+        if self.cycles is not None:
+            return self.cycles * self.samples_per_cycle
+        assert self.duration_s is not None
+        return math.ceil(self.duration_s / self.ts_s)
+
+    @property
+    def total_cycles(self) -> int:
+        return math.ceil(self.total_samples / self.samples_per_cycle)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready parameters (paths as strings, enums as values)."""
+        out: dict[str, Any] = {}
+        for key, value in asdict(self).items():
+            if isinstance(value, Path):
+                value = str(value)
+            elif isinstance(value, StrEnum):
+                value = value.value
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[key] = value
+        out["samples_per_knot"] = self.samples_per_knot
+        out["total_samples"] = self.total_samples
+        return out

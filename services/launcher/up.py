@@ -1,0 +1,238 @@
+"""``rc-hil up``: the whole loop, every service its own OS process over Zenoh (or in one process).
+
+Order of events (``--transport zenoh``):
+
+1. the embedded router (unless ``--connect`` names an existing one);
+2. monitor, disturbance, controller and trajectory, then a wait until each has declared its liveliness
+   token (a child that exits early is an error with the tail of its log);
+3. the emulator last, so the first feedback frame already finds every subscriber; it runs the requested
+   samples and exits (``--no-emulator``: a real drive bridge publishes the feedback instead);
+4. shutdown in the reverse order of data flow: producers first, the monitor last so it records
+   everything and writes ``summary.json``; then the router. Ctrl-C takes the same path.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from protocols.bus import Bus
+from protocols.frames import CycleFrame, ProtocolError
+from protocols.keys import Axis
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
+from services.launcher.processes import ProcessGroup
+from services.launcher.run_config import RunConfig, TimingMode
+from services.launcher.summary import finish_run
+
+#: Services started before the emulator, in start order; stopped in the reverse order.
+PEER_SERVICES = ("monitor", "disturbance", "controller", "trajectory")
+ALIVE_TIMEOUT_S = 60.0
+MONITOR_DRAIN_TIMEOUT_S = 20.0
+
+
+class LaunchError(RuntimeError):
+    """A service failed to start or died during the run."""
+
+
+def service_arguments(config: RunConfig) -> dict[str, list[str]]:
+    """The ``rc-hil`` subcommand and options of every service of a run, by service name.
+
+    One place builds these so that ``rc-hil up``, docker compose and its test agree on what each
+    service is told.
+    """
+    connect = list(config.connect) or [config.router_listen]
+    common = ["--rig", config.rig]
+    for endpoint in connect:
+        common += ["--connect", endpoint]
+    ts = repr(config.ts_s)
+    config_file = ["--config", str(config.config_file)] if config.config_file is not None else []
+    via_points = ["--via-points", str(config.via_points_file)] if config.via_points_file is not None else []
+    lockstep = config.mode is TimingMode.LOCKSTEP
+    return {
+        "monitor": [
+            "monitor",
+            *common,
+            "--out",
+            str(config.out_dir),
+            "--viewer",
+            config.viewer.value,
+            "--samples",
+            str(config.total_samples),
+            "--ts",
+            ts,
+            "--knots-per-cycle",
+            str(config.n_via_points),
+            "--run-config",
+            str(config.out_dir / "run_config.json"),
+        ],
+        "disturbance": ["disturbance", *common, "--ts", ts, *config_file],
+        "controller": [
+            "controller",
+            *common,
+            "--ts",
+            ts,
+            *config_file,
+            *(["--lockstep"] if lockstep else []),
+        ],
+        "trajectory": [
+            "trajectory",
+            *common,
+            "--degree",
+            str(config.degree),
+            "--knot-span",
+            repr(config.knot_span_s),
+            "--ts",
+            ts,
+            "--gain",
+            repr(config.gain),
+            "--rc-start",
+            str(config.rc_start_cycle),
+            "--fir-half-length",
+            str(config.fir_half_length),
+            *via_points,
+        ],
+        "emulator": [
+            "emulator",
+            *common,
+            "--mode",
+            config.mode.value,
+            "--ts",
+            ts,
+            "--samples",
+            str(config.total_samples),
+            *config_file,
+        ],
+    }
+
+
+def wait_for_port(endpoint: str, timeout_s: float, alive: Callable[[], bool]) -> None:
+    """Block until a TCP endpoint ``tcp/host:port`` accepts connections (the router is up)."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not alive():
+            raise LaunchError(f"router exited before listening on {endpoint}")
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise LaunchError(f"router did not listen on {endpoint} within {timeout_s} s")
+
+
+def wait_alive(bus: Bus, group: ProcessGroup, names: tuple[str, ...], timeout_s: float) -> None:
+    """Block until every service in ``names`` has a liveliness token; fail fast if one exits."""
+    deadline = time.monotonic() + timeout_s
+    missing = set(names)
+    while time.monotonic() < deadline:
+        dead = {n: c for n, c in group.dead().items() if n in names}
+        if dead:
+            name, code = next(iter(dead.items()))
+            raise LaunchError(
+                f"{name} exited with status {code} during start-up:\n{group.processes[name].tail()}"
+            )
+        missing = set(names) - bus.alive_services()
+        if not missing:
+            return
+        time.sleep(0.05)
+    raise LaunchError(f"services not alive after {timeout_s} s: {sorted(missing)}")
+
+
+@dataclass
+class RunOutcome:
+    """What ``rc-hil up`` reports back: where the files are and the exit codes."""
+
+    out_dir: Path
+    exit_codes: dict[str, int]
+    interrupted: bool
+
+
+def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
+    """Run the loop with every service as a separate OS process over Zenoh."""
+    out = config.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run_config.json").write_text(json.dumps(config.as_dict(), indent=2, sort_keys=True))
+    arguments = service_arguments(config)
+    interrupted = False
+    pids: dict[str, int] = {}
+    group = ProcessGroup(out / "logs")
+    codes: dict[str, int] = {}
+    try:
+        if not config.connect:
+            router = group.start("router", ["router", "--listen", config.router_listen])
+            pids["router"] = router.pid
+            wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
+        settings = resolve_settings(list(config.connect) or [config.router_listen], None, "client")
+        with ZenohBus.open(settings, config.rig) as bus:
+            for name in PEER_SERVICES:
+                pids[name] = group.start(name, arguments[name]).pid
+            wait_alive(bus, group, PEER_SERVICES, ALIVE_TIMEOUT_S)
+            if not config.no_emulator:
+                pids["emulator"] = group.start("emulator", arguments["emulator"]).pid
+            try:
+                _follow_cycles(bus, group, config, show_progress)
+            except KeyboardInterrupt:
+                interrupted = True
+        # Producers first, the monitor last (it drains and writes summary.json), the router at the end.
+        codes.update(group.stop(["emulator", "trajectory", "controller", "disturbance"]))
+        if not interrupted and group.wait("monitor", MONITOR_DRAIN_TIMEOUT_S) is None:
+            pass  # it did not reach --samples (frames lost or run cut short): SIGTERM makes it write anyway
+        codes.update(group.stop(["monitor"], timeout_s=MONITOR_DRAIN_TIMEOUT_S))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        codes.update(group.stop(timeout_s=5.0))
+    finish_run(config, pids)
+    return RunOutcome(out_dir=out, exit_codes=codes, interrupted=interrupted)
+
+
+def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progress: bool) -> None:
+    """Show one progress step per cycle until the emulator is done (or the cycles are, without it)."""
+    inbox = bus.inbox([bus.keys.cycle(Axis.A)])
+    expected = config.total_cycles
+    seen = 0
+    with Progress(
+        TextColumn("[bold]cycle"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[error]}"),
+        TimeElapsedColumn(),
+        disable=not show_progress,
+    ) as progress:
+        task = progress.add_task("cycles", total=expected, error="")
+        while True:
+            message = inbox.recv(0.2)
+            if message is not None:
+                try:
+                    frame = CycleFrame.decode(message.payload)
+                except ProtocolError:
+                    continue
+                seen = max(seen, frame.cycle + 1)
+                rc = "RC on" if frame.rc_active else "RC off"
+                state = "" if frame.stable else f" [red]unstable: {frame.reason}"
+                progress.update(
+                    task,
+                    completed=min(seen, expected),
+                    error=f"via error max {frame.via_error_max_m * 1e6:9.1f} um ({rc}){state}",
+                )
+            dead = group.dead()
+            if "emulator" in dead:
+                if dead["emulator"] != 0:
+                    tail = group.processes["emulator"].tail()
+                    raise LaunchError(f"emulator exited with status {dead['emulator']}:\n{tail}")
+                return
+            failed = {n: c for n, c in dead.items() if n in PEER_SERVICES}
+            if failed:
+                name, code = next(iter(failed.items()))
+                raise LaunchError(
+                    f"{name} exited with status {code} mid-run:\n{group.processes[name].tail()}"
+                )
+            if config.no_emulator and seen >= expected:
+                return
