@@ -3,18 +3,38 @@
 QoS per stream class (chosen on measurements, ``benchmarks/bench_protocols.py``)
 -------------------------------------------------------------------------------
 ``CONTROL`` (feedback, command, set-point)
-    ``express=True`` (no batching: each frame leaves at once), ``Priority.REAL_TIME`` (own transmission
-    queue ahead of everything else), ``CongestionControl.BLOCK`` and reliable: a control frame is never
-    silently dropped. A frame that cannot be sent in time shows up as a *late* or *missed* command that
-    the emulator counts, instead of a loss that nobody sees.
+    ``express=True`` (no batching: each frame leaves at once), ``Priority.REAL_TIME`` (its own
+    transmission queue, served before every other priority), ``CongestionControl.BLOCK``, reliable: a
+    control frame is never silently dropped. A frame that cannot leave in time shows up as a *late* or
+    *missed* command that the emulator counts, instead of a loss nobody sees.
 ``MONITOR`` (knot, cycle, health)
-    ``Priority.DATA_LOW``, batched (``express=False``), ``CongestionControl.BLOCK``. Knot and cycle frames
-    are the experiment record the monitor writes, so losing them is a wrong result, and they are rare
-    (one per knot / period), so BLOCK cannot hold the control path up: the control path has its own
-    REAL_TIME queue. The low priority keeps them behind control frames when the link is busy.
+    ``Priority.DATA_LOW``, ``express=True``, ``CongestionControl.BLOCK``. Knot and cycle frames are the
+    experiment record, so losing them is a wrong result; they are rare (one per knot / period, health at
+    2 Hz), so batching buys nothing, and a batched frame still queued when a session closes is lost (the
+    last burst of every batched run went missing, which would eat a node's final ``stopping`` frame).
 
-The measurements behind this (2-core box, shared, loopback, router in between, 64-byte payloads, see the
-benchmark's ``--qos`` comparison in its output) are recorded in the note of issue 3.
+Measured (2 shared CPUs, loopback, embedded router, ``python benchmarks/bench_protocols.py``: 3 interleaved
+rounds of 2000 command->feedback round trips per setting; median over rounds of p50 / p99; two
+invocations a few minutes apart, series 1 before the monitor stream was made express):
+
+================================================  ======================  ======================
+setting                                           series 1                series 2
+================================================  ======================  ======================
+zenoh default (DATA, DROP, batched), peer         294 / 1602 us           162 / 543 us
+REAL_TIME, BLOCK, batched, peer                   238 / 1556 us           128 / 829 us
+chosen CONTROL, peer                              169 / 331 us            245 / 899 us
+chosen CONTROL, client (through the router)       519 / 3278 us           213 / 1866 us
++ 20 000 knot frames/s from a 3rd process:
+chosen CONTROL, monitor DROP (express)            --                      348 / 4593 us
+chosen CONTROL, monitor BLOCK (chosen)            319 / 4169 us           268 / 3087 us
+================================================  ======================  ======================
+
+On this box the run-to-run spread is larger than any difference between the quiet-link settings, so the
+control QoS is not chosen for speed; it is chosen for never dropping and for its own priority queue. The
+flood decides the monitor setting: with DROP (express) 1/4 to 1/3 of the knot frames were lost
+(19 931 of 29 680, 25 375 of 28 160, 32 660 of 34 240), with BLOCK at most 7 of ~30 000 (the end of the
+run), and the control round trip under the flood was no worse with BLOCK. Peer mode stays the default:
+client mode adds the router hop (higher p99 in both series).
 
 Receiving: each inbox is one ``queue.SimpleQueue`` fed by a Zenoh callback that runs directly on the
 Zenoh network thread (``Callback(indirect=False)``): it only wraps the sample and enqueues it, so it never
