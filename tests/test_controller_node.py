@@ -61,10 +61,16 @@ class Peer:
         self.commands = bus.inbox([KEYS.command(axis)])
         self.health = bus.inbox([KEYS.all_health()])
 
-    def command(self) -> DriveCommand:
-        message = self.commands.recv(WAIT_S)
-        assert message is not None, "no command within the bound"
-        return DriveCommand.decode(message.payload)
+    def command(self, seq: int) -> DriveCommand:
+        """The command answering feedback ``seq`` (extra answers to re-sent earlier samples skipped)."""
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            message = self.commands.recv(max(deadline - time.monotonic(), 0.0))
+            assert message is not None, f"no command for seq {seq} within the bound"
+            command = DriveCommand.decode(message.payload)
+            if command.seq >= seq:
+                assert command.seq == seq
+                return command
 
     def wait_health(self, service: str, predicate: Callable[[HealthFrame], bool]) -> HealthFrame:
         """The first health frame of ``service`` that satisfies ``predicate`` (bounded wait)."""
@@ -130,7 +136,7 @@ def test_lockstep_controller_pairs_each_feedback_with_its_setpoint(network: Inpr
             # The set-point comes after the feedback: lockstep must wait for it, not use the old one.
             time.sleep(0.002 if k % 5 == 0 else 0.0)
             peer.setpoint.put(sp.encode())
-            assert peer.command() == expected
+            assert peer.command(k) == expected
         health = peer.wait_health("controller", lambda h: h.counters["steps"] == 30)
         assert health.counters["setpoints_exact"] == 30
         assert health.counters["late_inputs"] == 0 and health.counters["lockstep_timeouts"] == 0
@@ -138,11 +144,11 @@ def test_lockstep_controller_pairs_each_feedback_with_its_setpoint(network: Inpr
         peer.wait_health("controller", lambda h: h.status == "stopping")
         # Shutdown: the next feedback is answered with a quick stop, until the drive reports it.
         peer.feedback.put(feedback(30, 1030).encode())
-        command = peer.command()
+        command = peer.command(30)
         assert command.seq == 30 and command.demand_current_ma == 0
         assert not command.control_word & ControlWord.QUICK_STOP_N
         peer.feedback.put(feedback(31, 1030, DriveState.QUICK_STOP).encode())
-        peer.command()
+        peer.command(31)
         thread.join(WAIT_S)
         assert not thread.is_alive()
     finally:
@@ -158,8 +164,13 @@ def test_realtime_controller_counts_stale_setpoints_and_rejects_garbage(network:
         peer.feedback.put(b"\x93not a frame")
         for k in range(1, 6):  # no further set-points: set-point 0 is held and counted stale
             peer.feedback.put(feedback(k, 0).encode())
-            assert peer.command().seq == k
+            assert peer.command(k).seq == k
+        # A re-sent sample is answered again with the same command, the core is not stepped twice.
+        peer.feedback.put(feedback(5, 0).encode())
+        again = DriveCommand.decode(peer.commands.recv(WAIT_S).payload)
+        assert again.seq == 5
         health = peer.wait_health("controller", lambda h: h.counters["steps"] == 6)
+        assert health.counters["feedback_duplicates"] >= 1
         assert health.counters["rejected_frames"] == 1
         assert health.counters["setpoints_exact"] == 1 and health.counters["late_inputs"] == 5
     finally:
@@ -177,15 +188,15 @@ def test_disturbance_node_answers_drive_b_with_the_spring_force(network: InprocN
         for k in range(1, 20):
             fb = feedback(k, 10_000 + 20 * k)
             peer.feedback.put(fb.encode())
-            assert peer.command() == reference.step(fb)
+            assert peer.command(k) == reference.step(fb)
         assert reference.last_force_n < 0.0  # displaced to +q and moving to +q: pushed back
         peer.wait_health("disturbance", lambda h: h.counters["steps"] == 20)
         stop.set("test")
         peer.wait_health("disturbance", lambda h: h.status == "stopping")
         peer.feedback.put(feedback(20, 10_400).encode())
-        assert not peer.command().control_word & ControlWord.QUICK_STOP_N
+        assert not peer.command(20).control_word & ControlWord.QUICK_STOP_N
         peer.feedback.put(feedback(21, 10_400, DriveState.QUICK_STOP).encode())
-        peer.command()
+        peer.command(21)
         thread.join(WAIT_S)
         assert not thread.is_alive()
     finally:
@@ -293,8 +304,12 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
             for axis in (Axis.A, Axis.B):
                 pub_fb[axis].put(feedback(k, 0).encode())
             with arrived:
-                assert arrived.wait_for(lambda k=k: len(got["A"]) > k and len(got["B"]) > k, timeout=WAIT_S)
-        assert [c.seq for c in got["A"]] == list(range(10)) == [c.seq for c in got["B"]]
+                assert arrived.wait_for(
+                    lambda k=k: all(got[a] and got[a][-1].seq >= k for a in "AB"), timeout=WAIT_S
+                )
+        for axis in ("A", "B"):  # sample 0 may have been answered more than once (handshake)
+            seqs = [c.seq for c in got[axis]]
+            assert seqs == sorted(seqs) and sorted(set(seqs)) == list(range(10))
         assert all(c.demand_current_ma > 0 for c in got["A"])  # toward the 1 mm set-point
         signalled = time.monotonic()
         for proc in procs:

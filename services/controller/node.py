@@ -30,7 +30,7 @@ _log = logging.getLogger("rc_hil.controller")
 
 SERVICE = "controller"
 _CORE_COUNTERS = tuple(PositionController().counters())
-_OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order")
+_OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
 
 
@@ -93,6 +93,7 @@ class _Loop:
             self.core.acknowledge_fault()
         self.pending: deque[DriveFeedback] = deque()
         self.last_seq = -1
+        self.last_command: bytes | None = None
         self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
         self._next_sync = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
@@ -124,14 +125,20 @@ class _Loop:
 
     def answer(self, feedback: DriveFeedback) -> None:
         """Step the core on one feedback frame and publish its command."""
-        if feedback.seq <= self.last_seq:
+        if feedback.seq == self.last_seq and self.last_command is not None:
+            # A re-published sample (the emulator repeats sample 0 until its peers answer): answer it
+            # again without stepping the core twice.
+            self.node.counters.add("feedback_duplicates")
+            self.out.put(self.last_command)
+            return
+        if feedback.seq < self.last_seq:
             self.node.counters.add("feedback_out_of_order")
             return
         self.last_seq = feedback.seq
         if self.config.lockstep and not self.core.sequencer.quick_stop_requested:
             self.wait_for_setpoint(feedback.seq)
-        command = self.core.step(feedback)
-        self.out.put(command.encode())
+        self.last_command = self.core.step(feedback).encode()
+        self.out.put(self.last_command)
         self.node.counters.add("frames_out")
         self.sync()
 

@@ -27,7 +27,7 @@ _log = logging.getLogger("rc_hil.disturbance")
 
 SERVICE = "disturbance"
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
-_OWN_COUNTERS = ("feedback_out_of_order",)
+_OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
 
 
@@ -78,6 +78,7 @@ class _Loop:
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
         self.last_seq = -1
+        self.last_command: bytes | None = None
         self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
         self._next_sync = 0.0
 
@@ -94,11 +95,17 @@ class _Loop:
                 self.node.counters.add("rejected_frames")
                 continue
             self.node.counters.add("frames_in")
-            if feedback.seq <= self.last_seq:
+            if feedback.seq == self.last_seq and self.last_command is not None:
+                # A re-published sample: answer it again without stepping the core twice.
+                self.node.counters.add("feedback_duplicates")
+                self.out.put(self.last_command)
+                continue
+            if feedback.seq < self.last_seq:
                 self.node.counters.add("feedback_out_of_order")
                 continue
             self.last_seq = feedback.seq
-            self.out.put(self.core.step(feedback).encode())
+            self.last_command = self.core.step(feedback).encode()
+            self.out.put(self.last_command)
             self.node.counters.add("frames_out")
             self.sync()
 
