@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from protocols import Axis, DriveFeedback, DriveState, HealthFrame, HealthStatus
 from protocols.bus import StreamClass
@@ -201,3 +202,53 @@ def test_router_command_exits_zero_on_sigint_and_sigterm() -> None:
         finally:
             status, err = finish(router, 5)
         assert status == 0, err
+
+
+def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_path: Path) -> None:
+    init = subprocess.run(
+        [sys.executable, "-m", "services.cli", "security", "init", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert init.returncode == 0, init.stderr
+    endpoint = free_endpoint()
+    config = str(tmp_path / "router.json5")
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--config", config, "--listen", endpoint],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def session_as(service: str) -> ZenohBus:
+        env = {"RC_HIL_ZENOH_CREDENTIALS": str(tmp_path / f"{service}.credentials.toml")}
+        return ZenohBus.open(resolve_settings([endpoint], env=env))
+
+    try:
+        assert router.stdout is not None
+        assert router.stdout.readline().strip() == f"rc-hil router ready: {endpoint}"
+        with session_as("monitor") as monitor, session_as("controller") as controller:
+            inbox = monitor.inbox([monitor.keys.everything()])
+            allowed = controller.publisher(controller.keys.command(Axis.A), StreamClass.CONTROL)
+            denied = controller.publisher(controller.keys.command(Axis.B), StreamClass.CONTROL)
+            first = None
+            deadline = time.monotonic() + 10
+            while first is None and time.monotonic() < deadline:
+                denied.put(b"B")
+                allowed.put(b"A")
+                first = inbox.recv(0.05)
+            keys = {first.key} if first is not None else set()
+            while (message := inbox.recv(0.3)) is not None:
+                keys.add(message.key)
+        assert keys == {"hil/bench/drive/A/command"}
+        wrong = {"RC_HIL_ZENOH_USER": "controller", "RC_HIL_ZENOH_PASSWORD": "not-the-password-0123456789"}
+        with pytest.raises(zenoh.ZError):
+            ZenohBus.open(resolve_settings([endpoint], env=wrong)).close()
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=5)
+    finally:
+        status, err = finish(router, 5)
+    assert status == 0, err
