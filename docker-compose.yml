@@ -1,0 +1,64 @@
+# The whole rc-hil loop, one service per container, all from the project's Dockerfile, connected through
+# the eclipse/zenoh router at tcp/router:7447 (every service a Zenoh client, so the router sees all traffic).
+#
+#   docker compose up                          # emulated bench (profile "emulated", set in .env)
+#   COMPOSE_PROFILES=real-drive LINMOT_DRIVE_ADDRESS=192.168.1.10 docker compose up   # a real LinMot drive
+#   docker compose -f docker-compose.yml -f deploy/security/docker-compose.security.yml up  # auth + ACL
+#
+# Live view: the monitor serves the Rerun web viewer on http://localhost:9090 (gRPC stream on 9876);
+# recordings and summary.json land in the "runs" volume (/runs/compose inside the monitor).
+name: rc-hil
+
+x-rc-hil: &rc-hil
+  build: .
+  image: rc-hil:0.1.0
+  init: true
+  depends_on:
+    - router
+  environment: &rc-hil-env
+    RC_HIL_CONNECT: tcp/router:7447
+    RC_HIL_ZENOH_MODE: client
+  stop_grace_period: 5s
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    command: ["--listen", "tcp/[::]:7447", "--no-multicast-scouting"]
+    ports:
+      - "7447:7447"
+
+  emulator:
+    <<: *rc-hil
+    profiles: ["emulated"]
+    command: ["emulator", "--mode", "realtime", "--ts", "0.0005"]
+
+  bridge:
+    <<: *rc-hil
+    profiles: ["real-drive"]
+    command: ["bridge", "linudp", "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}"]
+
+  disturbance:
+    <<: *rc-hil
+    command: ["disturbance", "--load", "spring_damper", "--stiffness", "500", "--damping", "100"]
+
+  controller:
+    <<: *rc-hil
+    command: ["controller", "--mode", "realtime"]
+
+  trajectory:
+    <<: *rc-hil
+    command: ["trajectory", "--degree", "3", "--knot-span", "0.25", "--ts", "0.0005", "--gain", "1.0",
+              "--rc-start", "15"]
+
+  monitor:
+    <<: *rc-hil
+    command: ["monitor", "--out", "/runs/compose", "--viewer", "web", "--web-port", "9090",
+              "--grpc-port", "9876", "--ts", "0.0005"]
+    ports:
+      - "9090:9090"
+      - "9876:9876"
+    volumes:
+      - runs:/runs
+
+volumes:
+  runs:

@@ -1,0 +1,110 @@
+"""docker-compose.yml is honest: valid Compose, pinned router, and every command a real entry point.
+
+No Docker engine runs here, so the file is validated against the Compose specification and every
+service's command is run through ``rc-hil ... --check-config`` with the environment compose would give it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import compose_spec
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
+SECURITY_OVERRIDE = ROOT / "deploy" / "security" / "docker-compose.security.yml"
+_VARIABLE = re.compile(r"\$\{(?P<name>[A-Z_][A-Z0-9_]*)(?::-(?P<default>[^}]*))?\}")
+
+
+def _load(path: Path) -> dict[str, Any]:
+    return yaml.safe_load(path.read_text())
+
+
+def _interpolate(value: str) -> str:
+    """Compose's ``${VAR:-default}`` with the defaults (no variable is set in CI)."""
+    return _VARIABLE.sub(lambda m: m.group("default") or "", value)
+
+
+def _rc_hil_services(spec: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {name: svc for name, svc in spec["services"].items() if "build" in svc}
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def test_compose_file_is_valid_compose_spec() -> None:
+    spec = _load(COMPOSE)
+    compose_spec.PyCompose.from_json(json.dumps(spec)).validate()
+
+
+def test_security_override_merges_into_a_valid_file() -> None:
+    merged = _merge(_load(COMPOSE), _load(SECURITY_OVERRIDE))
+    compose_spec.PyCompose.from_json(json.dumps(merged)).validate()
+    assert set(_load(SECURITY_OVERRIDE)["services"]) <= set(_load(COMPOSE)["services"])
+
+
+def test_router_is_the_pinned_eclipse_zenoh_image_matching_the_python_binding() -> None:
+    router = _load(COMPOSE)["services"]["router"]
+    image, _, tag = router["image"].partition(":")
+    assert image == "eclipse/zenoh"
+    assert re.fullmatch(r"\d+\.\d+\.\d+", tag), f"router image must pin a release, got {router['image']!r}"
+    assert tag.split(".")[:2] == version("eclipse-zenoh").split(".")[:2]
+
+
+def test_every_service_is_built_from_the_one_dockerfile_and_talks_to_the_router() -> None:
+    services = _rc_hil_services(_load(COMPOSE))
+    assert {"emulator", "controller", "disturbance", "trajectory", "monitor", "bridge"} <= set(services)
+    assert (ROOT / "Dockerfile").exists()
+    for name, svc in services.items():
+        assert svc["build"] == ".", name
+        assert svc["environment"]["RC_HIL_CONNECT"] == "tcp/router:7447", name
+        assert "router" in svc["depends_on"], name
+
+
+def test_monitor_publishes_the_web_viewer_and_keeps_runs_in_a_volume() -> None:
+    spec = _load(COMPOSE)
+    monitor = spec["services"]["monitor"]
+    command = monitor["command"]
+    web_port = command[command.index("--web-port") + 1]
+    assert f"{web_port}:{web_port}" in monitor["ports"]
+    assert any(v.split(":")[1] == "/runs" for v in monitor["volumes"])
+    assert "runs" in spec["volumes"]
+
+
+def test_emulator_and_real_drive_bridge_are_exclusive_profiles() -> None:
+    services = _load(COMPOSE)["services"]
+    assert services["emulator"]["profiles"] == ["emulated"]
+    assert services["bridge"]["profiles"] == ["real-drive"]
+    assert "COMPOSE_PROFILES=emulated" in (ROOT / ".env").read_text().splitlines()
+
+
+@pytest.mark.parametrize("name", sorted(_rc_hil_services(_load(COMPOSE))))
+def test_service_command_is_a_real_entry_point_accepting_its_arguments(name: str) -> None:
+    svc = _rc_hil_services(_load(COMPOSE))[name]
+    argv = [_interpolate(str(arg)) for arg in svc["command"]]
+    env = {**os.environ, **{k: _interpolate(str(v)) for k, v in svc["environment"].items()}}
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", *argv, "--check-config"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert result.returncode == 0, f"{name}: {argv}\n{result.stdout}\n{result.stderr}"
+    json.loads(result.stdout)  # --check-config prints the effective configuration as JSON
