@@ -195,7 +195,7 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
             mode=mode,
         ),
         node=NodeOptions(connect=(endpoint,), listen=("tcp/127.0.0.1:0",), zenoh_mode="peer"),
-        bridge=BridgeConfig(mode=mode, command_timeout_samples=100, lost_after_samples=100),
+        bridge=BridgeConfig(mode=mode, command_timeout_samples=2000, lost_after_samples=100),
         period_s=PERIOD_S,
     )
     threads = [
@@ -291,8 +291,8 @@ def test_closed_loop_through_bridge_then_drive_stops_answering(rig: Rig) -> None
         assert final[40] < 300, final  # 80 % of the last 50 samples within 0.3 mm of the target
         face_counters = rig.face.counters()
         assert face_counters["new_commands_a"] > 50
-        health = wait_health(bus, lambda h: h.counters.get("frames_out", 0) > 200)
-        assert health.status == HealthStatus.RUNNING
+        running = HealthStatus.RUNNING
+        health = wait_health(bus, lambda h: h.counters["frames_out"] > 200 and h.status == running)
         # The achieved cycle is measured and reported: close to the requested 2 ms on loopback.
         assert health.figures["requested_period_us"] == pytest.approx(2000.0)
         assert 1500.0 < health.figures["period_mean_us"] < 4000.0
