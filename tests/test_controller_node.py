@@ -226,6 +226,16 @@ def test_check_config_prints_effective_configuration() -> None:
     config = json.loads(out.stdout)
     assert config["controller"]["position_gain_1_s"] == 70.0 and config["mode"] == "lockstep"
     assert config["controller"]["integral_enabled"] is False
+    # The launcher's spelling: --ts in seconds and a --lockstep flag.
+    out = subprocess.run(
+        _cli("controller", "--check-config", "--ts", "0.001", "--lockstep"),
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    )
+    config = json.loads(out.stdout)
+    assert config["controller"]["period_ns"] == 1_000_000 and config["mode"] == "lockstep"
     out = subprocess.run(
         _cli("disturbance", "--check-config", "--load", "constant", "--force", "-3"),
         capture_output=True,

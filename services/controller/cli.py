@@ -20,7 +20,7 @@ from protocols.node import (
 )
 from services.controller.core import ControllerError
 from services.controller.node import ControllerNodeConfig, main
-from services.controller.settings import bench_from_document, controller_config, read_document
+from services.controller.settings import bench_from_document, controller_config, period_ns_of, read_document
 
 
 def controller(
@@ -53,6 +53,14 @@ def controller(
         int | None,
         typer.Option("--setpoint-timeout-samples", help="Samples without set-points before a quick stop."),
     ] = None,
+    velocity_filter_cutoff: Annotated[
+        float | None,
+        typer.Option("--velocity-filter-cutoff", help="Velocity estimate filter corner [rad/s] (2000)."),
+    ] = None,
+    ts: Annotated[
+        float | None, typer.Option("--ts", help="Sample period Ts [s] (default: the bench's, 0.0005).")
+    ] = None,
+    lockstep: Annotated[bool, typer.Option("--lockstep", help="Same as --mode lockstep.")] = False,
     lockstep_timeout: Annotated[
         float, typer.Option("--lockstep-timeout", help="Lockstep: longest wait for one set-point [s].")
     ] = 0.5,
@@ -69,6 +77,8 @@ def controller(
     try:
         if mode not in ("realtime", "lockstep"):
             raise ControllerError(f"mode: expected realtime or lockstep, got {mode!r}")
+        if lockstep:
+            mode = "lockstep"
         document = read_document(config_file)
         config = ControllerNodeConfig(
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
@@ -82,6 +92,8 @@ def controller(
                 velocity_feedforward=velocity_feedforward,
                 current_limit_ma=current_limit_ma,
                 setpoint_timeout_samples=setpoint_timeout_samples,
+                velocity_filter_cutoff_rad_s=velocity_filter_cutoff,
+                period_ns=period_ns_of(ts),
             ),
             lockstep=mode == "lockstep",
             lockstep_timeout_s=lockstep_timeout,

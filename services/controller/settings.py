@@ -26,6 +26,7 @@ and motor B's force constant. Tables of other services are left to them; an unkn
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -41,6 +42,7 @@ __all__ = [
     "controller_config",
     "disturbance_config",
     "load_model",
+    "period_ns_of",
     "read_document",
 ]
 
@@ -52,6 +54,24 @@ LOAD_MODELS: dict[str, type] = {
 """Names of the load models accepted in ``[disturbance.load] model``."""
 
 _BENCH_KEYS = frozenset(f.name for f in dataclasses.fields(EmulatorConfig))
+
+
+def period_ns_of(ts_s: float | None) -> int | None:
+    """A ``--ts`` value in seconds as whole nanoseconds (``None`` passes through).
+
+    Raises
+    ------
+    ControllerError
+        If ``ts_s`` is not finite and > 0, or not a whole number of nanoseconds.
+    """
+    if ts_s is None:
+        return None
+    if not (math.isfinite(ts_s) and ts_s > 0.0):
+        raise ControllerError(f"ts: must be finite and > 0, got {ts_s!r}")
+    period_ns = round(ts_s * 1e9)
+    if abs(period_ns - ts_s * 1e9) > 1e-3:
+        raise ControllerError(f"ts: must be a whole number of nanoseconds, got {ts_s!r}")
+    return period_ns
 
 
 def read_document(path: str | Path | None) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from protocols.node import (
     print_config,
 )
 from services.controller.core import ControllerError
-from services.controller.settings import bench_from_document, disturbance_config, read_document
+from services.controller.settings import bench_from_document, disturbance_config, period_ns_of, read_document
 from services.disturbance.node import DisturbanceNodeConfig, main
 
 
@@ -50,6 +50,13 @@ def disturbance(
     knot_span: Annotated[
         float | None, typer.Option("--knot-span", help="periodic: trajectory knot span T [s].")
     ] = None,
+    velocity_filter_cutoff: Annotated[
+        float | None,
+        typer.Option("--velocity-filter-cutoff", help="Velocity estimate filter corner [rad/s] (2000)."),
+    ] = None,
+    ts: Annotated[
+        float | None, typer.Option("--ts", help="Sample period Ts [s] (default: the bench's, 0.0005).")
+    ] = None,
     acknowledge_fault: Annotated[
         bool, typer.Option("--acknowledge-fault", help="Acknowledge a latched drive fault found at start.")
     ] = False,
@@ -76,7 +83,13 @@ def disturbance(
         }
         config = DisturbanceNodeConfig(
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
-            disturbance=disturbance_config(bench_from_document(document), document, load_values),
+            disturbance=disturbance_config(
+                bench_from_document(document),
+                document,
+                load_values,
+                velocity_filter_cutoff_rad_s=velocity_filter_cutoff,
+                period_ns=period_ns_of(ts),
+            ),
             acknowledge_fault=acknowledge_fault,
         )
     except (ControllerError, ConfigError, ValueError) as exc:
