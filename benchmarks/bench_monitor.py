@@ -177,9 +177,10 @@ def drain_only(endpoint: str) -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     received = 0
-    while not stop:
-        if inbox.recv(0.05) is not None:
+    while not stop:  # the monitor's way of taking messages: drain without blocking, then nap 2 ms
+        while inbox.recv(0) is not None:
             received += 1
+        time.sleep(0.002)
     bus.close()
     print(received)
     return 0

@@ -46,9 +46,11 @@ SUMMARY_NAME = "summary.json"
 TRACE_NAME = "trace.npz"
 _log = logging.getLogger("rc_hil.monitor")
 _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
-# After a stop request, frames already queued are still taken for at most this long.
-_DRAIN_S = 0.2
+# After a stop request, frames already queued are still taken for at most this long (a monitor that fell
+# behind on a busy box catches up; the whole exit stays within the 2 s every node promises).
+_DRAIN_S = 1.0
 _QUIET_S = 0.02
+_NAP_S = 0.002
 _COUNTER_UPDATE_NS = 250_000_000
 
 
@@ -268,24 +270,26 @@ def _loop(
     last_sample = None if config.samples is None else config.samples - 1
     next_counters_ns = 0
     step = core.step
+    recv = inbox.recv
+    write = sink.write
     drain_until: float | None = None
     while True:
         if stop and drain_until is None:
             drain_until = time.monotonic() + _DRAIN_S
         if drain_until is not None and time.monotonic() >= drain_until:
             return
-        # While draining, a short quiet spell (not an empty queue) ends the run: frames published right
-        # after the last one may still be on their way.
-        message = inbox.recv(0.05 if drain_until is None else _QUIET_S)
+        # Take what is queued without blocking, then nap: waking once per frame (10,000 times a second)
+        # costs more CPU than the frames themselves; the monitor is not in the loop, a few ms are free.
+        message = recv(0)
+        while message is not None:
+            blocks = step(message.key, message.payload, time.monotonic_ns())
+            if blocks:
+                write(blocks)
+            message = recv(0)
         now_ns = time.monotonic_ns()
-        if message is None:
-            if drain_until is not None:
-                return
-            blocks = core.poll(now_ns)
-        else:
-            blocks = step(message.key, message.payload, now_ns)
+        blocks = core.poll(now_ns)
         if blocks:
-            sink.write(blocks)
+            write(blocks)
         if now_ns >= next_counters_ns:
             # Rerun's writer reaches the disk within milliseconds by itself; the explicit non-blocking
             # flush only bounds it (a flush per write cost ~1 ms on a busy box).
@@ -295,6 +299,18 @@ def _loop(
         seen = core.last_feedback_seq
         if last_sample is not None and seen is not None and seen >= last_sample and not stop:
             stop.set("samples")
+            continue
+        if drain_until is None:
+            time.sleep(_NAP_S)
+            continue
+        # Draining: a short quiet spell (not a momentarily empty queue) ends the run, since frames
+        # published right after the last one may still be on their way.
+        message = recv(_QUIET_S)
+        if message is None:
+            return
+        blocks = step(message.key, message.payload, time.monotonic_ns())
+        if blocks:
+            write(blocks)
 
 
 def main(config: MonitorNodeConfig) -> int:
