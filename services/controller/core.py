@@ -115,6 +115,12 @@ class ControllerConfig:
     are included (measured: 63.3 rad/s on a 20-point sweep 3..400 rad/s). A 1 cm error asks 146 N, just
     above the 8 A × 17 N/A = 136 N peak: the limit is reached only on gross errors.
 
+    Known limit of this bench: on 1 kg the load's c = 100 N·s/m makes every tuning with ω_c ≈ 63 rad/s
+    overdamped (phase ≈ -57° at 63 rad/s), so RC at T = 0.05 s still converges (per-harmonic factor 0.66,
+    :func:`services.controller.frequency_response.harmonic_convergence`), unlike the paper. With a
+    moving mass of 3 kg, :math:`K_q` = 110 1/s and :math:`K_v` = 4 A·s/m give ω_c ≈ 61 rad/s and
+    reproduce the paper's three outcomes (T = 0.25 and 0.1 s converge, 0.05 s diverges).
+
     Parameters
     ----------
     period_ns
