@@ -8,6 +8,8 @@ closed-form static gain of the P position loop with a spring load.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -292,3 +294,14 @@ def test_current_limit_holds_on_a_large_step() -> None:
         model.advance(command.demand_current_ma * 1e-3)
     assert peak == 2000
     assert controller.counters()["saturated_samples"] > 0
+
+
+def test_core_modules_do_not_import_zenoh() -> None:
+    code = (
+        "import sys\n"
+        "import services.controller.core, services.controller.drive_sequencer\n"
+        "import services.controller.frequency_response, services.controller.settings\n"
+        "import services.disturbance.core\n"
+        "assert 'zenoh' not in sys.modules, 'zenoh imported by a core module'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
