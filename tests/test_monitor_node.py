@@ -76,11 +76,13 @@ def rows_in(path: Path) -> Counter[str]:
     return rows
 
 
-def run_inproc(out_dir: Path, samples: range, skip: frozenset[int] = frozenset()) -> dict:
+def run_inproc(
+    out_dir: Path, samples: range, skip: frozenset[int] = frozenset(), grpc_port: int | None = None
+) -> dict:
     """Run the node on an in-memory bus in a thread, publish ``samples``, stop it, return the summary."""
     network = InprocNetwork()
     stop = StopFlag()
-    config = MonitorNodeConfig(out_dir=out_dir, grpc_port=None, run_config={"degree": 3})
+    config = MonitorNodeConfig(out_dir=out_dir, grpc_port=grpc_port, run_config={"degree": 3})
     thread = threading.Thread(
         target=run,
         args=(config,),
@@ -141,6 +143,17 @@ def test_restarted_node_continues_the_same_recording_in_a_new_file(tmp_path: Pat
     entries = [rr.chunk.RrdReader(tmp_path / name).recordings()[0] for name in second["recordings"]]
     assert {(e.application_id, e.recording_id) for e in entries} == {("rc-hil", first["recording_id"])}
     assert rows_in(tmp_path / "recording-2.rrd")["axis_A/feedback/position_m"] == 500
+
+
+def test_node_moves_the_live_stream_off_a_busy_port(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        summary = run_inproc(tmp_path, range(300), grpc_port=port)
+    assert summary["live_stream"].startswith("rerun+http://127.0.0.1:")
+    assert summary["live_stream"] != f"rerun+http://127.0.0.1:{port}/proxy"
+    assert rows_in(tmp_path / "recording.rrd")["axis_A/setpoint/position_m"] == 300
 
 
 def test_node_config_is_validated(tmp_path: Path) -> None:

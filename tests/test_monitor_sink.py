@@ -33,6 +33,7 @@ from services.monitor.rerun_sink import (
     default_blueprint,
     existing_recording_id,
     next_recording_path,
+    port_is_free,
     recording_paths,
 )
 
@@ -233,3 +234,13 @@ def test_sink_rejects_bad_parameters(tmp_path: Path) -> None:
         RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=0)
     with pytest.raises(ValueError, match="grpc_port"):
         RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=TS_NS, grpc_port=70000)
+
+
+def test_sink_refuses_a_busy_grpc_port_instead_of_losing_the_file(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert not port_is_free("127.0.0.1", port)
+        with pytest.raises(ValueError, match=f"grpc_port {port} .* in use"):
+            RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=TS_NS, grpc_port=port)

@@ -69,6 +69,12 @@ def monitor(
     recording_id: Annotated[
         str | None, typer.Option("--recording-id", help="Recording id (default: the run's existing one).")
     ] = None,
+    server_memory_limit: Annotated[
+        str,
+        typer.Option(
+            "--server-memory-limit", help="Memory the live stream keeps for late viewers, e.g. 256MiB."
+        ),
+    ] = "256MiB",
     rig: RigOption = DEFAULT_RIG,
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -95,6 +101,7 @@ def monitor(
             samples=samples,
             run_config=_run_config(run_config),
             recording_id=recording_id,
+            server_memory_limit=server_memory_limit,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

@@ -33,7 +33,9 @@ from services.monitor.rerun_sink import (
     RerunSink,
     default_blueprint,
     existing_recording_id,
+    free_port,
     next_recording_path,
+    port_is_free,
     recording_paths,
     serve_web_viewer,
     spawn_viewer,
@@ -51,6 +53,7 @@ _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
 _DRAIN_S = 1.0
 _QUIET_S = 0.02
 _NAP_S = 0.002
+_GRPC_BIND = "127.0.0.1"
 _COUNTER_UPDATE_NS = 250_000_000
 
 
@@ -192,13 +195,18 @@ def run(
         bus = ZenohBus.open(config.node.session_settings(), config.node.rig)
     viewer: subprocess.Popen[bytes] | None = None
     started_ns = time.monotonic_ns()
+    grpc_port = config.grpc_port
+    if grpc_port is not None and not port_is_free(_GRPC_BIND, grpc_port):
+        grpc_port = free_port(_GRPC_BIND)
+        _log.warning("gRPC port %d is in use; serving the live stream on %d", config.grpc_port, grpc_port)
     try:
         inbox = bus.inbox([config.node.keys.everything()])
         sink = RerunSink(
             path,
             recording_id=recording_id,
             period_ns=config.monitor.period_ns,
-            grpc_port=config.grpc_port,
+            grpc_port=grpc_port,
+            bind_ip=_GRPC_BIND,
             server_memory_limit=config.server_memory_limit,
             blueprint=default_blueprint(),
             recording_name=f"rc-hil {config.node.rig} {out_dir.name}",
@@ -244,6 +252,7 @@ def run(
         recordings=[p.name for p in recording_paths(out_dir)],
         monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
         stop_reason=stop_reason,
+        live_stream=None if grpc_port is None else f"rerun+http://{_GRPC_BIND}:{grpc_port}/proxy",
         trace=TRACE_NAME,
         trace_truncated=core.trace_truncated,
     )

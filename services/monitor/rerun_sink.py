@@ -12,6 +12,7 @@ application and recording id, so a viewer opening all files sees one recording.
 from __future__ import annotations
 
 import re
+import socket
 import subprocess
 import sys
 import warnings
@@ -28,7 +29,9 @@ __all__ = [
     "RerunSink",
     "default_blueprint",
     "existing_recording_id",
+    "free_port",
     "next_recording_path",
+    "port_is_free",
     "recording_paths",
     "serve_web_viewer",
     "spawn_viewer",
@@ -79,6 +82,24 @@ def existing_recording_id(out_dir: Path) -> str | None:
             if entry.application_id == APPLICATION_ID:
                 return str(entry.recording_id)
     return None
+
+
+def port_is_free(bind_ip: str, port: int) -> bool:
+    """Whether a TCP server could bind ``bind_ip:port`` now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((bind_ip, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(bind_ip: str = "127.0.0.1") -> int:
+    """A TCP port on ``bind_ip`` that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((bind_ip, 0))
+        return int(probe.getsockname()[1])
 
 
 def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
@@ -177,6 +198,10 @@ class RerunSink:
             raise ValueError(f"period_ns must be an integer > 0, got {period_ns!r}")
         if grpc_port is not None and not 0 < grpc_port < 65536:
             raise ValueError(f"grpc_port must be in 1..65535, got {grpc_port!r}")
+        # Rerun's gRPC server fails to bind in its own thread and then every later send raises, taking the
+        # file down with it: refuse a busy port up front instead.
+        if grpc_port is not None and not port_is_free(bind_ip, grpc_port):
+            raise ValueError(f"grpc_port {grpc_port} on {bind_ip} is already in use")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._period_s = period_ns * 1e-9
