@@ -15,7 +15,9 @@ A TOML file overrides any subset of the defaults::
     [drive_a]
     peak_current_ma = 6000
 
-Unknown sections or keys are rejected with :class:`ConfigError` naming the offending key.
+Unknown sections or keys are rejected with :class:`ConfigError` naming the offending key, except the
+tables of the other services sharing the run's file (``rc-hil up --config``: :data:`SERVICE_TABLES`), which
+:func:`load_config` leaves to them.
 ``plant_emulator/bench.toml`` spells out every default, marked fact or assumption (a test keeps it equal
 to the defaults).
 """
@@ -31,6 +33,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
+
+SERVICE_TABLES = frozenset({"controller", "disturbance"})
+"""Top-level tables of the shared run file read by the controller and disturbance services, not the bench."""
 
 
 class ConfigError(ValueError):
@@ -307,7 +312,10 @@ def config_from_mapping(data: Mapping[str, Any]) -> EmulatorConfig:
 
 
 def load_config(path: str | Path) -> EmulatorConfig:
-    """Read an emulator configuration from a TOML file (see the module docstring for the layout)."""
+    """Read an emulator configuration from a TOML file (see the module docstring for the layout).
+
+    The tables in :data:`SERVICE_TABLES` are skipped: one file configures the bench and the services.
+    """
     file = Path(path)
     try:
         with file.open("rb") as handle:
@@ -316,4 +324,4 @@ def load_config(path: str | Path) -> EmulatorConfig:
         raise ConfigError(f"config file {file}: {error.strerror}") from error
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"config file {file}: invalid TOML: {error}") from error
-    return config_from_mapping(data)
+    return config_from_mapping({key: value for key, value in data.items() if key not in SERVICE_TABLES})
