@@ -164,6 +164,13 @@ def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: P
     }
 
 
+def _peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
@@ -192,10 +199,10 @@ def _publish_to(
     stream: list[list[tuple[str, bytes]]],
     period_ns: int,
     log_path: Path,
-) -> tuple[float, float, str]:
+) -> tuple[float, float, float, str]:
     """Start ``child_argv`` (a monitor), wait until it is alive, publish ``stream``.
 
-    Returns wall time and child CPU time in seconds, and the child's output.
+    Returns wall time and child CPU time in seconds, the child's peak RSS in MiB, and its output.
     """
     router = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "router", "--listen", endpoint], stdout=subprocess.DEVNULL
@@ -222,6 +229,7 @@ def _publish_to(
         wall = paced(stream, period_ns, handle)
         time.sleep(_SETTLE_S)  # the last frames reach the monitor before the CPU reading
         cpu = _cpu_s(child.pid) - cpu0
+        peak_rss_mb = _peak_rss_mb(child.pid)
         child.send_signal(signal.SIGTERM)
         child.wait(timeout=30)
     finally:
@@ -236,7 +244,7 @@ def _publish_to(
                     process.kill()
                     process.wait()
         log.close()
-    return wall, cpu, log_path.read_text()
+    return wall, cpu, peak_rss_mb, log_path.read_text()
 
 
 def bench_zenoh_floor(
@@ -245,13 +253,14 @@ def bench_zenoh_floor(
     """CPU of merely receiving the stream through the protocols inbox (no decoding, no Rerun)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     argv = [sys.executable, str(Path(__file__).resolve()), "--drain-only", endpoint]
-    wall, cpu, out = _publish_to(argv, endpoint, stream, period_ns, out_dir / "floor.log")
+    wall, cpu, rss, out = _publish_to(argv, endpoint, stream, period_ns, out_dir / "floor.log")
     received = int(out.strip().splitlines()[-1])
     return {
         "wall_s": wall,
         "cpu_s": cpu,
         "cpu_percent": 100 * cpu / (wall + _SETTLE_S),
         "frames_received": received,
+        "peak_rss_mib": rss,
     }
 
 
@@ -261,7 +270,7 @@ def bench_zenoh(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: 
     run_dir = out_dir / "zenoh"
     argv = [sys.executable, "-m", "services.cli", "monitor", "--out", str(run_dir), "--connect", endpoint]
     argv += ["--grpc-port", str(free_port())]
-    wall, cpu, _ = _publish_to(argv, endpoint, stream, period_ns, out_dir / "monitor.log")
+    wall, cpu, rss, _ = _publish_to(argv, endpoint, stream, period_ns, out_dir / "monitor.log")
     summary = json.loads((run_dir / "summary.json").read_text())
     streams = summary["streams"]
     monitor = summary["services"]["monitor"]
@@ -277,6 +286,7 @@ def bench_zenoh(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: 
         "send_columns_calls_per_s": monitor["blocks_written"] / wall,
         "gaps": sum(s["gaps"] for s in streams.values()),
         "rejected": summary["rejected_frames"],
+        "peak_rss_mib": rss,
     }
 
 
