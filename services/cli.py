@@ -15,6 +15,7 @@ from services import __version__
 from services.bridge.cli import app as bridge_app
 from services.controller.cli import controller as controller_command
 from services.disturbance.cli import disturbance as disturbance_command
+from services.launcher.cli import up as up_command
 from services.monitor.cli import monitor as monitor_command
 from services.rc_trajectory.cli import trajectory as trajectory_command
 
@@ -66,6 +67,7 @@ app.command("controller")(controller_command)
 app.command("disturbance")(disturbance_command)
 app.command("emulator")(emulator_command)
 app.command("trajectory")(trajectory_command)
+app.command("up")(up_command)
 
 security_app = typer.Typer(
     help="Secure deployment: router authentication and access control (docs/security.md).",

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from services.launcher.run_config import RunConfig, TimingMode, Transport, Viewer
+from services.launcher.up import LaunchError, run_zenoh
 from services.rc_trajectory.viapoints import load_via_points
 
 
@@ -63,9 +64,6 @@ def up(
     ] = False,
 ) -> None:
     """Run the whole loop: router, emulator, controller, disturbance, trajectory and monitor."""
-    from services.launcher.inproc import run_inproc
-    from services.launcher.up import LaunchError, run_zenoh
-
     try:
         n_via_points = len(load_via_points(via_points)) if via_points is not None else 20
         run_config = RunConfig(
@@ -100,6 +98,8 @@ def up(
                 "--transport inproc runs every step object in this process: "
                 "--no-emulator and --connect need --transport zenoh"
             )
+        from services.launcher.inproc import run_inproc
+
         outcome = run_inproc(run_config)
     else:
         try:

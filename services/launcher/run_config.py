@@ -8,6 +8,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from services.rc_trajectory.bspline import BSplineFilter
+
 
 class TimingMode(StrEnum):
     """How the emulator paces the loop."""
@@ -89,16 +91,29 @@ class RunConfig:
         return self.samples_per_knot * self.n_via_points
 
     @property
+    def knot_delay(self) -> int:
+        """m: via-point i is reached m knots after control point i enters the filter (Fig. 2)."""
+        return BSplineFilter(self.degree, self.samples_per_knot).knot_delay
+
+    @property
     def total_samples(self) -> int:
-        """Samples the emulator runs: whole cycles, or the duration rounded up to a sample."""
+        """Samples the emulator runs: whole cycles, or the duration rounded up to a sample.
+
+        A cycle's last via-point is measured m knots after its last control point entered the filter,
+        so ``cycles`` whole periods need m knots beyond ``cycles * n * N`` samples.
+        """
         if self.cycles is not None:
-            return self.cycles * self.samples_per_cycle
+            return self.cycles * self.samples_per_cycle + self.knot_delay * self.samples_per_knot
         assert self.duration_s is not None
         return math.ceil(self.duration_s / self.ts_s)
 
     @property
     def total_cycles(self) -> int:
-        return math.ceil(self.total_samples / self.samples_per_cycle)
+        """Whole cycles whose cycle frame the run produces."""
+        if self.cycles is not None:
+            return self.cycles
+        lead_in = self.knot_delay * self.samples_per_knot
+        return max(0, (self.total_samples - lead_in) // self.samples_per_cycle)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready parameters (paths as strings, enums as values)."""

@@ -28,7 +28,7 @@ from protocols.keys import Axis
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup
-from services.launcher.run_config import RunConfig, TimingMode
+from services.launcher.run_config import RunConfig
 from services.launcher.summary import finish_run
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
@@ -54,7 +54,6 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
     ts = repr(config.ts_s)
     config_file = ["--config", str(config.config_file)] if config.config_file is not None else []
     via_points = ["--via-points", str(config.via_points_file)] if config.via_points_file is not None else []
-    lockstep = config.mode is TimingMode.LOCKSTEP
     return {
         "monitor": [
             "monitor",
@@ -72,15 +71,8 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             "--run-config",
             str(config.out_dir / "run_config.json"),
         ],
-        "disturbance": ["disturbance", *common, "--ts", ts, *config_file],
-        "controller": [
-            "controller",
-            *common,
-            "--ts",
-            ts,
-            *config_file,
-            *(["--lockstep"] if lockstep else []),
-        ],
+        "disturbance": ["disturbance", *common, *config_file],
+        "controller": ["controller", *common, "--mode", config.mode.value, *config_file],
         "trajectory": [
             "trajectory",
             *common,
@@ -228,7 +220,8 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                     tail = group.processes["emulator"].tail()
                     raise LaunchError(f"emulator exited with status {dead['emulator']}:\n{tail}")
                 return
-            failed = {n: c for n, c in dead.items() if n in PEER_SERVICES}
+            # The monitor ends by itself (exit 0) once it has seen the last sample; any other exit is a fault.
+            failed = {n: c for n, c in dead.items() if n in PEER_SERVICES and (n != "monitor" or c != 0)}
             if failed:
                 name, code = next(iter(failed.items()))
                 raise LaunchError(
