@@ -327,8 +327,10 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
         for proc in procs:
             _, stderr = proc.communicate(timeout=5.0)
             assert proc.returncode == 0, stderr
-        # Contract: exit within 2 s of the signal (quick-stop phase, at most 0.5 s, and session close).
-        assert time.monotonic() - signalled < 2.0
+        # Contract: exit within 2 s of the signal (quick-stop phase: 0.1 s without feedback; session close;
+        # interpreter exit, which is most of it: rc-hil imports every service's CLI, rerun included).
+        exit_s = time.monotonic() - signalled
+        assert exit_s < 2.0, f"exited {exit_s:.2f} s after SIGTERM"
         for sub in subs:
             sub.undeclare()
     finally:

@@ -6,7 +6,8 @@ Per feedback frame k the node calls :meth:`PositionController.step` and publishe
 time it answers at once with the newest set-point (a stale one is counted in ``late_inputs``).
 
 On SIGINT/SIGTERM the controller quick-stops the drive and keeps answering feedback with quick-stop words
-until the drive reports it no longer operates, or ``shutdown_timeout_s`` passes; then the session closes.
+until the drive reports it no longer operates, no feedback came for 0.1 s, or ``shutdown_timeout_s``
+passes; then the session closes.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ SERVICE = "controller"
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
+_IDLE_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,7 @@ class _Loop:
         self.pending: deque[DriveFeedback] = deque()
         self.last_seq = -1
         self.last_command: bytes | None = None
+        self.last_feedback_s = 0.0
         self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
         self._next_sync = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
@@ -125,6 +128,7 @@ class _Loop:
 
     def answer(self, feedback: DriveFeedback) -> None:
         """Step the core on one feedback frame and publish its command."""
+        self.last_feedback_s = time.monotonic()
         if feedback.seq == self.last_seq and self.last_command is not None:
             # A re-published sample (the emulator repeats sample 0 until its peers answer): answer it
             # again without stepping the core twice.
@@ -209,7 +213,13 @@ def run(
             loop.core.shutdown()
             node.set_status(HealthStatus.STOPPING)
             deadline = time.monotonic() + config.shutdown_timeout_s
-            loop.serve(lambda: not loop.core.stopped and time.monotonic() < deadline)
+            loop.last_feedback_s = time.monotonic()
+            # Quick-stop until the drive reports it, the timeout, or no feedback for _IDLE_S (drive gone).
+            loop.serve(
+                lambda: (
+                    not loop.core.stopped and time.monotonic() < min(deadline, loop.last_feedback_s + _IDLE_S)
+                )
+            )
         finally:
             loop.sync(force=True)
             inbox.close()

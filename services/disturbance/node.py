@@ -2,8 +2,8 @@
 
 Per feedback frame k of drive B it calls :meth:`DisturbanceService.step` and publishes
 ``DriveCommand(seq=k)`` (docs/architecture.md, "Sample timing", step 4). On SIGINT/SIGTERM it quick-stops
-drive B and answers feedback with quick-stop words until the drive reports it no longer operates, or
-``shutdown_timeout_s`` passes.
+drive B and answers feedback with quick-stop words until the drive reports it no longer operates, no
+feedback came for 0.1 s, or ``shutdown_timeout_s`` passes.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ SERVICE = "disturbance"
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
+_IDLE_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class _Loop:
             self.core.acknowledge_fault()
         self.last_seq = -1
         self.last_command: bytes | None = None
+        self.last_feedback_s = 0.0
         self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
         self._next_sync = 0.0
 
@@ -95,6 +97,7 @@ class _Loop:
                 self.node.counters.add("rejected_frames")
                 continue
             self.node.counters.add("frames_in")
+            self.last_feedback_s = time.monotonic()
             if feedback.seq == self.last_seq and self.last_command is not None:
                 # A re-published sample: answer it again without stepping the core twice.
                 self.node.counters.add("feedback_duplicates")
@@ -159,7 +162,13 @@ def run(
             loop.core.shutdown()
             node.set_status(HealthStatus.STOPPING)
             deadline = time.monotonic() + config.shutdown_timeout_s
-            loop.serve(lambda: not loop.core.stopped and time.monotonic() < deadline)
+            loop.last_feedback_s = time.monotonic()
+            # Quick-stop until the drive reports it, the timeout, or no feedback for _IDLE_S (drive gone).
+            loop.serve(
+                lambda: (
+                    not loop.core.stopped and time.monotonic() < min(deadline, loop.last_feedback_s + _IDLE_S)
+                )
+            )
         finally:
             loop.sync(force=True)
             inbox.close()
