@@ -52,6 +52,12 @@ def up(
     viewer: Annotated[
         Viewer, typer.Option("--viewer", help="Live Rerun view: none, spawn or web.")
     ] = Viewer.NONE,
+    grpc_port: Annotated[
+        int, typer.Option("--grpc-port", help="Port of the live Rerun stream the monitor hosts (0: none).")
+    ] = 9876,
+    web_port: Annotated[
+        int, typer.Option("--web-port", help="Port of the web viewer (--viewer web).")
+    ] = 9090,
     no_emulator: Annotated[
         bool, typer.Option("--no-emulator", help="Leave the drive keys to a real drive endpoint (bridge).")
     ] = False,
@@ -83,6 +89,8 @@ def up(
             connect=tuple(connect or ()),
             router_listen=router_listen,
             viewer=viewer,
+            grpc_port=grpc_port,
+            web_port=web_port,
             no_emulator=no_emulator,
             rig=rig,
             n_via_points=n_via_points,

@@ -53,6 +53,8 @@ class RunConfig:
     connect: tuple[str, ...] = ()
     router_listen: str = "tcp/127.0.0.1:7447"
     viewer: Viewer = Viewer.NONE
+    grpc_port: int = 9876
+    web_port: int = 9090
     no_emulator: bool = False
     rig: str = "bench"
     n_via_points: int = 20

@@ -35,6 +35,7 @@ from services.launcher.summary import finish_run
 PEER_SERVICES = ("monitor", "disturbance", "controller", "trajectory")
 ALIVE_TIMEOUT_S = 60.0
 MONITOR_DRAIN_TIMEOUT_S = 20.0
+RUN_CONFIG_FILE = "run_config.json"
 
 
 class LaunchError(RuntimeError):
@@ -62,6 +63,10 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             str(config.out_dir),
             "--viewer",
             config.viewer.value,
+            "--grpc-port",
+            str(config.grpc_port),
+            "--web-port",
+            str(config.web_port),
             "--samples",
             str(config.total_samples),
             "--ts",
@@ -69,7 +74,7 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             "--knots-per-cycle",
             str(config.n_via_points),
             "--run-config",
-            str(config.out_dir / "run_config.json"),
+            str(config.out_dir / RUN_CONFIG_FILE),
         ],
         "disturbance": ["disturbance", *common, *config_file],
         "controller": ["controller", *common, "--mode", config.mode.value, *config_file],
@@ -102,6 +107,14 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             *config_file,
         ],
     }
+
+
+def write_run_config(config: RunConfig) -> Path:
+    """Create the run directory and write ``run_config.json`` (the monitor copies it into the summary)."""
+    config.out_dir.mkdir(parents=True, exist_ok=True)
+    path = config.out_dir / RUN_CONFIG_FILE
+    path.write_text(json.dumps(config.as_dict(), indent=2, sort_keys=True))
+    return path
 
 
 def wait_for_port(endpoint: str, timeout_s: float, alive: Callable[[], bool]) -> None:
@@ -149,8 +162,7 @@ class RunOutcome:
 def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
     """Run the loop with every service as a separate OS process over Zenoh."""
     out = config.out_dir
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "run_config.json").write_text(json.dumps(config.as_dict(), indent=2, sort_keys=True))
+    write_run_config(config)
     arguments = service_arguments(config)
     interrupted = False
     pids: dict[str, int] = {}
