@@ -228,5 +228,7 @@ def run(
 
 def main(config: ControllerNodeConfig) -> int:
     """Entry point of ``rc-hil controller``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run(config)
+    logging.basicConfig(level=logging.INFO, format="%(created).3f %(name)s %(levelname)s %(message)s")
+    code = run(config)
+    _log.info("session closed, exit code %d", code)
+    return code

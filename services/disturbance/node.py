@@ -177,5 +177,7 @@ def run(
 
 def main(config: DisturbanceNodeConfig) -> int:
     """Entry point of ``rc-hil disturbance``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run(config)
+    logging.basicConfig(level=logging.INFO, format="%(created).3f %(name)s %(levelname)s %(message)s")
+    code = run(config)
+    _log.info("session closed, exit code %d", code)
+    return code
