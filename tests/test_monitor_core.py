@@ -198,10 +198,17 @@ def test_identical_repeats_are_duplicates_not_rejections() -> None:
     core.step(key, feedback(1).encode(), 0)
     core.step_frame(key, feedback(2), 0)
     core.step_frame(key, feedback(2), 0)
+    # The trajectory answers a re-published feedback 0 with set-points 0 and 1 again: both repeats.
+    sp_key = KEYS.setpoint(Axis.A)
+    for sample in (0, 1, 0, 1, 0, 1):
+        core.step(sp_key, Setpoint(sample, 0.0, 0.0, 0, False).encode(), 0)
     stats = core.accounting.streams[key]
     assert (stats.received, stats.duplicates, stats.rejected) == (3, 5, {"repeated_sequence": 1})
+    sp_stats = core.accounting.streams[sp_key]
+    assert (sp_stats.received, sp_stats.duplicates, sp_stats.rejected) == (2, 4, {})
     rows = rows_by_entity(core.close())
     assert rows["axis_A/feedback/position_m"][0].tolist() == [0, 1, 2]
+    assert rows["axis_A/setpoint/position_m"][0].tolist() == [0, 1]
 
 
 def test_unknown_keys_are_bounded() -> None:

@@ -8,9 +8,9 @@ Accounting (per key)
     ``received`` counts accepted frames; ``gaps`` counts the sequence numbers that never arrived, using the
     numbering each stream carries: feedback and command ``seq``, set-point ``sample``, knot
     ``(cycle, knot)``, cycle ``cycle`` (health frames carry none). Every refused frame is counted under
-    its key with a :class:`RejectReason`. A byte-identical repeat of the key's last accepted frame is a
-    retransmission (lockstep re-publishes a sample until it is answered): counted as ``duplicates``,
-    neither recorded again nor refused; a repeated sequence number with other content is refused.
+    its key with a :class:`RejectReason`. A byte-identical repeat of one of the key's last 4 accepted
+    frames is a retransmission (lockstep re-publishes a sample until it is answered): counted as
+    ``duplicates``, neither recorded again nor refused; a repeated number with other content is refused.
 
 Batching
     Each accepted frame becomes one row in the buffer of its series group (several entities that share a
@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import re
 from array import array
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -93,6 +94,8 @@ _MAX_INDEXED_SERIES = 256
 _MAX_HEALTH_SERIES = 64
 _MAX_SERVICES = 64
 _JOIN_WINDOW = 64
+# Accepted frames per key remembered for recognising retransmissions.
+_RECENT_FRAMES = 4
 
 
 class RejectReason(StrEnum):
@@ -570,9 +573,9 @@ class _Route:
         "handler",
         "kind",
         "last",
-        "last_accepted",
         "parsed",
         "prefix",
+        "recent",
         "stats",
     )
 
@@ -581,9 +584,10 @@ class _Route:
     ) -> None:
         self.parsed = parsed
         self.stats = stats
-        # The last accepted frame (its bytes, or the frame itself in process): an identical repeat is a
-        # retransmission (lockstep re-publishes a sample until it is answered), not a bad frame.
-        self.last_accepted: object = None
+        # The last few accepted frames (bytes, or the frames themselves in process): an identical repeat
+        # is a retransmission, not a bad frame. Lockstep re-publishes feedback k until it is answered and
+        # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.
+        self.recent: deque[object] = deque(maxlen=_RECENT_FRAMES)
         self.kind = parsed.kind
         self.axis = parsed.axis
         self.frame_type = frame_type
@@ -676,7 +680,7 @@ class MonitorCore:
         """
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            if payload == route.last_accepted:
+            if payload in route.recent:
                 route.stats.duplicates += 1
             else:
                 try:
@@ -691,7 +695,7 @@ class MonitorCore:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            if frame == route.last_accepted:
+            if frame in route.recent:
                 route.stats.duplicates += 1
             else:
                 self._dispatch(key, route, frame, frame)
@@ -774,7 +778,7 @@ class MonitorCore:
         received = route.stats.received
         route.handler(key, route, frame)
         if route.stats.received != received:
-            route.last_accepted = original
+            route.recent.append(original)
 
     # ----------------------------------------------------------------------------------------- helpers
     def _event(self, text: str, level: str = "INFO") -> None:
