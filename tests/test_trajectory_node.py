@@ -200,8 +200,8 @@ def test_a_faulted_drive_makes_the_service_unstable(network: InprocNetwork) -> N
         peer.until_setpoint(6)
         health = peer.wait_health(lambda h: h.status == "unstable")
         assert health.counters["drive_faults"] == 1
-        for k in range(6, 440):
-            peer.feedback.put(feedback(k, sp).encode())
+        for k in range(6, 440):  # the fault latches: the drive stays in ERROR
+            peer.feedback.put(feedback(k, sp, DriveState.ERROR).encode())
             frames = peer.until_setpoint(k + 1)
             cycles = [f for f in frames if isinstance(f, CycleFrame)]
             if cycles:

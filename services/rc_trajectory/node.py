@@ -3,8 +3,10 @@
 Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node converts the position to metres,
 calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1)`` on the
 set-point key (control stream), knot and cycle frames on theirs (monitor stream).  A feedback frame in
-the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it stops the
-RC update) once the drive has operated; the health status turns ``unstable`` with the streamer.
+the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it pauses the
+RC update, keeping the learned control points) once the drive has operated; the health status turns
+``unstable`` with the streamer. The drive back in operation (a restarted controller acknowledged the fault)
+resumes the update.
 
 With ``state_file`` the learned control points and the timing are written (atomically) after every
 period and read at start, so a restarted service resumes.  If the sample numbering did not continue
@@ -175,8 +177,12 @@ class _Loop:
     def answer(self, feedback: DriveFeedback) -> None:
         if self.saved is not None:
             self.resume(feedback.seq)
-        if feedback.state == DriveState.OPERATION_ENABLED:
+        if feedback.state == DriveState.OPERATION_ENABLED and feedback.error_code == 0:
             self.operating = True
+            if self.faulted:
+                self.faulted = False
+                self.streamer.report_recovered()
+                _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
         # A fault latched before the drive first operated (start-up) is the controller's business; one
         # while operating ends the RC update.
         fault = feedback.state == DriveState.ERROR or feedback.error_code != 0

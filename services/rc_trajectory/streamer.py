@@ -20,9 +20,14 @@ re-publishes sample 0 until it is answered.  An older ``seq`` is ignored; one ab
 samples were lost: the generator catches up, lost via-points count as zero error (no correction from them).
 
 Divergence: while RC is active, when the per-cycle max via-point error has grown in
-``divergence_cycles`` consecutive cycles and exceeds ``divergence_bound_m``, or when the node reports a
-drive fault, the streamer stops modifying control points (and by default reverts to :math:`p^*`, the
-trajectory known to be safe), and every later CycleFrame says ``stable=False`` with the reason.
+``divergence_cycles`` consecutive cycles and exceeds ``divergence_bound_m``, the streamer stops modifying
+control points (and by default reverts to :math:`p^*`, the trajectory known to be safe), and every later
+CycleFrame says ``stable=False`` with the reason.
+
+Drive fault: when the node reports one, the update pauses and the learned control points are kept (a
+fault, e.g. the command watchdog of a crashed controller, says nothing about them); CycleFrames say
+``stable=False`` while it lasts. Once the node reports the drive operating again, the update resumes at
+the first period whose FIR window (``2r + 1`` via-points) holds no measurement from before the recovery.
 """
 
 from __future__ import annotations
@@ -170,6 +175,7 @@ class TrajectoryStreamer:
         self._ideal_sample = 0.0
         self._intersample_max = 0.0
         self._unstable_reason = ""
+        self._paused_reason = ""
         self._growth = 0
         self._last_active_max: float | None = None
         self._last_stats: CycleStats | None = None
@@ -205,13 +211,13 @@ class TrajectoryStreamer:
 
     @property
     def unstable_reason(self) -> str:
-        """Why the streamer stopped the RC update ("" while stable)."""
-        return self._unstable_reason
+        """Why the streamer stopped (divergence) or paused (drive fault) the RC update ("" while stable)."""
+        return self._unstable_reason or self._paused_reason
 
     @property
     def status(self) -> HealthStatus:
         """``running`` or ``unstable``."""
-        return HealthStatus.UNSTABLE if self._unstable_reason else HealthStatus.RUNNING
+        return HealthStatus.UNSTABLE if self.unstable_reason else HealthStatus.RUNNING
 
     @property
     def counters(self) -> dict[str, int]:
@@ -226,8 +232,30 @@ class TrajectoryStreamer:
     # --- the step ---------------------------------------------------------------------------------------
 
     def report_fault(self, reason: str) -> None:
-        """The drive faulted (told by the node): stop modifying control points, report unstable."""
-        self._go_unstable(f"drive fault: {reason}" if reason else "drive fault")
+        """The drive faulted (told by the node): pause the update, keep the control points; unstable."""
+        if self.unstable_reason:
+            return
+        self._paused_reason = f"drive fault: {reason}" if reason else "drive fault"
+        self._updater.switch_off(self._updater.measurements // self._n)
+
+    def report_recovered(self) -> None:
+        """The drive operates again after a reported fault: resume the update (see the module docstring).
+
+        Updates restart at the first period ``c`` whose FIR window, the ``2r + 1`` via-points before
+        each of its updates, was measured after now; never before ``rc_start_cycle``.
+        """
+        if not self._paused_reason:
+            return
+        self._paused_reason = ""
+        if self._unstable_reason:
+            return  # diverged meanwhile: that stop is final
+        start = self._config.rc_start_cycle
+        if start is None:
+            self._updater.set_schedule(None)
+            return
+        cycle, knot = divmod(self._updater.measurements, self._n)
+        resume = cycle + 1 if self._n - knot >= 2 * self._config.r + 1 else cycle + 2
+        self._updater.set_schedule(max(start, resume))
 
     def step(self, feedback_position_m: float, seq: int) -> list[Frame]:
         """Handle drive feedback ``seq`` with its measured position; return the frames to publish."""
@@ -265,7 +293,7 @@ class TrajectoryStreamer:
         return max(0, (j - self._m * self._n_per) // (self._n * self._n_per))
 
     def _rc_active(self, cycle: int) -> bool:
-        return not self._unstable_reason and self._updater.is_active(cycle)
+        return not self.unstable_reason and self._updater.is_active(cycle)
 
     def _setpoint(self, j: int, value: float) -> Setpoint:
         assert self._origin is not None
@@ -351,8 +379,8 @@ class TrajectoryStreamer:
             via_error_rms_m=stats.via_error_rms_m if stats else 0.0,
             intersample_error_max_m=self._intersample_max,
             rc_active=stats.rc_active if stats else False,
-            stable=not self._unstable_reason,
-            reason=self._unstable_reason,
+            stable=not self.unstable_reason,
+            reason=self.unstable_reason,
         )
         self._intersample_max = 0.0
         return frame
@@ -379,6 +407,7 @@ class TrajectoryStreamer:
             "updater": self._updater.state_dict(),
             "intersample_max_m": self._intersample_max,
             "unstable_reason": self._unstable_reason,
+            "paused_reason": self._paused_reason,
             "growth": self._growth,
             "last_active_max_m": self._last_active_max,
             "last_stats": None if self._last_stats is None else dataclasses.asdict(self._last_stats),
@@ -419,13 +448,14 @@ class TrajectoryStreamer:
         self._ideal_sample = float(state["ideal_sample"])
         self._intersample_max = float(state["intersample_max_m"])
         self._unstable_reason = str(state["unstable_reason"])
+        self._paused_reason = str(state.get("paused_reason", ""))
         self._growth = int(state["growth"])
         last = state["last_active_max_m"]
         self._last_active_max = None if last is None else float(last)
         self._counters = {key: int(value) for key, value in state["counters"].items()}
         stats = state["last_stats"]
         self._last_stats = None if stats is None else CycleStats(**stats)
-        if self._unstable_reason:
+        if self.unstable_reason:
             self._updater.switch_off(self._updater.measurements // self._n)
 
 
