@@ -118,8 +118,9 @@ class ControllerConfig:
     Known limit of this bench: on 1 kg the load's c = 100 N·s/m makes every tuning with ω_c ≈ 63 rad/s
     overdamped (phase ≈ -57° at 63 rad/s), so RC at T = 0.05 s still converges (per-harmonic factor 0.66,
     :func:`services.controller.frequency_response.harmonic_convergence`), unlike the paper. With a
-    moving mass of 3 kg, :math:`K_q` = 110 1/s and :math:`K_v` = 4 A·s/m give ω_c ≈ 61 rad/s and
-    reproduce the paper's three outcomes (T = 0.25 and 0.1 s converge, 0.05 s diverges).
+    moving mass of 3 kg, :math:`K_q` = 115 1/s and :math:`K_v` = 4 A·s/m give ω_c = 63.0 rad/s
+    (per-harmonic factors 0.21 / 0.46 / 1.16 at T = 0.25 / 0.1 / 0.05 s) and reproduce the paper's three
+    outcomes in closed-loop runs (T = 0.05 s reported unstable by the trajectory service near cycle 36).
 
     Parameters
     ----------
