@@ -6,6 +6,8 @@ import multiprocessing
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 import warnings
 from collections import Counter
@@ -41,11 +43,15 @@ KEYS = RigKeys("bench")
 TS_NS = 500_000
 
 
-@pytest.fixture
-def free_port() -> int:
+def free_port_() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+@pytest.fixture
+def free_port() -> int:
+    return free_port_()
 
 
 def frames_of_sample(k: int) -> list[tuple[str, object]]:
@@ -244,3 +250,57 @@ def test_sink_refuses_a_busy_grpc_port_instead_of_losing_the_file(tmp_path: Path
         assert not port_is_free("127.0.0.1", port)
         with pytest.raises(ValueError, match=f"grpc_port {port} .* in use"):
             RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=TS_NS, grpc_port=port)
+
+
+@pytest.mark.multiprocess
+def test_live_viewer_gets_the_stream_and_a_frozen_one_does_not_stall_the_file(tmp_path: Path) -> None:
+    """The Rerun CLI stands in for a viewer: it pulls from the hosted gRPC stream and saves what it gets.
+
+    While it is frozen, far more is written than loopback socket buffers hold (~10 MB on the wire).
+    """
+    total = 400_000
+    sink = RerunSink(tmp_path / "recording.rrd", recording_id="live", period_ns=TS_NS, grpc_port=free_port_())
+    live_path = tmp_path / "viewer.rrd"
+    viewer_argv = [sys.executable, "-m", "rerun_cli", "--save", str(live_path), "--bind", "127.0.0.1"]
+    viewer = subprocess.Popen(
+        [*viewer_argv, "--port", str(free_port_()), sink.url],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+    def live_rows(at_least: int) -> int:
+        deadline = time.monotonic() + 30
+        rows = _rows_on_disk(live_path) if live_path.exists() else -1
+        while rows < at_least and time.monotonic() < deadline:
+            time.sleep(0.05)
+            rows = _rows_on_disk(live_path) if live_path.exists() else -1
+        return rows
+
+    try:
+        blocks = [
+            ColumnBlock("x", BlockKind.SCALARS, np.arange(k, k + 200), np.ones(200))
+            for k in range(0, total, 200)
+        ]
+        for block in blocks[:50]:
+            sink.write([block])
+        assert live_rows(1) >= 1  # the viewer is connected and receiving
+        os.kill(viewer.pid, signal.SIGSTOP)  # a viewer that stops reading
+        started = time.monotonic()
+        for block in blocks[50:]:
+            sink.write([block])
+        sink.flush(blocking=True)
+        assert time.monotonic() - started < 5.0
+        rows, _ = read_rows(tmp_path / "recording.rrd")
+        assert rows["x"] == total
+        os.kill(viewer.pid, signal.SIGCONT)
+        assert live_rows(total) == total  # it catches up from the server's buffer
+    finally:
+        sink.close()
+        if viewer.poll() is None:
+            os.kill(viewer.pid, signal.SIGCONT)
+            viewer.send_signal(signal.SIGINT)
+            try:
+                viewer.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
+                viewer.wait(timeout=10)
