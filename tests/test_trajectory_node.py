@@ -30,7 +30,7 @@ from protocols.frames import (
 )
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
-from services.cli import app as cli_app
+from services.cli import build_app
 from services.rc_trajectory.node import TrajectoryNodeConfig, run
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 from services.rc_trajectory.viapoints import load_via_points
@@ -255,7 +255,7 @@ def test_via_point_files(tmp_path: Path) -> None:
 
 def rc_hil(*args: str) -> Result:
     """``rc-hil trajectory ARGS`` in-process (the console command itself is tested in test_package)."""
-    return CliRunner().invoke(cli_app, ["trajectory", *args])
+    return CliRunner().invoke(build_app(), ["trajectory", *args])
 
 
 def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:

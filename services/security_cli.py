@@ -1,0 +1,57 @@
+"""``rc-hil security``: credentials and the router's authentication + access-control configuration."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from protocols import security
+from protocols.keys import RigKeys
+
+app = typer.Typer(
+    help="Secure deployment: router authentication and access control (docs/security.md).",
+    no_args_is_help=True,
+)
+
+
+@app.command("init")
+def security_init(
+    out: Annotated[str, typer.Option("--out", help="Directory for router.json5 and the credential files.")],
+    rig: Annotated[str, typer.Option("--rig", help="Rig name of the keys the ACL covers.")] = "bench",
+    listen: Annotated[
+        list[str] | None,
+        typer.Option("--listen", help="Router endpoint written into router.json5 (repeatable)."),
+    ] = None,
+    service: Annotated[
+        list[str] | None, typer.Option("--service", help="Identity to create (repeatable); default all.")
+    ] = None,
+    mount_dir: Annotated[
+        str | None,
+        typer.Option("--mount-dir", help="Where router and services see --out (container mount)."),
+    ] = None,
+    tls: Annotated[bool, typer.Option("--tls", help="Also generate certs; require mutual TLS.")] = False,
+    tls_host: Annotated[
+        list[str] | None,
+        typer.Option("--tls-host", help="Router host name/IP clients connect to (repeatable, with --tls)."),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files (new secrets).")] = False,
+) -> None:
+    """Write fresh random credentials, the router's dictionary and its auth + ACL config."""
+    try:
+        files = security.write_security_files(
+            out,
+            RigKeys(rig),
+            services=service or tuple(security.Service),
+            listen=listen,
+            mount_dir=mount_dir,
+            tls=tls,
+            tls_hosts=tls_host or security.DEFAULT_TLS_HOSTS,
+            overwrite=force,
+        )
+    except (ValueError, FileExistsError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo(f"router config: {files.router_config}")
+    typer.echo(f"router dictionary: {files.dictionary}")
+    for user, path in files.credentials.items():
+        typer.echo(f"{user}: {security.ENV_CREDENTIALS}={path}")
