@@ -58,12 +58,11 @@ def test_run_directory_has_summary_trace_recording_and_plots(tmp_path: Path) -> 
     assert timing["samples"] == samples
     assert timing["late_commands"] == 0 and timing["missed_commands"] == 0
     assert timing["latency_us"] == {"p50": None, "p99": None, "max": None}
-    # Period c ends m knots after its last via-point: 3 cycles of samples hold cycles 0 and 1 complete.
-    assert [c["index"] for c in summary["cycles"]] == [0, 1]
+    assert [c["index"] for c in summary["cycles"]] == [0, 1, 2]
     for cycle in summary["cycles"]:
         assert set(cycle) >= CYCLE_KEYS
         assert cycle["via_error_max_m"] >= cycle["via_error_rms_m"] >= 0.0
-    assert [c["rc_active"] for c in summary["cycles"]] == [False, True]
+    assert [c["rc_active"] for c in summary["cycles"]] == [False, True, True]
     assert isinstance(summary["stable"], bool) and isinstance(summary["stability_reason"], str)
     streams = summary["streams"]
     assert streams["hil/bench/drive/A/feedback"] == {"received": samples, "gaps": 0}

@@ -268,6 +268,7 @@ def simulate(
     operating_state = DriveState.OPERATION_ENABLED
     operating = False
     faulted = False
+    drive_faults = 0
     commands: dict[Axis, tuple[Any, ...]] = {}
     emulator_step = emulator.step
     streamer_step = streamer.step
@@ -296,12 +297,18 @@ def simulate(
         if tap is not None:
             tap(key_of["fb_a"], fb_a)
             tap(key_of["fb_b"], fb_b)
-        state = fb_a.state
-        if state == operating_state:
+        # Drive faults reach the streamer as the trajectory node tells them (services/rc_trajectory/node.py):
+        # a fault once operating pauses the RC update, operating again without an error resumes it.
+        state, error_code = fb_a.state, fb_a.error_code
+        if state == operating_state and error_code == 0:
             operating = True
-        elif operating and not faulted and (state == error_state or fb_a.error_code != 0):
+            if faulted:
+                faulted = False
+                streamer.report_recovered()
+        if operating and not faulted and (state == error_state or error_code != 0):
             faulted = True
-            streamer.report_fault(f"error code 0x{fb_a.error_code:04x} at seq {fb_a.seq}")
+            drive_faults += 1
+            streamer.report_fault(f"error code 0x{error_code:04x} at seq {fb_a.seq}")
         measured = fb_a.position_counts * scale
         append_position(measured)
         for frame in streamer_step(measured, k):
@@ -357,7 +364,7 @@ def simulate(
         **streamer.counters,
         "knots": len(knots),
         "cycles": len(cycles),
-        "drive_faults": int(faulted),
+        "drive_faults": drive_faults,
     }
     return InprocResult(
         setup=setup,
