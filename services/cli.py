@@ -24,6 +24,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, bool]] = {
     "disturbance": ("services.disturbance.cli", "disturbance", False),
     "trajectory": ("services.rc_trajectory.cli", "trajectory", False),
     "monitor": ("services.monitor.cli", "monitor", False),
+    "experiment": ("services.experiments.cli", "experiment", False),
+    "bandwidth": ("services.experiments.cli", "bandwidth", False),
     "bridge": ("services.bridge.cli", "app", True),
     "security": ("services.security_cli", "app", True),
 }
