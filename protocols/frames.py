@@ -162,7 +162,7 @@ class DriveState(IntEnum):
 
 
 class ErrorCode(IntEnum):
-    """Error codes the emulator raises.
+    """Error codes the emulator (and ``DRIVE_LINK_LOST``: the drive bridge) raises.
 
     A real drive reports many more codes; the wire field is any u16 and a bridge passes the drive's code
     through, so decoders do not restrict ``error_code`` to these members.
@@ -175,6 +175,8 @@ class ErrorCode(IntEnum):
     POSITION_LAG = 0x0004
     SUPPLY_UNDERVOLTAGE = 0x0005
     INVALID_COMMAND = 0x0006
+    DRIVE_LINK_LOST = 0xB001
+    """Raised by a drive bridge, not a drive: the drive stopped answering on its field bus."""
 
 
 class WarnWord(IntFlag):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from protocols import ControlWord, DriveCommand, DriveFeedback, DriveState, ErrorCode, StatusWord
 from services.bridge.endpoint import CommandMode, DriveDemand, DriveReading
 
-LINK_LOST_ERROR_CODE = 0xB001
+LINK_LOST_ERROR_CODE = int(ErrorCode.DRIVE_LINK_LOST)
 """Error code the bridge reports after the drive stopped answering (not a LinMot or emulator code)."""
 
 SAFE_CONTROL_WORD = int(ControlWord.VOLTAGE_ENABLE | ControlWord.QUICK_STOP_N | ControlWord.ABORT_N)
