@@ -37,7 +37,8 @@ class ServiceProcess:
 
     def tail(self, lines: int = 20) -> str:
         """Last lines of the child's log, for error messages."""
-        self._log_file.flush()
+        if not self._log_file.closed:
+            self._log_file.flush()
         try:
             text = self.log_path.read_text(errors="replace")
         except OSError:
@@ -67,8 +68,11 @@ class ProcessGroup:
 
     def start(self, name: str, subcommand_args: Sequence[str]) -> ServiceProcess:
         """Start ``rc-hil <subcommand_args>`` as child ``name``."""
-        if name in self._processes and self._processes[name].returncode() is None:
-            raise RuntimeError(f"service {name!r} is already running (pid {self._processes[name].pid})")
+        previous = self._processes.get(name)
+        if previous is not None:
+            if previous.returncode() is None:
+                raise RuntimeError(f"service {name!r} is already running (pid {previous.pid})")
+            previous._log_file.close()  # a restart (after a crash or a kill) reuses the name and the log
         self._log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self._log_dir / f"{name}.log"
         log_file = log_path.open("ab")
@@ -124,6 +128,7 @@ class ProcessGroup:
         if proc.returncode() is None:
             proc.popen.kill()
             proc.popen.wait(timeout=5.0)
+        proc._log_file.close()
 
     def __enter__(self) -> ProcessGroup:
         return self

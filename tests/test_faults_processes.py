@@ -1,0 +1,148 @@
+"""Faults (issue 8): a service process is SIGKILLed mid-run; real router and services on loopback.
+
+Mode: lockstep (the emulator waits at most ``lockstep_timeout_s`` = 20 ms for a missing command, then
+runs on and counts a miss), so stalls of this shared box cannot fake a fault, while every figure the
+scenario is about (watchdog samples, set-point timeout samples) is counted in samples exactly as in real
+time. Knot span 0.05 s (N = 100) and RC from cycle 0 keep a period at 2000 samples.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from faults_harness import FeedbackRow, Observer, RunHarness
+
+from plant_emulator.config import DriveConfig
+from protocols.frames import DriveState, ErrorCode, KnotFrame
+from protocols.keys import Axis, KeyKind
+from services.rc_trajectory.repetitive import RepetitiveUpdater
+from services.rc_trajectory.streamer import default_via_points
+
+pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
+
+WAIT_S = 60.0
+DRIVE = DriveConfig()  # the bench defaults the run uses: watchdog 20 samples, permitted range
+LIMITS_COUNTS = (round(DRIVE.position_limit_min_m * 1e6), round(DRIVE.position_limit_max_m * 1e6))
+
+
+def operating_after(observer: Observer, seq: int, what: str) -> FeedbackRow:
+    return observer.wait_feedback(
+        lambda r: r.seq > seq and r.state == DriveState.OPERATION_ENABLED, WAIT_S, what
+    )
+
+
+def learned_points(knots: list[KnotFrame]) -> dict[int, float]:
+    """Latest control point value per index from the knot frames that updated one."""
+    points: dict[int, float] = {}
+    for knot in knots:
+        if knot.updated_index >= 0:
+            points[knot.updated_index] = knot.control_point_after_m
+    return points
+
+
+def assert_points_continue(knots: list[KnotFrame]) -> None:
+    """Every update starts from the value the previous update of that index left (nothing reset)."""
+    last: dict[int, float] = {}
+    for knot in knots:
+        if knot.updated_index < 0:
+            continue
+        if knot.updated_index in last:
+            assert knot.control_point_before_m == last[knot.updated_index], knot
+        last[knot.updated_index] = knot.control_point_after_m
+
+
+def test_trajectory_dies_the_controller_holds_then_quick_stops_and_the_restart_resumes_the_state(
+    tmp_path: Path,
+) -> None:
+    state_file = tmp_path / "trajectory_state.json"
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.SETPOINT, KeyKind.KNOT, KeyKind.HEALTH))
+        run.start_loop(
+            observer,
+            extra={
+                "trajectory": ["--state-file", str(state_file)],
+                "controller": ["--lockstep-timeout", "0.01"],
+            },
+        )
+        # Two periods done: the state file holds control points learned over a whole period.
+        operating_after(observer, 2 * run.samples_per_cycle + 300, "two periods")
+        run.kill("trajectory")
+        saved = json.loads(state_file.read_text())
+        saved_points = np.array(saved["updater"]["control_points_m"])
+        p_star = RepetitiveUpdater(default_via_points(20), 3, 4, 1.0).ideal_control_points
+        assert np.max(np.abs(saved_points - p_star)) > 1e-5  # RC has learned something
+        last_setpoint = observer.snapshot(lambda o: o.setpoints[-1])
+
+        # The controller holds the newest set-point, counts the stream missing, then quick-stops.
+        stopped = observer.wait_feedback(
+            lambda r: r.state == DriveState.QUICK_STOP, WAIT_S, "quick stop after the set-point timeout"
+        )
+        hold = observer.snapshot(
+            lambda o: [r for r in o.feedback[Axis.A] if last_setpoint.sample < r.seq < stopped.seq]
+        )
+        assert len(hold) >= 150  # --setpoint-timeout-samples 200, minus samples in flight at the kill
+        settled = hold[-20:]
+        assert all(abs(r.position_counts * 1e-6 - last_setpoint.position_m) < 5e-3 for r in settled)
+        health = observer.wait_health(
+            "controller", lambda h: h.counters.get("trajectory_lost", 0) == 1, WAIT_S, "trajectory lost"
+        )
+        assert health.status == "faulted"
+        assert health.counters["setpoints_missing"] > 0 and health.counters["late_inputs"] >= 150
+        after_stop = observer.wait_feedback(lambda r: r.seq > stopped.seq + 20, WAIT_S, "stopped samples")
+        assert after_stop.current_ma == 0
+
+        # Restarted with the same state file, it resumes from the saved control points, not from p*.
+        before_restart = observer.snapshot(lambda o: len(o.knots))
+        run.start("trajectory", ["--state-file", str(state_file)])
+        observer.wait_for(
+            lambda: any(k.updated_index >= 0 for k in observer.knots[before_restart:]),
+            WAIT_S,
+            "RC updates of the restarted service",
+        )
+        # Its first update (catching up the samples it missed, or live) starts from the saved point.
+        first = observer.snapshot(lambda o: next(k for k in o.knots[before_restart:] if k.updated_index >= 0))
+        assert first.control_point_before_m == saved_points[first.updated_index]
+        run.assert_running(["emulator", "disturbance", "controller", "trajectory"])
+
+
+def test_disturbance_dies_and_restarts_the_loop_keeps_running_and_the_drop_is_recorded(
+    tmp_path: Path,
+) -> None:
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH))
+        run.start_loop(observer, services=("monitor", "disturbance", "controller", "trajectory"))
+        operating_after(observer, 1000, "running loop")
+        run.kill("disturbance")
+        fault_b = observer.wait_feedback(
+            lambda r: r.state == DriveState.ERROR, WAIT_S, "drive B watchdog", axis=Axis.B
+        )
+        assert fault_b.error_code == ErrorCode.COMMAND_WATCHDOG
+        # Drive A and its loop keep going while B is down.
+        a_during = observer.wait_feedback(
+            lambda r: r.seq > fault_b.seq + 30 and r.state == DriveState.OPERATION_ENABLED, WAIT_S, "A runs"
+        )
+        run.start("disturbance", ["--acknowledge-fault"])
+        back_b = observer.wait_feedback(
+            lambda r: r.seq > a_during.seq and r.state == DriveState.OPERATION_ENABLED,
+            WAIT_S,
+            "drive B back",
+            axis=Axis.B,
+        )
+        end = observer.wait_feedback(lambda r: r.seq > back_b.seq + 500, WAIT_S, "more samples")
+        assert end.state == DriveState.OPERATION_ENABLED
+        run.assert_running(["emulator", "controller", "trajectory", "monitor", "disturbance"])
+        run.stop(["emulator", "trajectory", "controller", "disturbance"])
+        run.stop(["monitor"], timeout_s=30.0)
+        summary = json.loads((run.out_dir / "summary.json").read_text())
+        streams = summary["streams"]
+        b_commands = streams["hil/bench/drive/B/command"]
+        a_commands = streams["hil/bench/drive/A/command"]
+        down = back_b.seq - fault_b.seq
+        assert b_commands["gaps"] >= down  # every sample B was down is a gap on its command stream
+        assert a_commands["gaps"] <= 5  # lockstep: A answered (nearly) every sample meanwhile
+        assert summary["services"]["emulator"]["faults_b"] >= 1
