@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from protocols.keys import DEFAULT_RIG
+from protocols.keys import DEFAULT_RIG, Axis
 from protocols.node import (
     CheckConfigOption,
     ConnectOption,
@@ -32,10 +32,15 @@ def build_config(
     duration_s: float | None = None,
     startup_timeout_s: float = 30.0,
     node: NodeOptions | None = None,
+    command_mode: str = "current",
+    linudp_port_a: int | None = None,
+    linudp_port_b: int | None = None,
+    linudp_host: str = "127.0.0.1",
 ) -> EmulatorNodeConfig:
     """Validate command-line values into an :class:`EmulatorNodeConfig` (raises ``ConfigError``).
 
     ``--ts`` overrides the file's ``period_ns``; ``--duration`` is rounded up to whole samples.
+    ``linudp_port_a``/``_b`` serve that drive over LinUDP V2 instead of Zenoh (real time only).
     """
     try:
         run_mode = RunMode(mode)
@@ -55,6 +60,13 @@ def build_config(
         mode=run_mode,
         samples=samples,
         startup_timeout_s=startup_timeout_s,
+        command_mode=command_mode,
+        linudp_ports={
+            axis: port
+            for axis, port in ((Axis.A, linudp_port_a), (Axis.B, linudp_port_b))
+            if port is not None
+        },
+        linudp_host=linudp_host,
     )
 
 
@@ -75,6 +87,21 @@ def emulator(
     startup_timeout: Annotated[
         float, typer.Option("--startup-timeout", help="Lockstep: longest wait (s) for the first commands.")
     ] = 30.0,
+    command_mode: Annotated[
+        str,
+        typer.Option(
+            "--command-mode", help="current, or position-stream (drive A runs its own position loop)."
+        ),
+    ] = "current",
+    linudp_port_a: Annotated[
+        int | None, typer.Option("--linudp-port-a", help="Serve drive A over LinUDP V2 on this UDP port.")
+    ] = None,
+    linudp_port_b: Annotated[
+        int | None, typer.Option("--linudp-port-b", help="Serve drive B over LinUDP V2 on this UDP port.")
+    ] = None,
+    linudp_host: Annotated[
+        str, typer.Option("--linudp-host", help="Address the LinUDP face binds.")
+    ] = "127.0.0.1",
     rig: RigOption = DEFAULT_RIG,
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -91,6 +118,10 @@ def emulator(
             duration_s=duration,
             startup_timeout_s=startup_timeout,
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            command_mode=command_mode,
+            linudp_port_a=linudp_port_a,
+            linudp_port_b=linudp_port_b,
+            linudp_host=linudp_host,
         )
     except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None

@@ -37,6 +37,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from protocols import Axis, DriveCommand, DriveFeedback, DriveState, EncoderScale, StatusWord
+from protocols.node import StopFlag
 from services.bridge.linudp import (
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
@@ -115,6 +116,16 @@ class PositionStreamDemand:
         )
         self._previous_counts: int | None = None
         self._hold_counts: int | None = None
+
+    @classmethod
+    def for_bench(cls, config: EmulatorConfig, axis: Axis = Axis.A) -> PositionStreamDemand:
+        """The default PD law for ``axis`` of the bench ``config`` (its force constant, encoder and Ts)."""
+        motor = config.motor_a if Axis(axis) is Axis.A else config.motor_b
+        return cls(
+            force_constant_n_per_a=motor.force_constant_n_per_a,
+            metres_per_count=config.encoder.metres_per_count,
+            period_s=config.period_s,
+        )
 
     def accepts(self, command: DriveCommand) -> bool:
         """Every command is well-formed: the control word must reach the state machine before streaming."""
@@ -397,20 +408,24 @@ class LinUdpFace:
 def run_realtime(
     emulator: PlantEmulator,
     face: LinUdpFace,
-    stop: threading.Event,
+    stop: threading.Event | StopFlag,
     *,
     native_commands: Callable[[], Mapping[Axis, Sequence[DriveCommand]]] | None = None,
     on_feedback: Callable[[Mapping[Axis, DriveFeedback]], None] | None = None,
+    samples: int | None = None,
 ) -> int:
     """Step ``emulator`` at its Ts on an absolute schedule until ``stop``; returns samples produced.
 
     The face's axes take their commands from LinUDP; ``native_commands`` (if given) supplies the others
     and ``on_feedback`` receives every sample's feedback (e.g. to publish the native axes on Zenoh).
+    ``samples`` (if given) ends the run after that many samples.
     """
+    if samples is not None and (isinstance(samples, bool) or samples < 1):
+        raise ValueError(f"samples must be >= 1 or None, got {samples!r}")
     period_ns = emulator.config.period_ns
     t0 = time.monotonic_ns()
     k = 0
-    while not stop.is_set():
+    while not stop.is_set() and (samples is None or k < samples):
         commands: dict[Axis, Sequence[DriveCommand]] = dict(native_commands() if native_commands else {})
         for axis in face.faces:
             commands[axis] = face.take_commands(axis)
@@ -438,7 +453,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     period_s = args.period_us * 1e-6
     config = EmulatorConfig(period_ns=round(period_s * 1e9))
-    laws = {Axis.A: PositionStreamDemand(period_s=period_s)} if args.position_stream else None
+    laws = {Axis.A: PositionStreamDemand.for_bench(config)} if args.position_stream else None
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

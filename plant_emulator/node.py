@@ -19,6 +19,16 @@ Lockstep mode
 
 Health frames (~2 Hz, service ``emulator``) carry the counters and the figures
 ``jitter_{p50,p99,max}_us``, ``latency_{p50,p99,max}_us``, ``period_mean_us`` and ``samples_per_s``.
+
+Command mode (``command_mode``)
+    ``current``: both drives take the commanded current. ``position-stream``: drive A runs the emulated
+    drive-internal position controller (:class:`~plant_emulator.linudp_face.PositionStreamDemand`) on
+    ``DriveCommand.demand_position_counts``, as a LinMot drive fed streaming position commands.
+LinUDP face (``linudp_ports``)
+    The axes named there are served as LinMot drives over LinUDP V2 on UDP (a drive bridge,
+    ``rc-hil bridge linudp``, puts them on Zenoh); the others stay on their Zenoh keys. Real time only
+    (a LinUDP drive has no lockstep), paced by :func:`~plant_emulator.linudp_face.run_realtime`; the
+    health frames then carry the counters ``samples`` and the per-drive ``missed``/``late``/... ones.
 """
 
 from __future__ import annotations
@@ -39,7 +49,9 @@ from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
 
 from .config import ConfigError, EmulatorConfig
+from .drive import DemandLaw
 from .emulator import AXES, PlantEmulator
+from .linudp_face import LinUdpFace, LinUdpFaceConfig, PositionStreamDemand, run_realtime
 from .timing import DurationHistogram
 
 SERVICE = "emulator"
@@ -64,6 +76,20 @@ class RunMode(StrEnum):
     LOCKSTEP = "lockstep"
 
 
+class CommandMode(StrEnum):
+    """What drive A does with a command (issue 9's two ways to close the loop)."""
+
+    CURRENT = "current"
+    POSITION_STREAM = "position-stream"
+
+
+def demand_laws(config: EmulatorConfig, mode: CommandMode) -> dict[Axis, DemandLaw]:
+    """The drives' command-mode laws: position-stream puts the drive's position loop on axis A."""
+    if CommandMode(mode) is CommandMode.POSITION_STREAM:
+        return {Axis.A: PositionStreamDemand.for_bench(config, Axis.A)}
+    return {}
+
+
 @dataclass(frozen=True)
 class EmulatorNodeConfig:
     """Everything ``rc-hil emulator`` runs with.
@@ -82,6 +108,12 @@ class EmulatorNodeConfig:
         Lockstep: longest wait for the first commands (sample 0) before running on regardless.
     health_period_s
         Period of the health frames.
+    command_mode
+        ``current`` or ``position-stream`` (drive A's internal position controller).
+    linudp_ports
+        Axes served over LinUDP V2 instead of Zenoh, with their UDP port (real time only).
+    linudp_host
+        Address the LinUDP face binds.
     """
 
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
@@ -90,9 +122,25 @@ class EmulatorNodeConfig:
     samples: int | None = None
     startup_timeout_s: float = 30.0
     health_period_s: float = 0.5
+    command_mode: CommandMode = CommandMode.CURRENT
+    linudp_ports: Mapping[Axis, int] = field(default_factory=dict)
+    linudp_host: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", RunMode(self.mode))
+        try:
+            object.__setattr__(self, "command_mode", CommandMode(self.command_mode))
+        except ValueError:
+            raise ConfigError(
+                f"command_mode: must be 'current' or 'position-stream', got {self.command_mode!r}"
+            ) from None
+        ports = {Axis(axis): port for axis, port in self.linudp_ports.items()}
+        object.__setattr__(self, "linudp_ports", ports)
+        for axis, port in ports.items():
+            if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+                raise ConfigError(f"linudp_port_{axis.value.lower()}: not a UDP port: {port!r}")
+        if ports and self.mode is RunMode.LOCKSTEP:
+            raise ConfigError("linudp_ports: the LinUDP face runs in real time only (no lockstep)")
         if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
             raise ConfigError(f"samples: must be >= 1 (or None to run forever), got {self.samples!r}")
         if not self.startup_timeout_s > 0:
@@ -108,6 +156,9 @@ class EmulatorNodeConfig:
             "samples": self.samples,
             "startup_timeout_s": self.startup_timeout_s,
             "health_period_s": self.health_period_s,
+            "command_mode": self.command_mode.value,
+            "linudp_ports": {axis.value: port for axis, port in self.linudp_ports.items()},
+            "linudp_host": self.linudp_host,
             "emulator": self.emulator.to_dict(),
             "node": self.node.to_dict(),
         }
@@ -119,7 +170,7 @@ class _Loop:
     def __init__(self, config: EmulatorNodeConfig, node: NodeContext) -> None:
         self.config = config
         self.node = node
-        self.emulator = PlantEmulator(config.emulator)
+        self.emulator = PlantEmulator(config.emulator, demand_laws(config.emulator, config.command_mode))
         keys = node.keys
         self.inbox: Inbox = node.bus.inbox([keys.command(axis) for axis in AXES])
         self.publishers: dict[Axis, Publisher] = {
@@ -303,6 +354,8 @@ def run(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     dict
         ``{"counters": ..., "figures": ...}`` at the end of the run.
     """
+    if config.linudp_ports:
+        return run_linudp(config, node)
     loop = _Loop(config, node)
     done = threading.Event()
 
@@ -323,6 +376,87 @@ def run(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
         thread.join(timeout=2.0)
         loop.inbox.close()
     return loop.summary()
+
+
+def run_linudp(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
+    """Run the emulator with ``config.linudp_ports``' axes behind a LinUDP face, the others on Zenoh.
+
+    Prints ``linudp face ready: {"A": [host, port], ...}`` on stdout once the sockets are bound (the
+    ports actually bound, for a port of 0). Returns the final counters and figures.
+    """
+    emulator = PlantEmulator(config.emulator, demand_laws(config.emulator, config.command_mode))
+    native = [axis for axis in AXES if axis not in config.linudp_ports]
+    keys = node.keys
+    inbox = node.bus.inbox([keys.command(axis) for axis in native]) if native else None
+    publishers = {axis: node.bus.publisher(keys.feedback(axis), StreamClass.CONTROL) for axis in native}
+    axis_of_key = {keys.command(axis): axis for axis in native}
+    synced: dict[str, int] = {}
+    started_ns = time.monotonic_ns()
+    next_sync_ns = started_ns
+
+    def sync() -> None:
+        counts = emulator.counters
+        for name in ("samples", *_CORE_COUNTERS):
+            delta = counts[name] - synced.get(name, 0)
+            if delta > 0:
+                node.counters.add(name, delta)
+            synced[name] = counts[name]
+        elapsed_s = (time.monotonic_ns() - started_ns) / 1e9
+        if elapsed_s > 0:
+            node.figures.set("samples_per_s", counts["samples"] / elapsed_s)
+
+    def native_commands() -> dict[Axis, list[DriveCommand]]:
+        pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in native}
+        while inbox is not None and (message := inbox.recv(0)) is not None:
+            node.counters.add("frames_in")
+            try:
+                pending[axis_of_key[message.key]].append(DriveCommand.decode(message.payload))
+            except (ProtocolError, KeyError):
+                node.counters.add("rejected_frames")
+        return pending
+
+    def on_feedback(feedback: Mapping[Axis, Any]) -> None:
+        nonlocal next_sync_ns
+        for axis in native:
+            publishers[axis].put(feedback[axis].encode())
+        if native:
+            node.counters.add("frames_out", len(native))
+        now_ns = time.monotonic_ns()
+        if now_ns >= next_sync_ns:
+            next_sync_ns = now_ns + round(config.health_period_s * 1e9)
+            sync()
+            faulted = any(frame.state == DriveState.ERROR for frame in feedback.values())
+            status = HealthStatus.FAULTED if faulted else HealthStatus.RUNNING
+            if status != node.status:
+                node.set_status(status)
+
+    face_config = LinUdpFaceConfig(
+        ports=config.linudp_ports,
+        host=config.linudp_host,
+        metres_per_count=config.emulator.encoder.metres_per_count,
+    )
+    try:
+        with LinUdpFace(face_config) as face:
+            bound = {axis.value: list(face.address(axis)) for axis in config.linudp_ports}
+            print(f"linudp face ready: {json.dumps(bound)}", flush=True)
+            run_realtime(
+                emulator,
+                face,
+                node.stop,
+                native_commands=native_commands,
+                on_feedback=on_feedback,
+                samples=config.samples,
+            )
+            face_counters = face.counters()
+    finally:
+        if inbox is not None:
+            inbox.close()
+    sync()
+    return {
+        "counters": node.counters.snapshot(),
+        "figures": node.figures.snapshot(),
+        "linudp": face_counters,
+    }
 
 
 def main(

@@ -67,6 +67,12 @@ def controller(
     acknowledge_fault: Annotated[
         bool, typer.Option("--acknowledge-fault", help="Acknowledge a latched drive fault found at start.")
     ] = False,
+    law: Annotated[
+        str,
+        typer.Option(
+            "--law", help="cascade (demand current) or position-stream (set-point to the drive's own loop)."
+        ),
+    ] = "cascade",
     rig: RigOption = DEFAULT_RIG,
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -98,6 +104,7 @@ def controller(
             lockstep=mode == "lockstep",
             lockstep_timeout_s=lockstep_timeout,
             acknowledge_fault=acknowledge_fault,
+            law=law,
         )
     except (ControllerError, ConfigError, ValueError) as exc:
         raise typer.BadParameter(str(exc)) from None

@@ -24,6 +24,7 @@ from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolEr
 from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from services.controller.core import ControllerConfig, ControllerError, PositionController
+from services.controller.position_stream import ControlLaw, make_controller
 
 __all__ = ["ControllerNodeConfig", "main", "run"]
 
@@ -54,6 +55,9 @@ class ControllerNodeConfig:
         Acknowledge a latched drive fault found at start (faults are otherwise never acknowledged).
     shutdown_timeout_s
         Longest time spent quick-stopping the drive on exit.
+    law
+        ``cascade`` (demand current, current mode) or ``position-stream`` (the set-point as the drive's
+        position demand, :class:`~services.controller.position_stream.PositionStreamController`).
     """
 
     node: NodeOptions = field(default_factory=NodeOptions)
@@ -62,8 +66,13 @@ class ControllerNodeConfig:
     lockstep_timeout_s: float = 0.5
     acknowledge_fault: bool = False
     shutdown_timeout_s: float = 0.5
+    law: ControlLaw = ControlLaw.CASCADE
 
     def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "law", ControlLaw(self.law))
+        except ValueError:
+            raise ControllerError(f"law: expected cascade or position-stream, got {self.law!r}") from None
         if not self.lockstep_timeout_s > 0.0:
             raise ControllerError(f"lockstep_timeout_s: must be > 0, got {self.lockstep_timeout_s!r}")
         if not self.shutdown_timeout_s >= 0.0:
@@ -78,6 +87,7 @@ class ControllerNodeConfig:
             "lockstep_timeout_s": self.lockstep_timeout_s,
             "acknowledge_fault": self.acknowledge_fault,
             "shutdown_timeout_s": self.shutdown_timeout_s,
+            "law": self.law.value,
             "controller": self.controller.to_dict(),
         }
 
@@ -90,7 +100,7 @@ class _Loop:
         self.config = config
         self.inbox = inbox
         self.out = out
-        self.core = PositionController(config.controller)
+        self.core = make_controller(config.law, config.controller)
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
         self.pending: deque[DriveFeedback] = deque()

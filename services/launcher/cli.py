@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from services.launcher.run_config import RunConfig, TimingMode, Transport, Viewer
+from services.launcher.run_config import DriveControl, RunConfig, TimingMode, Transport, Viewer
 from services.launcher.up import LaunchError, run_zenoh
 from services.rc_trajectory.viapoints import load_via_points
 
@@ -61,6 +61,16 @@ def up(
     no_emulator: Annotated[
         bool, typer.Option("--no-emulator", help="Leave the drive keys to a real drive endpoint (bridge).")
     ] = False,
+    drive_control: Annotated[
+        DriveControl,
+        typer.Option(
+            "--drive-control",
+            help="current: rc-hil's cascade gives the current; position-stream: the drive's own loop.",
+        ),
+    ] = DriveControl.CURRENT,
+    drive_wait: Annotated[
+        float, typer.Option("--drive-wait", help="--no-emulator: longest wait (s) for drive feedback.")
+    ] = 10.0,
     rig: Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")] = "bench",
     router_listen: Annotated[
         str, typer.Option("--router-listen", help="Endpoint of the embedded router.")
@@ -94,6 +104,8 @@ def up(
             no_emulator=no_emulator,
             rig=rig,
             n_via_points=n_via_points,
+            drive_control=drive_control,
+            drive_wait_s=drive_wait,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
@@ -101,6 +113,8 @@ def up(
         typer.echo(json.dumps(run_config.as_dict(), indent=2, sort_keys=True))
         return
     if transport is Transport.INPROC:
+        if drive_control is not DriveControl.CURRENT:
+            raise typer.BadParameter("--drive-control position-stream needs --transport zenoh")
         if no_emulator or connect:
             raise typer.BadParameter(
                 "--transport inproc runs every step object in this process: "

@@ -25,6 +25,15 @@ class Transport(StrEnum):
     INPROC = "inproc"
 
 
+class DriveControl(StrEnum):
+    """How the loop closes through drive A (issue 9)."""
+
+    CURRENT = "current"
+    """rc-hil's cascade computes the demand current; the drive runs its current loop."""
+    POSITION_STREAM = "position-stream"
+    """The set-points go to the drive; its own position controller is the plant's controller."""
+
+
 class Viewer(StrEnum):
     """What the monitor does for a live view besides writing the recording."""
 
@@ -58,6 +67,8 @@ class RunConfig:
     no_emulator: bool = False
     rig: str = "bench"
     n_via_points: int = 20
+    drive_control: DriveControl = DriveControl.CURRENT
+    drive_wait_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.degree < 1:
@@ -80,6 +91,8 @@ class RunConfig:
             raise ValueError(f"duration_s must be a positive finite number, got {self.duration_s}")
         if not (math.isfinite(self.gain) and self.gain > 0):
             raise ValueError(f"gain must be a positive finite number, got {self.gain}")
+        if not (math.isfinite(self.drive_wait_s) and self.drive_wait_s > 0):
+            raise ValueError(f"drive_wait_s must be a positive finite number, got {self.drive_wait_s}")
         if self.rc_start_cycle < 0:
             raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
 

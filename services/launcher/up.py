@@ -6,7 +6,11 @@ Order of events (``--transport zenoh``):
 2. monitor, disturbance, controller and trajectory, then a wait until each has declared its liveliness
    token (a child that exits early is an error with the tail of its log);
 3. the emulator last, so the first feedback frame already finds every subscriber; it runs the requested
-   samples and exits (``--no-emulator``: a real drive bridge publishes the feedback instead);
+   samples and exits. ``--no-emulator``: a drive endpoint (``rc-hil bridge linudp``, one per axis) serves
+   the drive keys instead and must already run: before starting any service ``rc-hil up`` waits at most
+   ``drive_wait_s`` for feedback of drives A and B and fails with a clear error otherwise; the run ends
+   once the cycles are done, or with an error when no cycle frame came for two cycles plus
+   ``drive_wait_s`` (the drive stopped answering);
 4. shutdown in the reverse order of data flow: producers first, the monitor last so it records
    everything and writes ``summary.json``; then the router. Ctrl-C takes the same path.
 """
@@ -28,7 +32,7 @@ from protocols.keys import Axis
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup
-from services.launcher.run_config import RunConfig
+from services.launcher.run_config import DriveControl, RunConfig
 from services.launcher.summary import finish_run
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
@@ -55,6 +59,11 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
     ts = repr(config.ts_s)
     config_file = ["--config", str(config.config_file)] if config.config_file is not None else []
     via_points = ["--via-points", str(config.via_points_file)] if config.via_points_file is not None else []
+    position_stream = config.drive_control is DriveControl.POSITION_STREAM
+    law = ["--law", "position-stream"] if position_stream else []
+    command_mode = ["--command-mode", "position-stream"] if position_stream else []
+    # A drive endpoint numbers its feedback from its own start: the monitor cannot stop at a sample count.
+    monitor_samples = [] if config.no_emulator else ["--samples", str(config.total_samples)]
     return {
         "monitor": [
             "monitor",
@@ -67,8 +76,7 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             str(config.grpc_port),
             "--web-port",
             str(config.web_port),
-            "--samples",
-            str(config.total_samples),
+            *monitor_samples,
             "--ts",
             ts,
             "--knots-per-cycle",
@@ -77,7 +85,7 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             str(config.out_dir / RUN_CONFIG_FILE),
         ],
         "disturbance": ["disturbance", *common, *config_file],
-        "controller": ["controller", *common, "--mode", config.mode.value, *config_file],
+        "controller": ["controller", *common, "--mode", config.mode.value, *config_file, *law],
         "trajectory": [
             "trajectory",
             *common,
@@ -105,6 +113,7 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             "--samples",
             str(config.total_samples),
             *config_file,
+            *command_mode,
         ],
     }
 
@@ -130,6 +139,27 @@ def wait_for_port(endpoint: str, timeout_s: float, alive: Callable[[], bool]) ->
         except OSError:
             time.sleep(0.05)
     raise LaunchError(f"router did not listen on {endpoint} within {timeout_s} s")
+
+
+def wait_for_drives(bus: Bus, timeout_s: float) -> None:
+    """``--no-emulator``: wait until feedback of drives A and B arrived; a clear error after ``timeout_s``."""
+    keys = {bus.keys.feedback(axis): axis for axis in (Axis.A, Axis.B)}
+    inbox = bus.inbox(list(keys))
+    missing = set(keys)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while missing and (remaining := deadline - time.monotonic()) > 0:
+            message = inbox.recv(min(remaining, 0.2))
+            if message is not None:
+                missing.discard(message.key)
+    finally:
+        inbox.close()
+    if missing:
+        raise LaunchError(
+            f"--no-emulator: no drive feedback on {', '.join(sorted(missing))} within {timeout_s} s. "
+            "Start a drive endpoint for each axis first (rc-hil bridge linudp --axis A|B "
+            "--drive-address HOST, connected to the same router) and check that the drive answers."
+        )
 
 
 def wait_alive(bus: Bus, group: ProcessGroup, names: tuple[str, ...], timeout_s: float) -> None:
@@ -175,6 +205,8 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
             wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
         settings = resolve_settings(list(config.connect) or [config.router_listen], None, "client")
         with ZenohBus.open(settings, config.rig) as bus:
+            if config.no_emulator:
+                wait_for_drives(bus, config.drive_wait_s)
             for name in PEER_SERVICES:
                 pids[name] = group.start(name, arguments[name]).pid
             wait_alive(bus, group, PEER_SERVICES, ALIVE_TIMEOUT_S)
@@ -186,7 +218,12 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
                 interrupted = True
         # Producers first, the monitor last (it drains and writes summary.json), the router at the end.
         codes.update(group.stop(["emulator", "trajectory", "controller", "disturbance"]))
-        if not interrupted and group.wait("monitor", MONITOR_DRAIN_TIMEOUT_S) is None:
+        # Without the emulator the monitor has no last sample to stop at: SIGTERM ends it at once.
+        if (
+            not interrupted
+            and not config.no_emulator
+            and group.wait("monitor", MONITOR_DRAIN_TIMEOUT_S) is None
+        ):
             pass  # it did not reach --samples (frames lost or run cut short): SIGTERM makes it write anyway
         codes.update(group.stop(["monitor"], timeout_s=MONITOR_DRAIN_TIMEOUT_S))
     except KeyboardInterrupt:
@@ -202,6 +239,11 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
     inbox = bus.inbox([bus.keys.cycle(Axis.A)])
     expected = config.total_cycles
     seen = 0
+    # --no-emulator: nothing ends by itself if the drive stops answering, so a stall is an error.
+    stall_s = 2 * config.samples_per_cycle * config.ts_s + config.drive_wait_s
+    if config.no_emulator:
+        stall_s += config.knot_delay * config.samples_per_knot * config.ts_s  # before the first cycle
+    last_progress = time.monotonic()
     with Progress(
         TextColumn("[bold]cycle"),
         BarColumn(),
@@ -218,6 +260,8 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                     frame = CycleFrame.decode(message.payload)
                 except ProtocolError:
                     continue
+                if frame.cycle + 1 > seen:
+                    last_progress = time.monotonic()
                 seen = max(seen, frame.cycle + 1)
                 rc = "RC on" if frame.rc_active else "RC off"
                 state = "" if frame.stable else f" [red]unstable: {frame.reason}"
@@ -241,3 +285,8 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                 )
             if config.no_emulator and seen >= expected:
                 return
+            if config.no_emulator and time.monotonic() - last_progress > stall_s:
+                raise LaunchError(
+                    f"--no-emulator: no cycle frame for {stall_s:.1f} s after cycle {seen}: "
+                    "is the drive (bridge) still answering? See the bridge's health key."
+                )
