@@ -19,11 +19,17 @@ A node's main looks like::
 declares the service's liveliness token, publishes a :class:`~protocols.frames.HealthFrame` every
 ``health_period_s`` from a background thread, and on every exit path (normal end, signal, exception)
 publishes a last ``stopping`` frame, stops the thread, restores the signal handlers and closes the bus.
+
+On a bus that can count its router links (``router_count()``, the Zenoh bus) every health frame carries
+the figure ``router_links`` and the counter ``router_losses`` (links went from some to none; logged as a
+warning, the return as info): a service notices a dead router even while peer links keep the loop going,
+and reports it once the router is back. Zenoh itself reconnects to the ``--connect`` endpoints.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import threading
@@ -43,6 +49,7 @@ from protocols.session import SessionSettings, resolve_settings
 from protocols.zenoh_bus import ZenohBus
 
 __all__ = [
+    "ROUTER_LOSSES",
     "STANDARD_COUNTERS",
     "CheckConfigOption",
     "ConnectOption",
@@ -60,6 +67,10 @@ __all__ = [
 ]
 
 STANDARD_COUNTERS = ("frames_in", "frames_out", "rejected_frames", "late_inputs", "missing_inputs")
+ROUTER_LOSSES = "router_losses"
+"""Counter of the times a node's router links went from some to none (buses that count them only)."""
+
+_log = logging.getLogger("rc_hil.node")
 
 RigOption = Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")]
 ConnectOption = Annotated[
@@ -194,6 +205,11 @@ class Counters:
                 raise ValueError(f"name {name!r} is not a declared counter: {sorted(self._values)}")
             self._values[name] += n
 
+    def declare(self, name: str) -> None:
+        """Add counter ``name`` (at 0) if it does not exist yet."""
+        with self._lock:
+            self._values.setdefault(name, 0)
+
     def __getitem__(self, name: str) -> int:
         return self._values[name]
 
@@ -263,8 +279,37 @@ class NodeContext:
             self._health_publisher.put(frame)
 
 
-def _health_loop(node: NodeContext, period_s: float, done: threading.Event) -> None:
+class _RouterWatch:
+    """Follows a bus's router link count between health frames (``router_links`` / ``router_losses``)."""
+
+    def __init__(self, node: NodeContext, count: Callable[[], int]) -> None:
+        self._node = node
+        self._count = count
+        self._linked: bool | None = None
+        node.counters.declare(ROUTER_LOSSES)
+        self.check()
+
+    def check(self) -> None:
+        try:
+            links = self._count()
+        except Exception:  # a session closing under us: no links to report
+            links = 0
+        self._node.figures.set("router_links", links)
+        linked = links > 0
+        if self._linked and not linked:
+            self._node.counters.add(ROUTER_LOSSES)
+            _log.warning("%s: lost the link to the router", self._node.service)
+        elif self._linked is False and linked and self._node.counters[ROUTER_LOSSES] > 0:
+            _log.info("%s: linked to a router again", self._node.service)
+        self._linked = linked
+
+
+def _health_loop(
+    node: NodeContext, period_s: float, done: threading.Event, watch: _RouterWatch | None
+) -> None:
     while not done.wait(period_s):
+        if watch is not None:
+            watch.check()
         node.publish_health()
 
 
@@ -348,9 +393,14 @@ def run_node(
         try:
             token = bus.declare_alive(service)
             node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
+            router_count = getattr(bus, "router_count", None)
+            watch = _RouterWatch(node, router_count) if callable(router_count) else None
             node.set_status(HealthStatus.RUNNING)
             thread = threading.Thread(
-                target=_health_loop, args=(node, health_period_s, done), name=f"{service}-health", daemon=True
+                target=_health_loop,
+                args=(node, health_period_s, done, watch),
+                name=f"{service}-health",
+                daemon=True,
             )
             thread.start()
             yield node

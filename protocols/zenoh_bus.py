@@ -253,6 +253,15 @@ class ZenohBus:
                     names.add(service)
         return names
 
+    def router_count(self) -> int:
+        """Routers this session has a link to now (0 while the router is down or unreachable).
+
+        :func:`protocols.node.run_node` polls it with every health frame to notice a lost router.
+        """
+        if self.closed:
+            return 0
+        return len(list(self._session.info.routers_zid()))
+
     def close(self) -> None:
         """Undeclare tokens and subscribers and close the session; idempotent."""
         with self._lock:

@@ -85,6 +85,9 @@ class Observer:
         Which kinds of key to subscribe to (feedback and command are the expensive ones: 2 kHz each).
     rig
         Rig name.
+    zenoh_mode
+        ``client`` (everything through the router) or ``peer`` (direct links to the services too, so it
+        keeps observing while the router is down).
     history
         Feedback / command rows kept per axis (oldest dropped).
     """
@@ -93,6 +96,7 @@ class Observer:
     kinds: tuple[KeyKind, ...] = (KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.KNOT, KeyKind.HEALTH)
     rig: str = "bench"
     history: int = 200_000
+    zenoh_mode: str = "client"
     feedback: dict[Axis, deque[FeedbackRow]] = field(init=False)
     commands: dict[Axis, deque[tuple[int, int, int, int]]] = field(init=False)
     knots: list[KnotFrame] = field(init=False, default_factory=list)
@@ -107,7 +111,8 @@ class Observer:
         self.setpoints = deque(maxlen=self.history)
         self._cond = threading.Condition()
         self._stop = threading.Event()
-        settings = resolve_settings([self.endpoint], None, "client")
+        listen = ["tcp/127.0.0.1:0"] if self.zenoh_mode == "peer" else None
+        settings = resolve_settings([self.endpoint], listen, self.zenoh_mode)
         self.bus = ZenohBus.open(settings, self.rig)
         keys = self.bus.keys
         exprs: list[str] = []
@@ -329,10 +334,12 @@ class RunHarness:
         self.group.kill(name)
 
     def observer(
-        self, kinds: Iterable[KeyKind] = (KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.KNOT, KeyKind.HEALTH)
+        self,
+        kinds: Iterable[KeyKind] = (KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.KNOT, KeyKind.HEALTH),
+        zenoh_mode: str = "client",
     ) -> Observer:
         """A new observer session on the router (closed with the harness)."""
-        observer = Observer(self.endpoint, tuple(kinds), self.config.rig)
+        observer = Observer(self.endpoint, tuple(kinds), self.config.rig, zenoh_mode=zenoh_mode)
         self._observers.append(observer)
         return observer
 
