@@ -9,11 +9,14 @@ time. Knot span 0.05 s (N = 100) and RC from cycle 0 keep a period at 2000 sampl
 from __future__ import annotations
 
 import json
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import FeedbackRow, Observer, RunHarness
+import rerun as rr
+from faults_harness import LOOP_SERVICES, FeedbackRow, Observer, RunHarness, rrd_rows
 
 from plant_emulator.config import DriveConfig
 from protocols.frames import DriveState, ErrorCode, KnotFrame
@@ -146,3 +149,45 @@ def test_disturbance_dies_and_restarts_the_loop_keeps_running_and_the_drop_is_re
         assert b_commands["gaps"] >= down  # every sample B was down is a gap on its command stream
         assert a_commands["gaps"] <= 5  # lockstep: A answered (nearly) every sample meanwhile
         assert summary["services"]["emulator"]["faults_b"] >= 1
+
+
+def test_monitor_dies_its_recording_is_readable_and_a_restart_continues_the_same_recording(
+    tmp_path: Path,
+) -> None:
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH))
+        run.start_loop(observer, services=("monitor", *LOOP_SERVICES))
+        observer.wait_feedback(lambda r: r.seq > 2500, WAIT_S, "a running loop")
+        run.kill("monitor")
+        killed_ns = time.monotonic_ns()
+        first = run.out_dir / "recording.rrd"
+        # Flushed at least every second: what the monitor received up to 1 s before the kill is on disk.
+        flushed_seq = observer.snapshot(
+            lambda o: max(r.seq for r in o.feedback[Axis.A] if r.arrival_ns < killed_ns - 1_000_000_000)
+        )
+        rows = rrd_rows(first)
+        position = rows["axis_A/feedback/position_m"]
+        assert position >= flushed_seq, (position, flushed_seq, sorted(rows))
+        first_ids = recording_ids(first)
+        assert len(first_ids) == 1
+
+        run.start("monitor")
+        run.wait_alive(observer, ["monitor"])
+        restarted_at = observer.latest_feedback()
+        assert restarted_at is not None
+        observer.wait_feedback(lambda r: r.seq > restarted_at.seq + 1000, WAIT_S, "samples after the restart")
+        run.stop(["emulator", "trajectory", "controller", "disturbance"])
+        run.stop(["monitor"], timeout_s=30.0)
+        second = run.out_dir / "recording-2.rrd"
+        assert recording_ids(second) == first_ids  # the same recording, continued in a second file
+        assert rrd_rows(second)["axis_A/feedback/position_m"] >= 1000
+        summary = json.loads((run.out_dir / "summary.json").read_text())
+        assert summary["recording_id"] == next(iter(first_ids))
+        assert summary["recordings"] == ["recording.rrd", "recording-2.rrd"]
+
+
+def recording_ids(path: Path) -> set[str]:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*footer.*")
+        return {str(entry.recording_id) for entry in rr.chunk.RrdReader(path).recordings()}
