@@ -38,6 +38,7 @@ __all__ = [
     "RunOutcome",
     "RunSpec",
     "SweepConfig",
+    "make_spec",
     "run_spec",
     "run_sweep",
     "sweep_specs",
@@ -194,19 +195,23 @@ def sweep_specs(config: SweepConfig, out_dir: Path) -> list[RunSpec]:
         key = (config.gain_degree, config.gain_knot_span_s, gain)
         if not any((p, t, g) == key for p, t, g, _ in pairs):
             pairs.append((*key, "gain"))
-    return [
-        RunSpec(
-            degree=p,
-            knot_span_s=t,
-            gain=g,
-            setup=load_setup(config.run_config(p, t, g, out_dir)),
-            cycles=config.cycles,
-            rc_start_cycle=config.rc_start_cycle,
-            tail_cycles=config.tail_cycles,
-            study=study,
-        )
-        for p, t, g, study in pairs
-    ]
+    return [make_spec(config, p, t, g, study, out_dir) for p, t, g, study in pairs]
+
+
+def make_spec(
+    config: SweepConfig, degree: int, knot_span_s: float, gain: float, study: str, out_dir: Path
+) -> RunSpec:
+    """One run of ``config``'s kind (bench, cycles, RC start) at (p, T, Kp)."""
+    return RunSpec(
+        degree=degree,
+        knot_span_s=knot_span_s,
+        gain=gain,
+        setup=load_setup(config.run_config(degree, knot_span_s, gain, out_dir)),
+        cycles=config.cycles,
+        rc_start_cycle=config.rc_start_cycle,
+        tail_cycles=config.tail_cycles,
+        study=study,
+    )
 
 
 def run_spec(spec: RunSpec, response: FrequencyResponse | None = None) -> RunOutcome:
