@@ -61,6 +61,7 @@ _SW_SWITCH_ON_LOCKED = int(StatusWord.SWITCH_ON_LOCKED)
 _SW_WARNING = int(StatusWord.WARNING)
 _WW_I2T = int(WarnWord.I2T_WARNING)
 _WW_WATCHDOG = int(WarnWord.COMMAND_WATCHDOG)
+_STATE_COUNT = len(DriveState)  # bound of the transition walk (len() of an enum is slow per sample)
 
 
 class DemandLaw(Protocol):
@@ -276,7 +277,7 @@ class LinMotDrive:
 
     def _run_transitions(self) -> None:
         # Follow transitions until the state is stable; the graph has no cycle under one control word.
-        for _ in range(len(DriveState)):
+        for _ in range(_STATE_COUNT):
             following = self._next_state()
             if following == self._state:
                 return

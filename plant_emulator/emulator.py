@@ -31,6 +31,8 @@ from .drive import DemandLaw, LinMotDrive
 from .physics import AxisState, Encoder, RigidAxis
 
 AXES: tuple[Axis, Axis] = (Axis.A, Axis.B)
+# Counter-name suffix per axis, computed once (Axis.value is an enum property: slow per sample).
+_SUFFIX = {axis: axis.value.lower() for axis in AXES}
 
 
 class PlantEmulator:
@@ -164,7 +166,7 @@ class PlantEmulator:
 
     def _select(self, axis: Axis, received: Sequence[DriveCommand], expected_seq: int) -> DriveCommand | None:
         """Newest valid command among ``received`` for the sample answering feedback ``expected_seq``."""
-        suffix = axis.value.lower()
+        suffix = _SUFFIX[axis]
         newest: DriveCommand | None = None
         on_time = False
         for command in received:

@@ -170,8 +170,9 @@ class RigidAxis:
         if not powered_b:
             self._i_b = 0.0
         h = duration_s / self.substeps
+        c = self._coefficients(h)
         for _ in range(self.substeps):
-            self._substep(d_a, d_b, h)
+            self._substep(d_a, d_b, c)
         return self.state
 
     def _coefficients(self, h: float) -> _SubstepCoefficients:
@@ -195,11 +196,10 @@ class RigidAxis:
             self._cache[h] = cached
         return cached
 
-    def _substep(self, d_a: float, d_b: float, h: float) -> None:
+    def _substep(self, d_a: float, d_b: float, c: _SubstepCoefficients) -> None:
         # Exact solution of m v' = K_A i_A(t) + K_B i_B(t) - b v - F_c s over one sub-step, with the
         # currents' closed-form exponentials and the friction direction s fixed for the sub-step.
         axis = self._axis
-        c = self._coefficients(h)
         m = axis.moving_mass_kg
         f_c = axis.coulomb_friction_n
         x0, v0, i_a0, i_b0 = self._x, self._v, self._i_a, self._i_b
