@@ -131,11 +131,9 @@ class PlantEmulator:
                 raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
             self._counts[f"rejected_{axis.value.lower()}"] += count
         if k > 0:
-            outputs = {
-                axis: self.drives[axis].apply(self._select(axis, commands.get(axis, ()), k - 1))
-                for axis in AXES
-            }
-            out_a, out_b = outputs[Axis.A], outputs[Axis.B]
+            drives = self.drives
+            out_a = drives[Axis.A].apply(self._select(Axis.A, commands.get(Axis.A, ()), k - 1))
+            out_b = drives[Axis.B].apply(self._select(Axis.B, commands.get(Axis.B, ()), k - 1))
             self._axis.step(
                 out_a.demand_current_ma * 1e-3,
                 out_b.demand_current_ma * 1e-3,

@@ -170,9 +170,7 @@ class RigidAxis:
         if not powered_b:
             self._i_b = 0.0
         h = duration_s / self.substeps
-        c = self._coefficients(h)
-        for _ in range(self.substeps):
-            self._substep(d_a, d_b, c)
+        self._advance(d_a, d_b, self._coefficients(h), self.substeps)
         return self.state
 
     def _coefficients(self, h: float) -> _SubstepCoefficients:
@@ -196,46 +194,48 @@ class RigidAxis:
             self._cache[h] = cached
         return cached
 
-    def _substep(self, d_a: float, d_b: float, c: _SubstepCoefficients) -> None:
-        # Exact solution of m v' = K_A i_A(t) + K_B i_B(t) - b v - F_c s over one sub-step, with the
-        # currents' closed-form exponentials and the friction direction s fixed for the sub-step.
+    def _advance(self, d_a: float, d_b: float, c: _SubstepCoefficients, count: int) -> None:
+        # ``count`` sub-steps, each the exact solution of m v' = K_A i_A(t) + K_B i_B(t) - b v - F_c s
+        # with the currents' closed-form exponentials and the friction direction s fixed for the sub-step.
+        # One loop over local variables (the hot path of every emulated sample).
         axis = self._axis
         m = axis.moving_mass_kg
         f_c = axis.coulomb_friction_n
-        x0, v0, i_a0, i_b0 = self._x, self._v, self._i_a, self._i_b
+        x_max, x_min = axis.stroke_max_m, axis.stroke_min_m
         k_a, k_b = self._k_a, self._k_b
-        if v0 != 0.0:
-            direction = 1.0 if v0 > 0.0 else -1.0
-        else:
-            # At rest: dry friction holds the mass unless the motor force (mid sub-step) overcomes it.
-            f_mid = k_a * (d_a + (i_a0 - d_a) * c.half_decay_a) + k_b * (d_b + (i_b0 - d_b) * c.half_decay_b)
-            direction = 0.0 if abs(f_mid) <= f_c else (1.0 if f_mid > 0.0 else -1.0)
-        if direction == 0.0:
-            x1, v1 = x0, 0.0
-        else:
-            accel_const = (k_a * d_a + k_b * d_b - f_c * direction) / m
-            accel_a = k_a * (i_a0 - d_a) / m
-            accel_b = k_b * (i_b0 - d_b) / m
-            v1 = v0 * c.decay_v + accel_const * c.v_from_const + accel_a * c.v_from_a + accel_b * c.v_from_b
-            x1 = (
-                x0
-                + v0 * c.v_from_const
-                + accel_const * c.x_from_const
-                + accel_a * c.x_from_a
-                + accel_b * c.x_from_b
-            )
-            if v1 * direction < 0.0:
-                # The velocity reached zero inside the sub-step: friction cannot push the mass backwards.
-                v1 = 0.0
-        if x1 >= axis.stroke_max_m:
-            x1 = axis.stroke_max_m
-            v1 = min(v1, 0.0)
-        elif x1 <= axis.stroke_min_m:
-            x1 = axis.stroke_min_m
-            v1 = max(v1, 0.0)
-        self._x, self._v = x1, v1
-        self._i_a = d_a + (i_a0 - d_a) * c.decay_a
-        self._i_b = d_b + (i_b0 - d_b) * c.decay_b
+        half_a, half_b = c.half_decay_a, c.half_decay_b
+        decay_v, v_const, x_const = c.decay_v, c.v_from_const, c.x_from_const
+        v_a, v_b, x_a, x_b = c.v_from_a, c.v_from_b, c.x_from_a, c.x_from_b
+        decay_a, decay_b = c.decay_a, c.decay_b
+        x0, v0, i_a0, i_b0 = self._x, self._v, self._i_a, self._i_b
+        for _ in range(count):
+            if v0 != 0.0:
+                direction = 1.0 if v0 > 0.0 else -1.0
+            else:
+                # At rest: dry friction holds the mass unless the motor force (mid sub-step) overcomes it.
+                f_mid = k_a * (d_a + (i_a0 - d_a) * half_a) + k_b * (d_b + (i_b0 - d_b) * half_b)
+                direction = 0.0 if abs(f_mid) <= f_c else (1.0 if f_mid > 0.0 else -1.0)
+            if direction == 0.0:
+                x1, v1 = x0, 0.0
+            else:
+                accel_const = (k_a * d_a + k_b * d_b - f_c * direction) / m
+                accel_a = k_a * (i_a0 - d_a) / m
+                accel_b = k_b * (i_b0 - d_b) / m
+                v1 = v0 * decay_v + accel_const * v_const + accel_a * v_a + accel_b * v_b
+                x1 = x0 + v0 * v_const + accel_const * x_const + accel_a * x_a + accel_b * x_b
+                if v1 * direction < 0.0:
+                    # The velocity reached zero inside the sub-step: friction cannot push the mass backwards.
+                    v1 = 0.0
+            if x1 >= x_max:
+                x1 = x_max
+                v1 = min(v1, 0.0)
+            elif x1 <= x_min:
+                x1 = x_min
+                v1 = max(v1, 0.0)
+            x0, v0 = x1, v1
+            i_a0 = d_a + (i_a0 - d_a) * decay_a
+            i_b0 = d_b + (i_b0 - d_b) * decay_b
+        self._x, self._v, self._i_a, self._i_b = x0, v0, i_a0, i_b0
 
 
 @dataclass(frozen=True)
