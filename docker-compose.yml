@@ -2,7 +2,11 @@
 # the eclipse/zenoh router at tcp/router:7447 (every service a Zenoh client, so the router sees all traffic).
 #
 #   docker compose up                          # emulated bench (profile "emulated", set in .env)
-#   COMPOSE_PROFILES=real-drive LINMOT_DRIVE_ADDRESS=192.168.1.10 docker compose up   # a real LinMot drive
+#   COMPOSE_PROFILES=real-drive LINMOT_DRIVE_ADDRESS=192.168.1.10 LINMOT_DRIVE_B_ADDRESS=192.168.1.11 \
+#     docker compose up                        # real LinMot drives A and B over LinUDP (two bridges)
+#   RC_HIL_CONTROLLER_LAW=position-stream RC_HIL_DRIVE_CONTROL=position-stream docker compose up
+#                                              # position-stream: drive A's own position loop closes it
+#                                              # (works with either profile; drive B stays in current mode)
 #   docker compose -f docker-compose.yml -f deploy/security/docker-compose.security.yml up  # auth + ACL
 #
 # Live view: the monitor serves the Rerun web viewer on http://localhost:9090 (gRPC stream on 9876);
@@ -30,12 +34,20 @@ services:
   emulator:
     <<: *rc-hil
     profiles: ["emulated"]
-    command: ["emulator", "--mode", "realtime", "--ts", "0.0005"]
+    command: ["emulator", "--mode", "realtime", "--ts", "0.0005",
+              "--command-mode", "${RC_HIL_DRIVE_CONTROL:-current}"]
 
   bridge:
     <<: *rc-hil
     profiles: ["real-drive"]
-    command: ["bridge", "linudp", "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}"]
+    command: ["bridge", "linudp", "--axis", "A", "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}",
+              "--ts-us", "500", "--command-mode", "${RC_HIL_DRIVE_CONTROL:-current}"]
+
+  bridge-b:
+    <<: *rc-hil
+    profiles: ["real-drive"]
+    command: ["bridge", "linudp", "--axis", "B", "--drive-address", "${LINMOT_DRIVE_B_ADDRESS:-192.168.1.11}",
+              "--ts-us", "500", "--command-mode", "current"]
 
   disturbance:
     <<: *rc-hil
@@ -43,7 +55,7 @@ services:
 
   controller:
     <<: *rc-hil
-    command: ["controller", "--mode", "realtime"]
+    command: ["controller", "--mode", "realtime", "--law", "${RC_HIL_CONTROLLER_LAW:-cascade}"]
 
   trajectory:
     <<: *rc-hil

@@ -35,9 +35,9 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from protocols import Axis, DriveCommand, DriveFeedback, DriveState, EncoderScale, StatusWord
-from protocols.node import StopFlag
 from services.bridge.linudp import (
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
@@ -70,6 +70,14 @@ __all__ = [
 ]
 
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
+
+
+class _StopFlag(Protocol):
+    """A ``threading.Event`` or a :class:`protocols.node.StopFlag`."""
+
+    def is_set(self) -> bool: ...
+
+    def wait(self, timeout: float | None = None, /) -> bool: ...
 
 
 class PositionStreamDemand:
@@ -408,7 +416,7 @@ class LinUdpFace:
 def run_realtime(
     emulator: PlantEmulator,
     face: LinUdpFace,
-    stop: threading.Event | StopFlag,
+    stop: _StopFlag,
     *,
     native_commands: Callable[[], Mapping[Axis, Sequence[DriveCommand]]] | None = None,
     on_feedback: Callable[[Mapping[Axis, DriveFeedback]], None] | None = None,

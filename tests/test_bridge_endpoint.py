@@ -329,7 +329,10 @@ def test_node_warns_and_reports_when_the_drive_is_slower_than_ts(drives, caplog)
             seqs = []
             while (message := feedback_inbox.recv(0)) is not None:
                 seqs.append(DriveFeedback.decode(message.payload).seq)
-            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+            # seq counts Ts cycles, not answers: a ~3 ms exchange at Ts = 1 ms leaves gaps of >= 2.
+            assert seqs == sorted(set(seqs))
+            assert seqs[-1] - seqs[0] >= 2 * (len(seqs) - 1), seqs
+            assert frame.counters["skipped_cycles"] > 0
         finally:
             stop.set()
             thread.join(timeout=5)

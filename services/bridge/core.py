@@ -5,7 +5,14 @@ Pure and deterministic (no clock, no I/O): the node calls, once per cycle k,
 1. :meth:`BridgeCore.on_command` for every ``DriveCommand`` that arrived since the last cycle,
 2. :meth:`BridgeCore.demand` -> the :class:`DriveDemand` to send to the drive,
 3. :meth:`BridgeCore.on_reading` with the endpoint's answer (``None``: the drive did not answer) and the
-   cycle's time stamp -> the ``DriveFeedback`` to publish, or ``None``.
+   cycle's time stamp -> the ``DriveFeedback`` to publish, or ``None``;
+4. :meth:`BridgeCore.skip` for cycles whose deadline passed without an exchange (the node overran).
+
+The feedback ``seq`` is the cycle index k (deadline ``t0 + k·Ts``), answered or not: a cycle the drive
+did not answer, or one the node skipped, leaves a gap in ``seq``. The trajectory takes ``seq`` as its
+time base, and the plant behind the drive runs in real time, so ``seq`` must count time, not answers
+(measured through the emulator's LinUDP face on the shared 2-core box: 15 % of cycles unanswered within
+Ts; numbering answers slowed the trajectory by that much, irregularly, and kept RC from converging).
 
 Safety (the bridge stands where a drive would be, so it behaves like one towards the controller):
 
@@ -65,7 +72,8 @@ class BridgeCore:
 
     def __init__(self, config: BridgeConfig) -> None:
         self.config = config
-        self._seq = 0  # seq of the next feedback
+        self._seq = 0  # cycle index of the next on_reading, i.e. seq of the next feedback
+        self._published = -1  # seq of the last feedback published
         self._held: DriveCommand | None = None
         self._sent_seq = -1  # seq of the command last sent as new
         self._since_new = 0
@@ -85,6 +93,7 @@ class BridgeCore:
                 "command_timeouts",
                 "feedback",
                 "acknowledged",
+                "skipped",
             ),
             0,
         )
@@ -92,7 +101,7 @@ class BridgeCore:
     # -- inputs --------------------------------------------------------------------------------------
     def on_command(self, command: DriveCommand) -> None:
         """Take a command from the bus; the newest valid one is held (zero-order hold)."""
-        newest_sent = self._seq - 1
+        newest_sent = self._published
         if command.seq > newest_sent:
             self._counters["rejected"] += 1  # answers feedback that was never published
             return
@@ -132,6 +141,7 @@ class BridgeCore:
     def on_reading(self, reading: DriveReading | None, t_ns: int) -> DriveFeedback | None:
         """The drive's answer for this cycle -> feedback ``seq = k`` (``None`` if it did not answer)."""
         if reading is None:
+            self._seq += 1
             self._misses += 1
             self._counters["missed_replies"] += 1
             if self._misses >= self.config.lost_after_samples and not self._lost:
@@ -156,9 +166,17 @@ class BridgeCore:
             current_ma=reading.current_ma,
             demand_current_ma=reading.demand_current_ma,
         )
+        self._published = self._seq
         self._seq += 1
         self._counters["feedback"] += 1
         return feedback
+
+    def skip(self, cycles: int) -> None:
+        """``cycles`` deadlines passed without an exchange: their ``seq`` values are not used."""
+        if isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 0:
+            raise ValueError(f"cycles must be an int >= 0, got {cycles!r}")
+        self._seq += cycles
+        self._counters["skipped"] += cycles
 
     # -- reporting -----------------------------------------------------------------------------------
     @property

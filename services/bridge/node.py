@@ -2,7 +2,9 @@
 
 Every cycle k (deadline ``t0 + k·Ts``): the commands that arrived are handed to the core, the core's
 demand goes to the drive through the endpoint, and the answer becomes ``DriveFeedback(seq=k)`` on the
-axis's feedback key. Between cycles the node waits on the command inbox until the next deadline.
+axis's feedback key (an unanswered cycle publishes nothing; deadlines missed by more than a period are
+skipped, counted in ``skipped_cycles``, and their ``seq`` values left unused). Between cycles the node
+waits on the command inbox until the next deadline.
 
 Health (``hil/{rig}/service/bridge-{axis}/health``): counters of the core and the endpoint, figures
 ``requested_period_us``, ``period_mean_us`` / ``period_max_us`` (the cycle actually achieved, measured
@@ -38,6 +40,7 @@ _COUNTER_SOURCES: dict[str, tuple[str, str]] = {
     "command_timeouts": ("core", "command_timeouts"),
     "drive_lost": ("core", "drive_lost"),
     "acknowledged": ("core", "acknowledged"),
+    "skipped_cycles": ("core", "skipped"),
     "drive_requests": ("endpoint", "requests"),
     "drive_replies": ("endpoint", "replies"),
     "drive_timeouts": ("endpoint", "timeouts"),
@@ -209,7 +212,11 @@ def run(
                     if now > deadline:
                         node.counters.add("overruns")
                         if now - deadline > period_ns:
-                            deadline = now  # realign instead of bursting to catch up
+                            # Skip the missed deadlines instead of bursting to catch up; their seq
+                            # values stay unused, so seq keeps counting time.
+                            missed = (now - deadline) // period_ns
+                            core.skip(missed)
+                            deadline += missed * period_ns
                         continue
                     while not node.stop and (now := time.monotonic_ns()) < deadline:
                         message = inbox.recv((deadline - now) / 1e9)
