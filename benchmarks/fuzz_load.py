@@ -1,0 +1,445 @@
+"""Bad input at high rate (issue 8): an outside process fuzzes every key of the rig while the loop runs.
+
+Two sub-commands:
+
+``publish``
+    The fuzzer itself (the CI test ``tests/test_fuzz_services.py`` starts it as its outside process).
+    Connects to the router, publishes ``--rate`` frames/s for ``--seconds`` over every key of the rig
+    (feedback, command, set-point, knot, cycle of both axes and every service's health key), and writes
+    what it sent, per key and category, as JSON to ``--counts``. Categories:
+
+    * malformed (each must be counted in ``rejected_frames`` by every subscriber of the key): random bytes,
+      truncated frames, wrong schema version, wrong type tag (unknown tag, or a valid frame of another
+      type), NaN / inf in a field, out-of-range integers, a wrong field count, huge frames (over
+      ``protocols.frames.MAX_FRAME_BYTES``). Every payload is checked here to fail the key's decoder;
+    * stale: a live frame of the key seen at least 0.5 s and 5 frames earlier, replayed twice
+      (byte-identical, so also a repeated sequence number). Not malformed: receivers must count it as
+      stale / out of order / duplicate and not apply it.
+
+    Frames are built by mutating the msgpack arrays of valid frames (``encode()`` output): the fuzzer must
+    write what no encoder would. Publishers use each key's own QoS (BLOCK), so nothing is lost in transit
+    and the counts can match exactly.
+
+``run`` (the benchmark, default)
+    A lockstep run of the whole loop with the monitor (``tests/faults_harness.RunHarness``): a clean
+    window, then the fuzzer for ``--seconds`` at ``--rate`` (the issue: 10 s at 10,000 frames/s), then a
+    second clean window; prints every service's counted rejections against what was sent, and the loop's
+    timing figures (samples/s, feedback -> command latency p50/p99 of the emulator) fuzzed vs clean::
+
+        .venv/bin/python benchmarks/fuzz_load.py run --seconds 10 --rate 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from collections import Counter, deque
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from protocols.bus import stream_class_of  # noqa: E402
+from protocols.frames import (  # noqa: E402
+    MAX_FRAME_BYTES,
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    Frame,
+    HealthFrame,
+    KnotFrame,
+    ProtocolError,
+    Setpoint,
+    decode_any,
+)
+from protocols.keys import Axis, KeyKind, RigKeys, parse_key  # noqa: E402
+from protocols.session import resolve_settings  # noqa: E402
+from protocols.zenoh_bus import ZenohBus  # noqa: E402
+
+SERVICES = ("emulator", "controller", "trajectory", "disturbance", "monitor")
+MALFORMED = (
+    "random_bytes",
+    "truncated",
+    "wrong_version",
+    "unknown_type_tag",
+    "other_frame_type",
+    "nan_inf",
+    "out_of_range",
+    "field_count",
+    "huge",
+)
+STALE = "stale_replay"
+# Relative weights of the categories among the malformed frames; huge frames (~70 kB) are kept rare so the
+# fuzzer measures the services, not loopback bandwidth.
+WEIGHTS = {name: 1.0 for name in MALFORMED} | {"huge": 0.02}
+STALE_SHARE = 0.1  # of the frames on a key that has live frames to replay
+STALE_MIN_AGE_S = 0.5
+STALE_MIN_NEWER = 5
+FRAME_OF_KIND: dict[KeyKind, type[Frame]] = {
+    KeyKind.FEEDBACK: DriveFeedback,
+    KeyKind.COMMAND: DriveCommand,
+    KeyKind.SETPOINT: Setpoint,
+    KeyKind.KNOT: KnotFrame,
+    KeyKind.CYCLE: CycleFrame,
+    KeyKind.HEALTH: HealthFrame,
+}
+POOL_PER_CATEGORY = 24
+LINGER_S = 2.0
+
+
+def rig_keys(keys: RigKeys) -> list[str]:
+    """Every key of the rig a frame is published on."""
+    out: list[str] = []
+    for axis in Axis:
+        out += [
+            keys.feedback(axis),
+            keys.command(axis),
+            keys.setpoint(axis),
+            keys.knot(axis),
+            keys.cycle(axis),
+        ]
+    out += [keys.health(service) for service in SERVICES]
+    return out
+
+
+def sample_frame(cls: type[Frame], rng: np.random.Generator) -> Frame:
+    """A valid frame of type ``cls`` with plausible random contents."""
+    k = int(rng.integers(0, 1_000_000))
+    x = float(rng.uniform(-0.01, 0.11))
+    if cls is DriveFeedback:
+        return DriveFeedback(k, k * 500_000, 0x0031, 8, 0, 0, int(x * 1e6), 120, 130)
+    if cls is DriveCommand:
+        return DriveCommand(k, 0x003F, int(rng.integers(-8000, 8000)))
+    if cls is Setpoint:
+        return Setpoint(k, x, 0.1, k // 2000, True)
+    if cls is KnotFrame:
+        return KnotFrame(k // 2000, k % 20, k, x, x, 0.0, k % 20, x, x, True)
+    if cls is CycleFrame:
+        return CycleFrame(k, 1e-4, 5e-5, 2e-4, True, True, "")
+    return HealthFrame("fuzz", 1, k, "running", {"frames_in": k}, {"latency_p50_us": 100.0})
+
+
+def _values(frame: Frame) -> list[Any]:
+    return list(msgpack.unpackb(frame.encode()))
+
+
+def _pack(values: list[Any]) -> bytes:
+    return msgpack.packb(values, use_bin_type=True)
+
+
+_OUT_OF_RANGE = (-(2**63), -(2**31) - 1, -1, 2**16, 2**31, 2**32, 2**64 - 1)
+
+
+def _candidate(category: str, cls: type[Frame], rng: np.random.Generator) -> bytes:
+    frame = sample_frame(cls, rng)
+    values = _values(frame)
+    fields = list(range(2, len(values)))
+    if category == "random_bytes":
+        return rng.bytes(int(rng.integers(0, 200)))
+    if category == "truncated":
+        encoded = frame.encode()
+        return encoded[: int(rng.integers(0, len(encoded)))]
+    if category == "wrong_version":
+        values[0] = int(rng.choice([0, 2, 3, 255, -1]))
+        return _pack(values)
+    if category == "unknown_type_tag":
+        values[1] = int(rng.choice([0, 7, 99, 255, -3]))
+        return _pack(values)
+    if category == "other_frame_type":
+        others = [c for c in FRAME_OF_KIND.values() if c is not cls]
+        return sample_frame(others[int(rng.integers(0, len(others)))], rng).encode()
+    if category == "nan_inf":
+        values[int(rng.choice(fields))] = float(rng.choice([math.nan, math.inf, -math.inf]))
+        return _pack(values)
+    if category == "out_of_range":
+        ints = [i for i in fields if type(values[i]) is int] or fields
+        values[int(rng.choice(ints))] = _OUT_OF_RANGE[int(rng.integers(0, len(_OUT_OF_RANGE)))]
+        return _pack(values)
+    if category == "field_count":
+        return _pack(values[:-1] if rng.random() < 0.5 else [*values, 0])
+    if category == "huge":
+        return frame.encode() + rng.bytes(MAX_FRAME_BYTES + int(rng.integers(1, 8000)))
+    raise ValueError(f"category {category!r} is not one of {MALFORMED}")
+
+
+def is_refused(payload: bytes, cls: type[Frame]) -> bool:
+    """Whether the key's decoder refuses ``payload`` and ``decode_any`` does not yield a ``cls`` frame."""
+    try:
+        cls.decode(payload)
+    except ProtocolError:
+        pass
+    else:
+        return False
+    try:
+        other = decode_any(payload)
+    except ProtocolError:
+        return True
+    return not isinstance(other, cls)
+
+
+def malformed_pool(cls: type[Frame], rng: np.random.Generator) -> dict[str, list[bytes]]:
+    """``POOL_PER_CATEGORY`` checked payloads per malformed category for keys carrying ``cls``."""
+    pool: dict[str, list[bytes]] = {}
+    for category in MALFORMED:
+        found: list[bytes] = []
+        for _ in range(50 * POOL_PER_CATEGORY):
+            payload = _candidate(category, cls, rng)
+            if is_refused(payload, cls):
+                found.append(payload)
+                if len(found) == POOL_PER_CATEGORY:
+                    break
+        if not found:
+            raise RuntimeError(f"no refused {category} payload for {cls.__name__}")
+        pool[category] = found
+    return pool
+
+
+class LiveFrames:
+    """Recent live frames per key (arrival time, payload), for stale replays; ignores the fuzzer's own."""
+
+    def __init__(self, own: dict[str, set[bytes]], depth: int = 256) -> None:
+        self._own = own
+        self._frames: dict[str, deque[tuple[float, bytes]]] = {}
+        self._known: dict[str, set[bytes]] = {}
+        self._depth = depth
+
+    def take(self, key: str, payload: bytes, now_s: float) -> None:
+        # Our own malformed frames and our replays (a second arrival of a known frame) come back here too;
+        # counting a replay as a newer frame would let a frame still in a receiver's duplicate window
+        # (the monitor's last 4 accepted) be replayed.
+        if payload in self._own.get(key, ()):
+            return
+        frames = self._frames.setdefault(key, deque())
+        known = self._known.setdefault(key, set())
+        if payload in known:
+            return
+        frames.append((now_s, payload))
+        known.add(payload)
+        if len(frames) > self._depth:
+            known.discard(frames.popleft()[1])
+
+    def stale(self, key: str, now_s: float, rng: np.random.Generator) -> bytes | None:
+        """A frame at least ``STALE_MIN_AGE_S`` old with ``STALE_MIN_NEWER`` newer ones, or None."""
+        frames = self._frames.get(key)
+        if not frames or len(frames) <= STALE_MIN_NEWER:
+            return None
+        candidates = len(frames) - STALE_MIN_NEWER
+        index = int(rng.integers(0, candidates))
+        arrived, payload = frames[index]
+        return payload if now_s - arrived >= STALE_MIN_AGE_S else None
+
+
+def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "bench") -> dict[str, Any]:
+    """Fuzz every key of ``rig`` via the router at ``endpoint``; returns what was sent (see module doc)."""
+    rng = np.random.default_rng(seed)
+    bus = ZenohBus.open(resolve_settings([endpoint], None, "client"), rig)
+    try:
+        keys = rig_keys(bus.keys)
+        pools = {key: malformed_pool(FRAME_OF_KIND[parse_key(key).kind], rng) for key in keys}
+        own = {key: {p for payloads in pool.values() for p in payloads} for key, pool in pools.items()}
+        live = LiveFrames(own)
+        replayable = [k for k in keys if parse_key(k).kind is not KeyKind.HEALTH]
+        inbox = bus.inbox(replayable)
+        publishers = {key: bus.publisher(key, stream_class_of(key)) for key in keys}
+        names = list(MALFORMED)
+        weights = np.array([WEIGHTS[n] for n in names])
+        weights /= weights.sum()
+        sent: dict[str, Counter[str]] = {key: Counter() for key in keys}
+        total = 0
+        start = time.monotonic()
+        end = start + seconds
+        while (now := time.monotonic()) < end:
+            message = inbox.recv(0)
+            while message is not None:
+                live.take(message.key, message.payload, now)
+                message = inbox.recv(0)
+            due = int((now - start) * rate) - total
+            if due <= 0:
+                time.sleep(0.0005)  # pacing, not a wait for an event
+                continue
+            for _ in range(min(due, 1000)):
+                key = keys[total % len(keys)]
+                total += 1
+                if rng.random() < STALE_SHARE:
+                    replay = live.stale(key, now, rng)
+                    if replay is not None:
+                        publishers[key].put(replay)
+                        publishers[key].put(replay)  # repeated: the same sequence number twice
+                        sent[key][STALE] += 2
+                        continue
+                category = names[int(rng.choice(len(names), p=weights))]
+                choices = pools[key][category]
+                publishers[key].put(choices[int(rng.integers(0, len(choices)))])
+                sent[key][category] += 1
+        elapsed = time.monotonic() - start
+        time.sleep(LINGER_S)
+    finally:
+        bus.close()
+    frames = sum(sum(c.values()) for c in sent.values())
+    return {
+        "seconds": elapsed,
+        "frames": frames,
+        "frames_per_s": frames / elapsed,
+        "sent": {key: dict(counts) for key, counts in sent.items()},
+        "malformed": {key: sum(n for c, n in counts.items() if c != STALE) for key, counts in sent.items()},
+        "stale": {key: counts[STALE] for key, counts in sent.items()},
+    }
+
+
+# -- expectations: who must count what ---------------------------------------------------------------------
+def expected_rejections(counts: dict[str, Any], keys: RigKeys) -> dict[str, int]:
+    """``rejected_frames`` each service must report for the frames in ``counts``."""
+    bad = counts["malformed"]
+    return {
+        "emulator": bad[keys.command(Axis.A)] + bad[keys.command(Axis.B)],
+        "controller": bad[keys.feedback(Axis.A)] + bad[keys.setpoint(Axis.A)],
+        "trajectory": bad[keys.feedback(Axis.A)],
+        "disturbance": bad[keys.feedback(Axis.B)],
+        # The monitor refuses the stale replays too (stale sequence numbers, per key).
+        "monitor": sum(bad.values()) + sum(counts["stale"].values()),
+    }
+
+
+def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str, int]]:
+    """Per service, the counter that must grow by the stale replays it was sent, and by how much."""
+    stale = counts["stale"]
+    return {
+        "emulator": ("stale_a+stale_b", stale[keys.command(Axis.A)] + stale[keys.command(Axis.B)]),
+        "controller": ("feedback_out_of_order", stale[keys.feedback(Axis.A)]),
+        "trajectory": ("duplicate_feedback", stale[keys.feedback(Axis.A)]),
+        "disturbance": ("feedback_out_of_order", stale[keys.feedback(Axis.B)]),
+    }
+
+
+def counter_value(counters: dict[str, int], spec: str) -> int:
+    return sum(counters.get(name, 0) for name in spec.split("+"))
+
+
+def run_publisher(
+    endpoint: str, seconds: float, rate: float, seed: int, out: Path
+) -> subprocess.Popen[bytes]:
+    """Start ``fuzz_load.py publish`` as a separate process (the outside fuzzer)."""
+    argv = [sys.executable, str(Path(__file__).resolve()), "publish", "--connect", endpoint]
+    argv += ["--seconds", repr(seconds), "--rate", repr(rate), "--seed", str(seed), "--counts", str(out)]
+    return subprocess.Popen(argv)
+
+
+# -- the benchmark -----------------------------------------------------------------------------------------
+def _window(observer: Any, seconds: float) -> dict[str, float]:
+    """Emulator samples/s and latency figures over a window of ``seconds`` (from two health frames)."""
+    first = observer.wait_health("emulator", lambda h: True, 30, "window start")
+    last = observer.wait_health(
+        "emulator", lambda h: h.timestamp_ns >= first.timestamp_ns + seconds * 1e9, seconds + 30, "window end"
+    )
+    dt_s = (last.timestamp_ns - first.timestamp_ns) / 1e9
+    return {
+        "samples_per_s": (last.counters["samples"] - first.counters["samples"]) / dt_s,
+        "latency_p50_us": last.figures.get("latency_p50_us", math.nan),
+        "latency_p99_us": last.figures.get("latency_p99_us", math.nan),
+    }
+
+
+def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: Path) -> int:
+    from faults_harness import RunHarness
+
+    counts_file = out_dir / "fuzz_counts.json"
+    with RunHarness(out_dir / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.HEALTH,))
+        run.start_loop(observer, services=("monitor", "disturbance", "controller", "trajectory"))
+        observer.wait_health("emulator", lambda h: h.counters["samples"] > 1000, 120, "a running loop")
+        clean = _window(observer, clean_s)
+        base = {name: observer.wait_health(name, lambda h: True, 30, "baseline") for name in SERVICES}
+        fuzzer = run_publisher(run.endpoint, seconds, rate, seed, counts_file)
+        fuzzed = _window(observer, max(1.0, seconds - 1.0))
+        if fuzzer.wait(timeout=seconds + 120) != 0:
+            raise SystemExit("the fuzzer failed")
+        counts = json.loads(counts_file.read_text())
+        after = _window(observer, clean_s)
+        keys = RigKeys(run.config.rig)
+        want = expected_rejections(counts, keys)
+        print(
+            f"fuzzer: {counts['frames']} frames in {counts['seconds']:.2f} s = {counts['frames_per_s']:.0f}/s"
+        )
+        print(
+            f"  malformed {sum(counts['malformed'].values())}, stale replays {sum(counts['stale'].values())}"
+        )
+        print("rejected_frames counted (delta) vs malformed sent to the service's keys:")
+        for name in SERVICES:
+            got = _settle(observer, name, "rejected_frames", base[name], want[name])
+            print(f"  {name:12s} {got:8d} / {want[name]:8d}  {'OK' if got == want[name] else 'MISMATCH'}")
+        print("stale replays counted (delta) vs sent:")
+        for name, (spec, n) in expected_stale(counts, keys).items():
+            got = _settle(observer, name, spec, base[name], n)
+            print(f"  {name:12s} {spec:22s} {got:8d} / {n:8d}  {'OK' if got == n else 'MISMATCH'}")
+        emulator = observer.wait_health("emulator", lambda h: True, 30, "end")
+        print(f"  emulator core rejections (decoded but refused): {emulator.counters['rejected_a']} A,")
+        print(f"  {emulator.counters['rejected_b']} B; drive faults {emulator.counters['faults_a']} A, ")
+        print(f"  {emulator.counters['faults_b']} B")
+        for label, figures in (("clean", clean), ("fuzzed", fuzzed), ("after", after)):
+            text = ", ".join(f"{k} {v:.1f}" for k, v in figures.items())
+            print(f"timing {label:7s}: {text}")
+        print(f"ratio fuzzed/clean samples_per_s: {fuzzed['samples_per_s'] / clean['samples_per_s']:.2f}")
+        alive = [
+            n for n in ("emulator", "controller", "trajectory", "disturbance", "monitor") if run.alive(n)
+        ]
+        print(f"alive after the fuzz: {alive}")
+    return 0
+
+
+def _settle(observer: Any, service: str, spec: str, base: Any, want: int, timeout_s: float = 30.0) -> int:
+    """Counter delta of ``service`` once it reached ``want`` (or stopped changing within ``timeout_s``)."""
+    start = counter_value(base.counters, spec)
+
+    def reached(h: Any) -> bool:
+        return counter_value(h.counters, spec) - start >= want
+
+    try:
+        frame = observer.wait_health(service, reached, timeout_s, f"{spec} to reach {want}")
+    except AssertionError:
+        frame = observer.wait_health(service, lambda h: True, 5.0, "latest")
+    return counter_value(frame.counters, spec) - start
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command")
+    pub = sub.add_parser("publish", help="run the fuzzer against a router")
+    pub.add_argument("--connect", required=True)
+    pub.add_argument("--seconds", type=float, default=10.0)
+    pub.add_argument("--rate", type=float, default=10_000.0)
+    pub.add_argument("--seed", type=int, default=1)
+    pub.add_argument("--counts", type=Path, required=True)
+    pub.add_argument("--rig", default="bench")
+    bench = sub.add_parser("run", help="the benchmark: clean vs fuzzed lockstep loop")
+    bench.add_argument("--seconds", type=float, default=10.0)
+    bench.add_argument("--rate", type=float, default=10_000.0)
+    bench.add_argument("--seed", type=int, default=1)
+    bench.add_argument("--clean-seconds", type=float, default=5.0)
+    bench.add_argument("--out", type=Path, default=Path("runs") / time.strftime("fuzz-%Y%m%d-%H%M%S"))
+    args = parser.parse_args(argv)
+    if args.command == "publish":
+        counts = publish(args.connect, args.seconds, args.rate, args.seed, args.rig)
+        args.counts.write_text(json.dumps(counts, indent=2, sort_keys=True))
+        return 0
+    if args.command in (None, "run"):
+        if args.command is None:
+            args = bench.parse_args([])
+        args.out.mkdir(parents=True, exist_ok=True)
+        return benchmark(args.seconds, args.rate, args.seed, args.clean_seconds, args.out)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
