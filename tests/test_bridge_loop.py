@@ -3,7 +3,9 @@
 Every part is its own OS process, as against a real drive: ``rc-hil router``, ``rc-hil emulator
 --linudp-port-a/-b`` (the drives, on loopback UDP), ``rc-hil bridge linudp --axis A`` and ``--axis B``, and
 ``rc-hil up --no-emulator --connect`` (controller, disturbance, trajectory, monitor). Real time, so the
-loop runs at Ts = 2 ms (not 0.5 ms) with drive watchdogs of 0.5 s: this 2-core box is shared.
+loop runs at Ts = 2 ms (not 0.5 ms) with drive watchdogs of 2 s: this 2-core box is shared. Measured
+here: it passes at load averages up to ~8; at 12-18 (other engineers' suites) scheduling stalls of
+30-150 ms skip bridge cycles, lose via-points and can fault the drive (I2t, stroke), and it may fail.
 """
 
 from __future__ import annotations
