@@ -5,7 +5,8 @@ reads ``DriveCommand`` from ``hil/{rig}/drive/{axis}/command`` (docs/architectur
 
 Real-time mode
     Sample k leaves at ``start + k·Ts`` (deadlines from the start time, so errors never accumulate). The
-    loop waits in the inbox (receiving commands) until ``spin_ns`` before the deadline, then polls the
+    loop polls the command inboxes every 20 us (napping, timer slack 1 us) until both commands of the
+    last sample are in, sleeps to ``spin_ns`` before the deadline, then polls the
     inbox in a busy loop up to the deadline for precision. Measured: wake-up jitter (actual - deadline),
     the latency from publishing feedback k to receiving command k, late and missed commands, overruns
     (a wake-up more than one period late). Feedback ``timestamp_ns`` is the nominal sample instant in
@@ -33,6 +34,7 @@ LinUDP face (``linudp_ports``)
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import sys
@@ -67,6 +69,9 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
 _SWITCH_INTERVAL_S = 50e-6
+_POLL_NS = 20_000  # real time: poll for commands this often while waiting for them
+_TIMER_SLACK_NS = 1_000  # real time: the kernel's default 50 us timer slack would stretch every nap
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 
 class RunMode(StrEnum):
@@ -81,6 +86,18 @@ class CommandMode(StrEnum):
 
     CURRENT = "current"
     POSITION_STREAM = "position-stream"
+
+
+def _set_timer_slack_ns(slack_ns: int) -> int | None:
+    """Set this thread's timer slack (Linux ``prctl``); the previous value, or None where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        previous = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if previous < 0 or libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) != 0:
+            return None
+    except (OSError, AttributeError):
+        return None
+    return int(previous)
 
 
 def demand_laws(config: EmulatorConfig, mode: CommandMode) -> dict[Axis, DemandLaw]:
@@ -172,7 +189,9 @@ class _Loop:
         self.node = node
         self.emulator = PlantEmulator(config.emulator, demand_laws(config.emulator, config.command_mode))
         keys = node.keys
-        self.inbox: Inbox = node.bus.inbox([keys.command(axis) for axis in AXES])
+        # One single-key inbox per drive: waiting for one drive's command then blocks inside Zenoh.
+        self.inboxes: dict[Axis, Inbox] = {axis: node.bus.inbox([keys.command(axis)]) for axis in AXES}
+        self._newest_seq: dict[Axis, int] = dict.fromkeys(AXES, -1)
         self.publishers: dict[Axis, Publisher] = {
             axis: node.bus.publisher(keys.feedback(axis), StreamClass.CONTROL) for axis in AXES
         }
@@ -206,14 +225,26 @@ class _Loop:
         if self._sent_seq[slot] == command.seq:
             self.latency.add(now_ns - self._sent_ns[slot])
         self.pending[axis].append(command)
+        if command.seq > self._newest_seq[axis]:
+            self._newest_seq[axis] = command.seq
         return axis, command
 
-    def drain(self, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
-        """Wait up to ``timeout_s`` for one message and take it; ``None`` if none or not a command."""
-        message = self.inbox.recv(timeout_s)
+    def drain(self, axis: Axis, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
+        """Wait up to ``timeout_s`` for one command of ``axis`` and take it; ``None`` if none or invalid."""
+        message = self.inboxes[axis].recv(timeout_s)
         if message is None:
             return None
         return self.take(message.payload, message.key, time.monotonic_ns())
+
+    def poll_all(self) -> None:
+        """Take every command already received, of both drives, without waiting."""
+        for inbox in self.inboxes.values():
+            while (message := inbox.recv(0)) is not None:
+                self.take(message.payload, message.key, time.monotonic_ns())
+
+    def close(self) -> None:
+        for inbox in self.inboxes.values():
+            inbox.close()
 
     # -- one sample -------------------------------------------------------------------------------------
     def step_and_publish(self, t_ns: int) -> dict[Axis, bytes]:
@@ -287,26 +318,37 @@ class _Loop:
         # wait up to the default 5 ms switch interval for it. A short interval bounds that wait.
         previous_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(previous_interval_s, _SWITCH_INTERVAL_S))
+        previous_slack_ns = _set_timer_slack_ns(_TIMER_SLACK_NS)
         try:
             self._run_realtime()
         finally:
             sys.setswitchinterval(previous_interval_s)
+            if previous_slack_ns is not None:
+                _set_timer_slack_ns(previous_slack_ns)
 
     def _run_realtime(self) -> None:
         period_ns = self.config.emulator.period_ns
         spin_ns = self.config.emulator.timing.spin_ns
         start_ns = time.monotonic_ns() + period_ns
         wall_start_ns = time.time_ns() + period_ns
+        poll_ns = min(_POLL_NS, max(period_ns // 10, 1))
+        newest = self._newest_seq
         k = 0
         while not self._done(k):
             deadline_ns = start_ns + k * period_ns
-            while True:
-                remaining_ns = deadline_ns - spin_ns - time.monotonic_ns()
-                if remaining_ns <= 0:
+            wait_until_ns = deadline_ns - spin_ns
+            # Poll both inboxes every ~poll_ns until both commands for sample k-1 are in, then sleep to
+            # the spin phase: a nap per poll costs far less CPU than one thread wake-up per frame would.
+            while (now_ns := time.monotonic_ns()) < wait_until_ns:
+                self.poll_all()
+                if newest[Axis.A] >= k - 1 and newest[Axis.B] >= k - 1:
+                    remaining_ns = wait_until_ns - time.monotonic_ns()
+                    if remaining_ns > 0:
+                        time.sleep(remaining_ns / 1e9)
                     break
-                self.drain(remaining_ns / 1e9)
+                time.sleep(min(poll_ns, wait_until_ns - now_ns) / 1e9)
             while (now_ns := time.monotonic_ns()) < deadline_ns:
-                self.drain(0.0)
+                self.poll_all()
             self.note_wake(now_ns, deadline_ns)
             self.step_and_publish(wall_start_ns + k * period_ns)
             k += 1
@@ -323,6 +365,7 @@ class _Loop:
 
     def _await_commands(self, seq: int, encoded: Mapping[Axis, bytes], *, startup: bool) -> None:
         """Lockstep: wait (bounded) until commands with ``seq`` arrived for both drives."""
+        self.poll_all()
         have = {axis: any(c.seq == seq for c in self.pending[axis]) for axis in AXES}
         limit_s = self.config.startup_timeout_s if startup else self.config.emulator.timing.lockstep_timeout_s
         deadline = time.monotonic() + limit_s
@@ -341,7 +384,8 @@ class _Loop:
                     next_republish = now + _STARTUP_REPUBLISH_S
                 wait_s = min(wait_s, max(next_republish - now, 0.0))
             # Bounded by the stop check too: a stop request ends the wait within 0.1 s.
-            taken = self.drain(min(wait_s, 0.1))
+            waiting_for = next(axis for axis in AXES if not have[axis])
+            taken = self.drain(waiting_for, min(wait_s, 0.1))
             if taken is not None and taken[1].seq == seq:
                 have[taken[0]] = True
 
@@ -374,7 +418,7 @@ def run(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     finally:
         done.set()
         thread.join(timeout=2.0)
-        loop.inbox.close()
+        loop.close()
     return loop.summary()
 
 

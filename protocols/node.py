@@ -28,6 +28,7 @@ and reports it once the router is back. Zenoh itself reconnects to the ``--conne
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -396,6 +397,11 @@ def run_node(
             router_count = getattr(bus, "router_count", None)
             watch = _RouterWatch(node, router_count) if callable(router_count) else None
             node.set_status(HealthStatus.RUNNING)
+            if owned:
+                # A node process: move everything imported and set up so far out of the collector's reach.
+                # A full collection walks every tracked object (~70,000 once numpy, zenoh and rerun are
+                # loaded: ~24 ms, ~50 samples at 2 kHz); frozen, the loop's own garbage costs microseconds.
+                gc.freeze()
             thread = threading.Thread(
                 target=_health_loop,
                 args=(node, health_period_s, done, watch),

@@ -36,16 +36,23 @@ flood decides the monitor setting: with DROP (express) 1/4 to 1/3 of the knot fr
 run), and the control round trip under the flood was no worse with BLOCK. Peer mode stays the default:
 client mode adds the router hop (higher p99 in both series).
 
-Receiving: each inbox is one ``queue.SimpleQueue`` fed by a Zenoh callback that runs directly on the
-Zenoh network thread (``Callback(indirect=False)``): it only wraps the sample and enqueues it, so it never
-blocks the network thread, and ``recv(timeout_s)`` gets a real timeout (a Zenoh ``FifoChannel.recv`` has
-none) which a node loop needs to notice its stop flag.
+Receiving (``benchmarks/bench_pingpong.py``, two bare processes, 2,000 round trips, load average ~9 on 2
+CPUs): a Zenoh ``FifoChannel`` read with its blocking ``recv()`` had a round trip of 51 / 2181 us p50 / p99
+and 35 us of CPU per round trip in each process; a callback on the network thread feeding a
+``queue.SimpleQueue`` (this module's first design) 184 / 3365 us and ~87 us; a busy ``try_recv()`` poll
+94 / 4101 us and ~480 us. The callback costs because Zenoh's network thread must take the GIL for every
+frame; the FIFO hands frames over in Rust and the receiving thread waits without the GIL. So each inbox
+key-expression is one ``FifoChannel``; timed waits and ``close()`` end a blocked ``recv()`` with a wake
+token put to the session's own subscribers only (:class:`_Waker`); an inbox over several key-expressions
+polls them (nodes keep their hot paths on single-key inboxes).
 """
 
 from __future__ import annotations
 
 import contextlib
-import queue
+import heapq
+import math
+import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -76,7 +83,8 @@ DEFAULT_QOS: Mapping[StreamClass, QosSettings] = {
     StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=True),
 }
 
-_CLOSED = object()  # sentinel put into an inbox queue to wake its readers on close
+_FIFO_CAPACITY = 1 << 16  # frames queued per key-expression before Zenoh's network thread waits (BLOCK)
+_MULTI_NAP_S = 0.0005  # nap between polls of a multi-key inbox
 
 
 class _ZenohPublisher:
@@ -107,40 +115,157 @@ class _ZenohPublisher:
         return True
 
 
-class _ZenohInbox:
-    def __init__(self, session: zenoh.Session, keys: Sequence[str]) -> None:
-        self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
+class _Waker:
+    """Ends timed waits of the bus's inboxes: at a wait's deadline it puts the bus's wake token, on one of
+    the inbox's keys, to this session's own subscribers only (``Locality.SESSION_LOCAL``).
+
+    A Zenoh ``FifoChannel.recv`` has no timeout and an undeclare does not end it; a sample does. Each
+    inbox keeps at most one deadline here: a wait that ends early leaves it in place, and when it fires
+    while the inbox waits for a later deadline the inbox just waits again, so a node answering 2,000
+    frames a second with 50 ms timeouts costs this thread ~20 wake-ups a second, not 2,000.
+    """
+
+    def __init__(self, session: zenoh.Session, token: bytes) -> None:
+        self._session = session
+        self._token = token
+        self._cond = threading.Condition()
+        self._heap: list[tuple[float, int, str]] = []
+        self._serial = 0
         self._closed = False
-        put = self._queue.put
+        self._thread: threading.Thread | None = None
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+    def arm(self, deadline: float, wake_key: str) -> None:
+        """Wake ``wake_key``'s local subscribers at ``deadline`` (``time.monotonic()`` seconds)."""
+        with self._cond:
+            if self._closed:
+                return
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="zenoh-bus-waker", daemon=True)
+                self._thread.start()
+            self._serial += 1
+            heapq.heappush(self._heap, (deadline, self._serial, wake_key))
+            if self._heap[0][1] == self._serial:
+                self._cond.notify()
 
-        handler = zenoh.handlers.Callback(on_sample, indirect=False)
-        self._subscribers = [session.declare_subscriber(key, handler) for key in keys]
+    def wake_now(self, wake_key: str) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._session.put(wake_key, self._token, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def _run(self) -> None:
+        with self._cond:
+            while not self._closed:
+                if not self._heap:
+                    self._cond.wait()
+                    continue
+                delay = self._heap[0][0] - time.monotonic()
+                if delay > 0:
+                    self._cond.wait(delay)
+                    continue
+                _, _, key = heapq.heappop(self._heap)
+                self.wake_now(key)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+
+def _wake_key(expr: str) -> str:
+    """A concrete key that key-expression ``expr`` matches (its wildcard chunks named ``_wake``)."""
+    return "/".join("_wake" if chunk in ("*", "**") else chunk for chunk in expr.split("/"))
+
+
+class _ZenohInbox:
+    """One FIFO over several key-expressions: a Zenoh ``FifoChannel`` per key-expression.
+
+    Receiving blocks inside Zenoh without the GIL, so the network thread never takes the GIL to hand a
+    frame over (``benchmarks/bench_pingpong.py``: 2.5x lower round trip and CPU than a callback feeding a
+    ``queue.SimpleQueue``). With one key-expression a wait blocks in ``recv()`` and a timeout or a close
+    ends it with the bus's wake token (:class:`_Waker`); with several, one wait naps ``_MULTI_NAP_S``
+    between polls of all of them (keep hot paths on single-key inboxes).
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Sequence[str], waker: _Waker, token: bytes) -> None:
+        self._closed = False
+        self._waker = waker
+        self._token = token
+        self._subscribers = [
+            session.declare_subscriber(key, zenoh.handlers.FifoChannel(_FIFO_CAPACITY)) for key in keys
+        ]
+        # A concrete key names every sample it receives: skip str(sample.key_expr) for it.
+        self._fixed_keys = [None if ("*" in key) else key for key in keys]
+        self._polls = list(zip(self._subscribers, self._fixed_keys, strict=True))
+        self._wake_key = _wake_key(keys[0])
+        self._armed_at = math.inf  # deadline this inbox has with the waker (at most one)
+        self._next = 0
+
+    def _message(self, sample: zenoh.Sample, fixed_key: str | None) -> Message | None:
+        payload = sample.payload.to_bytes()
+        if payload == self._token:
+            return None
+        return Message(fixed_key or str(sample.key_expr), payload)
+
+    def _poll(self) -> Message | None:
+        """One sample already queued on any key-expression (round robin), without blocking."""
+        polls = self._polls
+        n = len(polls)
+        for i in range(n):
+            subscriber, fixed_key = polls[(self._next + i) % n]
+            while (sample := subscriber.try_recv()) is not None:
+                message = self._message(sample, fixed_key)
+                if message is not None:
+                    self._next = (self._next + i + 1) % n
+                    return message
+        return None
 
     def recv(self, timeout_s: float | None) -> Message | None:
         """Next message, or ``None`` after ``timeout_s`` (``0`` polls) or once the inbox is closed."""
-        try:
-            if timeout_s is not None and timeout_s <= 0:
-                item = self._queue.get_nowait()
-            else:
-                item = self._queue.get(timeout=timeout_s)
-        except queue.Empty:
+        if self._closed:
             return None
-        if item is _CLOSED:
-            self._queue.put(_CLOSED)  # wake the next reader too
+        message = self._poll()
+        if message is not None or (timeout_s is not None and timeout_s <= 0):
+            return message
+        deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
+        if len(self._polls) > 1:
+            while not self._closed:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                time.sleep(min(remaining, _MULTI_NAP_S))
+                message = self._poll()
+                if message is not None:
+                    return message
             return None
-        return item  # type: ignore[return-value]
+        subscriber, fixed_key = self._polls[0]
+        while not self._closed:
+            if deadline < math.inf:
+                now = time.monotonic()
+                if now >= deadline:
+                    return None
+                if not now <= self._armed_at <= deadline:
+                    self._armed_at = deadline
+                    self._waker.arm(deadline, self._wake_key)
+            try:
+                sample = subscriber.recv()
+            except zenoh.ZError:
+                return None  # the subscriber went with its session
+            message = self._message(sample, fixed_key)
+            if message is not None:
+                return message
+            self._armed_at = math.inf  # a wake token: ours fired (or a close); re-arm if still waiting
+        return None
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        self._waker.wake_now(self._wake_key)  # ends a recv() blocked in another thread
         for subscriber in self._subscribers:
-            with contextlib.suppress(zenoh.ZError):  # the session may have closed first
+            # RuntimeError: a recv() in another thread still holds it; the session close ends it.
+            with contextlib.suppress(zenoh.ZError, RuntimeError):
                 subscriber.undeclare()
-        self._queue.put(_CLOSED)
 
 
 class _ZenohToken:
@@ -179,6 +304,8 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._inboxes: list[_ZenohInbox] = []
         self._tokens: list[_ZenohToken] = []
+        self._wake_token = b"rc-hil-wake:" + os.urandom(16)  # never a frame: frames are msgpack arrays
+        self._waker = _Waker(session, self._wake_token)
         self.closed = False
 
     @classmethod
@@ -226,7 +353,7 @@ class ZenohBus:
         self._check_open("inbox")
         if isinstance(keys, str) or not keys:
             raise ValueError(f"keys must be a non-empty sequence of key-expressions, got {keys!r}")
-        inbox = _ZenohInbox(self._session, list(keys))
+        inbox = _ZenohInbox(self._session, list(keys), self._waker, self._wake_token)
         with self._lock:
             self._inboxes.append(inbox)
         return inbox
@@ -276,6 +403,7 @@ class ZenohBus:
             for inbox in inboxes:
                 inbox.close()
         finally:
+            self._waker.close()
             self._session.close()
 
     def __enter__(self) -> Self:

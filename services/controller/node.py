@@ -95,10 +95,13 @@ class ControllerNodeConfig:
 class _Loop:
     """The node body: decode, pair, step, publish; counters mirrored into the node's health."""
 
-    def __init__(self, node: NodeContext, config: ControllerNodeConfig, inbox: Inbox, out: Publisher) -> None:
+    def __init__(
+        self, node: NodeContext, config: ControllerNodeConfig, inbox: Inbox, out: Publisher, setpoints: Inbox
+    ) -> None:
         self.node = node
         self.config = config
         self.inbox = inbox
+        self.setpoints = setpoints
         self.out = out
         self.core = make_controller(config.law, config.controller)
         if config.acknowledge_fault:
@@ -124,15 +127,21 @@ class _Loop:
             return
         self.node.counters.add("frames_in")
 
+    def take_setpoints(self) -> None:
+        """Offer the core every set-point already received (they arrive a sample ahead of their feedback)."""
+        recv = self.setpoints.recv
+        while (message := recv(0)) is not None:
+            self.take(message.key, message.payload)
+
     def wait_for_setpoint(self, sample: int) -> None:
-        """Lockstep: take messages until ``Setpoint(sample)`` is there or the timeout passes."""
+        """Lockstep: take set-points until ``Setpoint(sample)`` is there or the timeout passes."""
         deadline = time.monotonic() + self.config.lockstep_timeout_s
         while not self.core.has_setpoint(sample):
             remaining = deadline - time.monotonic()
             if remaining <= 0.0 or self.node.stop:
                 self.node.counters.add("lockstep_timeouts")
                 return
-            message = self.inbox.recv(remaining)
+            message = self.setpoints.recv(min(remaining, 0.1))
             if message is not None:
                 self.take(message.key, message.payload)
 
@@ -183,11 +192,16 @@ class _Loop:
             self.node.set_status(status)
 
     def serve(self, running: Callable[[], bool]) -> None:
-        """Answer feedback frames while ``running()``."""
+        """Answer feedback frames while ``running()``.
+
+        Feedback and set-points come from two single-key inboxes, so the wait for feedback blocks inside
+        Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken before each answer.
+        """
         while running():
             while self.pending:
                 self.answer(self.pending.popleft())
             message = self.inbox.recv(0.05)
+            self.take_setpoints()
             if message is None:
                 self.sync()  # idle: keep the health counters current
             else:
@@ -214,9 +228,10 @@ def run(
         stop=stop,
     ) as node:
         keys = node.keys
-        inbox = node.bus.inbox([keys.feedback(Axis.A), keys.setpoint(Axis.A)])
+        inbox = node.bus.inbox([keys.feedback(Axis.A)])
+        setpoints = node.bus.inbox([keys.setpoint(Axis.A)])
         out = node.bus.publisher(keys.command(Axis.A), StreamClass.CONTROL)
-        loop = _Loop(node, config, inbox, out)
+        loop = _Loop(node, config, inbox, out, setpoints)
         try:
             loop.serve(lambda: not node.stop)
             _log.info("stopping (%s): quick-stopping drive A", node.stop.reason)
@@ -233,6 +248,7 @@ def run(
         finally:
             loop.sync(force=True)
             inbox.close()
+            setpoints.close()
     return 0
 
 
