@@ -8,6 +8,7 @@ error down (the paper's "no access to the plant's control law").
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -150,3 +151,49 @@ def test_launcher_passes_position_stream_to_controller_and_emulator(tmp_path: Pa
         assert result.returncode == 0, result.stderr
         effective = json.loads(result.stdout)
         assert effective.get("law", effective.get("command_mode")) == "position-stream"
+
+
+@pytest.mark.slow
+@pytest.mark.multiprocess
+def test_up_lockstep_position_stream_over_zenoh_converges(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "up",
+            "--mode",
+            "lockstep",
+            "--drive-control",
+            "position-stream",
+            "--cycles",
+            "3",
+            "--knot-span",
+            "0.05",
+            "--rc-start",
+            "1",
+            "--out",
+            str(out),
+            "--router-listen",
+            f"tcp/127.0.0.1:{port}",
+            "--grpc-port",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["drive_control"] == "position-stream"
+    errors = [c["via_error_max_m"] for c in summary["cycles"]]
+    assert [c["index"] for c in summary["cycles"]] == [0, 1, 2], errors
+    assert summary["stable"] is True, summary["stability_reason"]
+    # In memory the same run gives 28.3 mm -> 1.36 mm; lockstep over Zenoh must agree closely.
+    assert errors[0] > 0.01 and errors[2] < 0.2 * errors[0], errors
+    assert summary["services"]["emulator"]["rejected_a"] == 0  # every command fit position-stream mode
+    assert summary["services"]["emulator"]["faults_a"] == 0
