@@ -107,7 +107,9 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
         for prev, row in itertools.pairwise(rows):
             if row.state != DriveState.OPERATION_ENABLED or row.seq != prev.seq + 1:
                 continue
-            assert row.demand_current_ma in (live.get(row.seq - 1), prev.demand_current_ma), row
+            # The command for the previous sample, or (lockstep: it timed out) one arriving late, or the held.
+            recent = {live.get(row.seq - back) for back in range(1, 6)}
+            assert row.demand_current_ma in recent | {prev.demand_current_ma}, row
             checked += 1
         assert checked > 1000
 
