@@ -66,7 +66,7 @@ from protocols.bus import BusClosedError, Message, StreamClass
 from protocols.keys import DEFAULT_RIG, RigKeys, parse_key
 from protocols.session import SessionSettings, zenoh_config
 
-__all__ = ["DEFAULT_QOS", "QosSettings", "ZenohBus"]
+__all__ = ["DEFAULT_QOS", "DEFAULT_RUNTIME", "RUNTIME_ENV", "QosSettings", "ZenohBus"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +83,15 @@ DEFAULT_QOS: Mapping[StreamClass, QosSettings] = {
     StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=True),
 }
 
+RUNTIME_ENV = "ZENOH_RUNTIME"
+DEFAULT_RUNTIME = (
+    "(rx: (worker_threads: 1), tx: (worker_threads: 1), net: (worker_threads: 1), "
+    "acc: (worker_threads: 1), app: (worker_threads: 1))"
+)
+"""Zenoh's runtimes with one worker thread each (set unless ``ZENOH_RUNTIME`` is already in the
+environment): two Python processes ping-ponging had 49 / 174 and 51 / 1199 us round trips p50 / p99 with
+27-47 us CPU per round trip, against 192 / 4178 and 63 / 1594 us and 40-90 us with Zenoh's default
+threads (interleaved runs, load average ~9 on 2 CPUs): fewer threads hand a frame over fewer times."""
 _FIFO_CAPACITY = 1 << 16  # frames queued per key-expression before Zenoh's network thread waits (BLOCK)
 _MULTI_NAP_S = 0.0005  # nap between polls of a multi-key inbox
 
@@ -317,6 +326,7 @@ class ZenohBus:
     ) -> ZenohBus:
         """Open a session from :class:`protocols.session.SessionSettings` and wrap it."""
         keys = RigKeys(rig)  # validate before opening anything
+        os.environ.setdefault(RUNTIME_ENV, DEFAULT_RUNTIME)  # read once, when the first session opens
         return cls(zenoh.open(zenoh_config(settings)), keys.rig, qos)
 
     @property

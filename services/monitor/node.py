@@ -12,6 +12,7 @@ A monitor restarted into a run directory that already holds ``recording.rrd`` wr
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -229,6 +230,8 @@ def run(
                     elif config.viewer is ViewerMode.WEB:
                         _log.info("web viewer at %s", serve_web_viewer(sink.url, config.web_port))
                 _log.info("recording to %s (recording id %s)", path, recording_id)
+                if owned:
+                    gc.freeze()  # as protocols.node does for the other nodes: no ~24 ms full collections
                 try:
                     _loop(config, core, sink, inbox, node.stop, mirror)
                 finally:
