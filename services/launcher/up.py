@@ -8,7 +8,8 @@ Order of events (``--transport zenoh``):
 3. the emulator last, so the first feedback frame already finds every subscriber; it runs the requested
    samples and exits. ``--no-emulator``: a drive endpoint (``rc-hil bridge linudp``, one per axis) serves
    the drive keys instead and must already run: before starting any service ``rc-hil up`` waits at most
-   ``drive_wait_s`` for feedback of drives A and B and fails with a clear error otherwise; the run ends
+   ``drive_wait_s`` for feedback of drives A and B and fails with a clear error otherwise, and starts the
+   trajectory only once the controller has drive A in operation (bounded the same way); the run ends
    once the cycles are done, or with an error when no cycle frame came for two cycles plus
    ``drive_wait_s`` (the drive stopped answering);
 4. shutdown in the reverse order of data flow: producers first, the monitor last so it records
@@ -27,7 +28,7 @@ from pathlib import Path
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from protocols.bus import Bus
-from protocols.frames import CycleFrame, ProtocolError
+from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
@@ -162,6 +163,34 @@ def wait_for_drives(bus: Bus, timeout_s: float) -> None:
         )
 
 
+def wait_for_operation(bus: Bus, group: ProcessGroup, timeout_s: float) -> None:
+    """``--no-emulator``: wait until drive A reports ``OPERATION_ENABLED`` (the controller enabled it)."""
+    inbox = bus.inbox([bus.keys.feedback(Axis.A)])
+    try:
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            if "controller" in group.dead():
+                raise LaunchError(
+                    f"controller exited during start-up:\n{group.processes['controller'].tail()}"
+                )
+            message = inbox.recv(min(remaining, 0.2))
+            if message is None:
+                continue
+            try:
+                feedback = DriveFeedback.decode(message.payload)
+            except ProtocolError:
+                continue
+            if feedback.state == DriveState.OPERATION_ENABLED:
+                return
+    finally:
+        inbox.close()
+    raise LaunchError(
+        f"--no-emulator: drive A did not reach OPERATION_ENABLED within {timeout_s} s of the controller "
+        "starting: see the controller's log and the drive's error code (a latched fault needs "
+        "rc-hil controller --acknowledge-fault or an acknowledgement at the drive)."
+    )
+
+
 def wait_alive(bus: Bus, group: ProcessGroup, names: tuple[str, ...], timeout_s: float) -> None:
     """Block until every service in ``names`` has a liveliness token; fail fast if one exits."""
     deadline = time.monotonic() + timeout_s
@@ -207,9 +236,17 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
         with ZenohBus.open(settings, config.rig) as bus:
             if config.no_emulator:
                 wait_for_drives(bus, config.drive_wait_s)
-            for name in PEER_SERVICES:
+            # A running drive has no sample 0 to start everyone together: the trajectory starts only once
+            # the controller has drive A in operation, from where it stands (else it would already be
+            # far along when the drive is enabled, a step the loop cannot follow).
+            first = PEER_SERVICES[:-1] if config.no_emulator else PEER_SERVICES
+            for name in first:
                 pids[name] = group.start(name, arguments[name]).pid
-            wait_alive(bus, group, PEER_SERVICES, ALIVE_TIMEOUT_S)
+            wait_alive(bus, group, first, ALIVE_TIMEOUT_S)
+            if config.no_emulator:
+                wait_for_operation(bus, group, config.drive_wait_s)
+                pids["trajectory"] = group.start("trajectory", arguments["trajectory"]).pid
+                wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
             if not config.no_emulator:
                 pids["emulator"] = group.start("emulator", arguments["emulator"]).pid
             try:
