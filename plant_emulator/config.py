@@ -58,8 +58,12 @@ class AxisConfig:
     Parameters
     ----------
     moving_mass_kg
-        Total moving mass. ASSUMPTION: two PL01-20-type sliders (~0.3-0.4 kg each for this length
-        class) plus a rigid coupling, rounded to 1.0 kg; not a datasheet figure.
+        Total moving mass. ASSUMPTION: two PL01-20-type sliders (~0.5-0.75 kg each: a 20 mm tube of
+        magnets, ~2.4 g/mm) plus the rigid coupling between them (Fig. 7: a steel bracket with its
+        screws, ~2 kg), 3.5 kg in all; not a datasheet figure. It was 1.0 kg: with the paper's load
+        damping c = 100 N·s/m so light an axis makes every position loop with ω_c ≈ 63 rad/s overdamped
+        (phase ≈ -57° at 63 rad/s), and RC at T = 0.05 s then converges instead of diverging as in the
+        paper (§4); see ``services.controller.core.ControllerConfig``.
     viscous_friction_n_s_per_m
         Viscous friction coefficient of the plain slide bearings. ASSUMPTION: 5 N·s/m.
     coulomb_friction_n
@@ -71,7 +75,7 @@ class AxisConfig:
         State at sample 0.
     """
 
-    moving_mass_kg: float = 1.0
+    moving_mass_kg: float = 3.5  # was 1.0: too light for the paper's T = 0.05 s divergence (docstring)
     viscous_friction_n_s_per_m: float = 5.0
     coulomb_friction_n: float = 2.0
     stroke_min_m: float = -0.04

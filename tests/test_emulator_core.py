@@ -235,7 +235,7 @@ def test_other_sample_periods_scale_the_physics() -> None:
         for k in range(3, 3 + steps):
             emu.step(commands(k - 1, OPERATE, 1000), k * period_ns)
         finals.append(emu.axis_state.position_m)
-    expected = 17.0 / 1.0 * 0.2**2 / 2
+    expected = 17.0 / axis.moving_mass_kg * 0.2**2 / 2
     assert finals == pytest.approx([expected] * 3, rel=0.01)
 
 

@@ -100,7 +100,14 @@ def test_force_below_coulomb_friction_does_not_move_the_mass() -> None:
 
 
 def test_moving_mass_with_friction_comes_to_rest_and_stays() -> None:
-    axis = AxisConfig(coulomb_friction_n=2.0, initial_velocity_m_s=0.3, stroke_min_m=-10, stroke_max_m=10)
+    # A 1 kg axis: the stopping time below is v0 m / F_c with m = 1 kg.
+    axis = AxisConfig(
+        moving_mass_kg=1.0,
+        coulomb_friction_n=2.0,
+        initial_velocity_m_s=0.3,
+        stroke_min_m=-10,
+        stroke_max_m=10,
+    )
     model = make_axis(axis=axis)
     velocities = []
     for _ in range(2000):
@@ -167,7 +174,9 @@ def test_current_loop_is_first_order_and_saturates_at_peak() -> None:
 
 
 def test_halving_the_internal_step_changes_a_one_second_trajectory_by_less_than_one_count() -> None:
-    config = EmulatorConfig()
+    # The open-loop currents below were chosen on a 1 kg axis (stick-slip and end-stop contacts whose
+    # sub-step resolution is what is checked); the bench's default mass is not the point here.
+    config = EmulatorConfig(axis=AxisConfig(moving_mass_kg=1.0))
     n = round(1.0 / config.period_s)
     t = config.period_s * np.arange(n)
     demand_a = 2.0 * np.sin(2 * math.pi * 3.0 * t) + 0.3

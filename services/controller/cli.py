@@ -31,10 +31,10 @@ def controller(
         Path | None, typer.Option("--config", help="TOML file: bench tables and a [controller] table.")
     ] = None,
     position_gain: Annotated[
-        float | None, typer.Option("--position-gain", help="Position-loop gain Kq [1/s] (default 86).")
+        float | None, typer.Option("--position-gain", help="Position-loop gain Kq [1/s] (default 88).")
     ] = None,
     velocity_gain: Annotated[
-        float | None, typer.Option("--velocity-gain", help="Velocity-loop gain Kv [A·s/m] (default 10).")
+        float | None, typer.Option("--velocity-gain", help="Velocity-loop gain Kv [A·s/m] (default 5).")
     ] = None,
     integral: Annotated[
         bool | None,
@@ -55,7 +55,7 @@ def controller(
     ] = None,
     velocity_filter_cutoff: Annotated[
         float | None,
-        typer.Option("--velocity-filter-cutoff", help="Velocity estimate filter corner [rad/s] (2000)."),
+        typer.Option("--velocity-filter-cutoff", help="Velocity estimate filter corner [rad/s] (100)."),
     ] = None,
     ts: Annotated[
         float | None, typer.Option("--ts", help="Sample period Ts [s] (default: the bench's, 0.0005).")

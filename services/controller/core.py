@@ -101,26 +101,30 @@ class VelocityEstimator:
 class ControllerConfig:
     """Gains and limits of the position controller (motor A).
 
-    The defaults were tuned on the default emulated bench (``plant_emulator.config``: 1 kg, 17 N/A, 1 kHz
-    current loop) with the default spring-damper load on motor B, so that the controlled plant set-point
-    → position has a -3 dB bandwidth of about 63 rad/s as in the paper (§4); see
-    :mod:`services.controller.frequency_response` and ``tests/test_controller_tuning.py``.
+    The defaults were tuned on the default emulated bench (``plant_emulator.config``: 3.5 kg, 17 N/A,
+    1 kHz current loop) with the default spring-damper load on motor B (k = 500 N/m, c = 100 N·s/m), so
+    that the controlled plant set-point → position has a -3 dB bandwidth of about 63 rad/s as in the paper
+    (§4) *and* the paper's stability picture holds: RC converges at T = 0.25 and 0.1 s and diverges at
+    T = 0.05 s. See :mod:`services.controller.frequency_response`, ``tests/test_controller_tuning.py`` and
+    ``tests/test_experiments.py``.
 
-    Tuning rationale (a textbook cascade, inner loop about 3-4 times faster than the outer one):
-    :math:`K_v` = 10 A·s/m gives :math:`K_f K_v` = 170 N·s/m of electronic damping; with the load's
-    c = 100 N·s/m and 5 N·s/m of friction on 1 kg the velocity loop's pole sits near 275 rad/s.
-    :math:`K_q` = 86 1/s then gives a position stiffness :math:`K_f K_v K_q` ≈ 14.6 kN/m, a static gain
-    of 14.6/(14.6 + 0.5) ≈ 0.967 against the 500 N/m spring (the static error the paper leaves to RC, with
-    the integral off), and ω_c ≈ 63 rad/s once the current loop, the velocity filter and the sample delay
-    are included (measured: 63.3 rad/s on a 20-point sweep 3..400 rad/s). A 1 cm error asks 146 N, just
-    above the 8 A × 17 N/A = 136 N peak: the limit is reached only on gross errors.
+    Why this tuning. RC acts on the via-point sequence, whose highest harmonic is π/T (62.8 rad/s at
+    T = 0.05 s); there the error of a harmonic is multiplied per cycle by about |1 - K_p Re G(jπ/T)|
+    (:func:`services.controller.frequency_response.harmonic_convergence`), so the paper's T = 0.05 s
+    divergence needs a phase lag beyond 90° at ω_c ≈ 63 rad/s. A well damped, nearly first-order loop
+    (the earlier Kq = 86 1/s, Kv = 10 A·s/m on 1 kg: -57° at 63 rad/s) makes T = 0.05 s converge.
+    Here the velocity loop is the slow one: :math:`K_v` = 5 A·s/m gives :math:`K_f K_v` = 85 N·s/m of
+    electronic damping (with the load's 100 N·s/m and 5 N·s/m of friction, ~54 rad/s on 3.5 kg), and the
+    velocity estimate is filtered at 100 rad/s (a quiet current demand: one 1 µm count at 2 kHz is
+    2 mm/s, 10 mA of demand at this Kv); :math:`K_q` = 88 1/s then puts ω_c at ≈ 63 rad/s with a phase of
+    ≈ -106° there, no resonant peak (|G| within 1 % of its static value) and a static gain of
+    K_f K_v K_q / (K_f K_v K_q + k) = 7.5/(7.5 + 0.5) ≈ 0.94 against the spring (the static error the paper
+    leaves to RC, with the integral off). Measured (stepped sines, 32 points 2..400 rad/s):
+    ω_c = 63.2 rad/s, per-harmonic factors max λ ≈ 0.25 / 0.55 / 1.18 at T = 0.25 / 0.1 / 0.05 s.
+    A 1 cm error asks 7.5 kN/m × 0.01 m = 75 N, well inside the 8 A × 17 N/A = 136 N peak.
 
-    Known limit of this bench: on 1 kg the load's c = 100 N·s/m makes every tuning with ω_c ≈ 63 rad/s
-    overdamped (phase ≈ -57° at 63 rad/s), so RC at T = 0.05 s still converges (per-harmonic factor 0.66,
-    :func:`services.controller.frequency_response.harmonic_convergence`), unlike the paper. With a
-    moving mass of 3 kg, :math:`K_q` = 115 1/s and :math:`K_v` = 4 A·s/m give ω_c = 63.0 rad/s
-    (per-harmonic factors 0.21 / 0.46 / 1.16 at T = 0.25 / 0.1 / 0.05 s) and reproduce the paper's three
-    outcomes in closed-loop runs (T = 0.05 s reported unstable by the trajectory service near cycle 36).
+    An alternative with the same outcome: 3 kg, :math:`K_q` = 115 1/s, :math:`K_v` = 4 A·s/m, filter at
+    2000 rad/s (ω_c = 63.0 rad/s), at the price of a 3-4 % resonant peak near 20 rad/s.
 
     Parameters
     ----------
@@ -149,12 +153,12 @@ class ControllerConfig:
 
     period_ns: int = 500_000
     metres_per_count: float = 1.0e-6
-    position_gain_1_s: float = 86.0
-    velocity_gain_a_s_per_m: float = 10.0
+    position_gain_1_s: float = 88.0  # was 86 (1 kg bench): ω_c ≈ 63 rad/s on 3.5 kg, see above
+    velocity_gain_a_s_per_m: float = 5.0  # was 10: less velocity-loop damping (T = 0.05 s diverges)
     integral_enabled: bool = False
     integral_time_s: float = 0.02
     velocity_feedforward: float = 0.0
-    velocity_filter_cutoff_rad_s: float = 2000.0
+    velocity_filter_cutoff_rad_s: float = 100.0  # was 2000: quiet demand, phase lag near ω_c
     current_limit_ma: int = 8000
     setpoint_timeout_samples: int = 200
 

@@ -5,8 +5,8 @@ emulator's layout (``period_ns``, ``[axis]``, ``[motor_a]``, ``[motor_b]``, ``[d
 ``[encoder]``, ``[timing]``; see :mod:`plant_emulator.config`); the services read theirs from::
 
     [controller]
-    position_gain_1_s = 86.0
-    velocity_gain_a_s_per_m = 10.0
+    position_gain_1_s = 88.0
+    velocity_gain_a_s_per_m = 5.0
     integral_enabled = false
 
     [disturbance]
