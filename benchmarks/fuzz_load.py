@@ -314,7 +314,10 @@ def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str
     stale = counts["stale"]
     return {
         "emulator": ("stale_a+stale_b", stale[keys.command(Axis.A)] + stale[keys.command(Axis.B)]),
-        "controller": ("feedback_out_of_order", stale[keys.feedback(Axis.A)]),
+        "controller": (
+            "feedback_out_of_order+setpoints_out_of_order",
+            stale[keys.feedback(Axis.A)] + stale[keys.setpoint(Axis.A)],
+        ),
         "trajectory": ("duplicate_feedback", stale[keys.feedback(Axis.A)]),
         "disturbance": ("feedback_out_of_order", stale[keys.feedback(Axis.B)]),
     }

@@ -8,6 +8,7 @@ time. Knot span 0.05 s (N = 100) and RC from cycle 0 keep a period at 2000 sampl
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 import warnings
@@ -19,7 +20,7 @@ import rerun as rr
 from faults_harness import LOOP_SERVICES, FeedbackRow, Observer, RunHarness, rrd_rows
 
 from plant_emulator.config import DriveConfig
-from protocols.frames import DriveState, ErrorCode, KnotFrame
+from protocols.frames import DriveState, ErrorCode, KnotFrame, WarnWord
 from protocols.keys import Axis, KeyKind
 from services.rc_trajectory.repetitive import RepetitiveUpdater
 from services.rc_trajectory.streamer import default_via_points
@@ -55,6 +56,62 @@ def assert_points_continue(knots: list[KnotFrame]) -> None:
         if knot.updated_index in last:
             assert knot.control_point_before_m == last[knot.updated_index], knot
         last[knot.updated_index] = knot.control_point_after_m
+
+
+def test_controller_dies_the_watchdog_stops_the_drive_and_a_restarted_controller_resumes(
+    tmp_path: Path,
+) -> None:
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.KNOT, KeyKind.HEALTH))
+        run.start_loop(observer)
+        # Learn for a period and a half (RC is on from cycle 0), then kill the controller mid-period.
+        operating = operating_after(observer, 3 * run.samples_per_cycle // 2, "RC learning")
+        learned_before = observer.snapshot(lambda o: learned_points(o.knots))
+        assert len(learned_before) >= 10
+        run.kill("controller")
+
+        fault = observer.wait_feedback(lambda r: r.state == DriveState.ERROR, WAIT_S, "watchdog fault")
+        rows = observer.snapshot(lambda o: [r for r in o.feedback[Axis.A] if r.seq > operating.seq])
+        first_missing = next(r for r in rows if r.warn_word & WarnWord.COMMAND_WATCHDOG)
+        assert fault.error_code == ErrorCode.COMMAND_WATCHDOG
+        # Faulted on the 20th sample without a command (20 x 0.5 ms = 10 ms of sample time).
+        assert fault.seq - first_missing.seq + 1 == DRIVE.watchdog_samples
+        assert fault.current_ma == 0 and fault.demand_current_ma == 0
+
+        run.start("controller", ["--acknowledge-fault"])
+        back = operating_after(observer, fault.seq, "operation after the acknowledge")
+        safe = observer.snapshot(lambda o: [r for r in o.feedback[Axis.A] if fault.seq <= r.seq < back.seq])
+        # Faulted until the restarted controller's acknowledge, then switched back on step by step:
+        # no current in any of those samples, the axis inside the permitted range.
+        faulted = list(itertools.takewhile(lambda r: r.state == DriveState.ERROR, safe))
+        assert faulted  # latched until the acknowledge (how long depends on the restart)
+        assert all(r.current_ma == 0 and r.demand_current_ma == 0 for r in safe)
+        assert all(LIMITS_COUNTS[0] <= r.position_counts <= LIMITS_COUNTS[1] for r in safe)
+        acknowledged = observer.wait_health(
+            "controller", lambda h: h.counters.get("fault_acknowledges_sent", 0) >= 1, WAIT_S, "ack"
+        )
+        assert acknowledged.status == "running"
+
+        # The loop continues: commands answer feedback again, and the RC update resumes from the kept
+        # control points (the trajectory service was never touched) once a clean period has started.
+        observer.wait_for(
+            lambda: any(k.sample > back.seq and k.updated_index >= 0 for k in observer.knots),
+            WAIT_S,
+            "RC updates after the restart",
+        )
+        knots = observer.snapshot(lambda o: list(o.knots))
+        assert_points_continue(knots)
+        p_star = RepetitiveUpdater(default_via_points(20), 3, 4, 1.0).ideal_control_points
+        after_restart = [k for k in knots if k.sample > back.seq and k.updated_index >= 0]
+        assert after_restart
+        first = after_restart[0]
+        assert first.control_point_before_m != pytest.approx(p_star[first.updated_index], abs=1e-9)
+        commands = observer.snapshot(lambda o: [c[0] for c in o.commands[Axis.A] if c[0] > back.seq])
+        assert len(commands) > 500
+        run.assert_running(["emulator", "disturbance", "trajectory", "controller"])
+        trajectory = observer.wait_health("trajectory", lambda h: True, WAIT_S, "any")
+        assert trajectory.counters["drive_faults"] == 1 and trajectory.status == "running"
 
 
 def test_trajectory_dies_the_controller_holds_then_quick_stops_and_the_restart_resumes_the_state(

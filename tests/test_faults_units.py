@@ -1,4 +1,4 @@
-"""Fault behaviour of the step objects that the process-level fault tests rely on (fast, pure).
+"""Fault behaviour of the services that the process-level fault and fuzz tests rely on (fast, in process).
 
 A drive fault (e.g. the watchdog after the controller crashed) pauses the RC update and keeps the learned
 control points; the drive operating again resumes the update from a period whose FIR window was measured
@@ -8,9 +8,27 @@ the RC state lost.
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 
-from protocols.frames import CycleFrame, Frame, HealthStatus, KnotFrame, Setpoint
+from protocols.bus import InprocBus, InprocNetwork, StreamClass
+from protocols.frames import (
+    CycleFrame,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    Frame,
+    HealthStatus,
+    KnotFrame,
+    Setpoint,
+)
+from protocols.keys import Axis
+from protocols.node import NodeOptions, StopFlag
+from services.controller.core import PositionController, SetpointSelector, SetpointStatus
+from services.controller.node import ControllerNodeConfig
+from services.controller.node import run as run_controller
 from services.rc_trajectory.repetitive import RepetitiveUpdater
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 
@@ -112,3 +130,81 @@ def test_a_pause_survives_save_and_restore() -> None:
     kept = restored.control_points
     assert not updates(drive(restored, LaggingPlant(), 3 * PERIOD + 10, PERIOD))
     assert np.array_equal(restored.control_points, kept)
+
+
+# -- controller: replayed set-points and a controller that fell behind (found by the fault and fuzz runs) --
+
+
+def setpoint(sample: int) -> Setpoint:
+    return Setpoint(sample=sample, position_m=0.05, velocity_m_s=0.0, cycle=0, rc_active=False)
+
+
+def test_a_replayed_set_point_is_counted_and_evicts_no_live_one() -> None:
+    selector = SetpointSelector(timeout_samples=200, depth=16)
+    selector.offer(setpoint(200))
+    for _ in range(20):  # a replay flood: older than the newest by more than the window
+        selector.offer(setpoint(50))
+    assert selector.out_of_order == 20
+    assert selector.has(200)  # the live set-point is still there to pair with feedback 200
+    assert selector.select(200).status is SetpointStatus.EXACT
+
+
+def test_a_replayed_set_point_is_no_sign_of_life_of_a_dead_trajectory() -> None:
+    selector = SetpointSelector(timeout_samples=3, depth=16)
+    selector.offer(setpoint(100))
+    assert [selector.select(k).status for k in range(100, 104)] == [
+        SetpointStatus.EXACT,
+        *[SetpointStatus.STALE] * 3,
+    ]
+    selector.offer(setpoint(10))  # replayed by someone else, the stream itself is silent
+    assert selector.select(104).status is SetpointStatus.MISSING
+
+
+def test_the_controller_knows_when_the_set_point_stream_has_passed_a_sample() -> None:
+    controller = PositionController()
+    assert not controller.setpoint_passed(5)
+    controller.offer_setpoint(setpoint(10))
+    assert controller.setpoint_passed(9) and not controller.setpoint_passed(10)
+
+
+def test_a_lockstep_controller_behind_the_set_points_answers_old_feedback_without_waiting() -> None:
+    network = InprocNetwork()
+    stop = StopFlag()
+    config = ControllerNodeConfig(node=NodeOptions(), lockstep=True, lockstep_timeout_s=5.0)
+    thread = threading.Thread(
+        target=run_controller,
+        args=(config,),
+        kwargs={"bus": InprocBus("bench", network), "stop": stop, "install_signals": False},
+        daemon=True,
+    )
+    thread.start()
+    peer = InprocBus("bench", network)
+    keys = peer.keys
+    setpoints = peer.publisher(keys.setpoint(Axis.A), StreamClass.CONTROL)
+    feedback = peer.publisher(keys.feedback(Axis.A), StreamClass.CONTROL)
+    commands = peer.inbox([keys.command(Axis.A)])
+    try:
+        deadline = time.monotonic() + 10.0
+        while not (feedback.wait_matched(0.0) and setpoints.wait_matched(0.0)):  # the node subscribes
+            assert time.monotonic() < deadline, "the controller never subscribed"
+            time.sleep(0.01)
+        setpoints.put(setpoint(500).encode())  # the trajectory is at sample 500 ...
+        started = time.monotonic()
+        for seq in (100, 101, 102):  # ... and the controller still has old feedback to answer
+            feedback.put(
+                DriveFeedback(
+                    seq, seq * 500_000, 0, int(DriveState.OPERATION_ENABLED), 0, 0, 0, 0, 0
+                ).encode()
+            )
+        answered = []
+        while len(answered) < 3:
+            message = commands.recv(10.0)
+            assert message is not None, "no command"
+            answered.append(DriveCommand.decode(message.payload).seq)
+        # Waiting for Setpoint(100..102), which can never come, took 5 s per frame before.
+        assert answered == [100, 101, 102] and time.monotonic() - started < 4.0
+    finally:
+        stop.set("test")
+        thread.join(10.0)
+        peer.close()
+    assert not thread.is_alive()

@@ -313,14 +313,30 @@ class SetpointSelector:
         """Samples for which the stream counted as lost."""
         self.received = 0
         """Set-points offered."""
+        self.out_of_order = 0
+        """Set-points refused for lying more than ``depth`` samples behind the newest (a replay)."""
+        self._depth = depth
 
     def offer(self, setpoint: Setpoint) -> None:
-        """Store a received set-point."""
+        """Store a received set-point; one far behind the newest is counted and dropped.
+
+        One trajectory service publishes the set-points in order, so a set-point more than ``depth``
+        samples older than the newest can only be a replay: keeping it would push the live ones out of the
+        window, and taking it as a sign of life would hide a dead trajectory stream.
+        """
         self.received += 1
+        if self._newest is not None and setpoint.sample < self._newest.sample - self._depth:
+            self.out_of_order += 1
+            return
         self._samples_since_receive = 0
         self._recent.append(setpoint)
         if self._newest is None or setpoint.sample >= self._newest.sample:
             self._newest = setpoint
+
+    @property
+    def newest_sample(self) -> int | None:
+        """Sample of the newest set-point received (``None`` before the first)."""
+        return None if self._newest is None else self._newest.sample
 
     def has(self, sample: int) -> bool:
         """Whether the set-point for ``sample`` has been received (lockstep waits on this)."""
@@ -390,6 +406,11 @@ class PositionController:
         """Store a set-point received from the trajectory service."""
         self.selector.offer(setpoint)
 
+    def setpoint_passed(self, sample: int) -> bool:
+        """Whether the set-point stream is already past ``sample`` (its set-point will not come any more)."""
+        newest = self.selector.newest_sample
+        return newest is not None and newest > sample
+
     def has_setpoint(self, sample: int) -> bool:
         """Whether ``Setpoint(sample=sample)`` has been received (the lockstep wait condition)."""
         return self.selector.has(sample)
@@ -425,6 +446,7 @@ class PositionController:
             "setpoints_exact": self.selector.exact,
             "setpoints_stale": self.selector.stale,
             "setpoints_missing": self.selector.missing,
+            "setpoints_out_of_order": self.selector.out_of_order,
             "trajectory_lost": int(self._trajectory_lost),
             "saturated_samples": self.saturated_samples,
             "faults_seen": self.faults_seen,

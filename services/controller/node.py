@@ -134,9 +134,15 @@ class _Loop:
             self.take(message.key, message.payload)
 
     def wait_for_setpoint(self, sample: int) -> None:
-        """Lockstep: take set-points until ``Setpoint(sample)`` is there or the timeout passes."""
+        """Lockstep: take set-points until ``Setpoint(sample)`` is there or the timeout passes.
+
+        No wait once the set-point stream is past ``sample``: set-points come in order, so this one is
+        lost for good (e.g. published before a restarted controller subscribed). Waiting for it anyway
+        left a controller that had fallen behind the emulator waiting the full timeout for every old
+        feedback frame in its queue, so it never caught up.
+        """
         deadline = time.monotonic() + self.config.lockstep_timeout_s
-        while not self.core.has_setpoint(sample):
+        while not self.core.has_setpoint(sample) and not self.core.setpoint_passed(sample):
             remaining = deadline - time.monotonic()
             if remaining <= 0.0 or self.node.stop:
                 self.node.counters.add("lockstep_timeouts")
