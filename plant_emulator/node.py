@@ -5,12 +5,12 @@ reads ``DriveCommand`` from ``hil/{rig}/drive/{axis}/command`` (docs/architectur
 
 Real-time mode
     Sample k leaves at ``start + k·Ts`` (deadlines from the start time, so errors never accumulate). The
-    loop polls the command inboxes every 20 us (napping, timer slack 1 us) until both commands of the
-    last sample are in, sleeps to ``spin_ns`` before the deadline, then polls the
-    inbox in a busy loop up to the deadline for precision. Measured: wake-up jitter (actual - deadline),
-    the latency from publishing feedback k to receiving command k, late and missed commands, overruns
-    (a wake-up more than one period late). Feedback ``timestamp_ns`` is the nominal sample instant in
-    wall-clock (``time.time_ns``) nanoseconds.
+    loop waits inside Zenoh for each drive's command (timer slack 1 us) until both commands of the
+    last sample are in or ``spin_ns`` before the deadline (at most 50 us under a real-time scheduling
+    policy), then polls the inboxes in a busy loop up to the deadline for precision. Measured: wake-up
+    jitter (actual - deadline), the latency from publishing feedback k to receiving command k, late and
+    missed commands, overruns (a wake-up more than one period late). Feedback ``timestamp_ns`` is the
+    nominal sample instant in wall-clock (``time.time_ns``) nanoseconds.
 Lockstep mode
     Sample k+1 is computed only after both commands for sample k arrived, or after
     ``lockstep_timeout_s`` (a counted timeout; the missing command is then a miss for the drive's
@@ -37,6 +37,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import json
+import os
 import sys
 import threading
 import time
@@ -69,7 +70,7 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
 _SWITCH_INTERVAL_S = 50e-6
-_POLL_NS = 20_000  # real time: poll for commands this often while waiting for them
+_RT_SPIN_NS = 50_000  # real time under SCHED_FIFO/RR: longest busy wait before a deadline
 _TIMER_SLACK_NS = 1_000  # real time: the kernel's default 50 us timer slack would stretch every nap
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
@@ -331,22 +332,24 @@ class _Loop:
         spin_ns = self.config.emulator.timing.spin_ns
         start_ns = time.monotonic_ns() + period_ns
         wall_start_ns = time.time_ns() + period_ns
-        poll_ns = min(_POLL_NS, max(period_ns // 10, 1))
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            # Under a real-time policy the kernel wakes a sleeper within ~10-20 us (measured wake-up
+            # jitter p99 25 us with rc-hil up --rt-priority): a long spin would only burn a core.
+            spin_ns = min(spin_ns, _RT_SPIN_NS)
         newest = self._newest_seq
         k = 0
         while not self._done(k):
             deadline_ns = start_ns + k * period_ns
             wait_until_ns = deadline_ns - spin_ns
-            # Poll both inboxes every ~poll_ns until both commands for sample k-1 are in, then sleep to
-            # the spin phase: a nap per poll costs far less CPU than one thread wake-up per frame would.
+            # Wait inside Zenoh for each drive's command for sample k-1 (so its arrival time is exact),
+            # bounded by the spin phase; once both are in, sleep to it.
             while (now_ns := time.monotonic_ns()) < wait_until_ns:
-                self.poll_all()
-                if newest[Axis.A] >= k - 1 and newest[Axis.B] >= k - 1:
-                    remaining_ns = wait_until_ns - time.monotonic_ns()
-                    if remaining_ns > 0:
-                        time.sleep(remaining_ns / 1e9)
+                missing = Axis.A if newest[Axis.A] < k - 1 else Axis.B if newest[Axis.B] < k - 1 else None
+                if missing is None:
+                    time.sleep((wait_until_ns - now_ns) / 1e9)
                     break
-                time.sleep(min(poll_ns, wait_until_ns - now_ns) / 1e9)
+                self.drain(missing, (wait_until_ns - now_ns) / 1e9)
+            self.poll_all()  # also when behind schedule: commands must not pile up unread
             while (now_ns := time.monotonic_ns()) < deadline_ns:
                 self.poll_all()
             self.note_wake(now_ns, deadline_ns)

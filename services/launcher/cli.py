@@ -71,6 +71,14 @@ def up(
     drive_wait: Annotated[
         float, typer.Option("--drive-wait", help="--no-emulator: longest wait (s) for drive feedback.")
     ] = 10.0,
+    rt_priority: Annotated[
+        int,
+        typer.Option(
+            "--rt-priority",
+            help="Run emulator, controller, disturbance and trajectory SCHED_FIFO at this priority "
+            "(1..99; 0: off). Needs CAP_SYS_NICE; without it the run goes on at normal priority.",
+        ),
+    ] = 0,
     rig: Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")] = "bench",
     router_listen: Annotated[
         str, typer.Option("--router-listen", help="Endpoint of the embedded router.")
@@ -105,6 +113,7 @@ def up(
             rig=rig,
             n_via_points=n_via_points,
             drive_control=drive_control,
+            rt_priority=rt_priority,
             drive_wait_s=drive_wait,
         )
     except ValueError as exc:

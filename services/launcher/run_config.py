@@ -69,8 +69,13 @@ class RunConfig:
     n_via_points: int = 20
     drive_control: DriveControl = DriveControl.CURRENT
     drive_wait_s: float = 10.0
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.rt_priority, bool) or not 0 <= self.rt_priority <= 99:
+            raise ValueError(
+                f"rt_priority must be 0 (off) or a SCHED_FIFO priority 1..99, got {self.rt_priority!r}"
+            )
         if self.degree < 1:
             raise ValueError(f"degree must be >= 1, got {self.degree}")
         if not (math.isfinite(self.ts_s) and self.ts_s > 0):

@@ -19,7 +19,9 @@ Order of events (``--transport zenoh``):
 from __future__ import annotations
 
 import json
+import os
 import socket
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -218,6 +220,51 @@ class RunOutcome:
     interrupted: bool
 
 
+#: ``--rt-priority P`` runs every service but the router SCHED_FIFO at P plus these offsets: the answers
+#: to a feedback frame (controller, disturbance) before the set-point one sample ahead (trajectory), so on
+#: two cores the trajectory's step never sits between a feedback and its command; the monitor lowest but
+#: real-time too: starved by the others, its socket filled and the emulator's BLOCK puts to it stalled the
+#: loop (a priority inversion, seen as 100 % emulator CPU catching up).
+REALTIME_OFFSETS = {"emulator": 3, "controller": 2, "disturbance": 2, "trajectory": 1, "monitor": 0}
+
+
+def make_realtime(pid: int, priority: int) -> bool:
+    """Put process ``pid`` (every thread it has now) under SCHED_FIFO ``priority``; False if not permitted.
+
+    Threads the process starts later inherit the policy from the thread that starts them, so a child
+    changed right after it was started (before Python has even imported Zenoh) runs Zenoh's threads under
+    the same policy. On the shared 2-core box a normal-priority sleeper woke hundreds of microseconds late
+    whenever other jobs kept both cores busy: the emulator's wake-up jitter p50 was ~380 us at Ts = 500 us.
+    """
+    param = os.sched_param(priority)
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        tids = [pid]
+    try:
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+    except (PermissionError, ProcessLookupError, OSError):
+        return False
+    return True
+
+
+def _start(group: ProcessGroup, config: RunConfig, name: str, argv: list[str]) -> int:
+    """Start one service; with ``rt_priority`` a control-path service goes SCHED_FIFO at once."""
+    pid = group.start(name, argv).pid
+    offset = REALTIME_OFFSETS.get(name)
+    if (
+        config.rt_priority
+        and offset is not None
+        and not make_realtime(pid, min(config.rt_priority + offset, 99))
+    ):
+        print(
+            f"rc-hil up: --rt-priority {config.rt_priority} not permitted for {name}: normal priority",
+            file=sys.stderr,
+        )
+    return pid
+
+
 def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
     """Run the loop with every service as a separate OS process over Zenoh."""
     out = config.out_dir
@@ -241,14 +288,14 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
             # far along when the drive is enabled, a step the loop cannot follow).
             first = PEER_SERVICES[:-1] if config.no_emulator else PEER_SERVICES
             for name in first:
-                pids[name] = group.start(name, arguments[name]).pid
+                pids[name] = _start(group, config, name, arguments[name])
             wait_alive(bus, group, first, ALIVE_TIMEOUT_S)
             if config.no_emulator:
                 wait_for_operation(bus, group, config.drive_wait_s)
-                pids["trajectory"] = group.start("trajectory", arguments["trajectory"]).pid
+                pids["trajectory"] = _start(group, config, "trajectory", arguments["trajectory"])
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
             if not config.no_emulator:
-                pids["emulator"] = group.start("emulator", arguments["emulator"]).pid
+                pids["emulator"] = _start(group, config, "emulator", arguments["emulator"])
             try:
                 _follow_cycles(bus, group, config, show_progress)
             except KeyboardInterrupt:
