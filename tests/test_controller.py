@@ -125,6 +125,16 @@ def test_unfiltered_velocity_is_the_backward_difference() -> None:
     assert estimator.update(1003) == pytest.approx(3e-6 / TS)
 
 
+def test_velocity_over_a_feedback_gap_divides_by_the_samples_that_elapsed() -> None:
+    estimator = VelocityEstimator(TS, 1e-6, math.inf)
+    estimator.update(1000, seq=10)
+    # Samples 11 and 12 were lost: 30 counts over 3 periods is 10 counts per period, not a spike of 30.
+    assert estimator.update(1030, seq=13) == pytest.approx(10e-6 / TS)
+    # A repeated sample (lockstep re-publishes feedback until answered) changes nothing.
+    assert estimator.update(1030, seq=13) == pytest.approx(10e-6 / TS)
+    assert estimator.update(1040, seq=14) == pytest.approx(10e-6 / TS)
+
+
 # -- cascade law ----------------------------------------------------------------------------------------
 def test_p_position_pi_velocity_law_and_limit() -> None:
     config = ControllerConfig(position_gain_1_s=80.0, velocity_gain_a_s_per_m=10.0, current_limit_ma=3000)

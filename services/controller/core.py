@@ -86,14 +86,26 @@ class VelocityEstimator:
         self._m_per_count_per_s = metres_per_count / period_s
         self._alpha = 1.0 if math.isinf(cutoff_rad_s) else -math.expm1(-cutoff_rad_s * period_s)
         self._last_counts: int | None = None
+        self._last_seq: int | None = None
         self.velocity_m_s = 0.0
 
-    def update(self, position_counts: int) -> float:
-        """Take the counts of sample k and return :math:`\\hat v_k` in m/s (0 at the first sample)."""
+    def update(self, position_counts: int, seq: int | None = None) -> float:
+        """Take the counts of sample k and return :math:`\\hat v_k` in m/s (0 at the first sample).
+
+        With ``seq`` (the feedback's sample number) the difference is divided by the samples that really
+        elapsed, so a lost or skipped feedback does not show as a velocity spike, and a repeated sample
+        (same ``seq``) leaves the estimate unchanged.
+        """
+        elapsed = 1
+        if seq is not None and self._last_seq is not None:
+            elapsed = seq - self._last_seq
+            if elapsed <= 0:
+                return self.velocity_m_s
         if self._last_counts is not None:
-            raw = (position_counts - self._last_counts) * self._m_per_count_per_s
+            raw = (position_counts - self._last_counts) * self._m_per_count_per_s / elapsed
             self.velocity_m_s += self._alpha * (raw - self.velocity_m_s)
         self._last_counts = position_counts
+        self._last_seq = seq
         return self.velocity_m_s
 
 
@@ -469,7 +481,7 @@ class PositionController:
         """
         self.steps += 1
         position_m = feedback.position_counts * self._m_per_count
-        velocity_m_s = self._velocity.update(feedback.position_counts)
+        velocity_m_s = self._velocity.update(feedback.position_counts, feedback.seq)
         if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
             self.faults_seen += 1
         self.last_state = feedback.state

@@ -297,7 +297,7 @@ class DisturbanceService:
         """Answer drive B's feedback ``k`` with ``DriveCommand(seq=k)``: the load's force as a current."""
         self.steps += 1
         position_m = feedback.position_counts * self._m_per_count
-        velocity_m_s = self._velocity.update(feedback.position_counts)
+        velocity_m_s = self._velocity.update(feedback.position_counts, feedback.seq)
         if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
             self.faults_seen += 1
         self.last_state = feedback.state

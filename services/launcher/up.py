@@ -87,8 +87,8 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             "--run-config",
             str(config.out_dir / RUN_CONFIG_FILE),
         ],
-        "disturbance": ["disturbance", *common, *config_file],
-        "controller": ["controller", *common, "--mode", config.mode.value, *config_file, *law],
+        "disturbance": ["disturbance", *common, "--ts", ts, *config_file],
+        "controller": ["controller", *common, "--mode", config.mode.value, "--ts", ts, *config_file, *law],
         "trajectory": [
             "trajectory",
             *common,
