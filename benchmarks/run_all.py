@@ -6,11 +6,13 @@ Run: ``.venv/bin/python benchmarks/run_all.py`` (60 s real-time run) or ``--quic
 Figures (issue 7), each with the box's 1-minute load average when it was measured (the machine is shared;
 wall-clock figures move with the load):
 
-1. real time, Ts = 500 µs, the full loop over Zenoh (``rc-hil up``: router + five processes) for
-   ``--duration`` s: late + missing commands in % of samples, feedback->command latency p50/p99, the
-   emulator's wake-up jitter p99, monitor gaps summed over every key; then the smallest Ts of 400, 300,
-   250 µs that still holds <= 0.1 % misses (300 µs runs with T = 0.24 s, since T / Ts must be whole);
-2. lockstep over Zenoh: the emulator's samples/s (``rc-hil up --mode lockstep``);
+1. real time, Ts = 500 µs, the full loop over Zenoh (``rc-hil up --rt-priority 10``: router + five
+   processes, the control path SCHED_FIFO) for ``--duration`` s, and a shorter run without it: late +
+   missing commands in % of samples, feedback->command latency p50/p99, the emulator's wake-up jitter
+   p99, monitor gaps summed over every key; then the smallest Ts of 400, 300, 250 µs that still holds
+   <= 0.1 % misses (300 µs runs with T = 0.24 s, since T / Ts must be whole);
+2. lockstep over Zenoh: the emulator's samples/s (``rc-hil up --mode lockstep``, with and without
+   ``--rt-priority``);
 3. lockstep in-process (``--transport inproc``): samples/s of the same step objects in one process;
 4. the monitor's CPU in % of one core during run 1 (``/proc/<pid>/stat``);
 5. core numerics: ``generate`` against scipy's ``BSpline`` (ratio), streaming µs per sample; the frame
@@ -52,6 +54,8 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "latest.json"
 MISS_LIMIT_PERCENT = 0.1
 SMALLER_TS_S = (0.0004, 0.0003, 0.00025)
 KNOT_SPAN_FOR_TS = {0.0003: 0.24}  # T / Ts must be a whole number of samples (eq. 1)
+RT_PRIORITY = 10
+RT = ("--rt-priority", str(RT_PRIORITY))  # rc-hil up option used for the headline figures
 
 
 def _row(figure: str, target: str, measured: str, passed: bool | None, **detail: Any) -> dict[str, Any]:
@@ -65,24 +69,28 @@ def _fmt(value: float | None, digits: int = 0, unit: str = "") -> str:
 
 
 def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]) -> list[dict[str, Any]]:
-    """Figures 1 and 4 from one 500 µs run, then the smallest-Ts search."""
-    run = bench_loop.run_up("realtime", 0.0005, duration_s=duration_s)
+    """Figures 1 and 4 from one 500 µs run with ``--rt-priority``, one without, then the smallest Ts."""
+    run = bench_loop.run_up("realtime", 0.0005, duration_s=duration_s, extra=RT)
+    plain = bench_loop.run_up("realtime", 0.0005, duration_s=search_s)
     load = run["load_avg_1m"]
     rows = [
         _row(
             "real time 500 us: late + missing commands",
             "<= 0.1 % of samples",
             f"{_fmt(run['late_missed_percent'], 3, ' %')} ({run['late_commands']} late, "
-            f"{run['missed_commands']} missing of {run['samples']:,})",
+            f"{run['missed_commands']} missing of {run['samples']:,}; without --rt-priority "
+            f"{_fmt(plain['late_missed_percent'], 3, ' %')} in {search_s:.0f} s)",
             run["late_missed_percent"] is not None and run["late_missed_percent"] <= MISS_LIMIT_PERCENT,
             load_avg_1m=load,
             run=run,
+            without_rt_priority=plain,
         ),
         _row(
             "real time 500 us: feedback->command latency p50 / p99",
             "p99 <= 250 us",
             f"{_fmt(run['latency_p50_us'])} / {_fmt(run['latency_p99_us'])} us "
-            f"(ping-pong floor {pingpong['p50_us']:.0f} / {pingpong['p99_us']:.0f} us; "
+            f"(without --rt-priority {_fmt(plain['latency_p50_us'])} / {_fmt(plain['latency_p99_us'])}; "
+            f"ping-pong floor {pingpong['p50_us']:.0f} / {pingpong['p99_us']:.0f} us; "
             f"ratio {_ratio(run['latency_p50_us'], pingpong['p50_us'])} / "
             f"{_ratio(run['latency_p99_us'], pingpong['p99_us'])})",
             run["latency_p99_us"] is not None and run["latency_p99_us"] <= 250.0,
@@ -93,7 +101,8 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
             "real time 500 us: emulator wake-up jitter p99",
             "<= 100 us",
             f"{_fmt(run['jitter_p99_us'])} us (max {_fmt(run['jitter_max_us'])} us, "
-            f"{run['overruns']} overruns)",
+            f"{run['overruns']} overruns; without --rt-priority p99 {_fmt(plain['jitter_p99_us'])} us, "
+            f"{plain['overruns']} overruns)",
             run["jitter_p99_us"] is not None and run["jitter_p99_us"] <= 100.0,
             load_avg_1m=load,
         ),
@@ -118,7 +127,7 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
     tried = {}
     for ts_s in SMALLER_TS_S:
         smaller = bench_loop.run_up(
-            "realtime", ts_s, duration_s=search_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s)
+            "realtime", ts_s, duration_s=search_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=RT
         )
         tried[f"{ts_s * 1e6:.0f} us"] = {
             "late_missed_percent": smaller["late_missed_percent"],
@@ -153,15 +162,19 @@ def _ratio(value: float | None, floor: float) -> str:
 
 
 def lockstep_zenoh_row(cycles: int) -> dict[str, Any]:
-    run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles)
+    run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles, extra=RT)
+    plain = bench_loop.run_up("lockstep", 0.0005, cycles=1)
     rate = run["samples_per_s"]
     return _row(
         "lockstep over Zenoh",
         ">= 5,000 samples/s (aim 10,000)",
-        f"{_fmt(rate)} samples/s ({run['samples']:,} samples, {run['lockstep_timeouts']} timeouts)",
+        f"{_fmt(rate)} samples/s ({run['samples']:,} samples, {run['lockstep_timeouts']} timeouts, "
+        f"latency p50 {_fmt(run['latency_p50_us'])} us; "
+        f"without --rt-priority {_fmt(plain['samples_per_s'])})",
         rate is not None and rate >= 5000.0,
         load_avg_1m=run["load_avg_1m"],
         run=run,
+        without_rt_priority=plain,
     )
 
 
@@ -249,12 +262,27 @@ def print_table(rows: list[dict[str, Any]]) -> None:
         )
 
 
+def markdown_table(report: dict[str, Any]) -> str:
+    """The table as Markdown (for the README's performance section)."""
+    lines = ["| figure | target | measured | pass | load avg |", "|---|---|---|---|---|"]
+    for r in report["rows"]:
+        verdict = {True: "pass", False: "**FAIL**", None: "-"}[r["pass"]]
+        lines.append(
+            f"| {r['figure']} | {r['target']} | {r['measured']} | {verdict} | {r['load_avg_1m']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of the 500 us real-time run")
     parser.add_argument("--quick", action="store_true", help="~10 s runs instead of the full ones")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON file for the table")
+    parser.add_argument("--markdown", type=Path, help="only print the table of this JSON file as Markdown")
     args = parser.parse_args()
+    if args.markdown is not None:
+        print(markdown_table(json.loads(args.markdown.read_text())))
+        return 0
     duration = 10.0 if args.quick else args.duration
     search = 5.0 if args.quick else 20.0
     started = time.monotonic()
