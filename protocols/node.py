@@ -23,7 +23,8 @@ publishes a last ``stopping`` frame, stops the thread, restores the signal handl
 On a bus that can count its router links (``router_count()``, the Zenoh bus) every health frame carries
 the figure ``router_links`` and the counter ``router_losses`` (links went from some to none; logged as a
 warning, the return as info): a service notices a dead router even while peer links keep the loop going,
-and reports it once the router is back. Zenoh itself reconnects to the ``--connect`` endpoints.
+and reports it once the router is back. Zenoh itself reconnects to the ``--connect`` endpoints. With
+``peer_count()`` the figure ``peer_links`` says how many peers it reaches directly (without the router).
 """
 
 from __future__ import annotations
@@ -283,9 +284,12 @@ class NodeContext:
 class _RouterWatch:
     """Follows a bus's router link count between health frames (``router_links`` / ``router_losses``)."""
 
-    def __init__(self, node: NodeContext, count: Callable[[], int]) -> None:
+    def __init__(
+        self, node: NodeContext, count: Callable[[], int], peers: Callable[[], int] | None = None
+    ) -> None:
         self._node = node
         self._count = count
+        self._peers = peers
         self._linked: bool | None = None
         node.counters.declare(ROUTER_LOSSES)
         self.check()
@@ -296,6 +300,11 @@ class _RouterWatch:
         except Exception:  # a session closing under us: no links to report
             links = 0
         self._node.figures.set("router_links", links)
+        if self._peers is not None:
+            try:
+                self._node.figures.set("peer_links", self._peers())
+            except Exception:  # as above
+                self._node.figures.set("peer_links", 0)
         linked = links > 0
         if self._linked and not linked:
             self._node.counters.add(ROUTER_LOSSES)
@@ -395,7 +404,12 @@ def run_node(
             token = bus.declare_alive(service)
             node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
             router_count = getattr(bus, "router_count", None)
-            watch = _RouterWatch(node, router_count) if callable(router_count) else None
+            peer_count = getattr(bus, "peer_count", None)
+            watch = (
+                _RouterWatch(node, router_count, peer_count if callable(peer_count) else None)
+                if callable(router_count)
+                else None
+            )
             node.set_status(HealthStatus.RUNNING)
             if owned:
                 # A node process: move everything imported and set up so far out of the collector's reach.

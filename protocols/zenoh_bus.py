@@ -399,6 +399,12 @@ class ZenohBus:
             return 0
         return len(list(self._session.info.routers_zid()))
 
+    def peer_count(self) -> int:
+        """Peers this session has a direct link to now (gossip links peers behind one router)."""
+        if self.closed:
+            return 0
+        return len(list(self._session.info.peers_zid()))
+
     def close(self) -> None:
         """Undeclare tokens and subscribers and close the session; idempotent."""
         with self._lock:

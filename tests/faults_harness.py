@@ -34,6 +34,7 @@ from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup, ServiceProcess
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
+from services.rc_trajectory.streamer import default_via_points
 
 T = TypeVar("T")
 
@@ -46,6 +47,15 @@ FAULT_BENCH_TOML = """\
 [timing]
 lockstep_timeout_s = {lockstep_timeout_s}
 """
+
+
+STROKE_M = (0.0, 0.04)
+"""Stroke of the built-in via-points of fault runs: with 50 ms knots over the default 0.1 m, the cascade
+saturates the current and the drive's I²t protection trips after ~3 s; 0.04 m (near the spring's rest
+position) keeps the drive well inside its ratings for minutes."""
+
+VIA_POINTS_M = default_via_points(20, STROKE_M)
+"""The via-points the trajectory service of a fault run follows (n = 20)."""
 
 
 def free_port() -> int:
@@ -308,6 +318,8 @@ class RunHarness:
         write_run_config(self.config)
         self.arguments = service_arguments(self.config)
         self.arguments["monitor"] = _with_option(self.arguments["monitor"], "--grpc-port", "0")
+        low, high = STROKE_M
+        self.arguments["trajectory"] += ["--stroke-min", repr(low), "--stroke-max", repr(high)]
         self.group = ProcessGroup(self.out_dir / "logs")
 
     @property

@@ -3,7 +3,9 @@
 Mode: lockstep (the emulator waits at most ``lockstep_timeout_s`` = 20 ms for a missing command, then
 runs on and counts a miss), so stalls of this shared box cannot fake a fault, while every figure the
 scenario is about (watchdog samples, set-point timeout samples) is counted in samples exactly as in real
-time. Knot span 0.05 s (N = 100) and RC from cycle 0 keep a period at 2000 samples.
+time. Knot span 0.05 s (N = 100) and RC from cycle 0 keep a period at 2000 samples (via-points over
+0..0.04 m, ``faults_harness.STROKE_M``; at this span the RC update diverges after ~13 periods, as the
+paper's T = 0.05 case does, far beyond these tests).
 """
 
 from __future__ import annotations
@@ -17,13 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-from faults_harness import LOOP_SERVICES, FeedbackRow, Observer, RunHarness, rrd_rows
+from faults_harness import LOOP_SERVICES, VIA_POINTS_M, FeedbackRow, Observer, RunHarness, rrd_rows
 
 from plant_emulator.config import DriveConfig
 from protocols.frames import DriveState, ErrorCode, KnotFrame, WarnWord
 from protocols.keys import Axis, KeyKind
 from services.rc_trajectory.repetitive import RepetitiveUpdater
-from services.rc_trajectory.streamer import default_via_points
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 
@@ -102,7 +103,7 @@ def test_controller_dies_the_watchdog_stops_the_drive_and_a_restarted_controller
         )
         knots = observer.snapshot(lambda o: list(o.knots))
         assert_points_continue(knots)
-        p_star = RepetitiveUpdater(default_via_points(20), 3, 4, 1.0).ideal_control_points
+        p_star = RepetitiveUpdater(VIA_POINTS_M, 3, 4, 1.0).ideal_control_points
         after_restart = [k for k in knots if k.sample > back.seq and k.updated_index >= 0]
         assert after_restart
         first = after_restart[0]
@@ -133,7 +134,7 @@ def test_trajectory_dies_the_controller_holds_then_quick_stops_and_the_restart_r
         run.kill("trajectory")
         saved = json.loads(state_file.read_text())
         saved_points = np.array(saved["updater"]["control_points_m"])
-        p_star = RepetitiveUpdater(default_via_points(20), 3, 4, 1.0).ideal_control_points
+        p_star = RepetitiveUpdater(VIA_POINTS_M, 3, 4, 1.0).ideal_control_points
         assert np.max(np.abs(saved_points - p_star)) > 1e-5  # RC has learned something
         last_setpoint = observer.snapshot(lambda o: o.setpoints[-1])
 

@@ -64,12 +64,20 @@ def test_a_node_counts_a_lost_router_and_links_up_again_when_it_returns(mode: st
 @pytest.mark.multiprocess
 @pytest.mark.timeout(170)
 def test_router_dies_peers_keep_the_loop_running_notice_it_and_rejoin(tmp_path: Path) -> None:
-    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+    # 100 ms bounded waits: only a 2 s stall of the loop trips the watchdog, so a fault below means the
+    # router's death broke the loop, not that the shared box stalled a process for a moment.
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.1) as run:
         run.start_router()
         # A peer observer keeps direct links to the services, so it watches through the outage.
         observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH), zenoh_mode="peer")
         run.start_loop(observer)
         running = observer.wait_feedback(lambda r: r.seq > 1000, WAIT_S, "a running loop")
+        # Gossip links the peers directly a moment after they meet through the router; until then some
+        # frames still take the router. Kill it only once each loop service reaches the other three.
+        for name in LOOP:
+            observer.wait_health(
+                name, lambda h: h.figures.get("peer_links", 0) >= len(LOOP) - 1, WAIT_S, "direct peer links"
+            )
         emulator_before = observer.wait_health("emulator", lambda h: True, WAIT_S, "any")
         run.kill("router")
         for name in LOOP:
