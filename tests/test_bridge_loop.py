@@ -34,6 +34,12 @@ WATCHDOG_SAMPLES = 1000  # 2 s at 2 ms: stalls of 0.5 s were seen on this box un
 BENCH_TOML = f"""\
 period_ns = {round(TS_S * 1e9)}
 
+# The drive's own position-stream PD (plant_emulator.linudp_face: ~20 Hz, critically damped) is set for a
+# 1 kg axis; the default bench became 3.5 kg for the paper's T = 0.05 s divergence, on which that PD is
+# underdamped and RC through the bridges' latency diverges at T = 0.1 s. This test is about the bridges.
+[axis]
+moving_mass_kg = 1.0
+
 [drive_a]
 watchdog_samples = {WATCHDOG_SAMPLES}
 
