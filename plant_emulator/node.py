@@ -225,6 +225,9 @@ class _Loop:
         slot = command.seq % _LATENCY_RING
         if self._sent_seq[slot] == command.seq:
             self.latency.add(now_ns - self._sent_ns[slot])
+            # Only the first answer to a sample is its latency: a repeat (a re-answered duplicate
+            # feedback, or a replayed old command) arriving later would count its age as latency.
+            self._sent_seq[slot] = -1
         self.pending[axis].append(command)
         if command.seq > self._newest_seq[axis]:
             self._newest_seq[axis] = command.seq

@@ -13,6 +13,8 @@ import time
 
 import numpy as np
 
+from plant_emulator.node import EmulatorNodeConfig, RunMode
+from plant_emulator.node import _Loop as EmulatorLoop
 from protocols.bus import InprocBus, InprocNetwork, StreamClass
 from protocols.frames import (
     CycleFrame,
@@ -25,7 +27,7 @@ from protocols.frames import (
     Setpoint,
 )
 from protocols.keys import Axis
-from protocols.node import NodeOptions, StopFlag
+from protocols.node import NodeOptions, StopFlag, run_node
 from services.controller.core import PositionController, SetpointSelector, SetpointStatus
 from services.controller.node import ControllerNodeConfig
 from services.controller.node import run as run_controller
@@ -208,3 +210,21 @@ def test_a_lockstep_controller_behind_the_set_points_answers_old_feedback_withou
         thread.join(10.0)
         peer.close()
     assert not thread.is_alive()
+
+
+# -- emulator: a replayed command is no latency sample (the fuzz benchmark's p99 read seconds) ------------
+
+
+def test_only_the_first_command_of_a_sample_counts_for_the_latency() -> None:
+    config = EmulatorNodeConfig(mode=RunMode.LOCKSTEP)
+    with run_node("emulator", NodeOptions(), bus=InprocBus(), install_signals=False) as node:
+        loop = EmulatorLoop(config, node)
+        for k in range(3):
+            loop.step_and_publish(k * config.emulator.period_ns)
+        command = DriveCommand(seq=1, control_word=0, demand_current_ma=0).encode()
+        key = node.keys.command(Axis.A)
+        loop.take(command, key, time.monotonic_ns())
+        assert loop.latency.count == 1
+        loop.take(command, key, time.monotonic_ns() + 5_000_000_000)  # the same command replayed 5 s later
+        assert loop.latency.count == 1 and loop.latency.max_ns < 5_000_000_000
+        loop.close()
