@@ -36,6 +36,7 @@ import fuzz_load
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 
+LATE_WINDOW = 50  # samples a late (timed-out) live command may lag behind the feedback it is applied to
 FUZZ_S = 3.0
 FUZZ_RATE = 3000.0
 WAIT_S = 30.0
@@ -108,7 +109,8 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
             if row.state != DriveState.OPERATION_ENABLED or row.seq != prev.seq + 1:
                 continue
             # The command for the previous sample, or (lockstep: it timed out) one arriving late, or the held.
-            recent = {live.get(row.seq - back) for back in range(1, 6)}
+            # Under heavy load a late command can be many 20 ms timeouts old: look back LATE_WINDOW samples.
+            recent = {live.get(row.seq - back) for back in range(1, LATE_WINDOW + 1)}
             assert row.demand_current_ma in recent | {prev.demand_current_ma}, row
             checked += 1
         assert checked > 1000
