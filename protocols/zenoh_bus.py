@@ -41,10 +41,12 @@ CPUs): a Zenoh ``FifoChannel`` read with its blocking ``recv()`` had a round tri
 and 35 us of CPU per round trip in each process; a callback on the network thread feeding a
 ``queue.SimpleQueue`` (this module's first design) 184 / 3365 us and ~87 us; a busy ``try_recv()`` poll
 94 / 4101 us and ~480 us. The callback costs because Zenoh's network thread must take the GIL for every
-frame; the FIFO hands frames over in Rust and the receiving thread waits without the GIL. So each inbox
-key-expression is one ``FifoChannel``; timed waits and ``close()`` end a blocked ``recv()`` with a wake
-token put to the session's own subscribers only (:class:`_Waker`); an inbox over several key-expressions
-polls them (nodes keep their hot paths on single-key inboxes).
+frame; the FIFO hands frames over in Rust and the receiving thread waits without the GIL. So each
+concrete inbox key is one ``FifoChannel``; timed waits and ``close()`` end a blocked ``recv()`` with a wake
+token put to the session's own subscribers only (:class:`_Waker`). Wildcard key-expressions (the
+monitor's) keep the callback, which copies each frame out at once: a queued Zenoh sample pins ~8 KiB of
+receive buffer, so a lagging monitor on a FIFO grew by ~1 GiB in a 30 s soak. An inbox over several
+key-expressions polls them (nodes keep their hot paths on single-key inboxes).
 """
 
 from __future__ import annotations
@@ -53,12 +55,13 @@ import contextlib
 import heapq
 import math
 import os
+import queue
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Any, Self
 
 import zenoh
 
@@ -92,8 +95,11 @@ DEFAULT_RUNTIME = (
 environment): two Python processes ping-ponging had 49 / 174 and 51 / 1199 us round trips p50 / p99 with
 27-47 us CPU per round trip, against 192 / 4178 and 63 / 1594 us and 40-90 us with Zenoh's default
 threads (interleaved runs, load average ~9 on 2 CPUs): fewer threads hand a frame over fewer times."""
-_FIFO_CAPACITY = 1 << 16  # frames queued per key-expression before Zenoh's network thread waits (BLOCK)
+# Frames queued per concrete key before Zenoh's network thread waits (BLOCK): 8 s at 2 kHz, <= ~130 MiB
+# of pinned receive buffers for a consumer that stopped reading.
+_FIFO_CAPACITY = 1 << 14
 _MULTI_NAP_S = 0.0005  # nap between polls of a multi-key inbox
+_CLOSED = object()  # sentinel put into a callback queue to wake its readers on close
 
 
 class _ZenohPublisher:
@@ -181,52 +187,73 @@ class _Waker:
             self._thread.join(timeout=1.0)
 
 
-def _wake_key(expr: str) -> str:
-    """A concrete key that key-expression ``expr`` matches (its wildcard chunks named ``_wake``)."""
-    return "/".join("_wake" if chunk in ("*", "**") else chunk for chunk in expr.split("/"))
-
-
 class _ZenohInbox:
-    """One FIFO over several key-expressions: a Zenoh ``FifoChannel`` per key-expression.
+    """One FIFO over several key-expressions.
 
-    Receiving blocks inside Zenoh without the GIL, so the network thread never takes the GIL to hand a
-    frame over (``benchmarks/bench_pingpong.py``: 2.5x lower round trip and CPU than a callback feeding a
-    ``queue.SimpleQueue``). With one key-expression a wait blocks in ``recv()`` and a timeout or a close
-    ends it with the bus's wake token (:class:`_Waker`); with several, one wait naps ``_MULTI_NAP_S``
-    between polls of all of them (keep hot paths on single-key inboxes).
+    A concrete key (the control path: feedback, command, set-point) gets a Zenoh ``FifoChannel``:
+    receiving blocks inside Zenoh without the GIL, so the network thread never takes the GIL to hand a
+    frame over (``benchmarks/bench_pingpong.py``: 2.5x lower round trip and CPU than a callback). With one
+    such key a wait blocks in ``recv()``; a timeout or a close ends it with the bus's wake token
+    (:class:`_Waker`). A queued Zenoh sample pins its receive buffer (~8 KiB each, measured), so a
+    key-expression with wildcards (the monitor's ``hil/{rig}/**``, observers) takes the callback path
+    instead: the frame is copied out on Zenoh's network thread into an unbounded ``queue.SimpleQueue``, so
+    a consumer that falls behind costs ~200 bytes a frame and never pushes back on the loop (a lagging
+    monitor on a FIFO grew by ~1 GiB in a 30 s soak). An inbox mixing several waits by napping
+    ``_MULTI_NAP_S`` between polls (keep hot paths on single-key inboxes).
     """
 
     def __init__(self, session: zenoh.Session, keys: Sequence[str], waker: _Waker, token: bytes) -> None:
         self._closed = False
         self._waker = waker
         self._token = token
-        self._subscribers = [
-            session.declare_subscriber(key, zenoh.handlers.FifoChannel(_FIFO_CAPACITY)) for key in keys
-        ]
-        # A concrete key names every sample it receives: skip str(sample.key_expr) for it.
-        self._fixed_keys = [None if ("*" in key) else key for key in keys]
-        self._polls = list(zip(self._subscribers, self._fixed_keys, strict=True))
-        self._wake_key = _wake_key(keys[0])
+        self._subscribers: list[zenoh.Subscriber[Any]] = []
+        self._polls: list[tuple[zenoh.Subscriber[Any], str]] = []
+        self._queue: queue.SimpleQueue[object] | None = None
+        for key in keys:
+            if "*" in key:
+                if self._queue is None:
+                    self._queue = queue.SimpleQueue()
+                put = self._queue.put
+
+                def on_sample(sample: zenoh.Sample, put: Callable[[object], None] = put) -> None:
+                    put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+
+                handler: Any = zenoh.handlers.Callback(on_sample, indirect=False)
+                self._subscribers.append(session.declare_subscriber(key, handler))
+            else:
+                subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(_FIFO_CAPACITY))
+                self._subscribers.append(subscriber)
+                self._polls.append((subscriber, key))  # a concrete key names every sample it receives
+        self._wake_key = self._polls[0][1] if self._polls else ""
         self._armed_at = math.inf  # deadline this inbox has with the waker (at most one)
         self._next = 0
 
-    def _message(self, sample: zenoh.Sample, fixed_key: str | None) -> Message | None:
+    def _message(self, sample: zenoh.Sample, key: str) -> Message | None:
         payload = sample.payload.to_bytes()
         if payload == self._token:
             return None
-        return Message(fixed_key or str(sample.key_expr), payload)
+        return Message(key, payload)
 
     def _poll(self) -> Message | None:
-        """One sample already queued on any key-expression (round robin), without blocking."""
+        """One message already queued on any key-expression (round robin), without blocking."""
         polls = self._polls
         n = len(polls)
         for i in range(n):
-            subscriber, fixed_key = polls[(self._next + i) % n]
+            subscriber, key = polls[(self._next + i) % n]
             while (sample := subscriber.try_recv()) is not None:
-                message = self._message(sample, fixed_key)
+                message = self._message(sample, key)
                 if message is not None:
                     self._next = (self._next + i + 1) % n
                     return message
+        if self._queue is not None:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return None
+            if item is _CLOSED:
+                self._queue.put(_CLOSED)  # wake the next reader too
+                return None
+            return item  # type: ignore[return-value]
         return None
 
     def recv(self, timeout_s: float | None) -> Message | None:
@@ -237,7 +264,9 @@ class _ZenohInbox:
         if message is not None or (timeout_s is not None and timeout_s <= 0):
             return message
         deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
-        if len(self._polls) > 1:
+        if not self._polls:
+            return self._recv_queue(timeout_s)
+        if len(self._polls) > 1 or self._queue is not None:
             while not self._closed:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -247,7 +276,7 @@ class _ZenohInbox:
                 if message is not None:
                     return message
             return None
-        subscriber, fixed_key = self._polls[0]
+        subscriber, key = self._polls[0]
         while not self._closed:
             if deadline < math.inf:
                 now = time.monotonic()
@@ -260,17 +289,31 @@ class _ZenohInbox:
                 sample = subscriber.recv()
             except zenoh.ZError:
                 return None  # the subscriber went with its session
-            message = self._message(sample, fixed_key)
+            message = self._message(sample, key)
             if message is not None:
                 return message
             self._armed_at = math.inf  # a wake token: ours fired (or a close); re-arm if still waiting
         return None
 
+    def _recv_queue(self, timeout_s: float | None) -> Message | None:
+        assert self._queue is not None
+        try:
+            item = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        if item is _CLOSED:
+            self._queue.put(_CLOSED)
+            return None
+        return item  # type: ignore[return-value]
+
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
-        self._waker.wake_now(self._wake_key)  # ends a recv() blocked in another thread
+        if self._polls:
+            self._waker.wake_now(self._wake_key)  # ends a recv() blocked in another thread
+        if self._queue is not None:
+            self._queue.put(_CLOSED)
         for subscriber in self._subscribers:
             # RuntimeError: a recv() in another thread still holds it; the session close ends it.
             with contextlib.suppress(zenoh.ZError, RuntimeError):
