@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import subprocess
+import sys
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -56,6 +57,7 @@ _QUIET_S = 0.02
 _NAP_S = 0.002
 _GRPC_BIND = "127.0.0.1"
 _COUNTER_UPDATE_NS = 250_000_000
+_SWITCH_INTERVAL_S = 0.0005
 
 
 class ViewerMode(StrEnum):
@@ -232,6 +234,10 @@ def run(
                 _log.info("recording to %s (recording id %s)", path, recording_id)
                 if owned:
                     gc.freeze()  # as protocols.node does for the other nodes: no ~24 ms full collections
+                    # Zenoh's network thread takes the GIL for every frame it hands over; with the default
+                    # 5 ms switch interval it waited behind a batch write, the socket filled, and the
+                    # loop's BLOCK publishers stalled behind the monitor.
+                    sys.setswitchinterval(_SWITCH_INTERVAL_S)
                 try:
                     _loop(config, core, sink, inbox, node.stop, mirror)
                 finally:
