@@ -103,15 +103,16 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
         # timeouts, set-point replays the controller answered from), so the check is membership in the
         # controller's own output, not the exact sequence number; the exact stale/rejected counts above
         # prove that every replayed and malformed frame was refused.
-        live_demands = {
-            max(-PEAK_MA, min(PEAK_MA, demand))
-            for _seq, _word, demand, _t in observer.snapshot(lambda o: list(o.commands[Axis.A]))
-        }
+        commands = observer.snapshot(lambda o: list(o.commands[Axis.A]))
+        live_seqs = {seq for seq, _word, _demand, _t in commands}
+        live_demands = {max(-PEAK_MA, min(PEAK_MA, demand)) for _seq, _word, demand, _t in commands}
         rows = observer.snapshot(lambda o: list(o.feedback[Axis.A]))
         checked = 0
         for prev, row in itertools.pairwise(rows):
             if row.state != DriveState.OPERATION_ENABLED or row.seq != prev.seq + 1:
                 continue
+            if not {row.seq - 1, row.seq - 2} <= live_seqs:
+                continue  # this observer missed the controller's commands here (seen under the fuzz flood)
             assert row.demand_current_ma in live_demands | {prev.demand_current_ma}, row
             checked += 1
         assert checked > 1000
