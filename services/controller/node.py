@@ -25,6 +25,7 @@ from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from services.controller.core import ControllerConfig, ControllerError, PositionController
 from services.controller.position_stream import ControlLaw, make_controller
+from services.controller.shutdown import serve_then_quick_stop
 
 __all__ = ["ControllerNodeConfig", "main", "run"]
 
@@ -34,7 +35,6 @@ SERVICE = "controller"
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
-_IDLE_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -239,18 +239,7 @@ def run(
         out = node.bus.publisher(keys.command(Axis.A), StreamClass.CONTROL)
         loop = _Loop(node, config, inbox, out, setpoints)
         try:
-            loop.serve(lambda: not node.stop)
-            _log.info("stopping (%s): quick-stopping drive A", node.stop.reason)
-            loop.core.shutdown()
-            node.set_status(HealthStatus.STOPPING)
-            deadline = time.monotonic() + config.shutdown_timeout_s
-            loop.last_feedback_s = time.monotonic()
-            # Quick-stop until the drive reports it, the timeout, or no feedback for _IDLE_S (drive gone).
-            loop.serve(
-                lambda: (
-                    not loop.core.stopped and time.monotonic() < min(deadline, loop.last_feedback_s + _IDLE_S)
-                )
-            )
+            serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "A")
         finally:
             loop.sync(force=True)
             inbox.close()

@@ -19,6 +19,7 @@ from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolEr
 from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from services.controller.core import ControllerError
+from services.controller.shutdown import serve_then_quick_stop
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
 
 __all__ = ["DisturbanceNodeConfig", "main", "run"]
@@ -29,7 +30,6 @@ SERVICE = "disturbance"
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
-_IDLE_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -157,18 +157,7 @@ def run(
         out = node.bus.publisher(node.keys.command(Axis.B), StreamClass.CONTROL)
         loop = _Loop(node, config, inbox, out)
         try:
-            loop.serve(lambda: not node.stop)
-            _log.info("stopping (%s): quick-stopping drive B", node.stop.reason)
-            loop.core.shutdown()
-            node.set_status(HealthStatus.STOPPING)
-            deadline = time.monotonic() + config.shutdown_timeout_s
-            loop.last_feedback_s = time.monotonic()
-            # Quick-stop until the drive reports it, the timeout, or no feedback for _IDLE_S (drive gone).
-            loop.serve(
-                lambda: (
-                    not loop.core.stopped and time.monotonic() < min(deadline, loop.last_feedback_s + _IDLE_S)
-                )
-            )
+            serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "B")
         finally:
             loop.sync(force=True)
             inbox.close()
