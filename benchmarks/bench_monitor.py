@@ -7,10 +7,12 @@ Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by defaul
    threads, Rerun's included) over wall time; the pacing loop's own cost is included, so it is an upper
    bound.
 2. ``zenoh``: ``rc-hil router`` and ``rc-hil monitor`` as separate processes; this process publishes the
-   same stream over Zenoh. CPU = the monitor process's utime + stime (``/proc/<pid>/stat``) over the
+   same stream over Zenoh the way the services do (``protocols.bus.publisher_for``: each control frame
+   on its key, and batched on its record key, which is what the monitor subscribes to). CPU = the monitor
+   process's utime + stime (``/proc/<pid>/stat``) over the
    publishing time; the frame counts come from its ``summary.json``.
-3. ``zenoh-floor``: the same, with a child that only takes every message from the protocols inbox: the
-   cost of receiving 10,000 frames/s in Python at all, which the monitor cannot go below.
+3. ``zenoh-floor``: the same, with a child that only takes every message of the monitored keys from the
+   protocols inbox: the cost of receiving the stream in Python at all, which the monitor cannot go below.
 
 Per sample the stream holds feedback A and B, set-point A, commands A and B (5 frames); a knot frame every
 N = T/Ts samples (T = 0.25 s), a cycle frame every n = 20 knots, and 6 health frames every 0.5 s.
@@ -45,7 +47,7 @@ from protocols import (
     RigKeys,
     Setpoint,
 )
-from protocols.bus import stream_class_of
+from protocols.bus import publisher_for
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorCore
@@ -177,9 +179,9 @@ def _cpu_s(pid: int) -> float:
 
 
 def drain_only(endpoint: str) -> int:
-    """Child of ``zenoh-floor``: the protocols inbox on ``hil/bench/**``, taking messages, nothing else."""
+    """Child of ``zenoh-floor``: the protocols inbox on the monitored keys, taking messages, nothing else."""
     bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
-    inbox = bus.inbox([KEYS.everything()])
+    inbox = bus.inbox(list(KEYS.monitored()))
     bus.declare_alive("monitor")
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
@@ -220,13 +222,15 @@ def _publish_to(
         for frames in stream:
             for key, _ in frames:
                 if key not in publishers:
-                    publishers[key] = bus.publisher(key, stream_class_of(key))
+                    publishers[key] = publisher_for(bus, key)
 
         def handle(key: str, payload: bytes) -> None:
             publishers[key].put(payload)
 
         cpu0 = _cpu_s(child.pid)
         wall = paced(stream, period_ns, handle)
+        for publisher in publishers.values():
+            getattr(publisher, "flush", lambda: None)()
         time.sleep(_SETTLE_S)  # the last frames reach the monitor before the CPU reading
         cpu = _cpu_s(child.pid) - cpu0
         peak_rss_mb = _peak_rss_mb(child.pid)

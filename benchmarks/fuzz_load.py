@@ -5,7 +5,8 @@ Two sub-commands:
 ``publish``
     The fuzzer itself (the CI test ``tests/test_fuzz_services.py`` starts it as its outside process).
     Connects to the router, publishes ``--rate`` frames/s for ``--seconds`` over every key of the rig
-    (feedback, command, set-point, knot, cycle of both axes and every service's health key), and writes
+    (feedback, command, set-point, knot, cycle of both axes, the record key of every control key, and
+    every service's health key), and writes
     what it sent, per key and category, as JSON to ``--counts``. Categories:
 
     * malformed (each must be counted in ``rejected_frames`` by every subscriber of the key): random bytes,
@@ -58,6 +59,7 @@ from protocols.frames import (  # noqa: E402
     HealthFrame,
     KnotFrame,
     ProtocolError,
+    RecordBatch,
     Setpoint,
     decode_any,
 )
@@ -92,6 +94,15 @@ FRAME_OF_KIND: dict[KeyKind, type[Frame]] = {
     KeyKind.CYCLE: CycleFrame,
     KeyKind.HEALTH: HealthFrame,
 }
+ALL_FRAME_TYPES: tuple[type[Frame], ...] = (*FRAME_OF_KIND.values(), RecordBatch)
+
+
+def frame_type_of(key: str) -> type[Frame]:
+    """The frame type a key carries (a record key carries RecordBatch)."""
+    parsed = parse_key(key)
+    return RecordBatch if parsed.record else FRAME_OF_KIND[parsed.kind]
+
+
 POOL_PER_CATEGORY = 24
 LINGER_S = 2.0
 
@@ -107,6 +118,7 @@ def rig_keys(keys: RigKeys) -> list[str]:
             keys.knot(axis),
             keys.cycle(axis),
         ]
+        out += [keys.record(key) for key in (keys.feedback(axis), keys.command(axis), keys.setpoint(axis))]
     out += [keys.health(service) for service in SERVICES]
     return out
 
@@ -125,6 +137,8 @@ def sample_frame(cls: type[Frame], rng: np.random.Generator) -> Frame:
         return KnotFrame(k // 2000, k % 20, k, x, x, 0.0, k % 20, x, x, True)
     if cls is CycleFrame:
         return CycleFrame(k, 1e-4, 5e-5, 2e-4, True, True, "")
+    if cls is RecordBatch:
+        return RecordBatch((sample_frame(DriveFeedback, rng).encode(),))
     return HealthFrame("fuzz", 1, k, "running", {"frames_in": k}, {"latency_p50_us": 100.0})
 
 
@@ -155,7 +169,7 @@ def _candidate(category: str, cls: type[Frame], rng: np.random.Generator) -> byt
         values[1] = int(rng.choice([0, 7, 99, 255, -3]))
         return _pack(values)
     if category == "other_frame_type":
-        others = [c for c in FRAME_OF_KIND.values() if c is not cls]
+        others = [c for c in ALL_FRAME_TYPES if c is not cls]
         return sample_frame(others[int(rng.integers(0, len(others)))], rng).encode()
     if category == "nan_inf":
         values[int(rng.choice(fields))] = float(rng.choice([math.nan, math.inf, -math.inf]))
@@ -244,10 +258,11 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
     bus = ZenohBus.open(resolve_settings([endpoint], None, "client"), rig)
     try:
         keys = rig_keys(bus.keys)
-        pools = {key: malformed_pool(FRAME_OF_KIND[parse_key(key).kind], rng) for key in keys}
+        pools = {key: malformed_pool(frame_type_of(key), rng) for key in keys}
         own = {key: {p for payloads in pool.values() for p in payloads} for key, pool in pools.items()}
         live = LiveFrames(own)
-        replayable = [k for k in keys if parse_key(k).kind is not KeyKind.HEALTH]
+        # Replays of frames with a sequence number; a record batch replayed would be many stale frames.
+        replayable = [k for k in keys if parse_key(k).kind is not KeyKind.HEALTH and not parse_key(k).record]
         inbox = bus.inbox(replayable)
         publishers = {key: bus.publisher(key, stream_class_of(key)) for key in keys}
         names = list(MALFORMED)
@@ -304,9 +319,17 @@ def expected_rejections(counts: dict[str, Any], keys: RigKeys) -> dict[str, int]
         "controller": bad[keys.feedback(Axis.A)] + bad[keys.setpoint(Axis.A)],
         "trajectory": bad[keys.feedback(Axis.A)],
         "disturbance": bad[keys.feedback(Axis.B)],
-        # The monitor refuses the stale replays too (stale sequence numbers, per key).
-        "monitor": sum(bad.values()) + sum(counts["stale"].values()),
+        # The monitor sees the record, knot, cycle and health keys (not the control keys themselves)
+        # and refuses the stale replays there too (stale sequence numbers, per key).
+        "monitor": sum(n for key, n in bad.items() if monitored(key))
+        + sum(n for key, n in counts["stale"].items() if monitored(key)),
     }
+
+
+def monitored(key: str) -> bool:
+    """Whether the monitor subscribes to ``key`` (RigKeys.monitored)."""
+    parsed = parse_key(key)
+    return parsed.record or parsed.kind in (KeyKind.KNOT, KeyKind.CYCLE, KeyKind.HEALTH)
 
 
 def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str, int]]:

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveCommand, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
@@ -194,7 +194,7 @@ class _Loop:
         self.inboxes: dict[Axis, Inbox] = {axis: node.bus.inbox([keys.command(axis)]) for axis in AXES}
         self._newest_seq: dict[Axis, int] = dict.fromkeys(AXES, -1)
         self.publishers: dict[Axis, Publisher] = {
-            axis: node.bus.publisher(keys.feedback(axis), StreamClass.CONTROL) for axis in AXES
+            axis: node.control_publisher(keys.feedback(axis)) for axis in AXES
         }
         self.axis_of_key = {keys.command(axis): axis for axis in AXES}
         self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
@@ -438,7 +438,7 @@ def run_linudp(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     native = [axis for axis in AXES if axis not in config.linudp_ports]
     keys = node.keys
     inbox = node.bus.inbox([keys.command(axis) for axis in native]) if native else None
-    publishers = {axis: node.bus.publisher(keys.feedback(axis), StreamClass.CONTROL) for axis in native}
+    publishers = {axis: node.control_publisher(keys.feedback(axis)) for axis in native}
     axis_of_key = {keys.command(axis): axis for axis in native}
     synced: dict[str, int] = {}
     started_ns = time.monotonic_ns()

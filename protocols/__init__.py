@@ -14,9 +14,13 @@ key                                           frame                       who ->
 ``hil/{rig}/trajectory/{axis}/cycle``         :class:`CycleFrame`         trajectory -> monitor, per period
 ``hil/{rig}/service/{name}/health``           :class:`HealthFrame`        every service -> monitor, ~2 Hz;
                                                                           also its liveliness token
+``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`RecordBatch`        publisher of that control key ->
+                                                                          monitor, every ~20 frames
 ``hil/{rig}/service/*/health``                (query / subscription)      alive services
-``hil/{rig}/**``                              (subscription)              what the monitor subscribes to
 ============================================  ==========================  ===============================
+
+The monitor subscribes to :meth:`RigKeys.monitored`: the record keys, knot, cycle and health; never to
+the control keys themselves, so a control frame is delivered once, to the service in the loop.
 
 Build them with :class:`RigKeys` (``RigKeys("bench").feedback(Axis.A)``), split them with
 :func:`parse_key`. Rig, axis and service names are single key chunks: empty names and names containing
@@ -40,6 +44,7 @@ from protocols.frames import HealthFrame as HealthFrame
 from protocols.frames import HealthStatus as HealthStatus
 from protocols.frames import KnotFrame as KnotFrame
 from protocols.frames import ProtocolError as ProtocolError
+from protocols.frames import RecordBatch as RecordBatch
 from protocols.frames import Setpoint as Setpoint
 from protocols.frames import StatusWord as StatusWord
 from protocols.frames import WarnWord as WarnWord

@@ -33,6 +33,7 @@ from enum import Enum
 from types import TracebackType
 from typing import Protocol, Self
 
+from protocols.frames import RecordBatch
 from protocols.keys import DEFAULT_RIG, KeyKind, RigKeys, parse_key
 
 __all__ = [
@@ -43,9 +44,11 @@ __all__ = [
     "InprocNetwork",
     "Message",
     "Publisher",
+    "RecordingPublisher",
     "StreamClass",
     "Token",
     "key_expr_matches",
+    "publisher_for",
     "stream_class_of",
 ]
 
@@ -70,8 +73,24 @@ _STREAM_OF_KIND = {
 
 
 def stream_class_of(key: str) -> StreamClass:
-    """The stream class of an rc-hil key (``ValueError`` if it is not one)."""
-    return _STREAM_OF_KIND[parse_key(key).kind]
+    """The stream class of an rc-hil key (``ValueError`` if it is not one); record keys are MONITOR."""
+    parsed = parse_key(key)
+    return StreamClass.MONITOR if parsed.record else _STREAM_OF_KIND[parsed.kind]
+
+
+def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
+    """The publisher a service declares for rc-hil ``key``, with the key's stream class.
+
+    A control key (feedback, command, set-point) gets a :class:`RecordingPublisher` (its frames also go,
+    batched, to the key's record key, which the monitor records); every other key a plain publisher.
+    Call ``flush()`` on a recording publisher before a stream ends.
+    """
+    stream = stream_class_of(key)
+    if stream is StreamClass.CONTROL:
+        return RecordingPublisher(
+            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.MONITOR)
+        )
+    return bus.publisher(key, stream)
 
 
 class BusClosedError(RuntimeError):
@@ -95,6 +114,87 @@ class Publisher(Protocol):
     def put(self, payload: bytes) -> None: ...
 
     def wait_matched(self, timeout_s: float) -> bool: ...
+
+
+class RecordingPublisher:
+    """A control-stream publisher that also sends what it published, batched, on the key's record key.
+
+    The loop's frames reach the monitor as :class:`~protocols.frames.RecordBatch` frames of up to
+    ``frames_per_batch`` payloads instead of one delivery each: on these machines a Zenoh delivery costs
+    ~30 us of CPU and a put ~40-60 us, against ~3 us to decode a frame, and at 2 kHz the monitor's five
+    per-sample subscriptions were a quarter of both cores. A batch goes out when full, when a put finds
+    the oldest held payload ``max_age_s`` old, and on :meth:`flush_stale` / :meth:`flush` (a node calls
+    the first every ``max_age_s`` from a thread of its own, so the end of a stream that paused or stopped
+    reaches the recording within about twice that).
+
+    Parameters
+    ----------
+    control
+        The publisher on the control key (the loop's path; put first, never delayed by the record).
+    record
+        The publisher on ``RigKeys.record(control.key)``.
+    frames_per_batch
+        Payloads per batch (1..256).
+    max_age_s
+        Longest a payload waits for its batch while the stream flows (> 0).
+    """
+
+    def __init__(
+        self, control: Publisher, record: Publisher, frames_per_batch: int = 20, max_age_s: float = 0.02
+    ) -> None:
+        if isinstance(frames_per_batch, bool) or not 1 <= frames_per_batch <= 256:
+            raise ValueError(f"frames_per_batch must be in 1..256, got {frames_per_batch!r}")
+        if not max_age_s > 0:
+            raise ValueError(f"max_age_s must be > 0, got {max_age_s!r}")
+        self._control = control
+        self._record = record
+        self._frames_per_batch = frames_per_batch
+        self._max_age_s = max_age_s
+        self._pending: list[bytes] = []
+        self._oldest_s = 0.0
+        # put (loop thread) and flush (health thread) both take the pending list.
+        self._lock = threading.Lock()
+        self.batches = 0
+
+    @property
+    def key(self) -> str:
+        return self._control.key
+
+    @property
+    def record_key(self) -> str:
+        return self._record.key
+
+    def put(self, payload: bytes) -> None:
+        """Publish ``payload`` on the control key, then hold it for the record batch."""
+        self._control.put(payload)
+        now_s = time.monotonic()
+        with self._lock:
+            pending = self._pending
+            if not pending:
+                self._oldest_s = now_s
+            pending.append(bytes(payload))
+            if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
+                self._send_locked()
+
+    def flush(self) -> None:
+        """Send the held payloads now (no-op when none are held)."""
+        with self._lock:
+            if self._pending:
+                self._send_locked()
+
+    def flush_stale(self) -> None:
+        """Send the held payloads if the oldest is ``max_age_s`` old (a stream that paused or ended)."""
+        with self._lock:
+            if self._pending and time.monotonic() - self._oldest_s >= self._max_age_s:
+                self._send_locked()
+
+    def _send_locked(self) -> None:
+        frames, self._pending = tuple(self._pending), []
+        self._record.put(RecordBatch(frames).encode())
+        self.batches += 1
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        return self._control.wait_matched(timeout_s)
 
 
 class Inbox(Protocol):

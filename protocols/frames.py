@@ -27,6 +27,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 __all__ = [
+    "MAX_BATCH_FRAMES",
     "MAX_FRAME_BYTES",
     "SCHEMA_VERSION",
     "ControlWord",
@@ -41,6 +42,7 @@ __all__ = [
     "HealthStatus",
     "KnotFrame",
     "ProtocolError",
+    "RecordBatch",
     "Setpoint",
     "StatusWord",
     "WarnWord",
@@ -76,6 +78,7 @@ class FrameType(IntEnum):
     KNOT = 4
     CYCLE = 5
     HEALTH = 6
+    RECORD_BATCH = 7
 
 
 class ControlWord(IntFlag):
@@ -204,7 +207,9 @@ class HealthStatus(StrEnum):
 
 # ---------------------------------------------------------------------------------------------------------
 # Field kinds. A field's kind lives in its dataclass metadata as (kind, lo, hi); __post_init__ walks them.
-_INT, _OPT_INT, _FLOAT, _BOOL, _STR, _ENUM, _COUNTERS, _FIGURES = range(8)
+_INT, _OPT_INT, _FLOAT, _BOOL, _STR, _ENUM, _COUNTERS, _FIGURES, _BLOBS = range(9)
+#: Most frames one RecordBatch carries (a publisher sends a batch well before this).
+MAX_BATCH_FRAMES = 256
 
 _DRIVE_STATES = frozenset(int(s) for s in DriveState)
 _HEALTH_STATUSES = frozenset(s.value for s in HealthStatus)
@@ -323,6 +328,15 @@ def _check_field(frame: object, name: str, kind: int, lo: int, hi: int, choices:
             else:
                 clean[key] = _check_field(frame, entry, _FLOAT, 0, 0, None, item)
         return clean
+    if kind == _BLOBS:
+        if not isinstance(value, list | tuple):
+            raise _fail(frame, name, "expected an array of frames", value)
+        if not lo <= len(value) <= hi:
+            raise _fail(frame, name, f"expected {lo} to {hi} frames", len(value))
+        for i, item in enumerate(value):
+            if type(item) is not bytes:
+                raise _fail(frame, f"{name}[{i}]", "expected bytes", item)
+        return tuple(value)
     return value  # _OPT_INT holding None: the marked "absent" value
 
 
@@ -440,7 +454,9 @@ def _frame(frame_type: FrameType) -> Callable[[type[F]], type[F]]:
         cls._SPEC = specs
         cls.__post_init__ = _compile_validator(specs)  # type: ignore[method-assign]
         cls._NAMES = tuple(s[0] for s in specs)
-        cls._GET = operator.attrgetter(*cls._NAMES)
+        getter = operator.attrgetter(*cls._NAMES)
+        # attrgetter of one name returns the bare value, not a 1-tuple
+        cls._GET = getter if len(cls._NAMES) > 1 else staticmethod(lambda frame: (getter(frame),))
         cls._HEADER = (SCHEMA_VERSION, int(frame_type))
         _BY_TAG[int(frame_type)] = cls
         return cls
@@ -542,6 +558,19 @@ class HealthFrame(Frame):
     status: str = _str(_HEALTH_STATUSES)
     counters: dict[str, int] = field(metadata={"kind": (_COUNTERS, 0, U64_MAX, None)})
     figures: dict[str, float] = field(metadata={"kind": (_FIGURES, 0, 0, None)})
+
+
+@_frame(FrameType.RECORD_BATCH)
+@dataclass(frozen=True, slots=True)
+class RecordBatch(Frame):
+    """Frames a publisher sent on one control key, in publication order, as they were encoded.
+
+    Published on that key's record key (:meth:`protocols.keys.RigKeys.record`) for the monitor. The
+    inner frames are not decoded here: a receiver decodes and accounts each one as if it had arrived on
+    the control key itself (a malformed inner frame is that key's rejection, not the batch's).
+    """
+
+    frames: tuple[bytes, ...] = field(metadata={"kind": (_BLOBS, 1, MAX_BATCH_FRAMES, None)})
 
 
 def decode_any(data: bytes) -> Frame:

@@ -13,6 +13,7 @@ from enum import StrEnum
 __all__ = [
     "DEFAULT_RIG",
     "KEY_ROOT",
+    "RECORD_GROUP",
     "Axis",
     "KeyKind",
     "ParsedKey",
@@ -27,6 +28,8 @@ DEFAULT_RIG = "bench"
 # Characters with a meaning in Zenoh key-expressions or selectors: chunk separator, wildcards, verbatim
 # chunks ($*), and the characters Zenoh reserves ('#', '?' start fragments and parameters of a selector).
 _FORBIDDEN_CHARS = frozenset("/*$#?")
+#: Third chunk of a record key: ``hil/{rig}/record/<control key below the rig>`` (see RigKeys.record).
+RECORD_GROUP = "record"
 _MAX_NAME_LEN = 64
 
 
@@ -167,8 +170,40 @@ class RigKeys:
         return f"{KEY_ROOT}/{self.rig}/service/*/health"
 
     def everything(self) -> str:
-        """``hil/{rig}/**``: what the monitor subscribes to."""
+        """``hil/{rig}/**``: every key of the rig (diagnostic tools; the monitor uses :meth:`monitored`)."""
         return f"{KEY_ROOT}/{self.rig}/**"
+
+    def record(self, key: str) -> str:
+        """``hil/{rig}/record/{group}/{axis}/{kind}``: the batched copy of control key ``key``.
+
+        Every publisher of a control stream (feedback, command, set-point) also publishes the frames it
+        sent, batched (:class:`~protocols.frames.RecordBatch`), on this key; the monitor records those
+        instead of subscribing to the control keys, so a sample's frames are not delivered once more
+        each (a Zenoh delivery costs far more CPU than decoding a frame).
+
+        Raises
+        ------
+        ValueError
+            If ``key`` is not a feedback, command or set-point key of this rig.
+        """
+        parsed = parse_key(key)
+        if parsed.rig != self.rig or parsed.record or parsed.kind not in RECORDED_KINDS:
+            kinds = ", ".join(k.value for k in sorted(RECORDED_KINDS))
+            raise ValueError(f"key {key!r} is not a control key ({kinds}) of rig {self.rig!r}")
+        return f"{KEY_ROOT}/{self.rig}/{RECORD_GROUP}/{key[len(self.prefix) + 1 :]}"
+
+    def all_records(self) -> str:
+        """``hil/{rig}/record/**``: every record key."""
+        return f"{KEY_ROOT}/{self.rig}/{RECORD_GROUP}/**"
+
+    def monitored(self) -> tuple[str, ...]:
+        """What the monitor subscribes to: the record keys and the low-rate keys (knot, cycle, health)."""
+        return (
+            self.all_records(),
+            f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[KeyKind.KNOT]}/*/{KeyKind.KNOT.value}",
+            f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[KeyKind.CYCLE]}/*/{KeyKind.CYCLE.value}",
+            self.all_health(),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +214,20 @@ class ParsedKey:
     kind: KeyKind
     axis: Axis | None = None
     service: str | None = None
+    record: bool = False
+    """True for a record key (``hil/{rig}/record/...``): ``kind`` and ``axis`` are those of its source."""
+
+    @property
+    def source(self) -> str:
+        """The key the frames were published on: the key itself, or a record key's control key."""
+        if self.kind is KeyKind.HEALTH:
+            return f"{KEY_ROOT}/{self.rig}/service/{self.service}/health"
+        assert self.axis is not None
+        return f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[self.kind]}/{self.axis.value}/{self.kind.value}"
+
+
+#: Kinds published every Ts on the control stream, whose publishers also publish a record copy.
+RECORDED_KINDS = frozenset({KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.SETPOINT})
 
 
 def parse_key(key: str) -> ParsedKey:
@@ -187,7 +236,8 @@ def parse_key(key: str) -> ParsedKey:
     Parameters
     ----------
     key
-        A key such as ``"hil/bench/drive/A/feedback"``.
+        A key such as ``"hil/bench/drive/A/feedback"``, or the record key of a control key
+        (``"hil/bench/record/drive/A/feedback"``, parsed with ``record=True``).
 
     Returns
     -------
@@ -201,6 +251,12 @@ def parse_key(key: str) -> ParsedKey:
     if not isinstance(key, str):
         raise ValueError(f"key must be a string, got {type(key).__name__} {key!r}")
     chunks = key.split("/")
+    if len(chunks) == 6 and chunks[0] == KEY_ROOT and chunks[2] == RECORD_GROUP:
+        source = parse_key("/".join(chunks[:2] + chunks[3:]))
+        if source.kind not in RECORDED_KINDS:
+            kinds = ", ".join(k.value for k in sorted(RECORDED_KINDS))
+            raise ValueError(f"key {key!r}: a record key copies a control key ({kinds})")
+        return ParsedKey(rig=source.rig, kind=source.kind, axis=source.axis, record=True)
     if len(chunks) != 5 or chunks[0] != KEY_ROOT:
         raise ValueError(f"key {key!r} is not of the form '{KEY_ROOT}/<rig>/<group>/<name>/<kind>'")
     _, rig, group, name, last = chunks

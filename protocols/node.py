@@ -5,7 +5,7 @@ A node's main looks like::
     def main(config: ControllerConfig) -> int:
         with run_node("controller", config.node) as node:
             inbox = node.bus.inbox([node.keys.feedback(Axis.A), node.keys.setpoint(Axis.A)])
-            command = node.bus.publisher(node.keys.command(Axis.A), StreamClass.CONTROL)
+            command = node.control_publisher(node.keys.command(Axis.A))
             while not node.stop:
                 message = inbox.recv(0.1)
                 if message is None:
@@ -44,7 +44,7 @@ from typing import Annotated, Any
 
 import typer
 
-from protocols.bus import Bus, BusClosedError, StreamClass
+from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
 from protocols.frames import HealthFrame, HealthStatus
 from protocols.keys import DEFAULT_RIG, RigKeys, validate_name
 from protocols.session import SessionSettings, resolve_settings
@@ -255,6 +255,29 @@ class NodeContext:
     status: HealthStatus = HealthStatus.STARTING
     _health_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _health_publisher: Any = field(default=None, repr=False)
+    _recorders: list[RecordingPublisher] = field(default_factory=list, repr=False)
+
+    def control_publisher(self, key: str) -> RecordingPublisher:
+        """Declare the publisher of control stream ``key`` (feedback, command or set-point).
+
+        Its frames also go, batched, to the key's record key for the monitor
+        (:class:`~protocols.bus.RecordingPublisher`); held frames are sent every health period and when
+        the node ends.
+        """
+        recorder = publisher_for(self.bus, key)
+        if not isinstance(recorder, RecordingPublisher):
+            raise ValueError(f"key {key!r} is not a control stream key")
+        self._recorders.append(recorder)
+        return recorder
+
+    def flush_records(self, stale_only: bool = False) -> None:
+        """Send every control publisher's held record frames (``stale_only``: those held too long)."""
+        for recorder in self._recorders:
+            with suppress(BusClosedError):
+                if stale_only:
+                    recorder.flush_stale()
+                else:
+                    recorder.flush()
 
     def set_status(self, status: HealthStatus) -> None:
         """Change the status reported in the next health frame (published at once)."""
@@ -314,6 +337,10 @@ class _RouterWatch:
         self._linked = linked
 
 
+#: How often a node sends the record batches held longer than their age limit.
+RECORD_FLUSH_PERIOD_S = 0.02
+
+
 def _health_loop(
     node: NodeContext, period_s: float, done: threading.Event, watch: _RouterWatch | None
 ) -> None:
@@ -321,6 +348,13 @@ def _health_loop(
         if watch is not None:
             watch.check()
         node.publish_health()
+
+
+def _record_flush_loop(node: NodeContext, period_s: float, done: threading.Event) -> None:
+    # Wakes 50 times a second, sleeping in between: a stream that paused or ended (the last samples of a
+    # run) reaches the monitor within ~2 periods instead of waiting for a batch to fill.
+    while not done.wait(period_s):
+        node.flush_records(stale_only=True)
 
 
 @contextmanager
@@ -391,6 +425,7 @@ def run_node(
             bus = open_bus(options) if open_bus is not None else _open_zenoh_bus(options)
         done = threading.Event()
         thread: threading.Thread | None = None
+        flusher: threading.Thread | None = None
         token = None
         node = NodeContext(
             service=service,
@@ -423,12 +458,22 @@ def run_node(
                 daemon=True,
             )
             thread.start()
+            flusher = threading.Thread(
+                target=_record_flush_loop,
+                args=(node, RECORD_FLUSH_PERIOD_S, done),
+                name=f"{service}-records",
+                daemon=True,
+            )
+            flusher.start()
             yield node
         finally:
             done.set()
             if thread is not None:
                 thread.join(timeout=2.0)
+            if flusher is not None:
+                flusher.join(timeout=2.0)
             try:
+                node.flush_records()
                 node.status = HealthStatus.STOPPING
                 node.publish_health()
                 if token is not None:

@@ -10,9 +10,12 @@ bridge         (same as emulator: the real-drive bridge)       (same as emulator
 controller     ``drive/A/command``                             ``drive/A/feedback``, ``trajectory/A/setpoint``
 disturbance    ``drive/B/command``                             ``drive/B/feedback``
 trajectory     ``trajectory/{A,B}/{setpoint,knot,cycle}``      ``drive/A/feedback``, ``drive/B/feedback``
-monitor        (nothing)                                       ``hil/{rig}/**``
+monitor        (nothing)                                       ``record/**``, ``trajectory/*/{knot,cycle}``
 launcher       (nothing)                                       ``hil/{rig}/**``
 =============  ==============================================  ==============================================
+
+A service that may put a control key (feedback, command, set-point) may also put that key's record copy
+``record/<key>`` (:meth:`~protocols.keys.RigKeys.record`), which the monitor records, and nobody else may.
 
 Every service may also put its own health key ``service/{name}/health``, declare its liveliness token
 there, subscribe to and query every service's health key. The router's ``default_permission`` is
@@ -45,7 +48,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from protocols.keys import Axis, RigKeys, validate_name
+from protocols.keys import RECORDED_KINDS, Axis, RigKeys, parse_key, validate_name
 
 __all__ = [
     "CREDENTIALS_FILE_SUFFIX",
@@ -170,7 +173,7 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
         Service.CONTROLLER: ((keys.command(Axis.A),), (keys.feedback(Axis.A), keys.setpoint(Axis.A))),
         Service.DISTURBANCE: ((keys.command(Axis.B),), (keys.feedback(Axis.B),)),
         Service.TRAJECTORY: (trajectory_out, drive_feedback),
-        Service.MONITOR: ((), (keys.everything(),)),
+        Service.MONITOR: ((), keys.monitored()),
         Service.LAUNCHER: ((), (keys.everything(),)),
     }
     grants: dict[str, Grant] = {}
@@ -181,7 +184,9 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
             known = ", ".join(s.value for s in Service)
             raise ValueError(f"services: {name!r} is not one of {known}") from None
         publishes, subscribes = table[service]
-        grants[service.value] = Grant(service.value, publishes, subscribes)
+        # Whoever may publish a control key may publish its record copy (and nobody else).
+        records = tuple(keys.record(key) for key in publishes if parse_key(key).kind in RECORDED_KINDS)
+        grants[service.value] = Grant(service.value, publishes + records, subscribes)
     return grants
 
 

@@ -69,9 +69,7 @@ def test_a_cpu_hog_on_both_cores_shows_as_late_commands_and_nothing_crashes(tmp_
             assert all(LIMITS_COUNTS[0] <= r.position_counts <= LIMITS_COUNTS[1] for r in rows), axis
             # Faulted safely: a latched, known error code and no current while it lasts (from the sample
             # after the one that latched it: an out-of-stroke fault is detected at the end of a sample).
-            faulted = [
-                r for prev, r in itertools.pairwise(rows) if r.state == prev.state == DriveState.ERROR
-            ]
+            faulted = [r for prev, r in itertools.pairwise(rows) if r.state == prev.state == DriveState.ERROR]
             assert all(r.current_ma == 0 and r.demand_current_ma == 0 for r in faulted), axis
             assert all(r.error_code in set(ErrorCode) - {ErrorCode.NONE} for r in faulted), axis
         assert after.seq > 0

@@ -7,7 +7,8 @@ is ``benchmarks/fuzz_load.py publish`` as its own process; CI runs it for ``FUZZ
 
 * no service crashes;
 * every malformed frame is counted in ``rejected_frames`` by every service subscribed to its key, exactly
-  (all streams are BLOCK, so nothing is lost in transit), and the monitor's per-key reasons match too;
+  (all streams are BLOCK, so nothing is lost in transit), and the monitor's per-key reasons match too
+  (on the keys it subscribes to: record, knot, cycle, health);
 * stale / repeated frames (old live frames replayed twice) are not rejected as malformed but counted as
   stale or out of order, exactly, and not applied;
 * the drive never applies a bad command: every demand current the emulator reports is the one the
@@ -121,7 +122,10 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
         run.stop(["emulator", "trajectory", "controller", "disturbance"])
         run.stop(["monitor"], timeout_s=30.0)
         streams = json.loads((run.out_dir / "summary.json").read_text())["streams"]
-        for key, bad in counts["malformed"].items():
+        monitored = [key for key in counts["malformed"] if fuzz_load.monitored(key)]
+        assert any(keys.record(keys.feedback(Axis.A)) == key for key in monitored)
+        for key in monitored:
+            bad = counts["malformed"][key]
             reasons = streams.get(key, {}).get("rejected", {})
             refused = reasons.get("malformed", 0) + reasons.get("wrong_frame_type", 0)
             stale = reasons.get("stale_sequence", 0) + reasons.get("repeated_sequence", 0)

@@ -114,15 +114,12 @@ def test_recording_has_the_monitors_series(tmp_path: Path) -> None:
     for block in recording_blocks(result):
         if block.entity.startswith("axis_") or block.entity == "events":
             ours[block.entity] += block.rows
-    # Feedback 0 reaches the monitor before the first set-point has set up the join of that axis, so the
-    # monitor's tracking error (and trace) starts at sample 1; in process sample 0 is known too.
-    tracking = "axis_A/tracking_error_m"
-    assert ours.pop(tracking) == monitor_rows.pop(tracking) + 1
+    # Feedback 0 reaches the monitor before the first set-point: the join keeps it, as in process.
     assert ours == monitor_rows
     trace = core.trace_arrays()
-    np.testing.assert_array_equal(trace["sample"], result.trace.sample[1:])
-    np.testing.assert_array_equal(trace["position_m"], result.trace.position_m[1:])
-    np.testing.assert_array_equal(trace["setpoint_m"], result.trace.setpoint_m[1:])
+    np.testing.assert_array_equal(trace["sample"], result.trace.sample)
+    np.testing.assert_array_equal(trace["position_m"], result.trace.position_m)
+    np.testing.assert_array_equal(trace["setpoint_m"], result.trace.setpoint_m)
     np.testing.assert_array_equal(trace["knot_error_m"], result.trace.knot_error_m)
 
 

@@ -20,6 +20,7 @@ from protocols import (
     DriveState,
     HealthFrame,
     KnotFrame,
+    RecordBatch,
     RigKeys,
     Setpoint,
 )
@@ -209,6 +210,36 @@ def test_identical_repeats_are_duplicates_not_rejections() -> None:
     rows = rows_by_entity(core.close())
     assert rows["axis_A/feedback/position_m"][0].tolist() == [0, 1, 2]
     assert rows["axis_A/setpoint/position_m"][0].tolist() == [0, 1]
+
+
+def test_record_batches_are_accounted_on_their_control_key() -> None:
+    core = MonitorCore()
+    key = KEYS.feedback(Axis.A)
+    record = KEYS.record(key)
+    frames = [feedback(seq, counts=seq).encode() for seq in range(60)]
+    core.step(record, RecordBatch(tuple(frames[:20])).encode(), 0)
+    # Batch 20..39 lost on the way: its 20 sequence numbers are the key's gaps.
+    core.step(record, RecordBatch(tuple(frames[40:])).encode(), 0)
+    core.step(record, RecordBatch((frames[59], b"\x00junk", frames[40])).encode(), 0)
+    core.step(record, b"\x91\x01", 0)  # not a batch: the record key's own refusal
+    core.step(record, feedback(61).encode(), 0)  # a frame, but not a batch
+    streams = core.accounting.streams
+    stats = streams[key]
+    assert (stats.received, stats.gaps, stats.duplicates) == (40, 20, 1)
+    assert stats.rejected == {"malformed": 1, "stale_sequence": 1}
+    assert streams[record].rejected == {"malformed": 1, "wrong_frame_type": 1}
+    assert streams[record].received == 0
+    rows = rows_by_entity(core.close())
+    assert rows["axis_A/feedback/position_m"][0].tolist() == [*range(20), *range(40, 60)]
+
+
+def test_a_record_key_of_another_rig_is_refused() -> None:
+    core = MonitorCore()
+    other = RigKeys("other")
+    record = other.record(other.command(Axis.A))
+    core.step(record, RecordBatch((DriveCommand(0, 0, 0).encode(),)).encode(), 0)
+    assert core.accounting.streams[record].rejected == {"unknown_key": 1}
+    assert core.accounting.received_total == 0
 
 
 def test_unknown_keys_are_bounded() -> None:

@@ -20,7 +20,7 @@ import pytest
 import rerun as rr
 
 from protocols import Axis, ControlWord, CycleFrame, DriveCommand, DriveFeedback, KnotFrame, RigKeys, Setpoint
-from protocols.bus import InprocBus, InprocNetwork, stream_class_of
+from protocols.bus import InprocBus, InprocNetwork, publisher_for
 from protocols.node import NodeOptions, StopFlag
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
@@ -99,8 +99,10 @@ def run_inproc(
     for k in samples:
         for key, payload in loop_frames(k, skip):
             if key not in publishers:
-                publishers[key] = publisher_bus.publisher(key, stream_class_of(key))
+                publishers[key] = publisher_for(publisher_bus, key)
             publishers[key].put(payload)
+    for publisher in publishers.values():
+        getattr(publisher, "flush", lambda: None)()
     stop.set("test")
     thread.join(timeout=20)
     assert not thread.is_alive()
@@ -242,12 +244,14 @@ def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Pat
         for k in range(3000):
             for key, payload in loop_frames(k, skipped):
                 if key not in publishers:
-                    publishers[key] = bus.publisher(key, stream_class_of(key))
+                    publishers[key] = publisher_for(bus, key)
                 publishers[key].put(payload)
             if k == 1500:
                 publishers[KEYS.feedback(Axis.A)].put(b"\xc1garbage")
             if k % 20 == 0:
                 time.sleep(0.001)  # real time would be 10 ms per 20 samples; this is faster
+        for publisher in publishers.values():
+            getattr(publisher, "flush", lambda: None)()
         # The last feedback A was sample 2999: the monitor stops by itself (--samples 3000).
         assert monitor.wait(timeout=60) == 0, (tmp_path / "monitor.log").read_text()
     finally:
@@ -307,10 +311,12 @@ def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_reco
             for k in samples:
                 for key, payload in loop_frames(k):
                     if key not in publishers:
-                        publishers[key] = bus.publisher(key, stream_class_of(key))
+                        publishers[key] = publisher_for(bus, key)
                     publishers[key].put(payload)
                 if k % 20 == 0:
                     time.sleep(0.001)
+            for publisher in publishers.values():
+                getattr(publisher, "flush", lambda: None)()
 
         publish(range(2000))
         time.sleep(1.5)  # the monitor's on-disk file may trail by up to a second: this is that promise

@@ -10,12 +10,13 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols import Axis, RigKeys
+from protocols import Axis, DriveCommand, RecordBatch, RigKeys
 from protocols.bus import (
     BusClosedError,
     InprocBus,
     InprocNetwork,
     Message,
+    RecordingPublisher,
     StreamClass,
     key_expr_matches,
     stream_class_of,
@@ -155,3 +156,58 @@ def test_wire_contract_and_bus_seam_import_without_zenoh() -> None:
         "sys.exit(int('zenoh' in sys.modules))"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def _drain(inbox: object) -> list[bytes]:
+    out = []
+    while (message := inbox.recv(0)) is not None:  # type: ignore[attr-defined]
+        out.append(message.payload)
+    return out
+
+
+def test_recording_publisher_sends_each_frame_once_and_a_batched_record() -> None:
+    key = KEYS.command(Axis.A)
+    with InprocBus() as bus:
+        control_in = bus.inbox([key])
+        record_in = bus.inbox([KEYS.record(key)])
+        recorder = RecordingPublisher(
+            bus.publisher(key, StreamClass.CONTROL),
+            bus.publisher(KEYS.record(key), StreamClass.MONITOR),
+            frames_per_batch=4,
+            max_age_s=60.0,
+        )
+        frames = [DriveCommand(seq, 0x3F, seq).encode() for seq in range(10)]
+        for frame in frames:
+            recorder.put(frame)
+        assert _drain(control_in) == frames  # the loop's path: every frame at once
+        batches = [RecordBatch.decode(p).frames for p in _drain(record_in)]
+        assert batches == [tuple(frames[0:4]), tuple(frames[4:8])]
+        recorder.flush()
+        recorder.flush()  # nothing held: no empty batch
+        assert [RecordBatch.decode(p).frames for p in _drain(record_in)] == [tuple(frames[8:])]
+        assert recorder.batches == 3 and recorder.key == key
+
+
+def test_recording_publisher_sends_a_partial_batch_once_it_is_old() -> None:
+    key = KEYS.feedback(Axis.B)
+    with InprocBus() as bus:
+        record_in = bus.inbox([KEYS.record(key)])
+        recorder = RecordingPublisher(
+            bus.publisher(key, StreamClass.CONTROL),
+            bus.publisher(KEYS.record(key), StreamClass.MONITOR),
+            frames_per_batch=100,
+            max_age_s=0.01,
+        )
+        recorder.put(b"first")
+        assert _drain(record_in) == []
+        time.sleep(0.02)
+        recorder.put(b"second")  # finds the oldest held frame over max_age_s: both go out
+        assert [RecordBatch.decode(p).frames for p in _drain(record_in)] == [(b"first", b"second")]
+
+
+@pytest.mark.parametrize(("frames_per_batch", "max_age_s"), [(0, 0.1), (257, 0.1), (True, 0.1), (4, 0.0)])
+def test_recording_publisher_validates_its_parameters(frames_per_batch: int, max_age_s: float) -> None:
+    with InprocBus() as bus:
+        publisher = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
+        with pytest.raises(ValueError, match=r"frames_per_batch|max_age_s"):
+            RecordingPublisher(publisher, publisher, frames_per_batch, max_age_s)

@@ -3,6 +3,7 @@
 import pytest
 
 from protocols import Axis, KeyKind, ParsedKey, RigKeys, parse_key, validate_name
+from protocols.bus import key_expr_matches
 
 
 def test_keys_match_the_documented_layout() -> None:
@@ -68,8 +69,45 @@ def test_validate_name_names_the_parameter() -> None:
         "hil/bench/drive/ctl/health",
         "hil/*/drive/A/feedback",
         "hil/bench/service/*/health",
+        "hil/bench/record/trajectory/A/knot",
+        "hil/bench/record/service/monitor/health",
+        "hil/bench/record/drive/C/feedback",
+        "hil/bench/record/record/drive/A/feedback",
+        "hil/bench/other/drive/A/feedback",
     ],
 )
 def test_parse_rejects_malformed_keys(key: str) -> None:
     with pytest.raises(ValueError):
         parse_key(key)
+
+
+@pytest.mark.parametrize("kind", ["feedback", "command", "setpoint"])
+@pytest.mark.parametrize("axis", list(Axis))
+def test_record_key_of_each_control_key(axis: Axis, kind: str) -> None:
+    keys = RigKeys("bench")
+    source = getattr(keys, kind)(axis)
+    record = keys.record(source)
+    assert record == "hil/bench/record/" + source.removeprefix("hil/bench/")
+    parsed = parse_key(record)
+    assert (parsed.rig, parsed.kind.value, parsed.axis, parsed.record) == ("bench", kind, axis, True)
+    assert parsed.source == source
+    assert not parse_key(source).record
+    assert key_expr_matches(keys.all_records(), record)
+    assert any(key_expr_matches(expr, record) for expr in keys.monitored())
+    assert not any(key_expr_matches(expr, source) for expr in keys.monitored())
+
+
+def test_record_refuses_what_is_not_a_control_key_of_the_rig() -> None:
+    keys = RigKeys("bench")
+    for bad in (keys.knot(Axis.A), keys.health("monitor"), RigKeys("other").feedback(Axis.A)):
+        with pytest.raises(ValueError, match="is not a control key"):
+            keys.record(bad)
+    with pytest.raises(ValueError, match="is not a control key"):
+        keys.record(keys.record(keys.feedback(Axis.A)))
+
+
+def test_monitored_keys_cover_low_rate_streams() -> None:
+    keys = RigKeys("bench")
+    low_rate = [keys.knot(Axis.A), keys.cycle(Axis.B), keys.health("controller")]
+    for key in low_rate:
+        assert any(key_expr_matches(expr, key) for expr in keys.monitored()), key

@@ -231,9 +231,10 @@ def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_p
         assert router.stdout is not None
         assert router.stdout.readline().strip() == f"rc-hil router ready: {endpoint}"
         with session_as("monitor") as monitor, session_as("controller") as controller:
-            inbox = monitor.inbox([monitor.keys.everything()])
-            allowed = controller.publisher(controller.keys.command(Axis.A), StreamClass.CONTROL)
-            denied = controller.publisher(controller.keys.command(Axis.B), StreamClass.CONTROL)
+            keys_ = monitor.keys
+            inbox = monitor.inbox([keys_.all_records()])
+            allowed = controller.publisher(keys_.record(keys_.command(Axis.A)), StreamClass.MONITOR)
+            denied = controller.publisher(keys_.record(keys_.command(Axis.B)), StreamClass.MONITOR)
             first = None
             deadline = time.monotonic() + 10
             while first is None and time.monotonic() < deadline:
@@ -243,7 +244,7 @@ def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_p
             keys = {first.key} if first is not None else set()
             while (message := inbox.recv(0.3)) is not None:
                 keys.add(message.key)
-        assert keys == {"hil/bench/drive/A/command"}
+        assert keys == {"hil/bench/record/drive/A/command"}
         wrong = {"RC_HIL_ZENOH_USER": "controller", "RC_HIL_ZENOH_PASSWORD": "not-the-password-0123456789"}
         with pytest.raises(zenoh.ZError):
             ZenohBus.open(resolve_settings([endpoint], env=wrong)).close()

@@ -149,8 +149,12 @@ def test_only_the_controller_may_put_drive_a_commands_and_only_the_disturbance_d
         writers = {u for u, g in grants.items() if KEYS.feedback(axis) in g.publishes}
         assert writers == {"emulator", "bridge"}
     assert [u for u, g in grants.items() if KEYS.setpoint(Axis.A) in g.publishes] == ["trajectory"]
-    assert grants["monitor"].subscribes == (KEYS.everything(),)
+    assert grants["monitor"].subscribes == KEYS.monitored()
     assert grants["monitor"].publishes == ()
+    # A control key's record copy (what the monitor records) has the same single writer as the key.
+    for key in (KEYS.command(Axis.A), KEYS.command(Axis.B), KEYS.feedback(Axis.A), KEYS.setpoint(Axis.A)):
+        owners = {u for u, g in grants.items() if key in g.publishes}
+        assert {u for u, g in grants.items() if KEYS.record(key) in g.publishes} == owners, key
 
 
 def test_unknown_service_is_a_clear_error() -> None:
@@ -300,15 +304,21 @@ def test_legitimate_streams_reach_controller_and_monitor(rig: Rig) -> None:
     trajectory, controller = rig.client("trajectory"), rig.client("controller")
     setpoints = Inbox(controller, KEYS.setpoint(Axis.A))
     assert _deliver(lambda: trajectory.put(KEYS.setpoint(Axis.A), b"sp"), setpoints, b"sp")
-    monitor_in = Inbox(rig.client("monitor"), KEYS.everything())
+    monitor = rig.client("monitor")
+    monitor_in = {expr: Inbox(monitor, expr) for expr in KEYS.monitored()}
     emulator = rig.client("emulator")
-    for session, key, payload in [
-        (controller, KEYS.command(Axis.A), b"m-cmd"),
-        (emulator, KEYS.feedback(Axis.B), b"m-fb"),
-        (trajectory, KEYS.cycle(Axis.A), b"m-cycle"),
-        (controller, KEYS.health("controller"), b"m-health"),
+    for session, key, payload, expr in [
+        (controller, KEYS.record(KEYS.command(Axis.A)), b"m-cmd", KEYS.all_records()),
+        (emulator, KEYS.record(KEYS.feedback(Axis.B)), b"m-fb", KEYS.all_records()),
+        (trajectory, KEYS.cycle(Axis.A), b"m-cycle", KEYS.monitored()[2]),
+        (controller, KEYS.health("controller"), b"m-health", KEYS.all_health()),
     ]:
-        assert _deliver(lambda s=session, k=key, p=payload: s.put(k, p), monitor_in, payload), key
+        inbox = monitor_in[expr]
+        assert _deliver(lambda s=session, k=key, p=payload: s.put(k, p), inbox, payload), key
+    # Someone else's record copy is refused like the control key itself.
+    assert _refused(
+        rig.client("trajectory"), KEYS.record(KEYS.command(Axis.A)), monitor_in[KEYS.all_records()], b"fake"
+    )
 
 
 def test_liveliness_tokens_only_on_the_own_health_key(rig: Rig) -> None:

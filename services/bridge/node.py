@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from protocols import Axis, DriveCommand, HealthStatus, ProtocolError
-from protocols.bus import Bus, StreamClass
+from protocols.bus import Bus
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from services.bridge.core import BridgeConfig, BridgeCore
 from services.bridge.endpoint import DriveEndpoint, LinUdpEndpoint, LinUdpEndpointConfig
@@ -179,7 +179,7 @@ def run(
             stop=stop,
         ) as node:
             inbox = node.bus.inbox([node.keys.command(config.axis)])
-            feedback_out = node.bus.publisher(node.keys.feedback(config.axis), StreamClass.CONTROL)
+            feedback_out = node.control_publisher(node.keys.feedback(config.axis))
             health = _Health(node, core, endpoint, config.period_s)
 
             def take(payload: bytes) -> None:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint
 from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
@@ -236,7 +236,7 @@ def run(
         keys = node.keys
         inbox = node.bus.inbox([keys.feedback(Axis.A)])
         setpoints = node.bus.inbox([keys.setpoint(Axis.A)])
-        out = node.bus.publisher(keys.command(Axis.A), StreamClass.CONTROL)
+        out = node.control_publisher(keys.command(Axis.A))
         loop = _Loop(node, config, inbox, out, setpoints)
         try:
             serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "A")

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher, StreamClass
+from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
@@ -154,7 +154,7 @@ def run(
         stop=stop,
     ) as node:
         inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
-        out = node.bus.publisher(node.keys.command(Axis.B), StreamClass.CONTROL)
+        out = node.control_publisher(node.keys.command(Axis.B))
         loop = _Loop(node, config, inbox, out)
         try:
             serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "B")

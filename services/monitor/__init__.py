@@ -1,4 +1,4 @@
-"""Monitor service: accounts every frame of ``hil/{rig}/**``, records it to Rerun, writes the run summary."""
+"""Monitor service: accounts every frame of the rig (``RigKeys.monitored``), records it to Rerun."""
 
 from services.monitor.core import BlockKind as BlockKind
 from services.monitor.core import ColumnBatcher as ColumnBatcher

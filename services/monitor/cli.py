@@ -81,7 +81,7 @@ def monitor(
     zenoh_mode: ZenohModeOption = None,
     check_config: CheckConfigOption = False,
 ) -> None:
-    """Record every frame of hil/{rig}/** to Rerun, count frames and gaps, write summary.json at the end."""
+    """Record every frame of the rig to Rerun, count frames and gaps, write summary.json at the end."""
     try:
         period_ns = round(ts * 1e9)
         if not ts > 0 or period_ns <= 0:

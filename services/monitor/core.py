@@ -11,6 +11,9 @@ Accounting (per key)
     its key with a :class:`RejectReason`. A byte-identical repeat of one of the key's last 4 accepted
     frames is a retransmission (lockstep re-publishes a sample until it is answered): counted as
     ``duplicates``, neither recorded again nor refused; a repeated number with other content is refused.
+    The control streams arrive as :class:`~protocols.frames.RecordBatch` frames on their record keys
+    (``hil/{rig}/record/...``): each frame of a batch is accounted under the control key as if it had
+    arrived there; only a batch that is not one is refused under the record key.
 
 Batching
     Each accepted frame becomes one row in the buffer of its series group (several entities that share a
@@ -25,6 +28,7 @@ their own (cycle, health) are placed at the newest sample seen so far.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from array import array
@@ -55,6 +59,7 @@ from protocols import (
     decode_any,
     parse_key,
 )
+from protocols.frames import RecordBatch
 
 __all__ = [
     "TIMING_COUNTERS",
@@ -93,7 +98,9 @@ _CYCLE_MAX_JUMP = 1_000
 _MAX_INDEXED_SERIES = 256
 _MAX_HEALTH_SERIES = 64
 _MAX_SERVICES = 64
-_JOIN_WINDOW = 64
+# Samples held for the tracking-error join: a sample's set-point and feedback come in record batches of
+# different publishers, up to a batch age (20 ms) or more apart on a busy box.
+_JOIN_WINDOW = 1024
 # Accepted frames per key remembered for recognising retransmissions.
 _RECENT_FRAMES = 4
 
@@ -576,6 +583,7 @@ class _Route:
         "parsed",
         "prefix",
         "recent",
+        "source",
         "stats",
     )
 
@@ -595,6 +603,7 @@ class _Route:
         self.prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
         self.groups: dict[str, SeriesGroup] = {}
         self.last: Any = None  # last change-only value (drive words, control word, rc_active)
+        self.source: str | None = None  # a record key's control key
 
 
 _EVENTS = "events"
@@ -680,16 +689,39 @@ class MonitorCore:
         """
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            if payload in route.recent:
-                route.stats.duplicates += 1
+            if route.source is None:
+                self._take(key, route, payload)
             else:
-                try:
-                    frame = decode_any(payload)
-                except ProtocolError as exc:
-                    self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
-                else:
-                    self._dispatch(key, route, frame, payload)
+                self._take_batch(key, route.source, payload)
         return self.poll(t_ns)
+
+    def _take(self, key: str, route: _Route, payload: bytes) -> None:
+        if payload in route.recent:
+            route.stats.duplicates += 1
+            return
+        try:
+            frame = decode_any(payload)
+        except ProtocolError as exc:
+            self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+        else:
+            self._dispatch(key, route, frame, payload)
+
+    def _take_batch(self, key: str, source: str, payload: bytes) -> None:
+        """A record key's batch: each frame is accounted as if it had arrived on the control key."""
+        try:
+            batch = RecordBatch.decode(payload)
+        except ProtocolError as exc:
+            reason = RejectReason.MALFORMED
+            with contextlib.suppress(ProtocolError):
+                decode_any(payload)
+                reason = RejectReason.WRONG_FRAME_TYPE
+            self.accounting.reject(key, reason, str(exc))
+            return
+        route = self._routes.get(source) or self._route(source)
+        if route is None:
+            return
+        for frame in batch.frames:
+            self._take(source, route, frame)
 
     def step_frame(self, key: str, frame: Frame, t_ns: int) -> list[ColumnBlock]:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
@@ -728,10 +760,19 @@ class MonitorCore:
             )
             return None
         frame_type, handler = self._handlers[parsed.kind]
+        if parsed.record:
+            # No stats of its own unless a batch is refused: the frames count on the control key.
+            route = _Route(parsed, RecordBatch, handler, StreamStats())
+            route.source = parsed.source
+            self._routes[key] = route
+            return route
         route = _Route(parsed, frame_type, handler, self.accounting.stats(key))
         p = route.prefix
         group = self.batcher.group
         if parsed.kind is KeyKind.FEEDBACK:
+            # Either stream may arrive first (they come in batches from different publishers).
+            self._pending_setpoint.setdefault(p, {})
+            self._pending_position.setdefault(p, {})
             route.groups["main"] = group(
                 f"{p}/feedback",
                 (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),

@@ -1,6 +1,7 @@
-"""Thin Zenoh node of the monitor: ``hil/{rig}/**`` in, ``recording.rrd`` + ``summary.json`` out.
+"""Thin Zenoh node of the monitor: the rig's monitored keys in, ``recording.rrd`` + ``summary.json`` out.
 
-One inbox over the rig's whole key space feeds :class:`~services.monitor.core.MonitorCore`; the blocks it
+One inbox over :meth:`~protocols.keys.RigKeys.monitored` (the control streams' batched record keys, knot,
+cycle and health) feeds :class:`~services.monitor.core.MonitorCore`; the blocks it
 returns go to :class:`~services.monitor.rerun_sink.RerunSink`, flushed (non-blocking) every 0.25 s, so the
 file on disk trails the stream by at most the core's flush interval (0.5 s) plus that. The node stops on
 SIGINT/SIGTERM, on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes
@@ -53,7 +54,9 @@ _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
 # After a stop request, frames already queued are still taken for at most this long (a monitor that fell
 # behind on a busy box catches up; the whole exit stays within the 2 s every node promises).
 _DRAIN_S = 1.0
-_QUIET_S = 0.02
+# A quiet spell that ends the drain: longer than a publisher holds its last record batch (its node sends
+# batches older than 20 ms every 20 ms, protocols.node.RECORD_FLUSH_PERIOD_S).
+_QUIET_S = 0.1
 _NAP_S = 0.002
 _GRPC_BIND = "127.0.0.1"
 _COUNTER_UPDATE_NS = 250_000_000
@@ -185,7 +188,7 @@ def run(
     """Run the monitor until stopped; writes the recording and ``summary.json``; returns the exit code.
 
     ``bus`` defaults to a Zenoh bus from ``config.node`` (opened and closed here). The subscription to
-    ``hil/{rig}/**`` exists before the monitor's liveliness token, so "monitor alive" means "recording".
+    the monitored keys exists before the monitor's liveliness token, so "monitor alive" means "recording".
     """
     out_dir = config.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -203,7 +206,7 @@ def run(
         grpc_port = free_port(_GRPC_BIND)
         _log.warning("gRPC port %d is in use; serving the live stream on %d", config.grpc_port, grpc_port)
     try:
-        inbox = bus.inbox([config.node.keys.everything()])
+        inbox = bus.inbox(list(config.node.keys.monitored()))
         sink = RerunSink(
             path,
             recording_id=recording_id,

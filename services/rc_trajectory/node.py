@@ -255,7 +255,7 @@ def run(
         keys = node.keys
         inbox = node.bus.inbox([keys.feedback(Axis.A)])
         publishers: dict[type, Publisher] = {
-            Setpoint: node.bus.publisher(keys.setpoint(Axis.A), StreamClass.CONTROL),
+            Setpoint: node.control_publisher(keys.setpoint(Axis.A)),
             KnotFrame: node.bus.publisher(keys.knot(Axis.A), StreamClass.MONITOR),
             CycleFrame: node.bus.publisher(keys.cycle(Axis.A), StreamClass.MONITOR),
         }
