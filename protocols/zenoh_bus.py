@@ -144,13 +144,13 @@ class _Waker:
         self._session = session
         self._token = token
         self._cond = threading.Condition()
-        self._heap: list[tuple[float, int, str]] = []
+        self._heap: list[tuple[float, int, _ZenohInbox]] = []
         self._serial = 0
         self._closed = False
         self._thread: threading.Thread | None = None
 
-    def arm(self, deadline: float, wake_key: str) -> None:
-        """Wake ``wake_key``'s local subscribers at ``deadline`` (``time.monotonic()`` seconds)."""
+    def arm(self, deadline: float, inbox: _ZenohInbox) -> None:
+        """Wake ``inbox`` at ``deadline`` (``time.monotonic()`` seconds) if it is then blocked in a wait."""
         with self._cond:
             if self._closed:
                 return
@@ -158,7 +158,7 @@ class _Waker:
                 self._thread = threading.Thread(target=self._run, name="zenoh-bus-waker", daemon=True)
                 self._thread.start()
             self._serial += 1
-            heapq.heappush(self._heap, (deadline, self._serial, wake_key))
+            heapq.heappush(self._heap, (deadline, self._serial, inbox))
             if self._heap[0][1] == self._serial:
                 self._cond.notify()
 
@@ -176,8 +176,8 @@ class _Waker:
                 if delay > 0:
                     self._cond.wait(delay)
                     continue
-                _, _, key = heapq.heappop(self._heap)
-                self.wake_now(key)
+                deadline, _, inbox = heapq.heappop(self._heap)
+                inbox.deadline_passed(deadline)
 
     def close(self) -> None:
         with self._cond:
@@ -226,7 +226,24 @@ class _ZenohInbox:
                 self._polls.append((subscriber, key))  # a concrete key names every sample it receives
         self._wake_key = self._polls[0][1] if self._polls else ""
         self._armed_at = math.inf  # deadline this inbox has with the waker (at most one)
+        self._waiting = False  # blocked in FifoChannel.recv (or about to be)
+        self._wake_lock = threading.Lock()
         self._next = 0
+
+    def deadline_passed(self, deadline: float) -> None:
+        """The waker's call at an armed deadline: wake a blocked wait; otherwise only forget the deadline.
+
+        Skipping the wake token when no wait is blocked (the answer came in time, the usual case on the
+        control path) saves a Zenoh put per sample and a stale token to read later: the emulator armed a
+        deadline every sample and its waker thread cost 20 % of a core in the 2 kHz run.
+        """
+        with self._wake_lock:
+            if self._armed_at != deadline:
+                return  # superseded by a later arm
+            if not self._waiting:
+                self._armed_at = math.inf  # the next wait arms again
+                return
+        self._waker.wake_now(self._wake_key)
 
     def _message(self, sample: zenoh.Sample, key: str) -> Message | None:
         payload = sample.payload.to_bytes()
@@ -277,18 +294,29 @@ class _ZenohInbox:
                     return message
             return None
         subscriber, key = self._polls[0]
+        lock = self._wake_lock
         while not self._closed:
             if deadline < math.inf:
                 now = time.monotonic()
                 if now >= deadline:
                     return None
-                if not now <= self._armed_at <= deadline:
-                    self._armed_at = deadline
-                    self._waker.arm(deadline, self._wake_key)
+                with lock:
+                    # Set under the lock, so the waker either sees this wait or this wait sees its fired
+                    # deadline gone (armed_at reset) and arms again: no wake is ever lost.
+                    self._waiting = True
+                    arm = not now <= self._armed_at <= deadline
+                    if arm:
+                        self._armed_at = deadline
+                if arm:
+                    self._waker.arm(deadline, self)
+            else:
+                self._waiting = True
             try:
                 sample = subscriber.recv()
             except zenoh.ZError:
                 return None  # the subscriber went with its session
+            finally:
+                self._waiting = False
             message = self._message(sample, key)
             if message is not None:
                 return message
