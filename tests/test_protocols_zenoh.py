@@ -155,6 +155,30 @@ def test_local_publisher_reaches_local_inbox_and_close_is_idempotent(endpoint: s
     assert inbox.recv(0.5) is None
 
 
+def test_timed_waits_end_on_time_after_many_answered_in_time(endpoint: str) -> None:
+    """The control-path pattern: each wait is answered before its deadline (the waker then puts no token),
+    and a wait that is not answered still ends at its deadline, never later than a little slack."""
+    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer", env={}))
+    try:
+        key = bus.keys.command(Axis.A)
+        inbox = bus.inbox([key])
+        publisher = bus.publisher(key, StreamClass.CONTROL)
+        assert publisher.wait_matched(5.0)
+        for i in range(300):
+            publisher.put(i.to_bytes(2, "little"))
+            message = inbox.recv(0.002 if i % 2 else 0.2)
+            assert message is not None and message.payload == i.to_bytes(2, "little")
+        time.sleep(0.25)  # every armed deadline has passed with no wait blocked
+        for timeout_s in (0.01, 0.05):
+            start = time.monotonic()
+            assert inbox.recv(timeout_s) is None
+            assert timeout_s <= time.monotonic() - start < timeout_s + 0.5
+        publisher.put(b"after")
+        assert (message := inbox.recv(1.0)) is not None and message.payload == b"after"
+    finally:
+        bus.close()
+
+
 def test_node_exits_zero_within_2_s_of_sigterm_and_leaves_cleanly(endpoint: str, bus: ZenohBus) -> None:
     health = bus.inbox([bus.keys.health("demo")])
     node = start(NODE, endpoint)
