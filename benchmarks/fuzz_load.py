@@ -56,10 +56,10 @@ from protocols.frames import (  # noqa: E402
     DriveCommand,
     DriveFeedback,
     Frame,
+    FrameBatch,
     HealthFrame,
     KnotFrame,
     ProtocolError,
-    RecordBatch,
     Setpoint,
     decode_any,
 )
@@ -94,13 +94,13 @@ FRAME_OF_KIND: dict[KeyKind, type[Frame]] = {
     KeyKind.CYCLE: CycleFrame,
     KeyKind.HEALTH: HealthFrame,
 }
-ALL_FRAME_TYPES: tuple[type[Frame], ...] = (*FRAME_OF_KIND.values(), RecordBatch)
+ALL_FRAME_TYPES: tuple[type[Frame], ...] = (*FRAME_OF_KIND.values(), FrameBatch)
 
 
 def frame_type_of(key: str) -> type[Frame]:
-    """The frame type a key carries (a record key carries RecordBatch)."""
+    """The frame type a key carries (a record key carries FrameBatch)."""
     parsed = parse_key(key)
-    return RecordBatch if parsed.record else FRAME_OF_KIND[parsed.kind]
+    return FrameBatch if parsed.record else FRAME_OF_KIND[parsed.kind]
 
 
 POOL_PER_CATEGORY = 24
@@ -137,8 +137,8 @@ def sample_frame(cls: type[Frame], rng: np.random.Generator) -> Frame:
         return KnotFrame(k // 2000, k % 20, k, x, x, 0.0, k % 20, x, x, True)
     if cls is CycleFrame:
         return CycleFrame(k, 1e-4, 5e-5, 2e-4, True, True, "")
-    if cls is RecordBatch:
-        return RecordBatch((sample_frame(DriveFeedback, rng).encode(),))
+    if cls is FrameBatch:
+        return FrameBatch((sample_frame(DriveFeedback, rng).encode(),))
     return HealthFrame("fuzz", 1, k, "running", {"frames_in": k}, {"latency_p50_us": 100.0})
 
 
@@ -269,6 +269,7 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         weights = np.array([WEIGHTS[n] for n in names])
         weights /= weights.sum()
         sent: dict[str, Counter[str]] = {key: Counter() for key in keys}
+        stale_frames: Counter[str] = Counter()
         total = 0
         start = time.monotonic()
         end = start + seconds
@@ -290,6 +291,7 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
                         publishers[key].put(replay)
                         publishers[key].put(replay)  # repeated: the same sequence number twice
                         sent[key][STALE] += 2
+                        stale_frames[key] += 2 * frames_in(replay)
                         continue
                 category = names[int(rng.choice(len(names), p=weights))]
                 choices = pools[key][category]
@@ -307,7 +309,15 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         "sent": {key: dict(counts) for key, counts in sent.items()},
         "malformed": {key: sum(n for c, n in counts.items() if c != STALE) for key, counts in sent.items()},
         "stale": {key: counts[STALE] for key, counts in sent.items()},
+        # Frames inside the stale replays: a live set-point message is a FrameBatch of several.
+        "stale_frames": {key: stale_frames[key] for key in sent},
     }
+
+
+def frames_in(payload: bytes) -> int:
+    """1 for a frame, the count of inner frames for a FrameBatch."""
+    frame = decode_any(payload)
+    return len(frame.frames) if isinstance(frame, FrameBatch) else 1
 
 
 # -- expectations: who must count what ---------------------------------------------------------------------
@@ -317,7 +327,8 @@ def expected_rejections(counts: dict[str, Any], keys: RigKeys) -> dict[str, int]
     return {
         "emulator": bad[keys.command(Axis.A)] + bad[keys.command(Axis.B)],
         "controller": bad[keys.feedback(Axis.A)] + bad[keys.setpoint(Axis.A)],
-        "trajectory": bad[keys.feedback(Axis.A)],
+        # With its default lookahead the trajectory reads drive A's feedback from the record key.
+        "trajectory": bad[keys.record(keys.feedback(Axis.A))],
         "disturbance": bad[keys.feedback(Axis.B)],
         # The monitor sees the record, knot, cycle and health keys (not the control keys themselves)
         # and refuses the stale replays there too (stale sequence numbers, per key).
@@ -335,13 +346,15 @@ def monitored(key: str) -> bool:
 def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str, int]]:
     """Per service, the counter that must grow by the stale replays it was sent, and by how much."""
     stale = counts["stale"]
+    frames = counts["stale_frames"]
     return {
         "emulator": ("stale_a+stale_b", stale[keys.command(Axis.A)] + stale[keys.command(Axis.B)]),
         "controller": (
             "feedback_out_of_order+setpoints_out_of_order",
-            stale[keys.feedback(Axis.A)] + stale[keys.setpoint(Axis.A)],
+            stale[keys.feedback(Axis.A)] + frames[keys.setpoint(Axis.A)],
         ),
-        "trajectory": ("duplicate_feedback", stale[keys.feedback(Axis.A)]),
+        # Record keys get no replays (module docstring); the trajectory reads drive A from one.
+        "trajectory": ("duplicate_feedback", stale[keys.record(keys.feedback(Axis.A))]),
         "disturbance": ("feedback_out_of_order", stale[keys.feedback(Axis.B)]),
     }
 

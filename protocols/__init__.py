@@ -14,7 +14,7 @@ key                                           frame                       who ->
 ``hil/{rig}/trajectory/{axis}/cycle``         :class:`CycleFrame`         trajectory -> monitor, per period
 ``hil/{rig}/service/{name}/health``           :class:`HealthFrame`        every service -> monitor, ~2 Hz;
                                                                           also its liveliness token
-``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`RecordBatch`        publisher of that control key ->
+``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`FrameBatch`        publisher of that control key ->
                                                                           monitor, every ~20 frames
 ``hil/{rig}/service/*/health``                (query / subscription)      alive services
 ============================================  ==========================  ===============================
@@ -39,16 +39,17 @@ from protocols.frames import DriveFeedback as DriveFeedback
 from protocols.frames import DriveState as DriveState
 from protocols.frames import ErrorCode as ErrorCode
 from protocols.frames import Frame as Frame
+from protocols.frames import FrameBatch as FrameBatch
 from protocols.frames import FrameType as FrameType
 from protocols.frames import HealthFrame as HealthFrame
 from protocols.frames import HealthStatus as HealthStatus
 from protocols.frames import KnotFrame as KnotFrame
 from protocols.frames import ProtocolError as ProtocolError
-from protocols.frames import RecordBatch as RecordBatch
 from protocols.frames import Setpoint as Setpoint
 from protocols.frames import StatusWord as StatusWord
 from protocols.frames import WarnWord as WarnWord
 from protocols.frames import decode_any as decode_any
+from protocols.frames import decode_frames as decode_frames
 from protocols.keys import DEFAULT_RIG as DEFAULT_RIG
 from protocols.keys import Axis as Axis
 from protocols.keys import KeyKind as KeyKind

@@ -33,7 +33,7 @@ from enum import Enum
 from types import TracebackType
 from typing import Protocol, Self
 
-from protocols.frames import RecordBatch
+from protocols.frames import MAX_BATCH_FRAMES, FrameBatch
 from protocols.keys import DEFAULT_RIG, KeyKind, RigKeys, parse_key
 
 __all__ = [
@@ -119,7 +119,7 @@ class Publisher(Protocol):
 class RecordingPublisher:
     """A control-stream publisher that also sends what it published, batched, on the key's record key.
 
-    The loop's frames reach the monitor as :class:`~protocols.frames.RecordBatch` frames of up to
+    The loop's frames reach the monitor as :class:`~protocols.frames.FrameBatch` frames of up to
     ``frames_per_batch`` payloads instead of one delivery each: on these machines a Zenoh delivery costs
     ~30 us of CPU and a put ~40-60 us, against ~3 us to decode a frame, and at 2 kHz the monitor's five
     per-sample subscriptions were a quarter of both cores. A batch goes out when full, when a put finds
@@ -176,6 +176,26 @@ class RecordingPublisher:
             if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
                 self._send_locked()
 
+    def put_batch(self, payloads: Sequence[bytes]) -> None:
+        """Publish several frames on the control key as one :class:`~protocols.frames.FrameBatch` (a
+        single frame as itself), and hold each for the record like :meth:`put` (the record carries the
+        frames, never nested batches)."""
+        if not payloads:
+            return
+        if len(payloads) == 1:
+            self.put(payloads[0])
+            return
+        frames = [bytes(p) for p in payloads]
+        for start in range(0, len(frames), MAX_BATCH_FRAMES):
+            self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        now_s = time.monotonic()
+        with self._lock:
+            if not self._pending:
+                self._oldest_s = now_s
+            self._pending.extend(frames)
+            if len(self._pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
+                self._send_locked()
+
     def flush(self) -> None:
         """Send the held payloads now (no-op when none are held)."""
         with self._lock:
@@ -189,9 +209,10 @@ class RecordingPublisher:
                 self._send_locked()
 
     def _send_locked(self) -> None:
-        frames, self._pending = tuple(self._pending), []
-        self._record.put(RecordBatch(frames).encode())
-        self.batches += 1
+        frames, self._pending = self._pending, []
+        for start in range(0, len(frames), MAX_BATCH_FRAMES):
+            self._record.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+            self.batches += 1
 
     def wait_matched(self, timeout_s: float) -> bool:
         return self._control.wait_matched(timeout_s)

@@ -37,16 +37,17 @@ __all__ = [
     "DriveState",
     "ErrorCode",
     "Frame",
+    "FrameBatch",
     "FrameType",
     "HealthFrame",
     "HealthStatus",
     "KnotFrame",
     "ProtocolError",
-    "RecordBatch",
     "Setpoint",
     "StatusWord",
     "WarnWord",
     "decode_any",
+    "decode_frames",
 ]
 
 SCHEMA_VERSION = 1
@@ -78,7 +79,7 @@ class FrameType(IntEnum):
     KNOT = 4
     CYCLE = 5
     HEALTH = 6
-    RECORD_BATCH = 7
+    FRAME_BATCH = 7
 
 
 class ControlWord(IntFlag):
@@ -208,7 +209,7 @@ class HealthStatus(StrEnum):
 # ---------------------------------------------------------------------------------------------------------
 # Field kinds. A field's kind lives in its dataclass metadata as (kind, lo, hi); __post_init__ walks them.
 _INT, _OPT_INT, _FLOAT, _BOOL, _STR, _ENUM, _COUNTERS, _FIGURES, _BLOBS = range(9)
-#: Most frames one RecordBatch carries (a publisher sends a batch well before this).
+#: Most frames one FrameBatch carries (a publisher sends a batch well before this).
 MAX_BATCH_FRAMES = 256
 
 _DRIVE_STATES = frozenset(int(s) for s in DriveState)
@@ -560,17 +561,47 @@ class HealthFrame(Frame):
     figures: dict[str, float] = field(metadata={"kind": (_FIGURES, 0, 0, None)})
 
 
-@_frame(FrameType.RECORD_BATCH)
+@_frame(FrameType.FRAME_BATCH)
 @dataclass(frozen=True, slots=True)
-class RecordBatch(Frame):
-    """Frames a publisher sent on one control key, in publication order, as they were encoded.
+class FrameBatch(Frame):
+    """Frames of one key sent together, in order, each as it was encoded.
 
-    Published on that key's record key (:meth:`protocols.keys.RigKeys.record`) for the monitor. The
-    inner frames are not decoded here: a receiver decodes and accounts each one as if it had arrived on
-    the control key itself (a malformed inner frame is that key's rejection, not the batch's).
+    Two uses: a record key (:meth:`protocols.keys.RigKeys.record`) carries the frames a publisher sent on
+    its control key, for the monitor, which accounts each inner frame as if it had arrived on the control
+    key (a malformed inner frame is that key's refusal, not the batch's); and the set-point key carries
+    the trajectory's set-points, computed ahead, a batch at a time (:func:`decode_frames`).
+    The inner frames are not decoded here.
     """
 
     frames: tuple[bytes, ...] = field(metadata={"kind": (_BLOBS, 1, MAX_BATCH_FRAMES, None)})
+
+
+def decode_frames(cls: type[F], data: bytes) -> list[F]:
+    """Decode one ``cls`` frame, or a :class:`FrameBatch` of them, as a list.
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is neither, or any frame of the batch is not a valid ``cls`` frame (the message
+        names its index): the batch is refused as a whole, as one bad frame.
+    """
+    obj = _unpack(data)
+    tag = obj[1]
+    if tag == cls.frame_type and type(tag) is int:
+        return [cls._from_values(obj)]
+    if tag != FrameType.FRAME_BATCH or type(tag) is not int:
+        raise ProtocolError(
+            f"frame_type: expected {int(cls.frame_type)} ({cls.__name__}) or a FrameBatch of them, "
+            f"got {tag!r}"
+        )
+    frames = FrameBatch._from_values(obj).frames
+    out: list[F] = []
+    for i, inner in enumerate(frames):
+        try:
+            out.append(cls.decode(inner))
+        except ProtocolError as exc:
+            raise ProtocolError(f"FrameBatch.frames[{i}]: {exc}") from None
+    return out
 
 
 def decode_any(data: bytes) -> Frame:

@@ -9,7 +9,7 @@ emulator       ``drive/A/feedback``, ``drive/B/feedback``      ``drive/A/command
 bridge         (same as emulator: the real-drive bridge)       (same as emulator)
 controller     ``drive/A/command``                             ``drive/A/feedback``, ``trajectory/A/setpoint``
 disturbance    ``drive/B/command``                             ``drive/B/feedback``
-trajectory     ``trajectory/{A,B}/{setpoint,knot,cycle}``      ``drive/A/feedback``, ``drive/B/feedback``
+trajectory     ``trajectory/{A,B}/{setpoint,knot,cycle}``      ``drive/{A,B}/feedback`` and their record keys
 monitor        (nothing)                                       ``record/**``, ``trajectory/*/{knot,cycle}``
 launcher       (nothing)                                       ``hil/{rig}/**``
 =============  ==============================================  ==============================================
@@ -172,7 +172,8 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
         Service.BRIDGE: (drive_feedback, drive_commands),
         Service.CONTROLLER: ((keys.command(Axis.A),), (keys.feedback(Axis.A), keys.setpoint(Axis.A))),
         Service.DISTURBANCE: ((keys.command(Axis.B),), (keys.feedback(Axis.B),)),
-        Service.TRAJECTORY: (trajectory_out, drive_feedback),
+        # Drive feedback directly, or batched from its record key (with a set-point lookahead).
+        Service.TRAJECTORY: (trajectory_out, drive_feedback + tuple(keys.record(k) for k in drive_feedback)),
         Service.MONITOR: ((), keys.monitored()),
         Service.LAUNCHER: ((), (keys.everything(),)),
     }

@@ -27,7 +27,15 @@ from typing import Any, TypeVar
 
 import rerun as rr
 
-from protocols.frames import DriveCommand, DriveFeedback, HealthFrame, KnotFrame, ProtocolError, Setpoint
+from protocols.frames import (
+    DriveCommand,
+    DriveFeedback,
+    HealthFrame,
+    KnotFrame,
+    ProtocolError,
+    Setpoint,
+    decode_frames,
+)
 from protocols.keys import Axis, KeyKind, parse_key
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
@@ -181,9 +189,9 @@ class Observer:
             with self._cond:
                 self.knots.append(knot)
         elif parsed.kind is KeyKind.SETPOINT:
-            setpoint = Setpoint.decode(payload)
+            setpoints = decode_frames(Setpoint, payload)  # the trajectory sends batches ahead
             with self._cond:
-                self.setpoints.append(setpoint)
+                self.setpoints.extend(setpoints)
         elif parsed.kind is KeyKind.HEALTH:
             frame = HealthFrame.decode(payload)
             with self._cond:

@@ -191,6 +191,17 @@ def test_selector_pairs_exact_sample_and_counts_stale_and_missing() -> None:
     assert selector.select(9).status is SetpointStatus.EXACT
 
 
+def test_selector_uses_setpoints_sent_ahead_before_counting_the_stream_lost() -> None:
+    selector = SetpointSelector(timeout_samples=3)
+    for sample in range(100):  # a lookahead batch, then the trajectory dies
+        selector.offer(setpoint(sample, sample * 1e-3))
+    statuses = [selector.select(seq).status for seq in range(105)]
+    assert statuses[:100] == [SetpointStatus.EXACT] * 100  # the path sent ahead is followed
+    assert statuses[100:] == [SetpointStatus.STALE] * 3 + [SetpointStatus.MISSING] * 2
+    selector.offer(setpoint(50, 0.0))  # far behind the served sample: a replay
+    assert selector.out_of_order == 1 and not selector.has(50)
+
+
 def test_selector_matches_out_of_order_arrivals() -> None:
     selector = SetpointSelector(timeout_samples=10)
     selector.offer(setpoint(11, 0.011))

@@ -18,9 +18,9 @@ from protocols import (
     DriveCommand,
     DriveFeedback,
     DriveState,
+    FrameBatch,
     HealthFrame,
     KnotFrame,
-    RecordBatch,
     RigKeys,
     Setpoint,
 )
@@ -217,10 +217,10 @@ def test_record_batches_are_accounted_on_their_control_key() -> None:
     key = KEYS.feedback(Axis.A)
     record = KEYS.record(key)
     frames = [feedback(seq, counts=seq).encode() for seq in range(60)]
-    core.step(record, RecordBatch(tuple(frames[:20])).encode(), 0)
+    core.step(record, FrameBatch(tuple(frames[:20])).encode(), 0)
     # Batch 20..39 lost on the way: its 20 sequence numbers are the key's gaps.
-    core.step(record, RecordBatch(tuple(frames[40:])).encode(), 0)
-    core.step(record, RecordBatch((frames[59], b"\x00junk", frames[40])).encode(), 0)
+    core.step(record, FrameBatch(tuple(frames[40:])).encode(), 0)
+    core.step(record, FrameBatch((frames[59], b"\x00junk", frames[40])).encode(), 0)
     core.step(record, b"\x91\x01", 0)  # not a batch: the record key's own refusal
     core.step(record, feedback(61).encode(), 0)  # a frame, but not a batch
     streams = core.accounting.streams
@@ -237,7 +237,7 @@ def test_a_record_key_of_another_rig_is_refused() -> None:
     core = MonitorCore()
     other = RigKeys("other")
     record = other.record(other.command(Axis.A))
-    core.step(record, RecordBatch((DriveCommand(0, 0, 0).encode(),)).encode(), 0)
+    core.step(record, FrameBatch((DriveCommand(0, 0, 0).encode(),)).encode(), 0)
     assert core.accounting.streams[record].rejected == {"unknown_key": 1}
     assert core.accounting.received_total == 0
 

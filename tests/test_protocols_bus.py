@@ -10,7 +10,7 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols import Axis, DriveCommand, RecordBatch, RigKeys
+from protocols import Axis, DriveCommand, FrameBatch, RigKeys
 from protocols.bus import (
     BusClosedError,
     InprocBus,
@@ -180,11 +180,11 @@ def test_recording_publisher_sends_each_frame_once_and_a_batched_record() -> Non
         for frame in frames:
             recorder.put(frame)
         assert _drain(control_in) == frames  # the loop's path: every frame at once
-        batches = [RecordBatch.decode(p).frames for p in _drain(record_in)]
+        batches = [FrameBatch.decode(p).frames for p in _drain(record_in)]
         assert batches == [tuple(frames[0:4]), tuple(frames[4:8])]
         recorder.flush()
         recorder.flush()  # nothing held: no empty batch
-        assert [RecordBatch.decode(p).frames for p in _drain(record_in)] == [tuple(frames[8:])]
+        assert [FrameBatch.decode(p).frames for p in _drain(record_in)] == [tuple(frames[8:])]
         assert recorder.batches == 3 and recorder.key == key
 
 
@@ -202,7 +202,7 @@ def test_recording_publisher_sends_a_partial_batch_once_it_is_old() -> None:
         assert _drain(record_in) == []
         time.sleep(0.02)
         recorder.put(b"second")  # finds the oldest held frame over max_age_s: both go out
-        assert [RecordBatch.decode(p).frames for p in _drain(record_in)] == [(b"first", b"second")]
+        assert [FrameBatch.decode(p).frames for p in _drain(record_in)] == [(b"first", b"second")]
 
 
 @pytest.mark.parametrize(("frames_per_batch", "max_age_s"), [(0, 0.1), (257, 0.1), (True, 0.1), (4, 0.0)])

@@ -20,12 +20,12 @@ from protocols import (
     EncoderScale,
     ErrorCode,
     Frame,
+    FrameBatch,
     FrameType,
     HealthFrame,
     HealthStatus,
     KnotFrame,
     ProtocolError,
-    RecordBatch,
     Setpoint,
     StatusWord,
     decode_any,
@@ -57,7 +57,7 @@ FRAMES: dict[type[Frame], st.SearchStrategy[Any]] = {
         st.dictionaries(NAME, U64, max_size=8),
         st.dictionaries(NAME, F64, max_size=8),
     ),
-    RecordBatch: st.builds(RecordBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40)),
+    FrameBatch: st.builds(FrameBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40)),
 }
 
 
@@ -230,15 +230,15 @@ def test_encoder_scale_converts_with_the_given_scale() -> None:
 
 def test_record_batch_carries_frames_verbatim_and_checks_its_shape() -> None:
     inner = (feedback().encode(), b"\x00not a frame", DriveCommand(7, 0, 1).encode())
-    batch = RecordBatch(inner)
-    assert RecordBatch.decode(batch.encode()).frames == inner
+    batch = FrameBatch(inner)
+    assert FrameBatch.decode(batch.encode()).frames == inner
     assert decode_any(batch.encode()) == batch
-    assert msgpack.unpackb(batch.encode()) == [SCHEMA_VERSION, FrameType.RECORD_BATCH, list(inner)]
-    with pytest.raises(ProtocolError, match=r"RecordBatch.frames: expected 1 to 256 frames"):
-        RecordBatch.decode(wire(FrameType.RECORD_BATCH, []))
-    with pytest.raises(ProtocolError, match=r"RecordBatch.frames: expected 1 to 256 frames"):
-        RecordBatch(tuple([b"x"] * 257))
-    with pytest.raises(ProtocolError, match=r"RecordBatch.frames\[1\]: expected bytes"):
-        RecordBatch.decode(wire(FrameType.RECORD_BATCH, [b"x", "text"]))
-    with pytest.raises(ProtocolError, match=r"RecordBatch.frames: expected an array"):
-        RecordBatch.decode(wire(FrameType.RECORD_BATCH, 3))
+    assert msgpack.unpackb(batch.encode()) == [SCHEMA_VERSION, FrameType.FRAME_BATCH, list(inner)]
+    with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected 1 to 256 frames"):
+        FrameBatch.decode(wire(FrameType.FRAME_BATCH, []))
+    with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected 1 to 256 frames"):
+        FrameBatch(tuple([b"x"] * 257))
+    with pytest.raises(ProtocolError, match=r"FrameBatch.frames\[1\]: expected bytes"):
+        FrameBatch.decode(wire(FrameType.FRAME_BATCH, [b"x", "text"]))
+    with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected an array"):
+        FrameBatch.decode(wire(FrameType.FRAME_BATCH, 3))

@@ -292,3 +292,54 @@ def test_default_via_points_fill_the_stroke() -> None:
     via = np.array(default_via_points(20, (0.0, 0.1)))
     assert via.shape == (20,)
     assert via.min() == pytest.approx(0.01) and via.max() == pytest.approx(0.09)
+
+
+@pytest.mark.parametrize("lookahead", [1, 57, 280])
+def test_lookahead_sends_the_same_setpoints_earlier(lookahead: int) -> None:
+    """L only moves when a set-point is published (feedback k answers sample k + 1 + L), never its value,
+    the RC updates or the frames of the measurements, as long as L <= (n - r - m) N."""
+    samples = 8 * 400
+    reference = run(TrajectoryStreamer(config(rc_start_cycle=1)), LowPass(), samples)
+    ahead = TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=lookahead))
+    frames = run(ahead, LowPass(), samples)
+    by_sample = {f.sample: f for f in of_type(frames, Setpoint)}
+    assert sorted(by_sample) == list(range(samples + 1 + lookahead))
+    assert all(by_sample[f.sample] == f for f in of_type(reference, Setpoint))
+    assert [f for f in frames if not isinstance(f, Setpoint)] == [
+        f for f in reference if not isinstance(f, Setpoint)
+    ]
+    assert any(k.updated_index >= 0 and k.rc_active for k in of_type(frames, KnotFrame))
+    assert [f.sample for f in ahead.step(0.0, samples) if isinstance(f, Setpoint)] == [
+        samples + 1 + lookahead
+    ]
+
+
+def test_lookahead_beyond_the_rc_update_delay_is_refused() -> None:
+    assert config().max_lookahead_samples == (20 - 4 - 2) * 20
+    with pytest.raises(ValueError, match=r"lookahead_samples must be <= \(n - r - m\) N"):
+        config(lookahead_samples=281)
+    assert config(r=18).max_lookahead_samples == 0
+    with pytest.raises(ValueError, match="lookahead_samples"):
+        config(r=18, lookahead_samples=1)
+    with pytest.raises(ValueError, match="lookahead_samples"):
+        config(lookahead_samples=-1)
+
+
+def test_state_dict_with_lookahead_resumes_and_refuses_another_lookahead() -> None:
+    reference = run(TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=100)), delay_gain, 2000)
+    first = TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=100))
+    head = run(first, delay_gain, 1234)
+    saved = json.loads(json.dumps(first.state_dict()))
+    resumed = TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=100))
+    resumed.load_state_dict(saved)
+    known = {f.sample: f.position_m for f in head if isinstance(f, Setpoint)}
+    setpoints = [known[k] for k in range(1234)]
+    tail: list[Frame] = []
+    for k in range(1234, 2000):
+        setpoints.append(known[k])
+        out = resumed.step(delay_gain(setpoints), k)
+        known.update({f.sample: f.position_m for f in out if isinstance(f, Setpoint)})
+        tail.extend(out)
+    assert head + tail == reference
+    with pytest.raises(ValueError, match="lookahead_samples 100, not 0"):
+        TrajectoryStreamer(config(rc_start_cycle=1)).load_state_dict(saved)

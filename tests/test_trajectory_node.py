@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import socket
@@ -16,17 +17,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner, Result
 
-from protocols.bus import InprocBus, InprocNetwork, StreamClass
+from protocols.bus import InprocBus, InprocNetwork, StreamClass, publisher_for
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
     DriveState,
     ErrorCode,
     Frame,
+    FrameBatch,
     HealthFrame,
     KnotFrame,
     Setpoint,
     decode_any,
+    decode_frames,
 )
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
@@ -72,9 +75,8 @@ class Peer:
             message = self.frames.recv(0.5)
             if message is None:
                 continue
-            frame = decode_any(message.payload)
-            out.append(frame)
-            if isinstance(frame, Setpoint) and frame.sample == sample:
+            out.extend(expand(message.payload))
+            if any(isinstance(f, Setpoint) and f.sample == sample for f in out):
                 return out
         raise AssertionError(f"no Setpoint({sample}) within the bound")
 
@@ -118,9 +120,17 @@ def handshake(peer: Peer, seq: int, position_m: float) -> list[Frame]:
         peer.feedback.put(feedback(seq, position_m).encode())
         message = peer.frames.recv(0.02)
         if message is not None:
-            first = Setpoint.decode(message.payload)
-            return [first, *peer.until_setpoint(seq + 1)]
+            frames = expand(message.payload)
+            if any(isinstance(f, Setpoint) and f.sample == seq + 1 for f in frames):
+                return frames
+            return [*frames, *peer.until_setpoint(seq + 1)]
     raise AssertionError("the node never answered")
+
+
+def expand(payload: bytes) -> list[Frame]:
+    """The frames of one message: a frame, or the set-points of a FrameBatch."""
+    frame = decode_any(payload)
+    return [decode_any(f) for f in frame.frames] if isinstance(frame, FrameBatch) else [frame]
 
 
 def drive(peer: Peer, reference: TrajectoryStreamer, first: int, last: int, sp: float) -> tuple[list, list]:
@@ -220,15 +230,53 @@ def test_a_fault_latched_before_the_drive_operated_is_not_divergence(network: In
     peer = Peer(InprocBus("bench", network))
     try:
         deadline = time.monotonic() + WAIT_S
-        while peer.frames.recv(0.02) is None:  # start-up: the drive still holds an old fault
+        while (first := peer.frames.recv(0.02)) is None:  # start-up: the drive still holds an old fault
             peer.feedback.put(feedback(0, 0.0, DriveState.ERROR).encode())
             assert time.monotonic() < deadline
-        peer.until_setpoint(1)
+        if 1 not in {f.sample for f in expand(first.payload)}:
+            peer.until_setpoint(1)
         for k in range(1, 4):
             peer.feedback.put(feedback(k, 0.0, DriveState.ERROR).encode())
             peer.until_setpoint(k + 1)
         health = peer.wait_health(lambda h: h.counters["frames_in"] >= 4)
         assert health.status == "running" and health.counters["drive_faults"] == 0
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+
+
+def test_with_lookahead_the_node_reads_record_batches_and_answers_with_setpoint_batches(
+    network: InprocNetwork,
+) -> None:
+    streamer = dataclasses.replace(STREAMER, lookahead_samples=200)
+    config = TrajectoryNodeConfig(node=NodeOptions(), streamer=streamer)
+    assert config.uses_record_input and config.to_dict()["feedback_input"] == "record"
+    thread, stop = start(config, network)
+    bus = InprocBus("bench", network)
+    source = publisher_for(bus, KEYS.feedback(Axis.A))  # what the emulator declares
+    setpoint_in = bus.inbox([KEYS.setpoint(Axis.A)])
+    reference = TrajectoryStreamer(streamer)
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while "trajectory" not in bus.alive_services():
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.05)  # its inbox is declared right after it goes alive
+        want: dict[int, Setpoint] = {}
+        for k in range(600):
+            source.put(feedback(k, 0.01).encode())
+            want.update({f.sample: f for f in reference.step(0.01, k) if isinstance(f, Setpoint)})
+        source.flush()
+        got: dict[int, Setpoint] = {}
+        batches = 0
+        while len(got) < len(want):
+            message = setpoint_in.recv(WAIT_S)
+            assert message is not None, (len(got), len(want))
+            batches += 1
+            got.update({f.sample: f for f in decode_frames(Setpoint, message.payload)})
+        assert got == want and max(got) == 599 + 1 + 200
+        assert batches <= 600 // 20 + 1  # a batch of set-points per record batch of feedback
     finally:
         stop.set("test")
         thread.join(WAIT_S)
@@ -312,7 +360,7 @@ def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
     bus = None
     try:
         options = ["--zenoh-mode", "client", "--connect", endpoint, "--knot-span", "0.01"]
-        options += ["--rc-start-cycle", "1", "--initial-position", "0"]
+        options += ["--rc-start-cycle", "1", "--initial-position", "0", "--lookahead-samples", "0"]
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "trajectory", *options],
             stdout=subprocess.PIPE,
@@ -334,12 +382,12 @@ def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
             publisher.put(feedback(0, 0.0).encode())
             message = frames.recv(0.05)
             if message is not None:
-                got.append(decode_any(message.payload))
+                got.extend(expand(message.payload))
             assert time.monotonic() < deadline, "the service never answered"
         while not (isinstance(got[-1], Setpoint) and got[-1].sample == 1):
             message = frames.recv(WAIT_S)
             assert message is not None
-            got.append(decode_any(message.payload))
+            got.extend(expand(message.payload))
         for k in range(1, 120):
             sp = got[-1].position_m
             publisher.put(feedback(k, sp).encode())
@@ -347,7 +395,7 @@ def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
             while True:
                 message = frames.recv(WAIT_S)
                 assert message is not None, f"no answer to feedback {k}"
-                got.append(decode_any(message.payload))
+                got.extend(expand(message.payload))
                 if isinstance(got[-1], Setpoint) and got[-1].sample == k + 1:
                     break
         # Set-points and monitor frames travel on different keys and priorities: compare per kind.
@@ -355,7 +403,7 @@ def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
         while sum(isinstance(f, KnotFrame) for f in got) < len(want_knots):
             message = frames.recv(WAIT_S)
             assert message is not None, "knot frames missing"
-            got.append(decode_any(message.payload))
+            got.extend(expand(message.payload))
         assert [f for f in got if isinstance(f, Setpoint)] == [f for f in want if isinstance(f, Setpoint)]
         assert [f for f in got if isinstance(f, KnotFrame)] == want_knots and len(want_knots) == 4
         signalled = time.monotonic()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -293,13 +292,18 @@ class SetpointChoice:
     status: SetpointStatus
 
 
+#: A set-point this many samples behind the served one is still a late live one, not a replay.
+_LATE_SETPOINT_SAMPLES = 16
+
+
 class SetpointSelector:
     """Pair feedback ``seq = k`` with ``Setpoint(sample = k)`` (docs/architecture.md, "Sample timing").
 
-    Keeps the last ``depth`` set-points received. For sample k, the one with ``sample == k`` is used if it
-    is there (EXACT); otherwise the newest one is held and counted as stale (STALE), until no set-point at
-    all has been received during ``timeout_samples`` calls of :meth:`select` (MISSING: the trajectory stream
-    is lost).
+    Keeps the set-points received for the samples not yet served, up to ``depth`` of them (the trajectory
+    sends them ahead, ``lookahead_samples`` and a batch early). For sample k, the one with ``sample == k``
+    is used if it is there (EXACT); otherwise the newest one is held and counted as stale (STALE), until no
+    set-point at all has been received during ``timeout_samples`` calls of :meth:`select` (MISSING: the
+    trajectory stream is lost).
     Before the first set-point the status is WAITING.
 
     Parameters
@@ -307,16 +311,18 @@ class SetpointSelector:
     timeout_samples
         Samples without a fresh set-point after which the stream counts as missing.
     depth
-        Number of set-points kept (out-of-order arrivals within this window are still matched).
+        Most set-points kept; one further behind the newest is refused as a replay.
     """
 
-    def __init__(self, timeout_samples: int, depth: int = 16) -> None:
+    def __init__(self, timeout_samples: int, depth: int = 1024) -> None:
         _require(type(timeout_samples) is int and timeout_samples >= 1, "timeout_samples", "must be >= 1")
         _require(type(depth) is int and depth >= 1, "depth", "must be >= 1")
         self._timeout = timeout_samples
-        self._recent: deque[Setpoint] = deque(maxlen=depth)
+        self._by_sample: dict[int, Setpoint] = {}
+        self._served = -1  # the last sample select() was called for
         self._newest: Setpoint | None = None
         self._samples_since_receive = 0
+        self._samples_since_exact = 0
         self.exact = 0
         """Samples paired with their own set-point."""
         self.stale = 0
@@ -326,23 +332,35 @@ class SetpointSelector:
         self.received = 0
         """Set-points offered."""
         self.out_of_order = 0
-        """Set-points refused for lying more than ``depth`` samples behind the newest (a replay)."""
+        """Set-points refused for lying more than 16 samples behind the one served, or more than ``depth``
+        behind the newest (a replay)."""
         self._depth = depth
 
     def offer(self, setpoint: Setpoint) -> None:
-        """Store a received set-point; one far behind the newest is counted and dropped.
+        """Store a received set-point; one far behind the sample served or the newest is counted and
+        dropped.
 
-        One trajectory service publishes the set-points in order, so a set-point more than ``depth``
-        samples older than the newest can only be a replay: keeping it would push the live ones out of the
+        One trajectory service publishes the set-points in order and ahead of their use, so such a
+        set-point can only be a replay (or hopelessly late): keeping it would push live ones out of the
         window, and taking it as a sign of life would hide a dead trajectory stream.
         """
         self.received += 1
-        if self._newest is not None and setpoint.sample < self._newest.sample - self._depth:
+        sample = setpoint.sample
+        newest = self._newest
+        if sample < self._served - _LATE_SETPOINT_SAMPLES or (
+            newest is not None and sample < newest.sample - self._depth
+        ):
             self.out_of_order += 1
             return
         self._samples_since_receive = 0
-        self._recent.append(setpoint)
-        if self._newest is None or setpoint.sample >= self._newest.sample:
+        if sample > self._served:
+            held = self._by_sample
+            held[sample] = setpoint
+            if len(held) > self._depth:
+                del held[min(held)]
+        # A late one (its sample already served) still tells the trajectory is alive and may be the
+        # newest to hold (real time without lookahead).
+        if newest is None or sample >= newest.sample:
             self._newest = setpoint
 
     @property
@@ -352,7 +370,7 @@ class SetpointSelector:
 
     def has(self, sample: int) -> bool:
         """Whether the set-point for ``sample`` has been received (lockstep waits on this)."""
-        return any(sp.sample == sample for sp in reversed(self._recent))
+        return sample in self._by_sample
 
     @property
     def started(self) -> bool:
@@ -361,12 +379,22 @@ class SetpointSelector:
 
     def select(self, seq: int) -> SetpointChoice:
         """Choose the set-point for feedback ``seq`` and count how it was found."""
-        waited = self._samples_since_receive
+        # Lost once no set-point came for ``timeout`` samples *and* none was there for its sample that
+        # long: set-points sent ahead keep a dead trajectory's path going, then the hold starts.
+        waited = min(self._samples_since_receive, self._samples_since_exact)
         self._samples_since_receive += 1
-        for sp in reversed(self._recent):
-            if sp.sample == seq:
-                self.exact += 1
-                return SetpointChoice(sp, SetpointStatus.EXACT)
+        self._samples_since_exact += 1
+        held = self._by_sample
+        if seq > self._served:
+            # Served samples are past: drop them (one at a time, in order, so this stays O(1) per call).
+            for past in range(self._served + 1, min(seq, self._served + 1 + len(held))):
+                held.pop(past, None)
+            self._served = seq
+        sp = held.pop(seq, None)
+        if sp is not None:
+            self._samples_since_exact = 1  # counted like an arrival just before this select
+            self.exact += 1
+            return SetpointChoice(sp, SetpointStatus.EXACT)
         if self._newest is None:
             return SetpointChoice(None, SetpointStatus.WAITING)
         if waited > self._timeout:

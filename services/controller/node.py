@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocols.bus import Bus, Inbox, Publisher
-from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint
+from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint, decode_frames
 from protocols.keys import Axis
 from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
 from services.controller.core import ControllerConfig, ControllerError, PositionController
@@ -121,7 +121,9 @@ class _Loop:
             if key == self._feedback_key:
                 self.pending.append(DriveFeedback.decode(payload))
             else:  # the inbox carries exactly the feedback and set-point keys of axis A
-                self.core.offer_setpoint(Setpoint.decode(payload))
+                # One set-point, or a FrameBatch of them (the trajectory sends them ahead in batches).
+                for setpoint in decode_frames(Setpoint, payload):
+                    self.core.offer_setpoint(setpoint)
         except ProtocolError:
             self.node.counters.add("rejected_frames")
             return

@@ -11,7 +11,7 @@ Accounting (per key)
     its key with a :class:`RejectReason`. A byte-identical repeat of one of the key's last 4 accepted
     frames is a retransmission (lockstep re-publishes a sample until it is answered): counted as
     ``duplicates``, neither recorded again nor refused; a repeated number with other content is refused.
-    The control streams arrive as :class:`~protocols.frames.RecordBatch` frames on their record keys
+    The control streams arrive as :class:`~protocols.frames.FrameBatch` frames on their record keys
     (``hil/{rig}/record/...``): each frame of a batch is accounted under the control key as if it had
     arrived there; only a batch that is not one is refused under the record key.
 
@@ -59,7 +59,7 @@ from protocols import (
     decode_any,
     parse_key,
 )
-from protocols.frames import RecordBatch
+from protocols.frames import FrameBatch
 
 __all__ = [
     "TIMING_COUNTERS",
@@ -709,7 +709,7 @@ class MonitorCore:
     def _take_batch(self, key: str, source: str, payload: bytes) -> None:
         """A record key's batch: each frame is accounted as if it had arrived on the control key."""
         try:
-            batch = RecordBatch.decode(payload)
+            batch = FrameBatch.decode(payload)
         except ProtocolError as exc:
             reason = RejectReason.MALFORMED
             with contextlib.suppress(ProtocolError):
@@ -762,7 +762,7 @@ class MonitorCore:
         frame_type, handler = self._handlers[parsed.kind]
         if parsed.record:
             # No stats of its own unless a batch is refused: the frames count on the control key.
-            route = _Route(parsed, RecordBatch, handler, StreamStats())
+            route = _Route(parsed, FrameBatch, handler, StreamStats())
             route.source = parsed.source
             self._routes[key] = route
             return route

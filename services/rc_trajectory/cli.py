@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +18,7 @@ from protocols.node import (
     ZenohModeOption,
     print_config,
 )
-from services.rc_trajectory.node import TrajectoryNodeConfig, main, stroke_check
+from services.rc_trajectory.node import TrajectoryNodeConfig, default_lookahead_samples, main, stroke_check
 from services.rc_trajectory.streamer import StreamerConfig
 from services.rc_trajectory.viapoints import default_via_points, load_via_points
 
@@ -64,6 +65,15 @@ def trajectory(
     metres_per_count: Annotated[
         float, typer.Option("--metres-per-count", help="Drive A encoder scale [m/count].")
     ] = 1e-6,
+    lookahead_samples: Annotated[
+        int | None,
+        typer.Option(
+            "--lookahead-samples",
+            help="Set-points run this many samples ahead of the measurements, sent in batches; at 60 or "
+            "more the feedback is read batched from its record key. Default: 0.1 s, capped at "
+            "(n - r - m) N. 0: one set-point per feedback.",
+        ),
+    ] = None,
     rig: RigOption = DEFAULT_RIG,
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -75,21 +85,23 @@ def trajectory(
         stroke = (stroke_min, stroke_max)
         via = load_via_points(via_points) if via_points is not None else default_via_points(via_count, stroke)
         stroke_check(via, stroke)
+        streamer = StreamerConfig(
+            via_points_m=via,
+            degree=degree,
+            knot_span_s=knot_span,
+            ts_s=ts,
+            gain=gain,
+            r=r,
+            rc_start_cycle=None if no_rc else rc_start_cycle,
+            divergence_bound_m=divergence_bound,
+            divergence_cycles=divergence_cycles,
+            initial_position_m=initial_position,
+            on_divergence=on_divergence,  # type: ignore[arg-type]
+        )
+        lookahead = default_lookahead_samples(streamer) if lookahead_samples is None else lookahead_samples
         config = TrajectoryNodeConfig(
             node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
-            streamer=StreamerConfig(
-                via_points_m=via,
-                degree=degree,
-                knot_span_s=knot_span,
-                ts_s=ts,
-                gain=gain,
-                r=r,
-                rc_start_cycle=None if no_rc else rc_start_cycle,
-                divergence_bound_m=divergence_bound,
-                divergence_cycles=divergence_cycles,
-                initial_position_m=initial_position,
-                on_divergence=on_divergence,  # type: ignore[arg-type]
-            ),
+            streamer=dataclasses.replace(streamer, lookahead_samples=lookahead),
             metres_per_count=metres_per_count,
             frequency_response_file=frequency_response,
             state_file=state_file,

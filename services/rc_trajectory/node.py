@@ -32,6 +32,7 @@ from protocols.frames import (
     CycleFrame,
     DriveFeedback,
     DriveState,
+    FrameBatch,
     HealthStatus,
     KnotFrame,
     ProtocolError,
@@ -48,11 +49,16 @@ from services.rc_trajectory.streamer import (
     default_via_points,
 )
 
-__all__ = ["TrajectoryNodeConfig", "main", "run"]
+__all__ = ["TrajectoryNodeConfig", "default_lookahead_samples", "main", "run"]
 
 _log = logging.getLogger("rc_hil.trajectory")
 
 SERVICE = "trajectory"
+#: Default lead of the set-points over the measurements (s): covers a record batch (20 frames or 20 ms,
+#: sent by a 20 ms flusher) with room for a late delivery on a busy box.
+DEFAULT_LOOKAHEAD_S = 0.1
+#: Smallest lookahead (samples) with which the node reads feedback from the record key.
+RECORD_INPUT_MIN_LOOKAHEAD = 60
 _COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
 
 
@@ -86,6 +92,12 @@ class TrajectoryNodeConfig:
     state_file: Path | None = None
     resume_max_gap_periods: int = 10
 
+    @property
+    def uses_record_input(self) -> bool:
+        """Whether drive A's feedback is read from its record key (batched) rather than the key itself:
+        when the set-points run far enough ahead (``lookahead_samples``) to cover a record batch's delay."""
+        return self.streamer.lookahead_samples >= RECORD_INPUT_MIN_LOOKAHEAD
+
     def __post_init__(self) -> None:
         EncoderScale(self.metres_per_count)  # ValueError naming metres_per_count
         if self.frequency_response_file is not None:
@@ -106,6 +118,7 @@ class TrajectoryNodeConfig:
             else str(self.frequency_response_file),
             "state_file": None if self.state_file is None else str(self.state_file),
             "resume_max_gap_periods": self.resume_max_gap_periods,
+            "feedback_input": "record" if self.uses_record_input else "direct",
             "streamer": streamer,
             "eq9_prediction": self._prediction(),
         }
@@ -122,6 +135,11 @@ class TrajectoryNodeConfig:
             "margin": report.margin,
             "stable": report.stable,
         }
+
+
+def default_lookahead_samples(streamer: StreamerConfig) -> int:
+    """``DEFAULT_LOOKAHEAD_S`` in samples, capped at what the RC update delay allows ((n - r - m) N)."""
+    return min(round(DEFAULT_LOOKAHEAD_S / streamer.ts_s), streamer.max_lookahead_samples)
 
 
 def _write_state(path: Path, state: dict[str, Any]) -> None:
@@ -148,6 +166,7 @@ class _Loop:
         if config.state_file is not None and config.state_file.is_file():
             self.saved = json.loads(config.state_file.read_text())
         self.synced = dict.fromkeys(self.streamer.counters, 0)
+        self.record_input = config.uses_record_input
         self.faulted = False
         self.operating = False
         report = self.streamer.stability
@@ -168,13 +187,19 @@ class _Loop:
             return
         gap = seq - int(state["next_seq"])
         if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
-            self.streamer.load_state_dict(state)
+            try:
+                self.streamer.load_state_dict(state)
+            except ValueError as exc:  # e.g. saved with another lookahead: the control points still hold
+                _log.warning("cannot resume the saved timing (%s): taking its control points only", exc)
+                self.streamer.restore_control_points(state)
+                return
             _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
         else:
             self.streamer.restore_control_points(state)
             _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
 
-    def answer(self, feedback: DriveFeedback) -> None:
+    def answer(self, feedback: DriveFeedback) -> list[bytes]:
+        """Step the streamer on one feedback; publish its knot/cycle frames, return its set-points."""
         if self.saved is not None:
             self.resume(feedback.seq)
         if feedback.state == DriveState.OPERATION_ENABLED and feedback.error_code == 0:
@@ -191,14 +216,18 @@ class _Loop:
             self.node.counters.add("drive_faults")
             self.streamer.report_fault(f"error code 0x{feedback.error_code:04x} at seq {feedback.seq}")
         frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
+        setpoints: list[bytes] = []
         for frame in frames:
-            self.publishers[type(frame)].put(frame.encode())
             self.node.counters.add("frames_out")
+            if isinstance(frame, Setpoint):
+                setpoints.append(frame.encode())
+                continue
+            self.publishers[type(frame)].put(frame.encode())
             if isinstance(frame, KnotFrame):
                 self.node.counters.add("knots")
             elif isinstance(frame, CycleFrame):
                 self.cycle_done(frame)
-        self.sync()
+        return setpoints
 
     def cycle_done(self, frame: CycleFrame) -> None:
         self.node.counters.add("cycles")
@@ -221,17 +250,36 @@ class _Loop:
             self.node.set_status(status)
 
     def serve(self, running: Callable[[], bool], inbox: Any) -> None:
+        """Answer drive A's feedback: frame by frame from its key, or a record batch at a time (L > 0).
+
+        The set-points one message yields go out as one FrameBatch: with the record input that is one
+        put per ~20 samples instead of one per sample.
+        """
+        setpoint_out = self.publishers[Setpoint]
         while running():
             message = inbox.recv(0.05)
             if message is None:
+                self.sync()
                 continue
-            try:
-                feedback = DriveFeedback.decode(message.payload)
-            except ProtocolError:
-                self.node.counters.add("rejected_frames")
-                continue
-            self.node.counters.add("frames_in")
-            self.answer(feedback)
+            if self.record_input:
+                try:
+                    payloads: tuple[bytes, ...] = FrameBatch.decode(message.payload).frames
+                except ProtocolError:
+                    self.node.counters.add("rejected_frames")
+                    continue
+            else:
+                payloads = (message.payload,)
+            setpoints: list[bytes] = []
+            for payload in payloads:
+                try:
+                    feedback = DriveFeedback.decode(payload)
+                except ProtocolError:
+                    self.node.counters.add("rejected_frames")
+                    continue
+                self.node.counters.add("frames_in")
+                setpoints += self.answer(feedback)
+            setpoint_out.put_batch(setpoints)
+            self.sync()
 
 
 def run(
@@ -253,8 +301,9 @@ def run(
         stop=stop,
     ) as node:
         keys = node.keys
-        inbox = node.bus.inbox([keys.feedback(Axis.A)])
-        publishers: dict[type, Publisher] = {
+        feedback_key = keys.feedback(Axis.A)
+        inbox = node.bus.inbox([keys.record(feedback_key) if config.uses_record_input else feedback_key])
+        publishers: dict[type, Any] = {
             Setpoint: node.control_publisher(keys.setpoint(Axis.A)),
             KnotFrame: node.bus.publisher(keys.knot(Axis.A), StreamClass.MONITOR),
             CycleFrame: node.bus.publisher(keys.cycle(Axis.A), StreamClass.MONITOR),

@@ -10,11 +10,13 @@ feedback ``seq`` seen, 0 in a normal run).  On feedback ``seq`` (sample ``j``, m
    ``g - r`` for the next period: a :class:`~protocols.frames.KnotFrame` is returned;
 3. if ``j + 1 = ((c + 1) n + m) N`` the period ``c`` (samples ``(c n + m) N .. ((c+1) n + m) N - 1``, from
    its via-point 0 to just before the next one) ends: a :class:`~protocols.frames.CycleFrame`;
-4. the generator advances to sample ``j + 1`` (pushing control point ``j // N`` at a knot start, after
-   step 2, so an update with ``r + m = n`` lands just in time): :class:`~protocols.frames.Setpoint`
-   ``sample = seq + 1``.
+4. the generator advances to sample ``j + 1 + L`` (``L = lookahead_samples``, default 0; it pushes
+   control point ``i // N`` at the knot start of its step ``i``, after step 2, so an update with
+   ``(n - r - m) N = L`` lands just in time): :class:`~protocols.frames.Setpoint` ``sample = seq + 1 + L``.
+   The values of the set-points do not depend on L, only how early they are published.
 
-The first call also returns ``Setpoint(sample=seq)`` (sample 0, the start value) before the others.
+The first call also returns ``Setpoint(sample=seq)`` (sample 0, the start value) and the L samples after
+``seq + 1`` before the others.
 A repeat of the last feedback ``seq`` gets the same set-points again (no knot/cycle frames): lockstep
 re-publishes sample 0 until it is answered.  An older ``seq`` is ignored; one above the expected means
 samples were lost: the generator catches up, lost via-points count as zero error (no correction from them).
@@ -83,6 +85,12 @@ class StreamerConfig:
         measured position, so the axis does not jump at start.
     on_divergence : {"revert", "freeze"}
         After divergence, go back to :math:`p^*` (safe) or keep the last control points.
+    lookahead_samples : int
+        L: the set-point generator runs L samples ahead of the measurements, so feedback ``seq`` is
+        answered with ``Setpoint(sample=seq + 1 + L)`` and the set-points can travel in batches ahead of
+        their use. The values do not depend on L: an RC update (eq. 8) made at the via-point of sample
+        ``(g + m) N`` is needed by the generator at sample ``(g - r + n) N``, so
+        ``L <= (n - r - m) N`` is required (0 answers each feedback with the next sample, as in Fig. 1).
     """
 
     via_points_m: tuple[float, ...]
@@ -96,6 +104,7 @@ class StreamerConfig:
     divergence_cycles: int = 3
     initial_position_m: float | None = 0.0
     on_divergence: Literal["revert", "freeze"] = "revert"
+    lookahead_samples: int = 0
     samples_per_knot: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -121,6 +130,13 @@ class StreamerConfig:
             raise ValueError(f"on_divergence must be 'revert' or 'freeze', got {self.on_divergence!r}")
         # r + m <= n is checked by the updater with its explanation.
         RepetitiveUpdater(via, self.degree, self.r, self.gain, start_cycle=None)
+        check_positive_int(self.lookahead_samples, "lookahead_samples", minimum=0)
+        if self.lookahead_samples > self.max_lookahead_samples:
+            raise ValueError(
+                f"lookahead_samples must be <= (n - r - m) N = ({self.n} - {self.r} - {self.knot_delay}) "
+                f"* {n_per} = {self.max_lookahead_samples}, got {self.lookahead_samples}: an RC update "
+                "would reach the set-point generator after it passed that control point"
+            )
 
     @property
     def n(self) -> int:
@@ -136,6 +152,11 @@ class StreamerConfig:
     def period_samples(self) -> int:
         """Samples per trajectory period, n N."""
         return self.n * self.samples_per_knot
+
+    @property
+    def max_lookahead_samples(self) -> int:
+        """Largest ``lookahead_samples`` for which every RC update is in time: (n - r - m) N."""
+        return max(0, (self.n - self.r - self.knot_delay) * self.samples_per_knot)
 
 
 class TrajectoryStreamer:
@@ -169,8 +190,10 @@ class TrajectoryStreamer:
             self._stability = stability_from_response(omega, response, config.knot_span_s, config.gain)
         self._filter = BSplineFilter(config.degree, self._n_per)
         self._ideal = BSplineFilter(config.degree, self._n_per)
+        self._lookahead = config.lookahead_samples
         self._origin: int | None = None
         self._next_seq = 0
+        self._generator_step = 0  # next step of _filter: it pushes knot step // N, yields sample step + 1
         self._filter_sample = 0.0
         self._ideal_sample = 0.0
         self._intersample_max = 0.0
@@ -274,8 +297,8 @@ class TrajectoryStreamer:
             return list(self._last_setpoints) if seq == self._next_seq - 1 else []
         for lost in range(self._next_seq, seq):
             self._counters["lost_feedback"] += 1
-            self._sample(lost, None, frames, publish=lost == seq - 1)
-        self._sample(seq, measured, frames, publish=True)
+            self._sample(lost, None, frames, seq)
+        self._sample(seq, measured, frames, seq)
         self._last_setpoints = tuple(f for f in frames if isinstance(f, Setpoint))
         return frames
 
@@ -288,6 +311,7 @@ class TrajectoryStreamer:
         self._ideal.reset(initial)
         self._filter_sample = self._filter.step()
         self._ideal_sample = self._ideal.step()
+        self._generator_step = 0
 
     def _cycle_of(self, j: int) -> int:
         return max(0, (j - self._m * self._n_per) // (self._n * self._n_per))
@@ -305,7 +329,9 @@ class TrajectoryStreamer:
             rc_active=self._rc_active(self._cycle_of(j)),
         )
 
-    def _sample(self, seq: int, measured: float | None, frames: list[Frame], publish: bool) -> None:
+    def _sample(self, seq: int, measured: float | None, frames: list[Frame], answering: int) -> None:
+        """Measurement ``seq`` (None: lost); the generator then runs to ``seq + 1 + L``. Set-points of
+        samples from ``answering`` (the feedback being answered) on are published, older ones are past."""
         assert self._origin is not None
         j = seq - self._origin
         n_per, m, n = self._n_per, self._m, self._n
@@ -316,15 +342,20 @@ class TrajectoryStreamer:
             frames.append(self._via_point(seq, measured))
         if offset >= 0 and (offset + 1) % (n * n_per) == 0:
             frames.append(self._cycle_frame((offset + 1) // (n * n_per) - 1))
-        if self._filter.needs_control_point:
-            knot = j // n_per
-            self._filter.push(self._updater.control_point(knot))
-            self._ideal.push(self._p_star[knot % n])
-        self._filter_sample = self._filter.step()
+        if self._ideal.needs_control_point:
+            self._ideal.push(self._p_star[(j // n_per) % n])
         self._ideal_sample = self._ideal.step()
         self._next_seq = seq + 1
-        if publish:
-            frames.append(self._setpoint(j + 1, self._filter_sample))
+        # After the via-point above: an update with (n - r - m) N = L reaches the generator just in time.
+        first_published = answering - self._origin
+        while self._generator_step <= j + self._lookahead:
+            step = self._generator_step
+            if self._filter.needs_control_point:
+                self._filter.push(self._updater.control_point(step // n_per))
+            self._filter_sample = self._filter.step()
+            self._generator_step = step + 1
+            if step + 1 >= first_published:
+                frames.append(self._setpoint(step + 1, self._filter_sample))
 
     def _via_point(self, seq: int, measured: float | None) -> KnotFrame:
         if measured is None:
@@ -400,6 +431,8 @@ class TrajectoryStreamer:
             },
             "origin": self._origin,
             "next_seq": self._next_seq,
+            "lookahead_samples": self._lookahead,
+            "generator_step": self._generator_step,
             "filter": self._filter.state_dict(),
             "ideal": self._ideal.state_dict(),
             "filter_sample": self._filter_sample,
@@ -437,13 +470,20 @@ class TrajectoryStreamer:
                 raise ValueError(f"saved state has a different {key}; it cannot resume this trajectory")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Resume from :meth:`state_dict` output saved with the same via-points, degree, N and r."""
+        """Resume from :meth:`state_dict` output saved with the same via-points, degree, N, r and L."""
         self._check_saved_config(state)
+        saved_lookahead = int(state.get("lookahead_samples", 0))
+        if saved_lookahead != self._lookahead:
+            raise ValueError(
+                f"saved state has lookahead_samples {saved_lookahead}, not {self._lookahead}; "
+                "it cannot resume this trajectory (take its control points only)"
+            )
         self._updater.load_state_dict(state["updater"])
         self._filter.load_state_dict(state["filter"])
         self._ideal.load_state_dict(state["ideal"])
         self._origin = state["origin"]
         self._next_seq = int(state["next_seq"])
+        self._generator_step = int(state.get("generator_step", self._next_seq - (self._origin or 0)))
         self._filter_sample = float(state["filter_sample"])
         self._ideal_sample = float(state["ideal_sample"])
         self._intersample_max = float(state["intersample_max_m"])
