@@ -9,7 +9,8 @@ key                                           frame                       who ->
 ============================================  ==========================  ===============================
 ``hil/{rig}/drive/{axis}/feedback``           :class:`DriveFeedback`      drive -> controllers, every Ts
 ``hil/{rig}/drive/{axis}/command``            :class:`DriveCommand`       controller -> drive, every Ts
-``hil/{rig}/trajectory/{axis}/setpoint``      :class:`Setpoint`           trajectory -> controller, every Ts
+``hil/{rig}/trajectory/{axis}/setpoint``      :class:`Setpoint` (or a     trajectory -> controller, ahead
+                                              :class:`FrameBatch` of them) of use
 ``hil/{rig}/trajectory/{axis}/knot``          :class:`KnotFrame`          trajectory -> monitor, per knot
 ``hil/{rig}/trajectory/{axis}/cycle``         :class:`CycleFrame`         trajectory -> monitor, per period
 ``hil/{rig}/service/{name}/health``           :class:`HealthFrame`        every service -> monitor, ~2 Hz;

@@ -505,7 +505,8 @@ class DriveCommand(Frame):
 @_frame(FrameType.SETPOINT)
 @dataclass(frozen=True, slots=True)
 class Setpoint(Frame):
-    """Trajectory set-point for sample ``sample`` (published one sample ahead)."""
+    """Trajectory set-point for sample ``sample`` (published at least one sample ahead, alone or in a
+    :class:`FrameBatch`)."""
 
     sample: int = _u32()
     position_m: float = _f64()

@@ -1,8 +1,11 @@
 """Thin Zenoh node of the RC-trajectory service: drive A's feedback in, set-points and knot/cycle frames out.
 
 Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node converts the position to metres,
-calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1)`` on the
-set-point key (control stream), knot and cycle frames on theirs (monitor stream).  A feedback frame in
+calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1+L)`` on the
+set-point key (control stream), knot and cycle frames on theirs (monitor stream). With a lookahead L of
+at least ``RECORD_INPUT_MIN_LOOKAHEAD`` samples the feedback comes batched from drive A's record key and
+the set-points of a batch go out as one :class:`~protocols.frames.FrameBatch`: the service then wakes
+~100 times a second instead of once per sample.  A feedback frame in
 the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it pauses the
 RC update, keeping the learned control points) once the drive has operated; the health status turns
 ``unstable`` with the streamer. The drive back in operation (a restarted controller acknowledged the fault)
