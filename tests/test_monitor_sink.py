@@ -153,7 +153,7 @@ def test_file_is_readable_while_the_sink_is_open(tmp_path: Path) -> None:
     path = tmp_path / "recording.rrd"
     sink = RerunSink(path, recording_id="r", period_ns=TS_NS)
     try:
-        core = MonitorCore()
+        core = MonitorCore(MonitorConfig(block_rows=200))
         sent: list[ColumnBlock] = []
         for k in range(900):  # 0.45 s of samples: no time flush yet
             for key, frame in frames_of_sample(k):

@@ -516,7 +516,9 @@ class MonitorConfig:
     metres_per_count
         Encoder scale of the drive feedback (1 µm per count on the paper's bench, §4).
     block_rows, flush_interval_ns
-        See :class:`ColumnBatcher`.
+        See :class:`ColumnBatcher`. 1,000 rows (0.5 s of a 2 kHz series, the same as the time flush):
+        ``send_columns`` has a fixed cost per call, and against 200 rows the monitor core took 12.9
+        instead of 16.8 % of a core (``benchmarks/bench_monitor.py --only core``).
     max_jump
         See :class:`FrameAccounting`.
     timing_service
@@ -534,7 +536,7 @@ class MonitorConfig:
     rig: str = "bench"
     period_ns: int = 500_000
     metres_per_count: float = 1e-6
-    block_rows: int = 200
+    block_rows: int = 1000
     flush_interval_ns: int = 500_000_000
     max_jump: int = _DEFAULT_MAX_JUMP
     timing_service: str = "emulator"
