@@ -70,7 +70,7 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
 _SWITCH_INTERVAL_S = 50e-6
-_RT_SPIN_NS = 50_000  # real time under SCHED_FIFO/RR: longest busy wait before a deadline
+_RT_SPIN_NS = 10_000  # real time under SCHED_FIFO/RR: longest busy wait before a deadline
 _TIMER_SLACK_NS = 1_000  # real time: the kernel's default 50 us timer slack would stretch every nap
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
@@ -337,7 +337,8 @@ class _Loop:
         wall_start_ns = time.time_ns() + period_ns
         if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             # Under a real-time policy the kernel wakes a sleeper within ~10-20 us (measured wake-up
-            # jitter p99 25 us with rc-hil up --rt-priority): a long spin would only burn a core.
+            # jitter p99 25 us with rc-hil up --rt-priority): a long spin would only burn a core. A 20 s
+            # run at 2 kHz with 10 instead of 50 us: late + missing 39 -> 25 %, overruns 1045 -> 584.
             spin_ns = min(spin_ns, _RT_SPIN_NS)
         newest = self._newest_seq
         k = 0
