@@ -104,7 +104,8 @@ class RigidAxis:
     drive_a, drive_b
         Current-loop bandwidth and peak current of each drive.
     substeps
-        Sub-steps per call of :meth:`step` (resolution of friction reversals and end-stop impacts).
+        Sub-steps per call of :meth:`step` (resolution of friction reversals and end-stop impacts);
+        an interval the mass slides through one way is one exact step (see ``_advance_whole``).
     """
 
     def __init__(
@@ -169,9 +170,51 @@ class RigidAxis:
             self._i_a = 0.0
         if not powered_b:
             self._i_b = 0.0
+        if self.substeps > 1 and self._advance_whole(d_a, d_b, duration_s):
+            return self.state
         h = duration_s / self.substeps
         self._advance(d_a, d_b, self._coefficients(h), self.substeps)
         return self.state
+
+    def _advance_whole(self, d_a: float, d_b: float, duration_s: float) -> bool:
+        """One exact step over the whole interval, taken only where sub-steps cannot change the result.
+
+        A sub-step is exact for a fixed friction direction, so while the mass slides one way through
+        the interval (velocity of the same sign at its start, middle and end) and stays off the end
+        stops, ``substeps`` sub-steps compute the same solution as this single step, up to rounding. It
+        is the common case and costs 2 evaluations instead of ``substeps``; otherwise (at rest, a
+        reversal, a stop) nothing is changed and the caller sub-steps. Returns whether it advanced.
+        """
+        v0 = self._v
+        if v0 == 0.0:
+            return False
+        direction = 1.0 if v0 > 0.0 else -1.0
+        axis = self._axis
+        m = axis.moving_mass_kg
+        x0, i_a0, i_b0 = self._x, self._i_a, self._i_b
+        k_a, k_b = self._k_a, self._k_b
+        accel_const = (k_a * d_a + k_b * d_b - axis.coulomb_friction_n * direction) / m
+        accel_a = k_a * (i_a0 - d_a) / m
+        accel_b = k_b * (i_b0 - d_b) / m
+        half = self._coefficients(0.5 * duration_s)
+        v_mid = v0 * half.decay_v + accel_const * half.v_from_const + accel_a * half.v_from_a
+        if (v_mid + accel_b * half.v_from_b) * direction <= 0.0:
+            return False
+        c = self._coefficients(duration_s)
+        v1 = v0 * c.decay_v + accel_const * c.v_from_const + accel_a * c.v_from_a + accel_b * c.v_from_b
+        x1 = (
+            x0
+            + v0 * c.v_from_const
+            + accel_const * c.x_from_const
+            + accel_a * c.x_from_a
+            + accel_b * c.x_from_b
+        )
+        if v1 * direction <= 0.0 or not axis.stroke_min_m < x1 < axis.stroke_max_m:
+            return False
+        self._x, self._v = x1, v1
+        self._i_a = d_a + (i_a0 - d_a) * c.decay_a
+        self._i_b = d_b + (i_b0 - d_b) * c.decay_b
+        return True
 
     def _coefficients(self, h: float) -> _SubstepCoefficients:
         cached = self._cache.get(h)

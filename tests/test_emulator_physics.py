@@ -216,3 +216,27 @@ def test_encoder_noise_is_seeded_and_has_the_configured_spread() -> None:
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert np.std(a - 50_000) == pytest.approx(math.sqrt(2.0**2 + 1 / 12), rel=0.08)
+
+
+def test_a_whole_sample_step_equals_the_sub_steps_where_the_mass_slides_one_way() -> None:
+    """The one-step fast path changes nothing but rounding: against the same ``substeps`` sub-steps
+    done one by one (substeps = 1 never takes it), over a trajectory that slides, reverses (stick-slip
+    at Coulomb friction) and stops."""
+    config = EmulatorConfig(axis=AxisConfig(moving_mass_kg=1.0))
+    n = round(1.0 / config.period_s)
+    t = config.period_s * np.arange(n)
+    demand_a = 2.0 * np.sin(2 * math.pi * 3.0 * t) + 0.3
+    demand_b = -1.0 * np.sin(2 * math.pi * 7.0 * t + 0.4)
+    parts = (config.axis, config.motor_a, config.motor_b, config.drive_a, config.drive_b)
+    fast = RigidAxis(*parts, config.substeps)
+    sliced = RigidAxis(*parts, 1)
+    h = config.period_s / config.substeps
+    worst_x = worst_v = 0.0
+    for k in range(n):
+        a = fast.step(demand_a[k], demand_b[k], config.period_s)
+        for _ in range(config.substeps):
+            b = sliced.step(demand_a[k], demand_b[k], h)
+        worst_x = max(worst_x, abs(a.position_m - b.position_m))
+        worst_v = max(worst_v, abs(a.velocity_m_s - b.velocity_m_s))
+        assert a.current_drive_a_amp == pytest.approx(b.current_drive_a_amp, abs=1e-9)
+    assert worst_x < 1e-9 and worst_v < 1e-6, (worst_x, worst_v)
