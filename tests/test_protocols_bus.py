@@ -165,17 +165,21 @@ def _drain(inbox: object) -> list[bytes]:
     return out
 
 
+def _recorder(bus: InprocBus, key: str, frames_per_batch: int, max_age_s: float) -> RecordingPublisher:
+    return RecordingPublisher(
+        bus.publisher(key, StreamClass.CONTROL),
+        bus.publisher(KEYS.record(key), StreamClass.MONITOR),
+        frames_per_batch=frames_per_batch,
+        max_age_s=max_age_s,
+    )
+
+
 def test_recording_publisher_sends_each_frame_once_and_a_batched_record() -> None:
     key = KEYS.command(Axis.A)
     with InprocBus() as bus:
         control_in = bus.inbox([key])
         record_in = bus.inbox([KEYS.record(key)])
-        recorder = RecordingPublisher(
-            bus.publisher(key, StreamClass.CONTROL),
-            bus.publisher(KEYS.record(key), StreamClass.MONITOR),
-            frames_per_batch=4,
-            max_age_s=60.0,
-        )
+        recorder = _recorder(bus, key, frames_per_batch=4, max_age_s=60.0)
         frames = [DriveCommand(seq, 0x3F, seq).encode() for seq in range(10)]
         for frame in frames:
             recorder.put(frame)
@@ -192,12 +196,7 @@ def test_recording_publisher_sends_a_partial_batch_once_it_is_old() -> None:
     key = KEYS.feedback(Axis.B)
     with InprocBus() as bus:
         record_in = bus.inbox([KEYS.record(key)])
-        recorder = RecordingPublisher(
-            bus.publisher(key, StreamClass.CONTROL),
-            bus.publisher(KEYS.record(key), StreamClass.MONITOR),
-            frames_per_batch=100,
-            max_age_s=0.01,
-        )
+        recorder = _recorder(bus, key, frames_per_batch=100, max_age_s=0.01)
         recorder.put(b"first")
         assert _drain(record_in) == []
         time.sleep(0.02)
