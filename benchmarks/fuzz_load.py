@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import subprocess
 import sys
 import time
@@ -398,10 +399,16 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
         observer.wait_health("emulator", lambda h: h.counters["samples"] > 1000, 120, "a running loop")
         clean = _window(observer, clean_s)
         base = {name: observer.wait_health(name, lambda h: True, 30, "baseline") for name in SERVICES}
+        children_before = resource.getrusage(resource.RUSAGE_CHILDREN)
         fuzzer = run_publisher(run.endpoint, seconds, rate, seed, counts_file)
         fuzzed = _window(observer, max(1.0, seconds - 1.0))
         if fuzzer.wait(timeout=seconds + 120) != 0:
             raise SystemExit("the fuzzer failed")
+        # The fuzzer is the only child reaped in between: its own CPU, taken from the loop's two cores.
+        children_after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        fuzzer_cpu_s = (children_after.ru_utime + children_after.ru_stime) - (
+            children_before.ru_utime + children_before.ru_stime
+        )
         counts = json.loads(counts_file.read_text())
         after = _window(observer, clean_s)
         keys = RigKeys(run.config.rig)
@@ -428,6 +435,10 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
             text = ", ".join(f"{k} {v:.1f}" for k, v in figures.items())
             print(f"timing {label:7s}: {text}")
         print(f"ratio fuzzed/clean samples_per_s: {fuzzed['samples_per_s'] / clean['samples_per_s']:.2f}")
+        print(
+            f"fuzzer process CPU: {fuzzer_cpu_s:.1f} s over {counts['seconds'] + LINGER_S:.1f} s "
+            f"({100 * fuzzer_cpu_s / (counts['seconds'] + LINGER_S):.0f} % of one core, of the box's 2)"
+        )
         alive = [
             n for n in ("emulator", "controller", "trajectory", "disturbance", "monitor") if run.alive(n)
         ]
