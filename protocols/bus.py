@@ -152,7 +152,7 @@ class RecordingPublisher:
         self._max_age_s = max_age_s
         self._pending: list[bytes] = []
         self._oldest_s = 0.0
-        # put (loop thread) and flush (health thread) both take the pending list.
+        # put (loop thread) and flush_stale (the node's flush thread) both take the pending list.
         self._lock = threading.Lock()
         self.batches = 0
 
@@ -167,14 +167,7 @@ class RecordingPublisher:
     def put(self, payload: bytes) -> None:
         """Publish ``payload`` on the control key, then hold it for the record batch."""
         self._control.put(payload)
-        now_s = time.monotonic()
-        with self._lock:
-            pending = self._pending
-            if not pending:
-                self._oldest_s = now_s
-            pending.append(bytes(payload))
-            if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
-                self._send_locked()
+        self._hold((bytes(payload),))
 
     def put_batch(self, payloads: Sequence[bytes]) -> None:
         """Publish several frames on the control key as one :class:`~protocols.frames.FrameBatch` (a
@@ -188,12 +181,16 @@ class RecordingPublisher:
         frames = [bytes(p) for p in payloads]
         for start in range(0, len(frames), MAX_BATCH_FRAMES):
             self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        self._hold(frames)
+
+    def _hold(self, frames: Sequence[bytes]) -> None:
         now_s = time.monotonic()
         with self._lock:
-            if not self._pending:
+            pending = self._pending
+            if not pending:
                 self._oldest_s = now_s
-            self._pending.extend(frames)
-            if len(self._pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
+            pending.extend(frames)
+            if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
                 self._send_locked()
 
     def flush(self) -> None:
