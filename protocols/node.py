@@ -261,8 +261,8 @@ class NodeContext:
         """Declare the publisher of control stream ``key`` (feedback, command or set-point).
 
         Its frames also go, batched, to the key's record key for the monitor
-        (:class:`~protocols.bus.RecordingPublisher`); held frames are sent every health period and when
-        the node ends.
+        (:class:`~protocols.bus.RecordingPublisher`); frames held longer than 20 ms are sent by the
+        node's flush thread every ``RECORD_FLUSH_PERIOD_S``, and all held frames when the node ends.
         """
         recorder = publisher_for(self.bus, key)
         if not isinstance(recorder, RecordingPublisher):

@@ -99,7 +99,8 @@ _MAX_INDEXED_SERIES = 256
 _MAX_HEALTH_SERIES = 64
 _MAX_SERVICES = 64
 # Samples held for the tracking-error join: a sample's set-point and feedback come in record batches of
-# different publishers, up to a batch age (20 ms) or more apart on a busy box.
+# different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
+# plus a batch age earlier.
 _JOIN_WINDOW = 1024
 # Accepted frames per key remembered for recognising retransmissions.
 _RECENT_FRAMES = 4
