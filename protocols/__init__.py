@@ -9,14 +9,15 @@ key                                           frame                       who ->
 ============================================  ==========================  ===============================
 ``hil/{rig}/drive/{axis}/feedback``           :class:`DriveFeedback`      drive -> controllers, every Ts
 ``hil/{rig}/drive/{axis}/command``            :class:`DriveCommand`       controller -> drive, every Ts
-``hil/{rig}/trajectory/{axis}/setpoint``      :class:`Setpoint` (or a     trajectory -> controller, ahead
-                                              :class:`FrameBatch` of them) of use
+``hil/{rig}/trajectory/{axis}/setpoint``      :class:`Setpoint`, or       trajectory -> controller,
+                                              a :class:`FrameBatch`       L samples ahead of use
 ``hil/{rig}/trajectory/{axis}/knot``          :class:`KnotFrame`          trajectory -> monitor, per knot
 ``hil/{rig}/trajectory/{axis}/cycle``         :class:`CycleFrame`         trajectory -> monitor, per period
 ``hil/{rig}/service/{name}/health``           :class:`HealthFrame`        every service -> monitor, ~2 Hz;
                                                                           also its liveliness token
-``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`FrameBatch`        publisher of that control key ->
-                                                                          monitor, every ~20 frames
+``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`FrameBatch`         publisher of that control key ->
+                                                                          monitor (and the trajectory:
+                                                                          feedback A), every ~20 frames
 ``hil/{rig}/service/*/health``                (query / subscription)      alive services
 ============================================  ==========================  ===============================
 
@@ -28,8 +29,9 @@ Build them with :class:`RigKeys` (``RigKeys("bench").feedback(Axis.A)``), split 
 ``/``, ``*``, ``$``, ``#`` or ``?`` raise ``ValueError`` naming the parameter.
 
 Frames are msgpack arrays ``[SCHEMA_VERSION, FrameType, *fields]``; see :mod:`protocols.frames`.
-Stream classes (QoS) per key: feedback, command and setpoint are ``StreamClass.CONTROL``; knot, cycle and
-health are ``StreamClass.MONITOR`` (see :mod:`protocols.bus` and :mod:`protocols.zenoh_bus`).
+Stream classes (QoS) per key: feedback, command and setpoint are ``StreamClass.CONTROL``; knot, cycle,
+health and the record keys are ``StreamClass.MONITOR`` (see :mod:`protocols.bus` and
+:mod:`protocols.zenoh_bus`).
 """
 
 from protocols.frames import SCHEMA_VERSION as SCHEMA_VERSION
