@@ -49,7 +49,7 @@ from typing import Any
 from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveCommand, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
-from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 
 from .config import ConfigError, EmulatorConfig
 from .drive import DemandLaw
@@ -203,7 +203,7 @@ class _Loop:
         self.latency = DurationHistogram()
         self._sent_seq = [-1] * _LATENCY_RING
         self._sent_ns = [0] * _LATENCY_RING
-        self._synced: dict[str, int] = {}
+        self._mirror = TotalsMirror(node.counters)
         self._first_wake_ns: int | None = None
         self._last_wake_ns = 0
         self._started_ns = time.monotonic_ns()
@@ -292,11 +292,7 @@ class _Loop:
         totals["samples"] = counts["samples"]
         totals["late_inputs"] = counts["late_a"] + counts["late_b"]
         totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
-        for name, value in totals.items():
-            delta = value - self._synced.get(name, 0)
-            if delta > 0:
-                self.node.counters.add(name, delta)
-            self._synced[name] = value
+        self._mirror.update(totals)
         figures = self.node.figures
         for name, value in {**self.jitter.summary_us("jitter"), **self.latency.summary_us("latency")}.items():
             figures.set(name, value)
@@ -441,17 +437,13 @@ def run_linudp(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     inbox = node.bus.inbox([keys.command(axis) for axis in native]) if native else None
     publishers = {axis: node.control_publisher(keys.feedback(axis)) for axis in native}
     axis_of_key = {keys.command(axis): axis for axis in native}
-    synced: dict[str, int] = {}
+    mirror = TotalsMirror(node.counters)
     started_ns = time.monotonic_ns()
     next_sync_ns = started_ns
 
     def sync() -> None:
         counts = emulator.counters
-        for name in ("samples", *_CORE_COUNTERS):
-            delta = counts[name] - synced.get(name, 0)
-            if delta > 0:
-                node.counters.add(name, delta)
-            synced[name] = counts[name]
+        mirror.update({name: counts[name] for name in ("samples", *_CORE_COUNTERS)})
         elapsed_s = (time.monotonic_ns() - started_ns) / 1e9
         if elapsed_s > 0:
             node.figures.set("samples_per_s", counts["samples"] / elapsed_s)

@@ -62,6 +62,7 @@ __all__ = [
     "NodeOptions",
     "RigOption",
     "StopFlag",
+    "TotalsMirror",
     "ZenohModeOption",
     "print_config",
     "run_node",
@@ -219,6 +220,30 @@ class Counters:
         """A copy of all counters."""
         with self._lock:
             return dict(self._values)
+
+
+class TotalsMirror:
+    """Adds the growth of cumulative totals (a step object's own counters) to a node's :class:`Counters`,
+    which take only increments.
+
+    Each :meth:`update` adds, per name, how much the total grew since the last call (from 0 the first
+    time); a total that went down (a restored state) becomes the new base without subtracting.
+    """
+
+    def __init__(self, counters: Counters) -> None:
+        self._counters = counters
+        self._last: dict[str, int] = {}
+
+    def update(self, totals: Mapping[str, int]) -> dict[str, int]:
+        """Add each total's growth; returns the names that grew and by how much."""
+        grown: dict[str, int] = {}
+        for name, value in totals.items():
+            delta = value - self._last.get(name, 0)
+            if delta > 0:
+                self._counters.add(name, delta)
+                grown[name] = delta
+            self._last[name] = value
+        return grown
 
 
 class Figures:

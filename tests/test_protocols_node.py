@@ -8,7 +8,7 @@ import pytest
 
 from protocols import HealthFrame, HealthStatus, RigKeys
 from protocols.bus import InprocBus, InprocNetwork
-from protocols.node import Counters, Figures, NodeOptions, StopFlag, run_node
+from protocols.node import Counters, Figures, NodeOptions, StopFlag, TotalsMirror, run_node
 
 
 def health_frames(inbox: object, until: float) -> list[HealthFrame]:
@@ -108,3 +108,13 @@ def test_node_options_validate_and_print_effective_config() -> None:
         NodeOptions.from_cli("rig1", ["nonsense"])
     with pytest.raises(ValueError, match=r"^service"):
         run_node("a*b", NodeOptions()).__enter__()
+
+
+def test_totals_mirror_adds_only_the_growth_of_each_total() -> None:
+    counters = Counters("late_a", "stale_a")
+    mirror = TotalsMirror(counters)
+    assert mirror.update({"late_a": 3, "stale_a": 0}) == {"late_a": 3}
+    assert mirror.update({"late_a": 5, "stale_a": 2}) == {"late_a": 2, "stale_a": 2}
+    assert mirror.update({"late_a": 1, "stale_a": 2}) == {}  # went down (a restored state): new base
+    assert mirror.update({"late_a": 4, "stale_a": 2}) == {"late_a": 3}
+    assert (counters["late_a"], counters["stale_a"]) == (8, 2)

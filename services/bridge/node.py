@@ -22,7 +22,15 @@ from typing import Any
 
 from protocols import Axis, DriveCommand, HealthStatus, ProtocolError
 from protocols.bus import Bus
-from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import (
+    STANDARD_COUNTERS,
+    Counters,
+    NodeContext,
+    NodeOptions,
+    StopFlag,
+    TotalsMirror,
+    run_node,
+)
 from services.bridge.core import BridgeConfig, BridgeCore
 from services.bridge.endpoint import DriveEndpoint, LinUdpEndpoint, LinUdpEndpointConfig
 
@@ -111,17 +119,15 @@ class _Health:
 
     def __init__(self, node: NodeContext, core: BridgeCore, endpoint: DriveEndpoint, period_s: float) -> None:
         self.node, self.core, self.endpoint, self.period_s = node, core, endpoint, period_s
-        self._published = dict.fromkeys(_COUNTER_SOURCES, 0)
+        self._mirror = TotalsMirror(node.counters)
         self.too_slow = False
         node.figures.set("requested_period_us", period_s * 1e6)
 
     def update(self) -> None:
         sources = {"core": self.core.counters(), "endpoint": self.endpoint.counters()}
-        for name, (source, key) in _COUNTER_SOURCES.items():
-            value = sources[source].get(key, 0)
-            if value > self._published[name]:
-                self.node.counters.add(name, value - self._published[name])
-                self._published[name] = value
+        self._mirror.update(
+            {name: sources[source].get(key, 0) for name, (source, key) in _COUNTER_SOURCES.items()}
+        )
         for name, value in self.endpoint.figures().items():
             self.node.figures.set(name, value)
         replies = sources["endpoint"].get("replies", 0)

@@ -22,7 +22,15 @@ from typing import Any
 from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint, decode_frames
 from protocols.keys import Axis
-from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import (
+    STANDARD_COUNTERS,
+    Counters,
+    NodeContext,
+    NodeOptions,
+    StopFlag,
+    TotalsMirror,
+    run_node,
+)
 from services.controller.core import ControllerConfig, ControllerError, PositionController
 from services.controller.position_stream import ControlLaw, make_controller
 from services.controller.shutdown import serve_then_quick_stop
@@ -110,7 +118,7 @@ class _Loop:
         self.last_seq = -1
         self.last_command: bytes | None = None
         self.last_feedback_s = 0.0
-        self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
+        self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
@@ -179,18 +187,11 @@ class _Loop:
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
-        counters = self.core.counters()
-        for name, value in counters.items():
-            delta = value - self._synced[name]
-            if delta > 0:
-                self.node.counters.add(name, delta)
-        stale = counters["setpoints_stale"] - self._synced["setpoints_stale"]
-        missing = counters["setpoints_missing"] - self._synced["setpoints_missing"]
-        if stale > 0:
-            self.node.counters.add("late_inputs", stale)
-        if missing > 0:
-            self.node.counters.add("missing_inputs", missing)
-        self._synced = counters
+        grown = self._mirror.update(self.core.counters())
+        if "setpoints_stale" in grown:
+            self.node.counters.add("late_inputs", grown["setpoints_stale"])
+        if "setpoints_missing" in grown:
+            self.node.counters.add("missing_inputs", grown["setpoints_missing"])
         faulted = self.core.last_state == DriveState.ERROR or self.core.trajectory_lost
         if self.node.stop:
             status = HealthStatus.STOPPING

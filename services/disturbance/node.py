@@ -17,7 +17,15 @@ from typing import Any
 from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
-from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import (
+    STANDARD_COUNTERS,
+    Counters,
+    NodeContext,
+    NodeOptions,
+    StopFlag,
+    TotalsMirror,
+    run_node,
+)
 from services.controller.core import ControllerError
 from services.controller.shutdown import serve_then_quick_stop
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
@@ -81,7 +89,7 @@ class _Loop:
         self.last_seq = -1
         self.last_command: bytes | None = None
         self.last_feedback_s = 0.0
-        self._synced: dict[str, int] = dict.fromkeys(_CORE_COUNTERS, 0)
+        self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
 
     def serve(self, running: Callable[[], bool]) -> None:
@@ -118,12 +126,7 @@ class _Loop:
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
-        counters = self.core.counters()
-        for name, value in counters.items():
-            delta = value - self._synced[name]
-            if delta > 0:
-                self.node.counters.add(name, delta)
-        self._synced = counters
+        self._mirror.update(self.core.counters())
         if self.node.stop:
             status = HealthStatus.STOPPING
         elif self.core.last_state == DriveState.ERROR:

@@ -29,7 +29,15 @@ from typing import Any
 import numpy as np
 
 from protocols.bus import Bus
-from protocols.node import STANDARD_COUNTERS, Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import (
+    STANDARD_COUNTERS,
+    Counters,
+    NodeContext,
+    NodeOptions,
+    StopFlag,
+    TotalsMirror,
+    run_node,
+)
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorConfig, MonitorCore
 from services.monitor.rerun_sink import (
@@ -154,11 +162,10 @@ def _write_trace(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 class _CounterMirror:
-    """Mirrors the core's totals into the node's health counters (which only take increments)."""
+    """The core's and the sink's totals as the node's health counters."""
 
     def __init__(self, node: NodeContext) -> None:
-        self._node = node
-        self._last: dict[str, int] = {}
+        self._mirror = TotalsMirror(node.counters)
 
     def update(self, core: MonitorCore, sink: RerunSink) -> None:
         acc = core.accounting
@@ -170,11 +177,7 @@ class _CounterMirror:
             "rows_written": sink.rows_written,
             "blocks_written": sink.blocks_written,
         }
-        for name, value in totals.items():
-            delta = value - self._last.get(name, 0)
-            if delta > 0:
-                self._node.counters.add(name, delta)
-            self._last[name] = value
+        self._mirror.update(totals)
 
 
 def run(

@@ -42,7 +42,7 @@ from protocols.frames import (
     Setpoint,
 )
 from protocols.keys import Axis
-from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
+from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.frequency_response import load_frequency_response
 from services.rc_trajectory.repetitive import stability_from_response
@@ -168,7 +168,7 @@ class _Loop:
         self.saved: dict[str, Any] | None = None
         if config.state_file is not None and config.state_file.is_file():
             self.saved = json.loads(config.state_file.read_text())
-        self.synced = dict.fromkeys(self.streamer.counters, 0)
+        self.mirror = TotalsMirror(node.counters)
         self.record_input = config.uses_record_input
         self.faulted = False
         self.operating = False
@@ -243,11 +243,7 @@ class _Loop:
             _write_state(self.config.state_file, self.streamer.state_dict())
 
     def sync(self) -> None:
-        counters = self.streamer.counters
-        for name, value in counters.items():
-            if value > self.synced[name]:
-                self.node.counters.add(name, value - self.synced[name])
-        self.synced = counters
+        self.mirror.update(self.streamer.counters)
         status = self.streamer.status
         if status != self.node.status and not self.node.stop:
             self.node.set_status(status)
