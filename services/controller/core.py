@@ -494,6 +494,29 @@ class PositionController:
         }
 
     # -- the step -------------------------------------------------------------------------------------
+    def _observe(self, feedback: DriveFeedback) -> tuple[float, SetpointChoice, int, bool]:
+        """What every control law does first with feedback k: count it and a new fault, pick its
+        set-point (a lost stream requests the quick stop), and the control word.
+
+        Returns the measured position [m], the set-point choice, the control word and whether the drive
+        may carry current (operating and no quick stop requested).
+        """
+        self.steps += 1
+        position_m = feedback.position_counts * self._m_per_count
+        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
+            self.faults_seen += 1
+        self.last_state = feedback.state
+        self.last_position_m = position_m
+
+        choice = self.selector.select(feedback.seq)
+        if choice.status is SetpointStatus.MISSING and not self._trajectory_lost:
+            self._trajectory_lost = True
+            self.sequencer.request_quick_stop()
+
+        control_word = self.sequencer.control_word(feedback.state)
+        operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
+        return position_m, choice, control_word, operating
+
     def step(self, feedback: DriveFeedback) -> DriveCommand:
         """Answer feedback ``k`` of drive A with ``DriveCommand(seq=k)``.
 
@@ -507,21 +530,8 @@ class PositionController:
         DriveCommand
             Control word and demand current for sample k (zero unless the drive is in operation).
         """
-        self.steps += 1
-        position_m = feedback.position_counts * self._m_per_count
         velocity_m_s = self._velocity.update(feedback.position_counts, feedback.seq)
-        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
-            self.faults_seen += 1
-        self.last_state = feedback.state
-        self.last_position_m = position_m
-
-        choice = self.selector.select(feedback.seq)
-        if choice.status is SetpointStatus.MISSING and not self._trajectory_lost:
-            self._trajectory_lost = True
-            self.sequencer.request_quick_stop()
-
-        control_word = self.sequencer.control_word(feedback.state)
-        operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
+        position_m, choice, control_word, operating = self._observe(feedback)
         if not operating:
             self._law.reset()
             self._hold_position_m = None

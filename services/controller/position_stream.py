@@ -16,9 +16,8 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from protocols.frames import I32_MAX, I32_MIN, DriveCommand, DriveFeedback, DriveState
-from services.controller.core import ControllerConfig, PositionController, SetpointStatus
-from services.controller.drive_sequencer import DriveSequencer
+from protocols.frames import I32_MAX, I32_MIN, DriveCommand, DriveFeedback
+from services.controller.core import ControllerConfig, PositionController
 
 __all__ = ["ControlLaw", "PositionStreamController", "make_controller"]
 
@@ -43,20 +42,7 @@ class PositionStreamController(PositionController):
 
     def step(self, feedback: DriveFeedback) -> DriveCommand:
         """Answer feedback ``k`` of drive A with ``DriveCommand(seq=k, demand_position_counts=...)``."""
-        self.steps += 1
-        position_m = feedback.position_counts * self._m_per_count
-        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
-            self.faults_seen += 1
-        self.last_state = feedback.state
-        self.last_position_m = position_m
-
-        choice = self.selector.select(feedback.seq)
-        if choice.status is SetpointStatus.MISSING and not self._trajectory_lost:
-            self._trajectory_lost = True
-            self.sequencer.request_quick_stop()
-
-        control_word = self.sequencer.control_word(feedback.state)
-        operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
+        position_m, choice, control_word, operating = self._observe(feedback)
         if not operating:
             self._hold_position_m = None
             return DriveCommand(feedback.seq, control_word, 0, feedback.position_counts)
