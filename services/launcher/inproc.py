@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from plant_emulator.config import EmulatorConfig, load_config
 from plant_emulator.emulator import PlantEmulator
@@ -57,6 +56,7 @@ from protocols.keys import Axis, RigKeys
 from services.controller.core import ControllerConfig, PositionController
 from services.controller.settings import controller_config, disturbance_config, read_document
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
+from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import RunConfig
 from services.launcher.summary import SUMMARY_FILE, TRACE_FILE, RunTrace, finish_run
 from services.launcher.up import RunOutcome
@@ -598,24 +598,11 @@ def run_inproc(config: RunConfig, show_progress: bool = True) -> RunOutcome:
     out.mkdir(parents=True, exist_ok=True)
     (out / "run_config.json").write_text(json.dumps(config.as_dict(), indent=2, sort_keys=True))
     setup = load_setup(config)
-    with Progress(
-        TextColumn("[bold]cycle"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[error]}"),
-        TimeElapsedColumn(),
-        disable=not show_progress,
-    ) as progress:
+    with cycle_progress(show_progress) as progress:
         task = progress.add_task("cycles", total=config.total_cycles, error="")
 
         def on_cycle(frame: CycleFrame) -> None:
-            rc = "RC on" if frame.rc_active else "RC off"
-            state = "" if frame.stable else f" [red]unstable: {frame.reason}"
-            progress.update(
-                task,
-                completed=frame.cycle + 1,
-                error=f"via error max {frame.via_error_max_m * 1e6:9.1f} um ({rc}){state}",
-            )
+            progress.update(task, completed=frame.cycle + 1, error=cycle_status(frame))
 
         result = simulate(setup, config.total_samples, record=True, on_cycle=on_cycle)
     written = write_recording(result, out / RECORDING_FILE, f"rc-hil {config.rig} {out.name} (inproc)")

@@ -27,14 +27,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
 from protocols.bus import Bus
 from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup
+from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig
 from services.launcher.summary import finish_run
 
@@ -328,14 +327,7 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
     if config.no_emulator:
         stall_s += config.knot_delay * config.samples_per_knot * config.ts_s  # before the first cycle
     last_progress = time.monotonic()
-    with Progress(
-        TextColumn("[bold]cycle"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[error]}"),
-        TimeElapsedColumn(),
-        disable=not show_progress,
-    ) as progress:
+    with cycle_progress(show_progress) as progress:
         task = progress.add_task("cycles", total=expected, error="")
         while True:
             message = inbox.recv(0.2)
@@ -347,13 +339,7 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                 if frame.cycle + 1 > seen:
                     last_progress = time.monotonic()
                 seen = max(seen, frame.cycle + 1)
-                rc = "RC on" if frame.rc_active else "RC off"
-                state = "" if frame.stable else f" [red]unstable: {frame.reason}"
-                progress.update(
-                    task,
-                    completed=min(seen, expected),
-                    error=f"via error max {frame.via_error_max_m * 1e6:9.1f} um ({rc}){state}",
-                )
+                progress.update(task, completed=min(seen, expected), error=cycle_status(frame))
             dead = group.dead()
             if "emulator" in dead:
                 if dead["emulator"] != 0:
