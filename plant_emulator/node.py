@@ -19,7 +19,9 @@ Lockstep mode
     the configuration and the commands, so two runs with deterministic peers are identical.
 
 Health frames (~2 Hz, service ``emulator``) carry the counters and the figures
-``jitter_{p50,p99,max}_us``, ``latency_{p50,p99,max}_us``, ``period_mean_us`` and ``samples_per_s``.
+``jitter_{p50,p99,max}_us``, ``latency_{p50,p99,max}_us`` (the whole run), the same over the last health
+period only as ``jitter_recent_*`` and ``latency_recent_*`` (what a window of a run did: a load that
+starts mid-run hardly moves the whole-run percentiles), ``period_mean_us`` and ``samples_per_s``.
 
 Command mode (``command_mode``)
     ``current``: both drives take the commanded current. ``position-stream``: drive A runs the emulated
@@ -201,6 +203,8 @@ class _Loop:
         self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
         self.jitter = DurationHistogram()
         self.latency = DurationHistogram()
+        self._recent_jitter = DurationHistogram()  # since the last health figures (swapped, not cleared)
+        self._recent_latency = DurationHistogram()
         self._sent_seq = [-1] * _LATENCY_RING
         self._sent_ns = [0] * _LATENCY_RING
         self._mirror = TotalsMirror(node.counters)
@@ -224,7 +228,9 @@ class _Loop:
             return None
         slot = command.seq % _LATENCY_RING
         if self._sent_seq[slot] == command.seq:
-            self.latency.add(now_ns - self._sent_ns[slot])
+            latency_ns = now_ns - self._sent_ns[slot]
+            self.latency.add(latency_ns)
+            self._recent_latency.add(latency_ns)
             # Only the first answer to a sample is its latency: a repeat (a re-answered duplicate
             # feedback, or a replayed old command) arriving later would count its age as latency.
             self._sent_seq[slot] = -1
@@ -279,6 +285,7 @@ class _Loop:
     def note_wake(self, wake_ns: int, deadline_ns: int) -> None:
         lateness = wake_ns - deadline_ns
         self.jitter.add(lateness)
+        self._recent_jitter.add(lateness)
         if lateness > self.config.emulator.period_ns:
             self.node.counters.add("overruns")
         if self._first_wake_ns is None:
@@ -294,7 +301,18 @@ class _Loop:
         totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
         self._mirror.update(totals)
         figures = self.node.figures
-        for name, value in {**self.jitter.summary_us("jitter"), **self.latency.summary_us("latency")}.items():
+        # A swap, not a clear: the loop thread may be adding to the old one right now (one value lost).
+        recent_jitter, self._recent_jitter = self._recent_jitter, DurationHistogram()
+        recent_latency, self._recent_latency = self._recent_latency, DurationHistogram()
+        for prefix, histogram in (("jitter_recent", recent_jitter), ("latency_recent", recent_latency)):
+            if histogram.count == 0:  # nothing in this window: no stale figure of an earlier one
+                figures.discard(*(f"{prefix}_{q}_us" for q in ("p50", "p99", "max")))
+        for name, value in {
+            **self.jitter.summary_us("jitter"),
+            **self.latency.summary_us("latency"),
+            **recent_jitter.summary_us("jitter_recent"),
+            **recent_latency.summary_us("latency_recent"),
+        }.items():
             figures.set(name, value)
         samples = counts["samples"]
         if self._first_wake_ns is not None and self.jitter.count > 1:

@@ -261,6 +261,12 @@ class Figures:
         with self._lock:
             self._values[name] = value
 
+    def discard(self, *names: str) -> None:
+        """Remove figures that no longer hold (a window with no values); absent names are ignored."""
+        with self._lock:
+            for name in names:
+                self._values.pop(name, None)
+
     def snapshot(self) -> dict[str, float]:
         """A copy of all figures."""
         with self._lock:
