@@ -13,8 +13,9 @@ Two sub-commands:
       truncated frames, wrong schema version, wrong type tag (unknown tag, or a valid frame of another
       type), NaN / inf in a field, out-of-range integers, a wrong field count, huge frames (over
       ``protocols.frames.MAX_FRAME_BYTES``). Every payload is checked here to fail the key's decoder;
-    * stale: a live frame of the key seen at least 0.5 s and 5 frames earlier, replayed twice
-      (byte-identical, so also a repeated sequence number). Not malformed: receivers must count it as
+    * stale: a live frame of the key seen at least 0.5 s and 5 frames earlier (live frames are collected
+      during the first ``LIVE_WINDOW_S``), replayed twice (byte-identical, so also a repeated sequence
+      number). Not malformed: receivers must count it as
       stale / out of order / duplicate and not apply it.
 
     Frames are built by mutating the msgpack arrays of valid frames (``encode()`` output): the fuzzer must
@@ -25,7 +26,8 @@ Two sub-commands:
     A lockstep run of the whole loop with the monitor (``tests/faults_harness.RunHarness``): a clean
     window, then the fuzzer for ``--seconds`` at ``--rate`` (the issue: 10 s at 10,000 frames/s), then a
     second clean window; prints every service's counted rejections against what was sent, and the loop's
-    timing figures (samples/s, feedback -> command latency p50/p99 of the emulator) fuzzed vs clean::
+    timing figures fuzzed vs clean: samples/s, and the emulator's feedback -> command latency p50/p99 per
+    health period (median over the window, and the worst period's p99)::
 
         .venv/bin/python benchmarks/fuzz_load.py run --seconds 10 --rate 10000
 """
@@ -106,6 +108,7 @@ def frame_type_of(key: str) -> type[Frame]:
 
 POOL_PER_CATEGORY = 24
 LINGER_S = 2.0
+LIVE_WINDOW_S = 1.5  # live frames for the stale replays are collected this long at the start
 
 
 def rig_keys(keys: RigKeys) -> list[str]:
@@ -264,7 +267,10 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         live = LiveFrames(own)
         # Replays of frames with a sequence number; a record batch replayed would be many stale frames.
         replayable = [k for k in keys if parse_key(k).kind is not KeyKind.HEALTH and not parse_key(k).record]
-        inbox = bus.inbox(replayable)
+        # Live frames are collected only during the first LIVE_WINDOW_S: replays of them stay stale for the
+        # whole run, and receiving the loop's ~8,000 frames/s for the whole run took a third of the fuzzer's
+        # CPU (and a fan-out in the router) away from the loop it measures.
+        inbox: Any = bus.inbox(replayable)
         publishers = {key: bus.publisher(key, stream_class_of(key)) for key in keys}
         names = list(MALFORMED)
         weights = np.array([WEIGHTS[n] for n in names])
@@ -274,19 +280,27 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         total = 0
         start = time.monotonic()
         end = start + seconds
+        collect_until = start + LIVE_WINDOW_S
         while (now := time.monotonic()) < end:
-            message = inbox.recv(0)
-            while message is not None:
-                live.take(message.key, message.payload, now)
-                message = inbox.recv(0)
+            if inbox is not None:
+                while (message := inbox.recv(0)) is not None:
+                    live.take(message.key, message.payload, now)
+                if now >= collect_until:
+                    inbox.close()
+                    inbox = None
             due = int((now - start) * rate) - total
             if due <= 0:
                 time.sleep(0.0005)  # pacing, not a wait for an event
                 continue
-            for _ in range(min(due, 1000)):
+            block = min(due, 1000)
+            # The random draws of a block at once: one numpy call per frame cost more than its put.
+            replay_draws = rng.random(block) < STALE_SHARE
+            categories = rng.choice(len(names), size=block, p=weights)
+            picks = rng.random(block)
+            for i in range(block):
                 key = keys[total % len(keys)]
                 total += 1
-                if rng.random() < STALE_SHARE:
+                if replay_draws[i]:
                     replay = live.stale(key, now, rng)
                     if replay is not None:
                         publishers[key].put(replay)
@@ -294,9 +308,9 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
                         sent[key][STALE] += 2
                         stale_frames[key] += 2 * frames_in(replay)
                         continue
-                category = names[int(rng.choice(len(names), p=weights))]
+                category = names[categories[i]]
                 choices = pools[key][category]
-                publishers[key].put(choices[int(rng.integers(0, len(choices)))])
+                publishers[key].put(choices[int(picks[i] * len(choices))])
                 sent[key][category] += 1
         elapsed = time.monotonic() - start
         time.sleep(LINGER_S)
@@ -374,17 +388,36 @@ def run_publisher(
 
 
 # -- the benchmark -----------------------------------------------------------------------------------------
-def _window(observer: Any, seconds: float) -> dict[str, float]:
-    """Emulator samples/s and latency figures over a window of ``seconds`` (from two health frames)."""
+def _window(observer: Any, seconds: float) -> dict[str, Any]:
+    """Emulator samples/s and latency figures over a window of ``seconds`` (from its health frames).
+
+    The latency figures are those of each health period in the window (``latency_recent_*``, ~0.5 s
+    each): the median of their p50 and p99, and the worst p99. The whole-run percentiles would mix the
+    clean start into the fuzzed window.
+    """
     first = observer.wait_health("emulator", lambda h: True, 30, "window start")
     last = observer.wait_health(
         "emulator", lambda h: h.timestamp_ns >= first.timestamp_ns + seconds * 1e9, seconds + 30, "window end"
     )
     dt_s = (last.timestamp_ns - first.timestamp_ns) / 1e9
+    periods = observer.snapshot(
+        lambda o: [
+            h.figures
+            for h in o.health_history["emulator"]
+            if first.timestamp_ns < h.timestamp_ns <= last.timestamp_ns
+        ]
+    )
+
+    def recent(name: str) -> list[float]:
+        return [f[name] for f in periods if name in f]
+
+    p99s = recent("latency_recent_p99_us")
     return {
         "samples_per_s": (last.counters["samples"] - first.counters["samples"]) / dt_s,
-        "latency_p50_us": last.figures.get("latency_p50_us", math.nan),
-        "latency_p99_us": last.figures.get("latency_p99_us", math.nan),
+        "latency_p50_us": float(np.median(recent("latency_recent_p50_us"))) if p99s else math.nan,
+        "latency_p99_us": float(np.median(p99s)) if p99s else math.nan,
+        "worst_period_p99_us": max(p99s, default=math.nan),
+        "period_p99_us": p99s,
     }
 
 
@@ -427,14 +460,20 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
         for name, (spec, n) in expected_stale(counts, keys).items():
             got = _settle(observer, name, spec, base[name], n)
             print(f"  {name:12s} {spec:22s} {got:8d} / {n:8d}  {'OK' if got == n else 'MISMATCH'}")
+        for name, spec in (("emulator", "lockstep_timeouts"), ("controller", "lockstep_timeouts")):
+            latest = observer.wait_health(name, lambda h: True, 30, "latest")
+            grown = counter_value(latest.counters, spec) - counter_value(base[name].counters, spec)
+            print(f"  {name} {spec} during and after the fuzz: {grown}")
         emulator = observer.wait_health("emulator", lambda h: True, 30, "end")
         print(f"  emulator core rejections (decoded but refused): {emulator.counters['rejected_a']} A,")
         print(f"  {emulator.counters['rejected_b']} B; drive faults {emulator.counters['faults_a']} A, ")
         print(f"  {emulator.counters['faults_b']} B")
         for label, figures in (("clean", clean), ("fuzzed", fuzzed), ("after", after)):
-            text = ", ".join(f"{k} {v:.1f}" for k, v in figures.items())
+            text = ", ".join(f"{k} {v:.1f}" for k, v in figures.items() if k != "period_p99_us")
             print(f"timing {label:7s}: {text}")
-        print(f"ratio fuzzed/clean samples_per_s: {fuzzed['samples_per_s'] / clean['samples_per_s']:.2f}")
+            print(f"  p99 of each period, us: {' '.join(f'{v:.0f}' for v in figures['period_p99_us'])}")
+        for name in ("samples_per_s", "latency_p50_us", "latency_p99_us", "worst_period_p99_us"):
+            print(f"ratio fuzzed/clean {name}: {fuzzed[name] / clean[name]:.2f}")
         print(
             f"fuzzer process CPU: {fuzzer_cpu_s:.1f} s over {counts['seconds'] + LINGER_S:.1f} s "
             f"({100 * fuzzer_cpu_s / (counts['seconds'] + LINGER_S):.0f} % of one core, of the box's 2)"
