@@ -44,9 +44,14 @@ and 35 us of CPU per round trip in each process; a callback on the network threa
 frame; the FIFO hands frames over in Rust and the receiving thread waits without the GIL. So each
 concrete inbox key is one ``FifoChannel``; timed waits and ``close()`` end a blocked ``recv()`` with a wake
 token put to the session's own subscribers only (:class:`_Waker`). Wildcard key-expressions (the
-monitor's) keep the callback, which copies each frame out at once: a queued Zenoh sample pins ~8 KiB of
-receive buffer, so a lagging monitor on a FIFO grew by ~1 GiB in a 30 s soak. An inbox over several
-key-expressions polls them (nodes keep their hot paths on single-key inboxes).
+monitor's) get a ``FifoChannel`` too, a smaller one (a queued Zenoh sample pins ~8 KiB of receive buffer:
+a lagging monitor on a 16,384-deep FIFO per key grew by ~1 GiB in a 30 s soak). They had a callback
+before, copying each frame into a Python queue, but a callback needs the GIL on Zenoh's network thread
+for every frame, and under a flood the monitor's receiving fell behind its BLOCK publishers
+(``benchmarks/fuzz_load.py``, 10 s at 10,000 frames/s, ~7,000/s of them to the monitor: 19, 22, 35 and
+37 lockstep timeouts of the loop with the callback, 8, 8, 8, 8, 11 and 22 with the FIFO; 0 in one run
+without a monitor). An inbox over several key-expressions, or over a wildcard, polls them with a short
+nap (nodes keep their hot paths on single concrete-key inboxes).
 """
 
 from __future__ import annotations
@@ -55,10 +60,9 @@ import contextlib
 import heapq
 import math
 import os
-import queue
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
@@ -98,8 +102,11 @@ threads (interleaved runs, load average ~9 on 2 CPUs): fewer threads hand a fram
 # Frames queued per concrete key before Zenoh's network thread waits (BLOCK): 8 s at 2 kHz, <= ~130 MiB
 # of pinned receive buffers for a consumer that stopped reading.
 _FIFO_CAPACITY = 1 << 14
-_MULTI_NAP_S = 0.0005  # nap between polls of a multi-key inbox
-_CLOSED = object()  # sentinel put into a callback queue to wake its readers on close
+# Per wildcard key-expression (the monitor's record/**, health/*): ~2 s of the fuzz benchmark's flood,
+# ~8 s of record batches, <= ~32 MiB pinned.
+_WILDCARD_FIFO_CAPACITY = 1 << 12
+_MULTI_NAP_S = 0.0005  # first nap between polls of a multi-key inbox ...
+_MULTI_NAP_MAX_S = 0.004  # ... doubling while nothing comes (an idle observer wakes 250, not 2000 times/s)
 
 
 class _ZenohPublisher:
@@ -190,16 +197,12 @@ class _Waker:
 class _ZenohInbox:
     """One FIFO over several key-expressions.
 
-    A concrete key (the control path: feedback, command, set-point) gets a Zenoh ``FifoChannel``:
-    receiving blocks inside Zenoh without the GIL, so the network thread never takes the GIL to hand a
-    frame over (``benchmarks/bench_pingpong.py``: 2.5x lower round trip and CPU than a callback). With one
-    such key a wait blocks in ``recv()``; a timeout or a close ends it with the bus's wake token
-    (:class:`_Waker`). A queued Zenoh sample pins its receive buffer (~8 KiB each, measured), so a
-    key-expression with wildcards (the monitor's ``hil/{rig}/**``, observers) takes the callback path
-    instead: the frame is copied out on Zenoh's network thread into an unbounded ``queue.SimpleQueue``, so
-    a consumer that falls behind costs ~200 bytes a frame and never pushes back on the loop (a lagging
-    monitor on a FIFO grew by ~1 GiB in a 30 s soak). An inbox mixing several waits by napping
-    ``_MULTI_NAP_S`` between polls (keep hot paths on single-key inboxes).
+    Every key-expression gets a Zenoh ``FifoChannel``: frames are handed over in Rust and the network
+    thread never takes the GIL (``benchmarks/bench_pingpong.py``: 2.5x lower round trip and CPU than a
+    callback; module docstring for the wildcard case). With one concrete key a wait blocks in ``recv()``;
+    a timeout or a close ends it with the bus's wake token (:class:`_Waker`). An inbox over several keys,
+    or over a wildcard (no concrete key to put a wake token on), polls them round robin with naps of
+    ``_MULTI_NAP_S`` growing to ``_MULTI_NAP_MAX_S`` (keep hot paths on single-key inboxes).
     """
 
     def __init__(self, session: zenoh.Session, keys: Sequence[str], waker: _Waker, token: bytes) -> None:
@@ -207,24 +210,17 @@ class _ZenohInbox:
         self._waker = waker
         self._token = token
         self._subscribers: list[zenoh.Subscriber[Any]] = []
-        self._polls: list[tuple[zenoh.Subscriber[Any], str]] = []
-        self._queue: queue.SimpleQueue[object] | None = None
+        # (subscriber, its key; None for a wildcard: each sample names its own key)
+        self._polls: list[tuple[zenoh.Subscriber[Any], str | None]] = []
         for key in keys:
-            if "*" in key:
-                if self._queue is None:
-                    self._queue = queue.SimpleQueue()
-                put = self._queue.put
-
-                def on_sample(sample: zenoh.Sample, put: Callable[[object], None] = put) -> None:
-                    put(Message(str(sample.key_expr), sample.payload.to_bytes()))
-
-                handler: Any = zenoh.handlers.Callback(on_sample, indirect=False)
-                self._subscribers.append(session.declare_subscriber(key, handler))
-            else:
-                subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(_FIFO_CAPACITY))
-                self._subscribers.append(subscriber)
-                self._polls.append((subscriber, key))  # a concrete key names every sample it receives
-        self._wake_key = self._polls[0][1] if self._polls else ""
+            wildcard = "*" in key
+            capacity = _WILDCARD_FIFO_CAPACITY if wildcard else _FIFO_CAPACITY
+            subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+            self._subscribers.append(subscriber)
+            self._polls.append((subscriber, None if wildcard else key))
+        concrete = [key for _subscriber, key in self._polls if key is not None]
+        self._wake_key = concrete[0] if concrete else ""
+        self._blocking = len(self._polls) == 1 and bool(concrete)
         self._armed_at = math.inf  # deadline this inbox has with the waker (at most one)
         self._waiting = False  # blocked in FifoChannel.recv (or about to be)
         self._wake_lock = threading.Lock()
@@ -245,32 +241,26 @@ class _ZenohInbox:
                 return
         self._waker.wake_now(self._wake_key)
 
-    def _message(self, sample: zenoh.Sample, key: str) -> Message | None:
+    def _message(self, sample: zenoh.Sample, key: str | None) -> Message | None:
         payload = sample.payload.to_bytes()
         if payload == self._token:
             return None
-        return Message(key, payload)
+        return Message(str(sample.key_expr) if key is None else key, payload)
 
     def _poll(self) -> Message | None:
         """One message already queued on any key-expression (round robin), without blocking."""
         polls = self._polls
         n = len(polls)
-        for i in range(n):
-            subscriber, key = polls[(self._next + i) % n]
-            while (sample := subscriber.try_recv()) is not None:
-                message = self._message(sample, key)
-                if message is not None:
-                    self._next = (self._next + i + 1) % n
-                    return message
-        if self._queue is not None:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return None
-            if item is _CLOSED:
-                self._queue.put(_CLOSED)  # wake the next reader too
-                return None
-            return item  # type: ignore[return-value]
+        try:
+            for i in range(n):
+                subscriber, key = polls[(self._next + i) % n]
+                while (sample := subscriber.try_recv()) is not None:
+                    message = self._message(sample, key)
+                    if message is not None:
+                        self._next = (self._next + i + 1) % n
+                        return message
+        except zenoh.ZError:
+            return None  # closed meanwhile in another thread (subscriber undeclared)
         return None
 
     def recv(self, timeout_s: float | None) -> Message | None:
@@ -281,17 +271,17 @@ class _ZenohInbox:
         if message is not None or (timeout_s is not None and timeout_s <= 0):
             return message
         deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
-        if not self._polls:
-            return self._recv_queue(timeout_s)
-        if len(self._polls) > 1 or self._queue is not None:
+        if not self._blocking:
+            nap_s = _MULTI_NAP_S
             while not self._closed:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
-                time.sleep(min(remaining, _MULTI_NAP_S))
+                time.sleep(min(remaining, nap_s))
                 message = self._poll()
                 if message is not None:
                     return message
+                nap_s = min(2 * nap_s, _MULTI_NAP_MAX_S)
             return None
         subscriber, key = self._polls[0]
         lock = self._wake_lock
@@ -323,25 +313,12 @@ class _ZenohInbox:
             self._armed_at = math.inf  # a wake token: ours fired (or a close); re-arm if still waiting
         return None
 
-    def _recv_queue(self, timeout_s: float | None) -> Message | None:
-        assert self._queue is not None
-        try:
-            item = self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
-        if item is _CLOSED:
-            self._queue.put(_CLOSED)
-            return None
-        return item  # type: ignore[return-value]
-
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
-        if self._polls:
+        if self._blocking:
             self._waker.wake_now(self._wake_key)  # ends a recv() blocked in another thread
-        if self._queue is not None:
-            self._queue.put(_CLOSED)
         for subscriber in self._subscribers:
             # RuntimeError: a recv() in another thread still holds it; the session close ends it.
             with contextlib.suppress(zenoh.ZError, RuntimeError):

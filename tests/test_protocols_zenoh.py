@@ -5,6 +5,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -175,6 +176,46 @@ def test_timed_waits_end_on_time_after_many_answered_in_time(endpoint: str) -> N
             assert timeout_s <= time.monotonic() - start < timeout_s + 0.5
         publisher.put(b"after")
         assert (message := inbox.recv(1.0)) is not None and message.payload == b"after"
+    finally:
+        bus.close()
+
+
+def test_wildcard_inbox_names_each_key_keeps_order_and_ends_timed_and_closed_waits(endpoint: str) -> None:
+    """The monitor's shape: wildcards (a FIFO each, polled) beside a concrete key, in one inbox."""
+    bus = ZenohBus.open(resolve_settings([endpoint], None, "peer", env={}))
+    try:
+        keys = bus.keys
+        inbox = bus.inbox([keys.all_records(), keys.all_health(), keys.knot(Axis.A)])
+        sources = [
+            bus.publisher(keys.record(keys.feedback(Axis.A)), StreamClass.MONITOR),
+            bus.publisher(keys.record(keys.command(Axis.B)), StreamClass.MONITOR),
+            bus.publisher(keys.health("emulator"), StreamClass.MONITOR),
+            bus.publisher(keys.knot(Axis.A), StreamClass.MONITOR),
+        ]
+        assert all(publisher.wait_matched(5.0) for publisher in sources)
+        for i in range(200):
+            sources[i % 4].put(i.to_bytes(2, "little"))
+        got: dict[str, list[int]] = {}
+        while sum(map(len, got.values())) < 200 and (message := inbox.recv(5.0)) is not None:
+            got.setdefault(message.key, []).append(int.from_bytes(message.payload, "little"))
+        assert {key: got.get(key) for key in (p.key for p in sources)} == {
+            p.key: list(range(j, 200, 4)) for j, p in enumerate(sources)
+        }
+        start = time.monotonic()
+        assert inbox.recv(0.05) is None
+        assert 0.05 <= time.monotonic() - start < 0.5
+
+        ended = threading.Event()
+
+        def wait_forever() -> None:
+            inbox.recv(None)
+            ended.set()
+
+        waiter = threading.Thread(target=wait_forever, daemon=True)
+        waiter.start()
+        time.sleep(0.05)
+        inbox.close()
+        assert ended.wait(1.0)
     finally:
         bus.close()
 
