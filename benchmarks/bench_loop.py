@@ -58,7 +58,8 @@ def _service_of(pid: int) -> str | None:
     return None
 
 
-def _cpu_s(pid: int) -> float | None:
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) process ``pid`` used so far; ``None`` once it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
@@ -109,10 +110,10 @@ def run_up(
                     if pid not in pids.values() and (name := _service_of(pid)) is not None:
                         pids[name] = pid
                 emulator = pids.get("emulator")
-                if emulator is not None and _cpu_s(emulator) is not None:
+                if emulator is not None and process_cpu_s(emulator) is not None:
                     now = time.monotonic()
                     for name, pid in pids.items():
-                        cpu = _cpu_s(pid)
+                        cpu = process_cpu_s(pid)
                         if cpu is not None:
                             first.setdefault(name, (now, cpu))
                             last[name] = (now, cpu)

@@ -52,6 +52,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from bench_loop import process_cpu_s  # noqa: E402
+
 from protocols.bus import stream_class_of  # noqa: E402
 from protocols.frames import (  # noqa: E402
     MAX_FRAME_BYTES,
@@ -433,8 +435,13 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
         clean = _window(observer, clean_s)
         base = {name: observer.wait_health(name, lambda h: True, 30, "baseline") for name in SERVICES}
         children_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        pids = {name: proc.pid for name, proc in run.group.processes.items()}
+        cpu_before = {name: process_cpu_s(pid) for name, pid in pids.items()}
         fuzzer = run_publisher(run.endpoint, seconds, rate, seed, counts_file)
+        window_start = time.monotonic()
         fuzzed = _window(observer, max(1.0, seconds - 1.0))
+        window_s = time.monotonic() - window_start
+        cpu_fuzzed = {name: process_cpu_s(pid) for name, pid in pids.items()}
         if fuzzer.wait(timeout=seconds + 120) != 0:
             raise SystemExit("the fuzzer failed")
         # The fuzzer is the only child reaped in between: its own CPU, taken from the loop's two cores.
@@ -443,7 +450,11 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
             children_before.ru_utime + children_before.ru_stime
         )
         counts = json.loads(counts_file.read_text())
+        cpu_before_after = {name: process_cpu_s(pid) for name, pid in pids.items()}
+        after_start = time.monotonic()
         after = _window(observer, clean_s)
+        after_s = time.monotonic() - after_start
+        cpu_after = {name: process_cpu_s(pid) for name, pid in pids.items()}
         keys = RigKeys(run.config.rig)
         want = expected_rejections(counts, keys)
         print(
@@ -478,11 +489,22 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
             f"fuzzer process CPU: {fuzzer_cpu_s:.1f} s over {counts['seconds'] + LINGER_S:.1f} s "
             f"({100 * fuzzer_cpu_s / (counts['seconds'] + LINGER_S):.0f} % of one core, of the box's 2)"
         )
+        print("CPU of each process in % of one core, fuzzed window vs the clean window after it:")
+        for name in pids:
+            fuzzed_pct = _cpu_percent(cpu_before[name], cpu_fuzzed[name], window_s)
+            after_pct = _cpu_percent(cpu_before_after[name], cpu_after[name], after_s)
+            print(f"  {name:12s} {fuzzed_pct:6.1f} {after_pct:6.1f}")
         alive = [
             n for n in ("emulator", "controller", "trajectory", "disturbance", "monitor") if run.alive(n)
         ]
         print(f"alive after the fuzz: {alive}")
     return 0
+
+
+def _cpu_percent(start_s: float | None, end_s: float | None, wall_s: float) -> float:
+    if start_s is None or end_s is None or wall_s <= 0:
+        return math.nan
+    return 100.0 * (end_s - start_s) / wall_s
 
 
 def _settle(observer: Any, service: str, spec: str, base: Any, want: int, timeout_s: float = 30.0) -> int:
