@@ -30,6 +30,11 @@ Two sub-commands:
     health period (median over the window, and the worst period's p99)::
 
         .venv/bin/python benchmarks/fuzz_load.py run --seconds 10 --rate 10000
+
+    ``--realtime-ts 0.001 --rt-priority 10`` runs the loop in real time with the services SCHED_FIFO, as
+    ``rc-hil up --rt-priority`` deploys it (router and fuzzer at normal priority), and adds the late +
+    missing commands and the wake-up jitter to the figures. On two cores the fuzzer then gets only what
+    the loop leaves: check the rate it reached (first line of the output).
 """
 
 from __future__ import annotations
@@ -414,8 +419,16 @@ def _window(observer: Any, seconds: float) -> dict[str, Any]:
         return [f[name] for f in periods if name in f]
 
     p99s = recent("latency_recent_p99_us")
+    jitter = recent("jitter_recent_p99_us")
+    samples = last.counters["samples"] - first.counters["samples"]
+    late_missing = sum(
+        last.counters[name] - first.counters[name] for name in ("late_inputs", "missing_inputs")
+    )
     return {
-        "samples_per_s": (last.counters["samples"] - first.counters["samples"]) / dt_s,
+        "samples_per_s": samples / dt_s,
+        # Real time: commands (of drive A or B) late or missing, in % of samples (as run_all reports it).
+        "late_missing_percent": 100.0 * late_missing / samples if samples else math.nan,
+        "jitter_p99_us": float(np.median(jitter)) if jitter else math.nan,
         "latency_p50_us": float(np.median(recent("latency_recent_p50_us"))) if p99s else math.nan,
         "latency_p99_us": float(np.median(p99s)) if p99s else math.nan,
         "worst_period_p99_us": max(p99s, default=math.nan),
@@ -423,14 +436,37 @@ def _window(observer: Any, seconds: float) -> dict[str, Any]:
     }
 
 
-def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: Path) -> int:
+def benchmark(
+    seconds: float,
+    rate: float,
+    seed: int,
+    clean_s: float,
+    out_dir: Path,
+    realtime_ts_s: float | None = None,
+    rt_priority: int = 0,
+) -> int:
     from faults_harness import RunHarness
 
+    from services.launcher.run_config import TimingMode
+    from services.launcher.up import REALTIME_OFFSETS, make_realtime
+
     counts_file = out_dir / "fuzz_counts.json"
-    with RunHarness(out_dir / "run", lockstep_timeout_s=0.02) as run:
+    if realtime_ts_s is None:
+        harness = RunHarness(out_dir / "run", lockstep_timeout_s=0.02)
+    else:
+        harness = RunHarness(out_dir / "run", mode=TimingMode.REALTIME, ts_s=realtime_ts_s)
+    with harness as run:
         run.start_router()
         observer = run.observer((KeyKind.HEALTH,))
         run.start_loop(observer, services=("monitor", "disturbance", "controller", "trajectory"))
+        if rt_priority:
+            # As rc-hil up --rt-priority runs them; the router and the fuzzer stay at normal priority.
+            for name, offset in REALTIME_OFFSETS.items():
+                if not make_realtime(run.group.processes[name].pid, min(rt_priority + offset, 99)):
+                    raise SystemExit(f"--rt-priority {rt_priority}: not permitted for {name}")
+        mode = "lockstep" if realtime_ts_s is None else f"real time, Ts = {realtime_ts_s * 1e6:.0f} us"
+        priority = f"SCHED_FIFO {rt_priority}" if rt_priority else "normal"
+        print(f"loop: {mode}, services at {priority} priority")
         observer.wait_health("emulator", lambda h: h.counters["samples"] > 1000, 120, "a running loop")
         clean = _window(observer, clean_s)
         base = {name: observer.wait_health(name, lambda h: True, 30, "baseline") for name in SERVICES}
@@ -483,7 +519,10 @@ def benchmark(seconds: float, rate: float, seed: int, clean_s: float, out_dir: P
             text = ", ".join(f"{k} {v:.1f}" for k, v in figures.items() if k != "period_p99_us")
             print(f"timing {label:7s}: {text}")
             print(f"  p99 of each period, us: {' '.join(f'{v:.0f}' for v in figures['period_p99_us'])}")
-        for name in ("samples_per_s", "latency_p50_us", "latency_p99_us", "worst_period_p99_us"):
+        ratios = ["samples_per_s", "latency_p50_us", "latency_p99_us", "worst_period_p99_us"]
+        if realtime_ts_s is not None:
+            ratios += ["jitter_p99_us"]
+        for name in ratios:
             print(f"ratio fuzzed/clean {name}: {fuzzed[name] / clean[name]:.2f}")
         print(
             f"fuzzer process CPU: {fuzzer_cpu_s:.1f} s over {counts['seconds'] + LINGER_S:.1f} s "
@@ -538,6 +577,15 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--rate", type=float, default=10_000.0)
     bench.add_argument("--seed", type=int, default=1)
     bench.add_argument("--clean-seconds", type=float, default=5.0)
+    bench.add_argument(
+        "--realtime-ts",
+        type=float,
+        default=None,
+        help="run the loop in real time at this Ts (s), not lockstep",
+    )
+    bench.add_argument(
+        "--rt-priority", type=int, default=0, help="the services SCHED_FIFO at this priority, as rc-hil up"
+    )
     bench.add_argument("--out", type=Path, default=Path("runs") / time.strftime("fuzz-%Y%m%d-%H%M%S"))
     args = parser.parse_args(argv)
     if args.command == "publish":
@@ -548,7 +596,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             args = bench.parse_args([])
         args.out.mkdir(parents=True, exist_ok=True)
-        return benchmark(args.seconds, args.rate, args.seed, args.clean_seconds, args.out)
+        return benchmark(
+            args.seconds,
+            args.rate,
+            args.seed,
+            args.clean_seconds,
+            args.out,
+            realtime_ts_s=args.realtime_ts,
+            rt_priority=args.rt_priority,
+        )
     return 2
 
 
