@@ -14,7 +14,8 @@ wall-clock figures move with the load):
 2. lockstep over Zenoh: the emulator's samples/s (``rc-hil up --mode lockstep``, with and without
    ``--rt-priority``);
 3. lockstep in-process (``--transport inproc``): samples/s of the same step objects in one process;
-4. the monitor's CPU in % of one core during run 1 (``/proc/<pid>/stat``);
+4. the monitor's CPU in % of one core during run 1 (``/proc/<pid>/stat``), and on the same 2 kHz stream
+   with the monitor alone on the box (``bench_monitor.py``'s ``zenoh`` measurement);
 5. core numerics: ``generate`` against scipy's ``BSpline`` (ratio), streaming µs per sample; the frame
    codec (``DriveFeedback`` decode + ``DriveCommand`` encode, the per-sample wire work of a node).
 
@@ -44,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_loop  # noqa: E402
+import bench_monitor  # noqa: E402
 import bench_pingpong  # noqa: E402
 from bench_bspline import best_of_interleaved, streaming_cost_us  # noqa: E402
 
@@ -114,7 +116,7 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
             load_avg_1m=load,
         ),
         _row(
-            "monitor CPU during the 2 kHz run",
+            "monitor CPU inside the 2 kHz loop run (both cores shared with the loop)",
             "< 25 % of one core",
             f"{_fmt(run['cpu_percent'].get('monitor'), 1, ' %')} (all: "
             + ", ".join(f"{k} {v:.0f}" for k, v in sorted(run["cpu_percent"].items()))
@@ -175,6 +177,22 @@ def lockstep_zenoh_row(cycles: int) -> dict[str, Any]:
         load_avg_1m=run["load_avg_1m"],
         run=run,
         without_rt_priority=plain,
+    )
+
+
+def monitor_alone_row(seconds: float) -> dict[str, Any]:
+    """Figure 4 as the issue words it: the whole 2 kHz stream, the monitor the only consumer of CPU."""
+    period_ns = 500_000
+    stream = bench_monitor.synthetic_stream(round(seconds * 1e9 / period_ns), period_ns)
+    with tempfile.TemporaryDirectory(prefix="run_all_monitor_") as tmp:
+        result = bench_monitor.bench_zenoh(stream, period_ns, Path(tmp))
+    return _row(
+        "monitor CPU, the whole 2 kHz stream over Zenoh, monitor alone (bench_monitor.py zenoh)",
+        "< 25 % of one core",
+        f"{result['cpu_percent']:.1f} % ({result['frames_received']:,} of {result['frames_sent']:,} frames, "
+        f"{result['gaps']} gaps)",
+        result["cpu_percent"] < 25.0 and result["gaps"] == 0,
+        load_avg_1m=os.getloadavg()[0],
     )
 
 
@@ -300,6 +318,7 @@ def main() -> int:
     ]
     rows += realtime_rows(duration, search, floor)
     rows.append(lockstep_zenoh_row(1 if args.quick else 3))
+    rows.append(monitor_alone_row(5.0 if args.quick else 10.0))
     rows.append(lockstep_inproc_row(20_000 if args.quick else 100_000))
     rows += numerics_rows(3 if args.quick else 7)
     print_table(rows)
