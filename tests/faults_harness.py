@@ -42,6 +42,7 @@ from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup, ServiceProcess
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
+from services.monitor.rerun_sink import readable_rrd
 from services.rc_trajectory.streamer import default_via_points
 
 T = TypeVar("T")
@@ -438,12 +439,13 @@ def _with_option(argv: list[str], option: str, value: str) -> list[str]:
 def rrd_rows(path: Path) -> Counter[str]:
     """Rows per (non-static) entity of an ``.rrd`` file, read with ``rr.chunk.RrdReader``.
 
-    A file whose writer was killed has no footer; the reader warns about that, which is expected here.
+    A file whose writer was killed has no footer (the reader warns about that, which is expected here)
+    and may end in a torn message, which is left out (:func:`~services.monitor.rerun_sink.readable_rrd`).
     """
     rows: Counter[str] = Counter()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), readable_rrd(path) as readable:
         warnings.filterwarnings("ignore", message=".*footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
+        for chunk in rr.chunk.RrdReader(readable).stream():
             if not chunk.is_static:
                 rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
     return rows

@@ -36,7 +36,9 @@ from services.monitor.rerun_sink import (
     existing_recording_id,
     next_recording_path,
     port_is_free,
+    readable_rrd,
     recording_paths,
+    rrd_complete_length,
 )
 
 KEYS = RigKeys("bench")
@@ -77,10 +79,10 @@ def read_rows(path: Path) -> tuple[Counter[str], set[str]]:
     """Non-static rows per entity path and the timelines seen, from an .rrd with or without footer."""
     rows: Counter[str] = Counter()
     timelines: set[str] = set()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), readable_rrd(path) as readable:
         # A file whose writer was killed has no footer; Rerun warns that it falls back to a scan.
         warnings.filterwarnings("ignore", message=".*no footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
+        for chunk in rr.chunk.RrdReader(readable).stream():
             if chunk.is_static:
                 continue
             rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
@@ -220,6 +222,40 @@ def test_rrd_is_on_disk_within_a_second_and_survives_sigkill(tmp_path: Path) -> 
         if child.is_alive():
             child.kill()
             child.join(timeout=10)
+
+
+def test_a_torn_last_message_loses_only_that_message(tmp_path: Path) -> None:
+    """A monitor killed while appending leaves a partial message; Rerun's reader refuses such a file
+    whole, so it is read up to its last complete message, and the restarted monitor still finds the id."""
+    path = tmp_path / "recording.rrd"
+    sink = RerunSink(path, recording_id="torn-run", period_ns=TS_NS)
+    core = MonitorCore(MonitorConfig(block_rows=200))
+    sent: list[ColumnBlock] = []
+    for k in range(2000):
+        for key, frame in frames_of_sample(k):
+            blocks = core.step(key, frame.encode(), k * TS_NS)
+            sent.extend(blocks)
+            sink.write(blocks)
+    sink.flush(blocking=True)
+    complete = path.read_bytes()  # no footer yet: the sink is still open, as when a monitor is killed
+    sink.close()
+    whole, _ = read_rows(path)
+    assert whole == expected_rows(sent)
+    assert rrd_complete_length(path) < path.stat().st_size  # the closed file ends with its footer
+
+    torn = tmp_path / "torn" / "recording.rrd"
+    torn.parent.mkdir()
+    cut = len(complete) - 100  # inside the last message
+    torn.write_bytes(complete[:cut])
+    with warnings.catch_warnings(), pytest.raises(Exception, match=r"(?i)decode|read"):
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        list(rr.chunk.RrdReader(torn).stream())  # why the reader needs the complete prefix
+    length = rrd_complete_length(torn)
+    assert 0 < length < cut
+    rows, _ = read_rows(torn)
+    assert 0 < sum(rows.values()) <= sum(whole.values())
+    assert torn.stat().st_size == cut  # reading changed nothing
+    assert existing_recording_id(torn.parent) == "torn-run"
 
 
 def test_recording_paths_order_and_restart_naming(tmp_path: Path) -> None:
