@@ -12,7 +12,9 @@ application and recording id, so a viewer opening all files sees one recording.
 from __future__ import annotations
 
 import contextlib
+import os
 import re
+import shutil
 import socket
 import struct
 import subprocess
@@ -112,11 +114,8 @@ def readable_rrd(path: Path) -> Iterator[Path]:
         return
     with tempfile.TemporaryDirectory(prefix="rc_hil_rrd_") as tmp:
         copy = Path(tmp) / path.name
-        with path.open("rb") as source, copy.open("wb") as target:
-            remaining = length
-            while remaining > 0 and (block := source.read(min(remaining, 1 << 20))):
-                target.write(block)
-                remaining -= len(block)
+        shutil.copyfile(path, copy)
+        os.truncate(copy, length)
         yield copy
 
 
