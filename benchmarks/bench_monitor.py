@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -34,6 +33,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_loop import process_cpu_s
 
 from protocols import (
     Axis,
@@ -55,7 +56,6 @@ from services.monitor.rerun_sink import RerunSink, default_blueprint
 
 KEYS = RigKeys("bench")
 SERVICES = ("emulator", "controller", "disturbance", "trajectory", "router", "launcher")
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 _SETTLE_S = 0.5
 
 
@@ -173,11 +173,6 @@ def _peak_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
-
-
 def drain_only(endpoint: str) -> int:
     """Child of ``zenoh-floor``: the protocols inbox on the monitored keys, taking messages, nothing else."""
     bus = ZenohBus.open(resolve_settings([endpoint]), "bench")
@@ -227,12 +222,15 @@ def _publish_to(
         def handle(key: str, payload: bytes) -> None:
             publishers[key].put(payload)
 
-        cpu0 = _cpu_s(child.pid)
+        cpu0 = process_cpu_s(child.pid)
         wall = paced(stream, period_ns, handle)
         for publisher in publishers.values():
             getattr(publisher, "flush", lambda: None)()
         time.sleep(_SETTLE_S)  # the last frames reach the monitor before the CPU reading
-        cpu = _cpu_s(child.pid) - cpu0
+        cpu1 = process_cpu_s(child.pid)
+        if cpu0 is None or cpu1 is None:
+            raise RuntimeError(f"the monitor (pid {child.pid}) exited during the measurement")
+        cpu = cpu1 - cpu0
         peak_rss_mb = _peak_rss_mb(child.pid)
         child.send_signal(signal.SIGTERM)
         child.wait(timeout=30)

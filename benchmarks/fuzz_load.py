@@ -418,6 +418,7 @@ def _window(observer: Any, seconds: float) -> dict[str, Any]:
     def recent(name: str) -> list[float]:
         return [f[name] for f in periods if name in f]
 
+    p50s = recent("latency_recent_p50_us")
     p99s = recent("latency_recent_p99_us")
     jitter = recent("jitter_recent_p99_us")
     samples = last.counters["samples"] - first.counters["samples"]
@@ -429,7 +430,7 @@ def _window(observer: Any, seconds: float) -> dict[str, Any]:
         # Real time: commands (of drive A or B) late or missing, in % of samples (as run_all reports it).
         "late_missing_percent": 100.0 * late_missing / samples if samples else math.nan,
         "jitter_p99_us": float(np.median(jitter)) if jitter else math.nan,
-        "latency_p50_us": float(np.median(recent("latency_recent_p50_us"))) if p99s else math.nan,
+        "latency_p50_us": float(np.median(p50s)) if p50s else math.nan,
         "latency_p99_us": float(np.median(p99s)) if p99s else math.nan,
         "worst_period_p99_us": max(p99s, default=math.nan),
         "period_p99_us": p99s,
