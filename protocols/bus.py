@@ -27,7 +27,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from types import TracebackType
@@ -116,6 +116,12 @@ class Publisher(Protocol):
     def wait_matched(self, timeout_s: float) -> bool: ...
 
 
+def _encoded_batches(frames: Sequence[bytes]) -> Iterator[bytes]:
+    """``frames`` as encoded :class:`~protocols.frames.FrameBatch` frames of at most ``MAX_BATCH_FRAMES``."""
+    for start in range(0, len(frames), MAX_BATCH_FRAMES):
+        yield FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode()
+
+
 class RecordingPublisher:
     """A control-stream publisher that also sends what it published, batched, on the key's record key.
 
@@ -179,8 +185,8 @@ class RecordingPublisher:
             self.put(payloads[0])
             return
         frames = [bytes(p) for p in payloads]
-        for start in range(0, len(frames), MAX_BATCH_FRAMES):
-            self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        for batch in _encoded_batches(frames):
+            self._control.put(batch)
         self._hold(frames)
 
     def _hold(self, frames: Sequence[bytes]) -> None:
@@ -207,8 +213,8 @@ class RecordingPublisher:
 
     def _send_locked(self) -> None:
         frames, self._pending = self._pending, []
-        for start in range(0, len(frames), MAX_BATCH_FRAMES):
-            self._record.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        for batch in _encoded_batches(frames):
+            self._record.put(batch)
             self.batches += 1
 
     def wait_matched(self, timeout_s: float) -> bool:
