@@ -15,7 +15,7 @@ from pathlib import Path
 import zenoh
 
 from protocols.node import StopFlag, signals_set_stop
-from protocols.session import validate_endpoint
+from protocols.session import limit_malloc_arenas, validate_endpoint
 
 __all__ = [
     "DEFAULT_ROUTER_LISTEN",
@@ -98,6 +98,7 @@ def listen_endpoints(config: zenoh.Config) -> list[str]:
 
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """Open the router session (the caller closes it); fails if an endpoint cannot be bound."""
+    limit_malloc_arenas()
     return zenoh.open(router_config(settings))
 
 
@@ -127,6 +128,7 @@ def main(settings: RouterSettings) -> int:
     stop = StopFlag()
     config = router_config(settings)
     with signals_set_stop(stop):
+        limit_malloc_arenas()
         session = zenoh.open(config)
         try:
             print(f"rc-hil router ready: {' '.join(listen_endpoints(config))}", flush=True)

@@ -24,6 +24,7 @@ other). In docker compose, where peers must reach each other across containers, 
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import re
@@ -41,8 +42,10 @@ __all__ = [
     "ENV_CONNECT",
     "ENV_LISTEN",
     "ENV_MODE",
+    "MALLOC_ARENAS",
     "SessionSettings",
     "ZenohMode",
+    "limit_malloc_arenas",
     "resolve_settings",
     "validate_endpoint",
     "zenoh_config",
@@ -53,6 +56,12 @@ DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
 ENV_CONNECT = "RC_HIL_CONNECT"
 ENV_LISTEN = "RC_HIL_LISTEN"
 ENV_MODE = "RC_HIL_ZENOH_MODE"
+
+MALLOC_ARENAS = 2
+"""glibc malloc arenas a process with a Zenoh session may use (``limit_malloc_arenas``)."""
+_M_ARENA_MAX = -8  # mallopt parameter number in glibc's malloc.h
+_MALLOC_ARENA_ENV = "MALLOC_ARENA_MAX"
+_arenas_limited = False
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
 _HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
@@ -177,3 +186,24 @@ def zenoh_config(settings: SessionSettings) -> zenoh.Config:
         for path, value in client_config_entries(settings.credentials):
             config.insert_json5(path, value)
     return config
+
+
+def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas before a session starts Zenoh's threads; True if the cap is in force.
+
+    glibc gives each thread that meets a locked arena a new one (up to 8 per core), and memory freed
+    into an arena is rarely returned. With Zenoh's runtime threads allocating beside Python's, a node's
+    resident memory kept growing in steps over a real-time soak (``benchmarks/soak.py --duration 600``:
+    the emulator +25.6 MiB after warm-up, still at its peak at the end); with two arenas the same soak
+    gave +0.1 MiB (peak 108 -> 79 MiB; controller peak 144 -> 93 MiB). An explicit ``MALLOC_ARENA_MAX``
+    in the environment wins (glibc read it at start); other C libraries are left alone.
+    """
+    global _arenas_limited
+    if _arenas_limited or os.environ.get(_MALLOC_ARENA_ENV):
+        return True
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False  # not glibc
+    _arenas_limited = mallopt(_M_ARENA_MAX, arenas) == 1
+    return _arenas_limited

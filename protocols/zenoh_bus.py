@@ -71,7 +71,7 @@ import zenoh
 
 from protocols.bus import BusClosedError, Message, StreamClass
 from protocols.keys import DEFAULT_RIG, RigKeys, parse_key
-from protocols.session import SessionSettings, zenoh_config
+from protocols.session import SessionSettings, limit_malloc_arenas, zenoh_config
 
 __all__ = ["DEFAULT_QOS", "DEFAULT_RUNTIME", "RUNTIME_ENV", "QosSettings", "ZenohBus"]
 
@@ -375,6 +375,7 @@ class ZenohBus:
         """Open a session from :class:`protocols.session.SessionSettings` and wrap it."""
         keys = RigKeys(rig)  # validate before opening anything
         os.environ.setdefault(RUNTIME_ENV, DEFAULT_RUNTIME)  # read once, when the first session opens
+        limit_malloc_arenas()  # before Zenoh's threads exist: they would each take an arena
         return cls(zenoh.open(zenoh_config(settings)), keys.rig, qos)
 
     @property

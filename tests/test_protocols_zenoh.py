@@ -1,5 +1,6 @@
 """Real Zenoh on loopback: two-process pub/sub through an embedded router, liveliness, SIGTERM shutdown."""
 
+import os
 import signal
 import socket
 import subprocess
@@ -16,7 +17,7 @@ import zenoh
 from protocols import Axis, DriveFeedback, DriveState, HealthFrame, HealthStatus
 from protocols.bus import StreamClass
 from protocols.router import RouterSettings, open_router
-from protocols.session import resolve_settings
+from protocols.session import MALLOC_ARENAS, resolve_settings
 from protocols.zenoh_bus import ZenohBus
 
 pytestmark = pytest.mark.multiprocess
@@ -318,3 +319,65 @@ def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_p
     finally:
         status, err = finish(router, 5)
     assert status == 0, err
+
+
+ARENA_COUNTER = textwrap.dedent(
+    """
+    import ctypes, os, sys, tempfile, threading
+    from protocols.bus import StreamClass
+    from protocols.router import RouterSettings, open_router
+    from protocols.session import resolve_settings
+    from protocols.zenoh_bus import ZenohBus
+
+    def heaps() -> int:
+        libc = ctypes.CDLL(None)
+        libc.fopen.restype = ctypes.c_void_p
+        with tempfile.NamedTemporaryFile("r", suffix=".xml") as out:
+            handle = libc.fopen(out.name.encode(), b"w")
+            libc.malloc_info(0, ctypes.c_void_p(handle))
+            libc.fclose(ctypes.c_void_p(handle))
+            return out.read().count("<heap nr=")
+
+    router = open_router(RouterSettings((sys.argv[1],)))
+    with ZenohBus.open(resolve_settings([sys.argv[1]], None, "peer", env={})) as bus:
+        key = sys.argv[2]
+        inbox = bus.inbox([key])
+        publisher = bus.publisher(key, StreamClass.CONTROL)
+
+        def churn() -> None:  # Python threads allocating beside Zenoh's, as a node's do
+            for _ in range(2000):
+                publisher.put(os.urandom(256))
+                bytearray(4096)
+
+        threads = [threading.Thread(target=churn) for _ in range(6)]
+        for thread in threads:
+            thread.start()
+        for _ in range(12000):
+            if inbox.recv(1.0) is None:
+                break
+        for thread in threads:
+            thread.join()
+        print(heaps())
+    router.close()
+    """
+)
+
+
+@pytest.mark.parametrize("env_limit", [None, "3"])
+def test_a_process_with_a_session_keeps_to_the_malloc_arena_limit(env_limit: str | None) -> None:
+    # Unlimited, glibc gave this process 15-16 arenas and nodes' memory grew in steps over a 10-min soak.
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    if env_limit is not None:
+        env["MALLOC_ARENA_MAX"] = env_limit
+    key = "hil/bench/drive/A/feedback"
+    proc = subprocess.run(
+        [sys.executable, "-c", ARENA_COUNTER, free_endpoint(), key],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    arenas = int(proc.stdout.split()[-1])
+    assert 1 <= arenas <= (int(env_limit) if env_limit else MALLOC_ARENAS)
