@@ -9,8 +9,9 @@ wall-clock figures move with the load):
 1. real time, Ts = 500 µs, the full loop over Zenoh (``rc-hil up --rt-priority 10``: router + five
    processes, the control path SCHED_FIFO) for ``--duration`` s, and a shorter run without it: late +
    missing commands in % of samples, feedback->command latency p50/p99, the emulator's wake-up jitter
-   p99, monitor gaps summed over every key; then the smallest Ts of 400, 300, 250 µs that still holds
-   <= 0.1 % misses (300 µs runs with T = 0.24 s, since T / Ts must be whole);
+   p99, monitor gaps summed over every key; then the smallest Ts that holds <= 0.1 % misses: down
+   through 400, 300, 250 µs while 500 µs holds, otherwise up through 1, 2, 5 ms, so the table names the
+   rate the box does hold (300 µs runs with T = 0.24 s, since T / Ts must be whole);
 2. lockstep over Zenoh: the emulator's samples/s (``rc-hil up --mode lockstep``, with and without
    ``--rt-priority``);
 3. lockstep in-process (``--transport inproc``): samples/s of the same step objects in one process;
@@ -55,6 +56,7 @@ from services.rc_trajectory.bspline import generate, periodic_control_points  # 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "latest.json"
 MISS_LIMIT_PERCENT = 0.1
 SMALLER_TS_S = (0.0004, 0.0003, 0.00025)
+LARGER_TS_S = (0.001, 0.002, 0.005)  # searched when 500 us misses; each divides T = 0.25 s
 KNOT_SPAN_FOR_TS = {0.0003: 0.24}  # T / Ts must be a whole number of samples (eq. 1)
 RT_PRIORITY = 10
 RT = ("--rt-priority", str(RT_PRIORITY))  # rc-hil up option used for the headline figures
@@ -127,29 +129,33 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
     ]
     held = 0.0005 if rows[0]["pass"] else None
     tried = {}
-    for ts_s in SMALLER_TS_S:
-        smaller = bench_loop.run_up(
+    # Down from 500 us until a Ts misses; if 500 us already misses, up until one holds.
+    for ts_s in SMALLER_TS_S if held is not None else LARGER_TS_S:
+        other = bench_loop.run_up(
             "realtime", ts_s, duration_s=search_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=RT
         )
         tried[f"{ts_s * 1e6:.0f} us"] = {
-            "late_missed_percent": smaller["late_missed_percent"],
-            "jitter_p99_us": smaller["jitter_p99_us"],
-            "latency_p99_us": smaller["latency_p99_us"],
-            "load_avg_1m": smaller["load_avg_1m"],
+            "late_missed_percent": other["late_missed_percent"],
+            "jitter_p99_us": other["jitter_p99_us"],
+            "latency_p99_us": other["latency_p99_us"],
+            "load_avg_1m": other["load_avg_1m"],
         }
-        pct = smaller["late_missed_percent"]
-        if pct is None or pct > MISS_LIMIT_PERCENT:
+        pct = other["late_missed_percent"]
+        holds = pct is not None and pct <= MISS_LIMIT_PERCENT
+        if held is not None and not holds:
             break
-        held = ts_s
+        if holds:
+            held = ts_s
+            if ts_s > 0.0005:
+                break
     rows.append(
         _row(
             "smallest Ts holding <= 0.1 % misses",
             "aim 250 us",
-            "none"
-            if held is None
-            else f"{held * 1e6:.0f} us"
-            + " ("
-            + "; ".join(f"{k}: {_fmt(v['late_missed_percent'], 3, ' %')}" for k, v in tried.items())
+            ("none" if held is None else f"{held * 1e6:.0f} us")
+            + " (500 us: "
+            + _fmt(run["late_missed_percent"], 3, " %")
+            + "".join(f"; {k}: {_fmt(v['late_missed_percent'], 3, ' %')}" for k, v in tried.items())
             + ")",
             held is not None and held <= 0.00025,
             load_avg_1m=max([v["load_avg_1m"] for v in tried.values()] or [load]),
