@@ -34,7 +34,12 @@ Two sub-commands:
     ``--realtime-ts 0.001 --rt-priority 10`` runs the loop in real time with the services SCHED_FIFO, as
     ``rc-hil up --rt-priority`` deploys it (router and fuzzer at normal priority), and adds the late +
     missing commands and the wake-up jitter to the figures. On two cores the fuzzer then gets only what
-    the loop leaves: check the rate it reached (first line of the output).
+    the loop leaves: check the rate it reached (the ``fuzzer:`` line). ``--fuzzer-rt-priority P`` puts the
+    fuzzer at SCHED_FIFO P and the router at P + 1 (keep both below ``--rt-priority``).
+
+    Which key the trajectory reads drive A's feedback from (the record key, or the feedback key itself
+    when the lookahead is under 60 samples, e.g. at Ts = 2 ms) is asked from the service
+    (``--check-config``), and its expected counts follow it.
 """
 
 from __future__ import annotations
@@ -343,14 +348,24 @@ def frames_in(payload: bytes) -> int:
 
 
 # -- expectations: who must count what ---------------------------------------------------------------------
-def expected_rejections(counts: dict[str, Any], keys: RigKeys) -> dict[str, int]:
+def trajectory_feedback_key(keys: RigKeys, trajectory_input: str) -> str:
+    """The key the trajectory reads drive A's feedback from: its ``feedback_input`` is ``record`` (the
+    batched record key, with a lookahead of at least 60 samples) or ``direct`` (the feedback key)."""
+    if trajectory_input not in ("record", "direct"):
+        raise ValueError(f"trajectory_input: expected 'record' or 'direct', got {trajectory_input!r}")
+    feedback = keys.feedback(Axis.A)
+    return keys.record(feedback) if trajectory_input == "record" else feedback
+
+
+def expected_rejections(
+    counts: dict[str, Any], keys: RigKeys, trajectory_input: str = "record"
+) -> dict[str, int]:
     """``rejected_frames`` each service must report for the frames in ``counts``."""
     bad = counts["malformed"]
     return {
         "emulator": bad[keys.command(Axis.A)] + bad[keys.command(Axis.B)],
         "controller": bad[keys.feedback(Axis.A)] + bad[keys.setpoint(Axis.A)],
-        # With its default lookahead the trajectory reads drive A's feedback from the record key.
-        "trajectory": bad[keys.record(keys.feedback(Axis.A))],
+        "trajectory": bad[trajectory_feedback_key(keys, trajectory_input)],
         "disturbance": bad[keys.feedback(Axis.B)],
         # The monitor sees the record, knot, cycle and health keys (not the control keys themselves)
         # and refuses the stale replays there too (stale sequence numbers, per key).
@@ -365,7 +380,9 @@ def monitored(key: str) -> bool:
     return parsed.record or parsed.kind in (KeyKind.KNOT, KeyKind.CYCLE, KeyKind.HEALTH)
 
 
-def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str, int]]:
+def expected_stale(
+    counts: dict[str, Any], keys: RigKeys, trajectory_input: str = "record"
+) -> dict[str, tuple[str, int]]:
     """Per service, the counter that must grow by the stale replays it was sent, and by how much."""
     stale = counts["stale"]
     frames = counts["stale_frames"]
@@ -375,8 +392,8 @@ def expected_stale(counts: dict[str, Any], keys: RigKeys) -> dict[str, tuple[str
             "feedback_out_of_order+setpoints_out_of_order",
             stale[keys.feedback(Axis.A)] + frames[keys.setpoint(Axis.A)],
         ),
-        # Record keys get no replays (module docstring); the trajectory reads drive A from one.
-        "trajectory": ("duplicate_feedback", stale[keys.record(keys.feedback(Axis.A))]),
+        # Record keys get no replays (module docstring): none reach a trajectory reading one.
+        "trajectory": ("duplicate_feedback", stale[trajectory_feedback_key(keys, trajectory_input)]),
         "disturbance": ("feedback_out_of_order", stale[keys.feedback(Axis.B)]),
     }
 
@@ -445,6 +462,7 @@ def benchmark(
     out_dir: Path,
     realtime_ts_s: float | None = None,
     rt_priority: int = 0,
+    fuzzer_rt_priority: int = 0,
 ) -> int:
     from faults_harness import RunHarness
 
@@ -467,7 +485,10 @@ def benchmark(
                     raise SystemExit(f"--rt-priority {rt_priority}: not permitted for {name}")
         mode = "lockstep" if realtime_ts_s is None else f"real time, Ts = {realtime_ts_s * 1e6:.0f} us"
         priority = f"SCHED_FIFO {rt_priority}" if rt_priority else "normal"
-        print(f"loop: {mode}, services at {priority} priority")
+        flood = (
+            f"SCHED_FIFO {fuzzer_rt_priority} / {fuzzer_rt_priority + 1}" if fuzzer_rt_priority else "normal"
+        )
+        print(f"loop: {mode}, services at {priority} priority, fuzzer / router at {flood}")
         observer.wait_health("emulator", lambda h: h.counters["samples"] > 1000, 120, "a running loop")
         clean = _window(observer, clean_s)
         base = {name: observer.wait_health(name, lambda h: True, 30, "baseline") for name in SERVICES}
@@ -475,6 +496,15 @@ def benchmark(
         pids = {name: proc.pid for name, proc in run.group.processes.items()}
         cpu_before = {name: process_cpu_s(pid) for name, pid in pids.items()}
         fuzzer = run_publisher(run.endpoint, seconds, rate, seed, counts_file)
+        if fuzzer_rt_priority:
+            # The flood's path SCHED_FIFO too, the router above its fuzzer (its puts drain) and both below
+            # the loop: on two cores a normal-priority fuzzer gets only ~5,000 frames/s past a real-time loop.
+            for pid, priority in (
+                (run.group.processes["router"].pid, fuzzer_rt_priority + 1),
+                (fuzzer.pid, fuzzer_rt_priority),
+            ):
+                if not make_realtime(pid, priority):
+                    raise SystemExit(f"--fuzzer-rt-priority {fuzzer_rt_priority}: not permitted")
         window_start = time.monotonic()
         fuzzed = _window(observer, max(1.0, seconds - 1.0))
         window_s = time.monotonic() - window_start
@@ -493,7 +523,9 @@ def benchmark(
         after_s = time.monotonic() - after_start
         cpu_after = {name: process_cpu_s(pid) for name, pid in pids.items()}
         keys = RigKeys(run.config.rig)
-        want = expected_rejections(counts, keys)
+        trajectory_input = trajectory_input_of(run.arguments["trajectory"])
+        print(f"trajectory reads drive A's feedback from: {trajectory_input} key")
+        want = expected_rejections(counts, keys, trajectory_input)
         print(
             f"fuzzer: {counts['frames']} frames in {counts['seconds']:.2f} s = {counts['frames_per_s']:.0f}/s"
         )
@@ -505,7 +537,7 @@ def benchmark(
             got = _settle(observer, name, "rejected_frames", base[name], want[name])
             print(f"  {name:12s} {got:8d} / {want[name]:8d}  {'OK' if got == want[name] else 'MISMATCH'}")
         print("stale replays counted (delta) vs sent:")
-        for name, (spec, n) in expected_stale(counts, keys).items():
+        for name, (spec, n) in expected_stale(counts, keys, trajectory_input).items():
             got = _settle(observer, name, spec, base[name], n)
             print(f"  {name:12s} {spec:22s} {got:8d} / {n:8d}  {'OK' if got == n else 'MISMATCH'}")
         for name, spec in (("emulator", "lockstep_timeouts"), ("controller", "lockstep_timeouts")):
@@ -539,6 +571,14 @@ def benchmark(
         ]
         print(f"alive after the fuzz: {alive}")
     return 0
+
+
+def trajectory_input_of(arguments: list[str]) -> str:
+    """Ask the trajectory service itself (``--check-config``) which key it reads drive A's feedback from:
+    at Ts = 2 ms the default lookahead is 50 samples and it reads the feedback key, not the record key."""
+    argv = [sys.executable, "-m", "services.cli", *arguments, "--check-config"]
+    shown = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60, check=True)
+    return str(json.loads(shown.stdout)["feedback_input"])
 
 
 def _cpu_percent(start_s: float | None, end_s: float | None, wall_s: float) -> float:
@@ -587,6 +627,12 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument(
         "--rt-priority", type=int, default=0, help="the services SCHED_FIFO at this priority, as rc-hil up"
     )
+    bench.add_argument(
+        "--fuzzer-rt-priority",
+        type=int,
+        default=0,
+        help="the fuzzer SCHED_FIFO at this priority and the router one above (keep below --rt-priority)",
+    )
     bench.add_argument("--out", type=Path, default=Path("runs") / time.strftime("fuzz-%Y%m%d-%H%M%S"))
     args = parser.parse_args(argv)
     if args.command == "publish":
@@ -605,6 +651,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             realtime_ts_s=args.realtime_ts,
             rt_priority=args.rt_priority,
+            fuzzer_rt_priority=args.fuzzer_rt_priority,
         )
     return 2
 

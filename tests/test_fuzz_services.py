@@ -90,10 +90,11 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
         assert sum(counts["stale"].values()) > 0 and sum(counts["malformed"].values()) > 0
 
         # Every malformed frame counted once by each subscriber of its key; stale ones as stale.
-        for name, want in fuzz_load.expected_rejections(counts, keys).items():
+        trajectory_input = fuzz_load.trajectory_input_of(run.arguments["trajectory"])
+        for name, want in fuzz_load.expected_rejections(counts, keys, trajectory_input).items():
             got = settled(observer, name, "rejected_frames", base[name].counters, want)
             assert got == want, (name, "rejected_frames", got, want)
-        for name, (spec, want) in fuzz_load.expected_stale(counts, keys).items():
+        for name, (spec, want) in fuzz_load.expected_stale(counts, keys, trajectory_input).items():
             got = settled(observer, name, spec, base[name].counters, want)
             assert got == want, (name, spec, got, want)
         run.assert_running(["emulator", *SERVICES[1:]])
