@@ -62,6 +62,16 @@ _SW_WARNING = int(StatusWord.WARNING)
 _WW_I2T = int(WarnWord.I2T_WARNING)
 _WW_WATCHDOG = int(WarnWord.COMMAND_WATCHDOG)
 _STATE_COUNT = len(DriveState)  # bound of the transition walk (len() of an enum is slow per sample)
+# Enum members as module globals: reading DriveState.ERROR costs ~130 ns on Python 3.11, a global ~20 ns,
+# and the state machine compares a dozen of them per sample. Same objects, so the types are unchanged.
+_ERROR = DriveState.ERROR
+_QUICK_STOP = DriveState.QUICK_STOP
+_SWITCH_ON_DISABLED = DriveState.SWITCH_ON_DISABLED
+_READY_TO_SWITCH_ON = DriveState.READY_TO_SWITCH_ON
+_READY_TO_OPERATE = DriveState.READY_TO_OPERATE
+_OPERATION_ENABLED = DriveState.OPERATION_ENABLED
+_NO_ERROR = ErrorCode.NONE
+_I2T = ErrorCode.OVER_CURRENT_I2T
 
 
 class DemandLaw(Protocol):
@@ -180,28 +190,33 @@ class LinMotDrive:
     @property
     def status_word(self) -> int:
         """Status word (:class:`StatusWord` bits) from the state, the held control word and the warnings."""
+        return self.status_and_warn_words()[0]
+
+    def status_and_warn_words(self) -> tuple[int, int]:
+        """:attr:`status_word` and :attr:`warn_word` at once (the warnings are part of the status word)."""
+        warn = self.warn_word
         state = self._state
         cw = self._control_word
         word = 0
-        if state == DriveState.OPERATION_ENABLED:
+        if state == _OPERATION_ENABLED:
             word |= _SW_OPERATION_ENABLED | _SW_SWITCH_ON_ACTIVE
             if self._demand_ma != 0:
                 word |= _SW_MOTION_ACTIVE
-        elif state == DriveState.READY_TO_OPERATE:
+        elif state == _READY_TO_OPERATE:
             word |= _SW_SWITCH_ON_ACTIVE
-        elif state == DriveState.ERROR:
+        elif state == _ERROR:
             word |= _SW_ERROR
-        elif state == DriveState.SWITCH_ON_DISABLED:
+        elif state == _SWITCH_ON_DISABLED:
             word |= _SW_SWITCH_ON_LOCKED
         if cw & _CW_ENABLE:
             word |= _SW_ENABLE_OPERATION
         if cw & _CW_VOLTAGE:
             word |= _SW_VOLTAGE_ENABLED
-        if state != DriveState.QUICK_STOP:
+        if state != _QUICK_STOP:
             word |= _SW_QUICK_STOP_N
-        if self.warn_word:
+        if warn:
             word |= _SW_WARNING
-        return word
+        return word, warn
 
     @property
     def i2t_fraction(self) -> float:
@@ -240,12 +255,12 @@ class LinMotDrive:
             self._control_word = command.control_word
             rising = self._control_word & ~previous
             # An I²t fault cannot be acknowledged before the motor has cooled below the limit.
-            cooled = self._error != ErrorCode.OVER_CURRENT_I2T or self._i2t_a2 < self._i2t_limit_a2
-            if self._state == DriveState.ERROR and rising & _CW_ACK and cooled:
-                self._state = DriveState.SWITCH_ON_DISABLED
-                self._error = ErrorCode.NONE
+            cooled = self._error != _I2T or self._i2t_a2 < self._i2t_limit_a2
+            if self._state == _ERROR and rising & _CW_ACK and cooled:
+                self._state = _SWITCH_ON_DISABLED
+                self._error = _NO_ERROR
         self._run_transitions()
-        if self._state == DriveState.OPERATION_ENABLED and self._held is not None:
+        if self._state == _OPERATION_ENABLED and self._held is not None:
             position = self._position_counts if self._position_counts is not None else 0
             peak = self.config.peak_current_ma
             demand = self._law.demand_current_ma(self._held, position)
@@ -261,16 +276,16 @@ class LinMotDrive:
         current_a = actual_current_ma * 1e-3
         self._i2t_a2 += self._i2t_alpha * (current_a * current_a - self._i2t_a2)
         if self._i2t_a2 >= self._i2t_limit_a2:
-            self._fault(ErrorCode.OVER_CURRENT_I2T)
-        if self._state == DriveState.OPERATION_ENABLED and previous is not None:
+            self._fault(_I2T)
+        if self._state == _OPERATION_ENABLED and previous is not None:
             above = position_counts > self._limit_max_counts and position_counts > previous
             below = position_counts < self._limit_min_counts and position_counts < previous
             if above or below:
                 self._fault(ErrorCode.POSITION_OUT_OF_STROKE)
 
     def _fault(self, code: ErrorCode) -> None:
-        if self._state != DriveState.ERROR:
-            self._state = DriveState.ERROR
+        if self._state != _ERROR:
+            self._state = _ERROR
             self._error = code
             self._demand_ma = 0
             self.faults += 1
@@ -287,28 +302,28 @@ class LinMotDrive:
         state = self._state
         cw = self._control_word
         run = (cw & _RUN_BITS) == _RUN_BITS
-        if state == DriveState.ERROR:
+        if state == _ERROR:
             return state
-        if state == DriveState.QUICK_STOP:
-            return DriveState.SWITCH_ON_DISABLED if (cw & _STOP_BITS) == _STOP_BITS else state
-        if state == DriveState.SWITCH_ON_DISABLED:
-            return DriveState.READY_TO_SWITCH_ON if run and not cw & _CW_SWITCH_ON else state
+        if state == _QUICK_STOP:
+            return _SWITCH_ON_DISABLED if (cw & _STOP_BITS) == _STOP_BITS else state
+        if state == _SWITCH_ON_DISABLED:
+            return _READY_TO_SWITCH_ON if run and not cw & _CW_SWITCH_ON else state
         if not cw & _CW_VOLTAGE:
-            return DriveState.SWITCH_ON_DISABLED
+            return _SWITCH_ON_DISABLED
         if (cw & _STOP_BITS) != _STOP_BITS:
-            if state == DriveState.OPERATION_ENABLED:
-                return DriveState.QUICK_STOP
-            return DriveState.SWITCH_ON_DISABLED
+            if state == _OPERATION_ENABLED:
+                return _QUICK_STOP
+            return _SWITCH_ON_DISABLED
         switch_on = bool(cw & _CW_SWITCH_ON)
         enable = bool(cw & _CW_ENABLE)
-        if state == DriveState.READY_TO_SWITCH_ON:
-            return DriveState.READY_TO_OPERATE if switch_on else state
-        if state == DriveState.READY_TO_OPERATE:
+        if state == _READY_TO_SWITCH_ON:
+            return _READY_TO_OPERATE if switch_on else state
+        if state == _READY_TO_OPERATE:
             if not switch_on:
-                return DriveState.READY_TO_SWITCH_ON
-            return DriveState.OPERATION_ENABLED if enable else state
-        if state == DriveState.OPERATION_ENABLED:
+                return _READY_TO_SWITCH_ON
+            return _OPERATION_ENABLED if enable else state
+        if state == _OPERATION_ENABLED:
             if not switch_on:
-                return DriveState.READY_TO_SWITCH_ON
-            return state if enable else DriveState.READY_TO_OPERATE
+                return _READY_TO_SWITCH_ON
+            return state if enable else _READY_TO_OPERATE
         return state

@@ -31,6 +31,7 @@ from .drive import DemandLaw, LinMotDrive
 from .physics import AxisState, Encoder, RigidAxis
 
 AXES: tuple[Axis, Axis] = (Axis.A, Axis.B)
+_A, _B = AXES  # module globals: an enum member read (Axis.A) costs ~130 ns on Python 3.11
 # Counter-name suffix per axis, computed once (Axis.value is an enum property: slow per sample).
 _SUFFIX = {axis: axis.value.lower() for axis in AXES}
 
@@ -68,6 +69,8 @@ class PlantEmulator:
             Axis.A: LinMotDrive(config.drive_a, scale, config.period_s, laws.get(Axis.A)),
             Axis.B: LinMotDrive(config.drive_b, scale, config.period_s, laws.get(Axis.B)),
         }
+        self._drive_pair = (self.drives[Axis.A], self.drives[Axis.B])
+        self._encoder_pair = (self._encoders[Axis.A], self._encoders[Axis.B])
         self._period_s = config.period_s
         self._sample = 0
         self._last_seq: dict[Axis, int] = {Axis.A: -1, Axis.B: -1}
@@ -130,37 +133,45 @@ class PlantEmulator:
             if count < 0:
                 raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
             self._counts[f"rejected_{axis.value.lower()}"] += count
+        drive_a, drive_b = self._drive_pair
+        axis = self._axis
         if k > 0:
-            drives = self.drives
-            out_a = drives[Axis.A].apply(self._select(Axis.A, commands.get(Axis.A, ()), k - 1))
-            out_b = drives[Axis.B].apply(self._select(Axis.B, commands.get(Axis.B, ()), k - 1))
-            self._axis.step(
+            out_a = drive_a.apply(self._select(_A, commands.get(_A, ()), k - 1))
+            out_b = drive_b.apply(self._select(_B, commands.get(_B, ()), k - 1))
+            axis.advance(
                 out_a.demand_current_ma * 1e-3,
                 out_b.demand_current_ma * 1e-3,
                 self._period_s,
-                powered_a=out_a.powered,
-                powered_b=out_b.powered,
+                out_a.powered,
+                out_b.powered,
             )
-        state = self._axis.state
-        currents_ma = {Axis.A: state.current_drive_a_amp * 1e3, Axis.B: state.current_drive_b_amp * 1e3}
-        feedback: dict[Axis, DriveFeedback] = {}
-        for axis in AXES:
-            drive = self.drives[axis]
-            position_counts = self._encoders[axis].read(state.position_m)
-            drive.observe(position_counts, currents_ma[axis])
-            feedback[axis] = DriveFeedback(
-                seq=k,
-                timestamp_ns=t_ns,
-                status_word=int(drive.status_word),
-                state=int(drive.state),
-                warn_word=int(drive.warn_word),
-                error_code=int(drive.error_code),
-                position_counts=position_counts,
-                current_ma=round(currents_ma[axis]),
-                demand_current_ma=drive.last_demand_ma,
-            )
+        position_m, current_a_amp, current_b_amp = axis.position_and_currents()
+        encoder_a, encoder_b = self._encoder_pair
+        feedback = {
+            _A: self._feedback(drive_a, encoder_a.read(position_m), current_a_amp * 1e3, k, t_ns),
+            _B: self._feedback(drive_b, encoder_b.read(position_m), current_b_amp * 1e3, k, t_ns),
+        }
         self._sample = k + 1
         return feedback
+
+    @staticmethod
+    def _feedback(
+        drive: LinMotDrive, position_counts: int, current_ma: float, k: int, t_ns: int
+    ) -> DriveFeedback:
+        """Drive ``drive`` observes the end of the sample; its feedback frame for sample ``k``."""
+        drive.observe(position_counts, current_ma)
+        status_word, warn_word = drive.status_and_warn_words()
+        return DriveFeedback(
+            k,
+            t_ns,
+            status_word,
+            int(drive.state),
+            warn_word,
+            int(drive.error_code),
+            position_counts,
+            round(current_ma),
+            drive.last_demand_ma,
+        )
 
     def _select(self, axis: Axis, received: Sequence[DriveCommand], expected_seq: int) -> DriveCommand | None:
         """Newest valid command among ``received`` for the sample answering feedback ``expected_seq``."""

@@ -162,19 +162,33 @@ class RigidAxis:
         AxisState
             The state at the end of the interval.
         """
+        self.advance(demand_a_amp, demand_b_amp, duration_s, powered_a, powered_b)
+        return self.state
+
+    def advance(
+        self, demand_a_amp: float, demand_b_amp: float, duration_s: float, powered_a: bool, powered_b: bool
+    ) -> None:
+        """:meth:`step` without building the returned state (the emulator's per-sample call)."""
         if not (math.isfinite(duration_s) and duration_s > 0.0):
             raise ValueError(f"duration_s: must be finite and > 0, got {duration_s!r}")
-        d_a = self.loop_a.saturate(demand_a_amp) if powered_a else 0.0
-        d_b = self.loop_b.saturate(demand_b_amp) if powered_b else 0.0
-        if not powered_a:
-            self._i_a = 0.0
-        if not powered_b:
-            self._i_b = 0.0
+        if powered_a:
+            peak = self.loop_a.peak_current_amp
+            d_a = min(max(demand_a_amp, -peak), peak)  # CurrentLoop.saturate, inline
+        else:
+            d_a = self._i_a = 0.0
+        if powered_b:
+            peak = self.loop_b.peak_current_amp
+            d_b = min(max(demand_b_amp, -peak), peak)
+        else:
+            d_b = self._i_b = 0.0
         if self.substeps > 1 and self._advance_whole(d_a, d_b, duration_s):
-            return self.state
+            return
         h = duration_s / self.substeps
         self._advance(d_a, d_b, self._coefficients(h), self.substeps)
-        return self.state
+
+    def position_and_currents(self) -> tuple[float, float, float]:
+        """Position (m) and the actual currents of drive A and B (A): what the encoders and drives see."""
+        return self._x, self._i_a, self._i_b
 
     def _advance_whole(self, d_a: float, d_b: float, duration_s: float) -> bool:
         """One exact step over the whole interval, taken only where sub-steps cannot change the result.

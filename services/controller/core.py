@@ -294,6 +294,10 @@ class SetpointChoice:
 
 #: A set-point this many samples behind the served one is still a late live one, not a replay.
 _LATE_SETPOINT_SAMPLES = 16
+# Enum members read once (per sample, DriveState.ERROR costs ~130 ns on Python 3.11; a global ~20 ns).
+_ERROR = int(DriveState.ERROR)
+_EXACT, _STALE = SetpointStatus.EXACT, SetpointStatus.STALE
+_WAITING, _MISSING = SetpointStatus.WAITING, SetpointStatus.MISSING
 
 
 class SetpointSelector:
@@ -394,14 +398,14 @@ class SetpointSelector:
         if sp is not None:
             self._samples_since_exact = 1  # counted like an arrival just before this select
             self.exact += 1
-            return SetpointChoice(sp, SetpointStatus.EXACT)
+            return SetpointChoice(sp, _EXACT)
         if self._newest is None:
-            return SetpointChoice(None, SetpointStatus.WAITING)
+            return SetpointChoice(None, _WAITING)
         if waited > self._timeout:
             self.missing += 1
-            return SetpointChoice(None, SetpointStatus.MISSING)
+            return SetpointChoice(None, _MISSING)
         self.stale += 1
-        return SetpointChoice(self._newest, SetpointStatus.STALE)
+        return SetpointChoice(self._newest, _STALE)
 
 
 class PositionController:
@@ -503,13 +507,13 @@ class PositionController:
         """
         self.steps += 1
         position_m = feedback.position_counts * self._m_per_count
-        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
+        if feedback.state == _ERROR and self.last_state != _ERROR:
             self.faults_seen += 1
         self.last_state = feedback.state
         self.last_position_m = position_m
 
         choice = self.selector.select(feedback.seq)
-        if choice.status is SetpointStatus.MISSING and not self._trajectory_lost:
+        if choice.status is _MISSING and not self._trajectory_lost:
             self._trajectory_lost = True
             self.sequencer.request_quick_stop()
 
@@ -541,7 +545,7 @@ class PositionController:
             self._hold_position_m = position_m
         if choice.setpoint is None:  # WAITING (MISSING has stopped the drive above)
             reference_m, reference_velocity = self._hold_position_m, 0.0
-        elif choice.status is SetpointStatus.EXACT:
+        elif choice.status is _EXACT:
             reference_m, reference_velocity = choice.setpoint.position_m, choice.setpoint.velocity_m_s
         else:  # STALE: hold the newest position, without feed-forward of a velocity no longer current
             reference_m, reference_velocity = choice.setpoint.position_m, 0.0

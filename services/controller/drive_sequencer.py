@@ -34,6 +34,21 @@ BASE_WORD = ControlWord.VOLTAGE_ENABLE | ControlWord.QUICK_STOP_N | ControlWord.
 _SWITCHED_ON = BASE_WORD | ControlWord.SWITCH_ON
 _OPERATE = _SWITCHED_ON | ControlWord.ENABLE_OPERATION
 
+# Per-sample path in plain ints: on Python 3.11 reading an enum member (DriveState.ERROR) costs ~130 ns
+# and IntFlag arithmetic microseconds, ~10x a local int compare.
+_WORD_BASE = int(BASE_WORD)
+_WORD_ACKNOWLEDGE = int(BASE_WORD | ControlWord.ERROR_ACKNOWLEDGE)
+_WORD_SWITCHED_ON = int(_SWITCHED_ON)
+_WORD_OPERATE = int(_OPERATE)
+_WORD_STOP_OPERATING = int(_OPERATE & ~ControlWord.QUICK_STOP_N)
+_WORD_STOP = int(BASE_WORD & ~ControlWord.QUICK_STOP_N)
+_ERROR = int(DriveState.ERROR)
+_OPERATION_ENABLED = int(DriveState.OPERATION_ENABLED)
+_QUICK_STOP = int(DriveState.QUICK_STOP)
+_READY_TO_SWITCH_ON = int(DriveState.READY_TO_SWITCH_ON)
+_HW_TESTS = int(DriveState.HW_TESTS)
+_READY_TO_OPERATE = int(DriveState.READY_TO_OPERATE)
+
 
 class DriveSequencer:
     """Compute the control word that walks one drive into operation, out of a fault, or into a quick stop.
@@ -87,28 +102,29 @@ class DriveSequencer:
         int
             The control word (:class:`protocols.frames.ControlWord` bits) to send with this sample.
         """
-        if state == DriveState.ERROR:
+        if state == _OPERATION_ENABLED and not self._quick_stop:  # the common case first
+            self._acknowledge = False
+            return _WORD_OPERATE
+        if state == _ERROR:
             if self._acknowledge:
                 self.acknowledges_sent += 1
-                return int(BASE_WORD | ControlWord.ERROR_ACKNOWLEDGE)
-            return int(BASE_WORD)
+                return _WORD_ACKNOWLEDGE
+            return _WORD_BASE
         # Any state other than ERROR means a pending acknowledge has done its work (or was not needed).
         self._acknowledge = False
         if self._quick_stop:
-            if state == DriveState.OPERATION_ENABLED or state == DriveState.QUICK_STOP:
-                return int(_OPERATE & ~ControlWord.QUICK_STOP_N)
-            return int(BASE_WORD & ~ControlWord.QUICK_STOP_N)
-        if state == DriveState.READY_TO_SWITCH_ON or state == DriveState.HW_TESTS:
-            return int(_SWITCHED_ON)
-        if state == DriveState.READY_TO_OPERATE or state == DriveState.OPERATION_ENABLED:
-            return int(_OPERATE)
-        if state == DriveState.QUICK_STOP:
-            # Someone else stopped the drive: releasing QUICK_STOP_N lets it return to operation.
-            return int(_OPERATE)
+            if state in (_OPERATION_ENABLED, _QUICK_STOP):
+                return _WORD_STOP_OPERATING
+            return _WORD_STOP
+        if state in (_READY_TO_SWITCH_ON, _HW_TESTS):
+            return _WORD_SWITCHED_ON
+        if state in (_READY_TO_OPERATE, _QUICK_STOP):
+            # QUICK_STOP: someone else stopped the drive; releasing QUICK_STOP_N lets it return to operation.
+            return _WORD_OPERATE
         # NOT_READY, SWITCH_ON_DISABLED and any state the master does not drive: switch on cleared.
-        return int(BASE_WORD)
+        return _WORD_BASE
 
     @staticmethod
     def current_allowed(state: int) -> bool:
         """Whether a non-zero demand current may be sent to a drive reporting ``state``."""
-        return state == DriveState.OPERATION_ENABLED
+        return state == _OPERATION_ENABLED

@@ -36,6 +36,8 @@ __all__ = [
     "SpringDamper",
 ]
 
+_ERROR = int(DriveState.ERROR)  # read once: an enum member costs ~130 ns a read on Python 3.11
+
 
 def _require(condition: bool, name: str, message: str) -> None:
     if not condition:
@@ -298,7 +300,7 @@ class DisturbanceService:
         self.steps += 1
         position_m = feedback.position_counts * self._m_per_count
         velocity_m_s = self._velocity.update(feedback.position_counts, feedback.seq)
-        if feedback.state == DriveState.ERROR and self.last_state != DriveState.ERROR:
+        if feedback.state == _ERROR and self.last_state != _ERROR:
             self.faults_seen += 1
         self.last_state = feedback.state
         control_word = self.sequencer.control_word(feedback.state)

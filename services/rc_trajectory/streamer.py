@@ -191,6 +191,7 @@ class TrajectoryStreamer:
         self._filter = BSplineFilter(config.degree, self._n_per)
         self._ideal = BSplineFilter(config.degree, self._n_per)
         self._lookahead = config.lookahead_samples
+        self._knot_span_s = config.knot_span_s
         self._origin: int | None = None
         self._next_seq = 0
         self._generator_step = 0  # next step of _filter: it pushes knot step // N, yields sample step + 1
@@ -282,7 +283,8 @@ class TrajectoryStreamer:
 
     def step(self, feedback_position_m: float, seq: int) -> list[Frame]:
         """Handle drive feedback ``seq`` with its measured position; return the frames to publish."""
-        seq = check_positive_int(seq, "seq", minimum=0)
+        if type(seq) is not int or seq < 0:  # the common case without the general check's isinstance()
+            seq = check_positive_int(seq, "seq", minimum=0)
         measured = float(feedback_position_m)
         if not math.isfinite(measured):
             raise ValueError(f"feedback_position_m must be finite, got {feedback_position_m!r}")
@@ -321,12 +323,13 @@ class TrajectoryStreamer:
 
     def _setpoint(self, j: int, value: float) -> Setpoint:
         assert self._origin is not None
+        cycle = self._cycle_of(j)
         return Setpoint(
-            sample=self._origin + j,
-            position_m=value,
-            velocity_m_s=self._filter.derivative_per_knot() / self._config.knot_span_s,
-            cycle=self._cycle_of(j),
-            rc_active=self._rc_active(self._cycle_of(j)),
+            self._origin + j,
+            value,
+            self._filter.derivative_per_knot() / self._knot_span_s,
+            cycle,
+            self._rc_active(cycle),
         )
 
     def _sample(self, seq: int, measured: float | None, frames: list[Frame], answering: int) -> None:
