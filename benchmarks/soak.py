@@ -102,6 +102,9 @@ class MemoryTrace:
                 "max_mib": max(values) / 1024,
                 "last_mib": values[-1] / 1024,
                 "growth_after_warmup_mib": (warm[-1] - warm[0]) / 1024,
+                # Growth over the last half alone: a step during warm-up shows here as 0, a leak as half.
+                "growth_last_half_mib": (values[-1] - values[len(values) // 2]) / 1024,
+                "every_10s_mib": [round(kib / 1024, 1) for kib in values[::10]],
             }
         return out
 
@@ -125,11 +128,12 @@ class SoakReport:
         print("streams (received / gaps):")
         for key, entry in sorted(self.summary.get("streams", {}).items()):
             print(f"  {key:45s} {entry.get('received', 0):9d} {entry.get('gaps', 0):6d}")
-        print("resident memory (MiB): first / max / last, growth after warm-up")
+        print("resident memory (MiB): first / max / last, growth after warm-up / over the last half")
         for name, fig in self.memory.items():
             print(
                 f"  {name:12s} {fig['first_mib']:7.1f} {fig['max_mib']:7.1f} {fig['last_mib']:7.1f}"
-                f"  {fig['growth_after_warmup_mib']:+7.1f}  ({fig['samples']:.0f} samples)"
+                f"  {fig['growth_after_warmup_mib']:+7.1f} {fig['growth_last_half_mib']:+7.1f}"
+                f"  ({fig['samples']:.0f} samples; every 10 s in soak.json)"
             )
         rows = sum(self.recording_rows.values())
         print(f"recording: {rows} rows in {len(self.recording_rows)} entities")
