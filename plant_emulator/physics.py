@@ -171,14 +171,13 @@ class RigidAxis:
         """:meth:`step` without building the returned state (the emulator's per-sample call)."""
         if not (math.isfinite(duration_s) and duration_s > 0.0):
             raise ValueError(f"duration_s: must be finite and > 0, got {duration_s!r}")
+        # An unpowered drive's bridge is off: no demand, and its current is gone at once.
         if powered_a:
-            peak = self.loop_a.peak_current_amp
-            d_a = min(max(demand_a_amp, -peak), peak)  # CurrentLoop.saturate, inline
+            d_a = self.loop_a.saturate(demand_a_amp)
         else:
             d_a = self._i_a = 0.0
         if powered_b:
-            peak = self.loop_b.peak_current_amp
-            d_b = min(max(demand_b_amp, -peak), peak)
+            d_b = self.loop_b.saturate(demand_b_amp)
         else:
             d_b = self._i_b = 0.0
         if self.substeps > 1 and self._advance_whole(d_a, d_b, duration_s):
