@@ -98,8 +98,12 @@ def listen_endpoints(config: zenoh.Config) -> list[str]:
 
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """Open the router session (the caller closes it); fails if an endpoint cannot be bound."""
-    limit_malloc_arenas()
-    return zenoh.open(router_config(settings))
+    return _open(router_config(settings))
+
+
+def _open(config: zenoh.Config) -> zenoh.Session:
+    limit_malloc_arenas()  # before Zenoh starts its threads
+    return zenoh.open(config)
 
 
 def run_router(
@@ -128,8 +132,7 @@ def main(settings: RouterSettings) -> int:
     stop = StopFlag()
     config = router_config(settings)
     with signals_set_stop(stop):
-        limit_malloc_arenas()
-        session = zenoh.open(config)
+        session = _open(config)
         try:
             print(f"rc-hil router ready: {' '.join(listen_endpoints(config))}", flush=True)
             while not stop.wait(0.5):  # a timed wait: the signal handler runs between waits at the latest
