@@ -129,8 +129,8 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
     ]
     held = 0.0005 if rows[0]["pass"] else None
     tried = {}
-    # Down from 500 us until a Ts misses; if 500 us already misses, up until one holds.
-    for ts_s in SMALLER_TS_S if held is not None else LARGER_TS_S:
+    searching_down = held is not None  # down from 500 us while it holds, else up until one holds
+    for ts_s in SMALLER_TS_S if searching_down else LARGER_TS_S:
         other = bench_loop.run_up(
             "realtime", ts_s, duration_s=search_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=RT
         )
@@ -142,12 +142,10 @@ def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]
         }
         pct = other["late_missed_percent"]
         holds = pct is not None and pct <= MISS_LIMIT_PERCENT
-        if held is not None and not holds:
-            break
         if holds:
             held = ts_s
-            if ts_s > 0.0005:
-                break
+        if holds != searching_down:  # down: stop at the first Ts that misses; up: at the first that holds
+            break
     rows.append(
         _row(
             "smallest Ts holding <= 0.1 % misses",
