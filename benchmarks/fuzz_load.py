@@ -499,11 +499,11 @@ def benchmark(
         if fuzzer_rt_priority:
             # The flood's path SCHED_FIFO too, the router above its fuzzer (its puts drain) and both below
             # the loop: on two cores a normal-priority fuzzer gets only ~5,000 frames/s past a real-time loop.
-            for pid, priority in (
+            for pid, level in (
                 (run.group.processes["router"].pid, fuzzer_rt_priority + 1),
                 (fuzzer.pid, fuzzer_rt_priority),
             ):
-                if not make_realtime(pid, priority):
+                if not make_realtime(pid, level):
                     raise SystemExit(f"--fuzzer-rt-priority {fuzzer_rt_priority}: not permitted")
         window_start = time.monotonic()
         fuzzed = _window(observer, max(1.0, seconds - 1.0))

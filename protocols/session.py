@@ -194,8 +194,9 @@ def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
     glibc gives each thread that meets a locked arena a new one (up to 8 per core), and memory freed
     into an arena is rarely returned. With Zenoh's runtime threads allocating beside Python's, a node's
     resident memory kept growing in steps over a real-time soak (``benchmarks/soak.py --duration 600``:
-    the emulator +25.6 MiB after warm-up, still at its peak at the end); with two arenas the same soak
-    gave +0.1 MiB (peak 108 -> 79 MiB; controller peak 144 -> 93 MiB). An explicit ``MALLOC_ARENA_MAX``
+    the emulator +25.6 MiB after warm-up, still at its peak at the end); with this cap every loop process
+    grew +0.0 MiB over the last half of the same soak (emulator peak 108 -> 85 MiB, controller 144 -> 93
+    MiB). An explicit ``MALLOC_ARENA_MAX``
     in the environment wins (glibc read it at start); other C libraries are left alone.
     """
     global _arenas_limited
