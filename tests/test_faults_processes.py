@@ -232,6 +232,10 @@ def test_monitor_dies_its_recording_is_readable_and_a_restart_continues_the_same
 
         run.start("monitor")
         run.wait_alive(observer, ["monitor"])
+        # Alive is not yet recording: the record streams reach it once its peers' links and routes to it
+        # are up (under a loaded suite, hundreds of samples later). Count from when frames flow: more
+        # than the few health frames a new monitor gets before that.
+        observer.wait_health("monitor", lambda h: h.counters.get("frames_in", 0) > 100, WAIT_S, "recording")
         restarted_at = observer.latest_feedback()
         assert restarted_at is not None
         observer.wait_feedback(lambda r: r.seq > restarted_at.seq + 1000, WAIT_S, "samples after the restart")
