@@ -30,7 +30,7 @@ Build them with :class:`RigKeys` (``RigKeys("bench").feedback(Axis.A)``), split 
 
 Frames are msgpack arrays ``[SCHEMA_VERSION, FrameType, *fields]``; see :mod:`protocols.frames`.
 Stream classes (QoS) per key: feedback, command and setpoint are ``StreamClass.CONTROL``; knot, cycle,
-health and the record keys are ``StreamClass.MONITOR`` (see :mod:`protocols.bus` and
+health are ``StreamClass.MONITOR``, the record keys ``StreamClass.RECORD`` (see :mod:`protocols.bus` and
 :mod:`protocols.zenoh_bus`).
 """
 

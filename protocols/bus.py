@@ -60,6 +60,9 @@ class StreamClass(Enum):
     """Feedback, command, set-point: in the loop every Ts; express, real-time priority, never dropped."""
     MONITOR = "monitor"
     """Knot, cycle, health: observed by the monitor; lower priority than the control path."""
+    RECORD = "record"
+    """The record copies of the control streams (``RigKeys.record``): a consumer that stops reading loses
+    record batches (counted as gaps by the monitor) instead of holding back the loop that publishes them."""
 
 
 _STREAM_OF_KIND = {
@@ -73,9 +76,9 @@ _STREAM_OF_KIND = {
 
 
 def stream_class_of(key: str) -> StreamClass:
-    """The stream class of an rc-hil key (``ValueError`` if it is not one); record keys are MONITOR."""
+    """The stream class of an rc-hil key (``ValueError`` if it is not one); record keys are RECORD."""
     parsed = parse_key(key)
-    return StreamClass.MONITOR if parsed.record else _STREAM_OF_KIND[parsed.kind]
+    return StreamClass.RECORD if parsed.record else _STREAM_OF_KIND[parsed.kind]
 
 
 def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
@@ -88,7 +91,7 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     stream = stream_class_of(key)
     if stream is StreamClass.CONTROL:
         return RecordingPublisher(
-            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.MONITOR)
+            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.RECORD)
         )
     return bus.publisher(key, stream)
 

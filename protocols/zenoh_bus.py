@@ -7,6 +7,11 @@ QoS per stream class (chosen on measurements, ``benchmarks/bench_protocols.py``)
     transmission queue, served before every other priority), ``CongestionControl.BLOCK``, reliable: a
     control frame is never silently dropped. A frame that cannot leave in time shows up as a *late* or
     *missed* command that the emulator counts, instead of a loss nobody sees.
+``RECORD`` (the record copies of the control streams, ``hil/{rig}/record/**``)
+    ``Priority.DATA_LOW``, ``express=True``, ``CongestionControl.DROP``. The loop thread of every control
+    publisher also puts these; with BLOCK a monitor that stops reading (a stopped process, a slow disk)
+    fills its link and the next record put blocks that loop thread, a drive watchdog trip away from a
+    fault. With DROP the batch is lost instead and the monitor counts the gap in the frames' ``seq``.
 ``MONITOR`` (knot, cycle, health)
     ``Priority.DATA_LOW``, ``express=True``, ``CongestionControl.BLOCK``. Knot and cycle frames are the
     experiment record, so losing them is a wrong result; they are rare (one per knot / period, health at
@@ -88,6 +93,7 @@ class QosSettings:
 DEFAULT_QOS: Mapping[StreamClass, QosSettings] = {
     StreamClass.CONTROL: QosSettings(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True),
     StreamClass.MONITOR: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=True),
+    StreamClass.RECORD: QosSettings(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP, express=True),
 }
 
 RUNTIME_ENV = "ZENOH_RUNTIME"

@@ -135,6 +135,8 @@ def test_stream_class_of_every_key_kind() -> None:
         for key in (KEYS.knot(axis), KEYS.cycle(axis)):
             assert stream_class_of(key) is StreamClass.MONITOR
     assert stream_class_of(KEYS.health("x")) is StreamClass.MONITOR
+    for axis in Axis:
+        assert stream_class_of(KEYS.record(KEYS.feedback(axis))) is StreamClass.RECORD
 
 
 CHUNK = st.sampled_from(["a", "b", "c"])
@@ -168,7 +170,7 @@ def _drain(inbox: object) -> list[bytes]:
 def _recorder(bus: InprocBus, key: str, frames_per_batch: int, max_age_s: float) -> RecordingPublisher:
     return RecordingPublisher(
         bus.publisher(key, StreamClass.CONTROL),
-        bus.publisher(KEYS.record(key), StreamClass.MONITOR),
+        bus.publisher(KEYS.record(key), StreamClass.RECORD),
         frames_per_batch=frames_per_batch,
         max_age_s=max_age_s,
     )

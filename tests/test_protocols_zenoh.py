@@ -188,8 +188,8 @@ def test_wildcard_inbox_names_each_key_keeps_order_and_ends_timed_and_closed_wai
         keys = bus.keys
         inbox = bus.inbox([keys.all_records(), keys.all_health(), keys.knot(Axis.A)])
         sources = [
-            bus.publisher(keys.record(keys.feedback(Axis.A)), StreamClass.MONITOR),
-            bus.publisher(keys.record(keys.command(Axis.B)), StreamClass.MONITOR),
+            bus.publisher(keys.record(keys.feedback(Axis.A)), StreamClass.RECORD),
+            bus.publisher(keys.record(keys.command(Axis.B)), StreamClass.RECORD),
             bus.publisher(keys.health("emulator"), StreamClass.MONITOR),
             bus.publisher(keys.knot(Axis.A), StreamClass.MONITOR),
         ]
@@ -299,8 +299,8 @@ def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_p
         with session_as("monitor") as monitor, session_as("controller") as controller:
             keys_ = monitor.keys
             inbox = monitor.inbox([keys_.all_records()])
-            allowed = controller.publisher(keys_.record(keys_.command(Axis.A)), StreamClass.MONITOR)
-            denied = controller.publisher(keys_.record(keys_.command(Axis.B)), StreamClass.MONITOR)
+            allowed = controller.publisher(keys_.record(keys_.command(Axis.A)), StreamClass.RECORD)
+            denied = controller.publisher(keys_.record(keys_.command(Axis.B)), StreamClass.RECORD)
             first = None
             deadline = time.monotonic() + 10
             while first is None and time.monotonic() < deadline:
