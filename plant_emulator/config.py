@@ -206,12 +206,15 @@ class TimingConfig:
     Parameters
     ----------
     spin_ns
-        The real-time loop sleeps until this long before each deadline, then spins (busy-waits) to it.
+        Normal scheduling policy only: the real-time loop sleeps until this long before each deadline,
+        then busy-waits to it (a precise wake-up bought with CPU). Never under SCHED_FIFO/RR, where the
+        kernel wakes a sleeper on time and a spinning real-time task only takes CPU from its peers.
+        Default 0: sleep to the deadline.
     lockstep_timeout_s
         Lockstep: longest wait for both commands of a sample before it is counted as missed.
     """
 
-    spin_ns: int = 200_000
+    spin_ns: int = 0
     lockstep_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:

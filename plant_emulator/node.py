@@ -4,22 +4,28 @@ It publishes ``DriveFeedback`` for drives A and B every sample on ``hil/{rig}/dr
 reads ``DriveCommand`` from ``hil/{rig}/drive/{axis}/command`` (docs/architecture.md, "Sample timing").
 
 Real-time mode
-    Sample k leaves at ``start + k·Ts`` (deadlines from the start time, so errors never accumulate). The
-    loop waits inside Zenoh for each drive's command (timer slack 1 us) until both commands of the
-    last sample are in or ``spin_ns`` before the deadline (at most 50 us under a real-time scheduling
-    policy), then polls the inboxes in a busy loop up to the deadline for precision. Measured: wake-up
-    jitter (actual - deadline), the latency from publishing feedback k to receiving command k, late and
-    missed commands, overruns (a wake-up more than one period late). Feedback ``timestamp_ns`` is the
-    nominal sample instant in wall-clock (``time.time_ns``) nanoseconds.
+    The emulator behaves like a drive's cycle: it sleeps to each absolute deadline ``start + k·Ts``
+    (deadlines from the start time, so errors never accumulate), latches the commands that have arrived
+    by then (a non-blocking read of each drive's inbox), steps and publishes sample k. Nothing in the
+    period waits on a subscriber or on another thread. A command for sample k-1 not there at the
+    boundary of k is a *missed* slot (and *late* if it comes afterwards). Measured here: the wake-up
+    lateness of every sample (``jitter_*``, the longest and its sample as ``jitter_max_sample``),
+    overruns (a wake-up more than one period late). The answer latency is measured where the answer is
+    made, by the controller and the disturbance service (feedback time stamp -> command put), so no
+    waiting is needed here. Feedback ``timestamp_ns`` is the nominal sample instant in wall-clock
+    (``time.time_ns``) nanoseconds. Under a normal scheduling policy ``timing.spin_ns`` (default 0)
+    can buy a precise wake-up with a busy wait; under SCHED_FIFO/RR there is never a busy wait.
 Lockstep mode
-    Sample k+1 is computed only after both commands for sample k arrived, or after
+    Sample k+1 is computed only after both commands for sample k arrived (the latency figures are the
+    time from publishing feedback k to receiving command k), or after
     ``lockstep_timeout_s`` (a counted timeout; the missing command is then a miss for the drive's
     watchdog). Until the first commands arrive, sample 0 is re-published every 0.1 s (peers may subscribe
     late), for at most ``startup_timeout_s``. ``timestamp_ns`` is ``k·Ts``: the stream depends only on
     the configuration and the commands, so two runs with deterministic peers are identical.
 
 Health frames (~2 Hz, service ``emulator``) carry the counters and the figures
-``jitter_{p50,p99,max}_us``, ``latency_{p50,p99,max}_us`` (the whole run), the same over the last health
+``jitter_{p50,p99,max}_us``, ``jitter_max_sample``, lockstep ``latency_{p50,p99,max}_us`` (the whole
+run), the same over the last health
 period only as ``jitter_recent_*`` and ``latency_recent_*`` (what a window of a run did: a load that
 starts mid-run hardly moves the whole-run percentiles), ``period_mean_us`` and ``samples_per_s``.
 
@@ -52,12 +58,12 @@ from protocols.bus import Bus, Inbox, Publisher
 from protocols.frames import DriveCommand, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
+from protocols.timing import DurationHistogram
 
 from .config import ConfigError, EmulatorConfig
 from .drive import DemandLaw
 from .emulator import AXES, PlantEmulator
 from .linudp_face import LinUdpFace, LinUdpFaceConfig, PositionStreamDemand, run_realtime
-from .timing import DurationHistogram
 
 SERVICE = "emulator"
 
@@ -72,7 +78,6 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
 _SWITCH_INTERVAL_S = 50e-6
-_RT_SPIN_NS = 10_000  # real time under SCHED_FIFO/RR: longest busy wait before a deadline
 _TIMER_SLACK_NS = 1_000  # real time: the kernel's default 50 us timer slack would stretch every nap
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
@@ -212,10 +217,16 @@ class _Loop:
         self._last_wake_ns = 0
         self._started_ns = time.monotonic_ns()
         self._faulted = False
+        self.worst_lateness_ns = -1
+        self.worst_lateness_sample = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
-    def take(self, payload: bytes, key: str, now_ns: int) -> tuple[Axis, DriveCommand] | None:
-        """Decode one received command; a frame that fails to decode counts as rejected (and missing)."""
+    def take(self, payload: bytes, key: str, now_ns: int | None) -> tuple[Axis, DriveCommand] | None:
+        """Decode one received command; a frame that fails to decode counts as rejected (and missing).
+
+        ``now_ns`` is its arrival time when it was waited for (lockstep: the latency figures), ``None``
+        when it was latched at a cycle boundary (real time: its arrival time is not known there).
+        """
         self.node.counters.add("frames_in")
         axis = self.axis_of_key.get(key)
         if axis is None:
@@ -227,7 +238,7 @@ class _Loop:
             self.node.counters.add("rejected_frames")
             return None
         slot = command.seq % _LATENCY_RING
-        if self._sent_seq[slot] == command.seq:
+        if now_ns is not None and self._sent_seq[slot] == command.seq:
             latency_ns = now_ns - self._sent_ns[slot]
             self.latency.add(latency_ns)
             self._recent_latency.add(latency_ns)
@@ -246,11 +257,12 @@ class _Loop:
             return None
         return self.take(message.payload, message.key, time.monotonic_ns())
 
-    def poll_all(self) -> None:
-        """Take every command already received, of both drives, without waiting."""
+    def poll_all(self, timed: bool = True) -> None:
+        """Take every command already received, of both drives, without waiting (``timed``: stamp each
+        with the time it was taken, for the lockstep latency)."""
         for inbox in self.inboxes.values():
             while (message := inbox.recv(0)) is not None:
-                self.take(message.payload, message.key, time.monotonic_ns())
+                self.take(message.payload, message.key, time.monotonic_ns() if timed else None)
 
     def close(self) -> None:
         for inbox in self.inboxes.values():
@@ -282,10 +294,13 @@ class _Loop:
             self.publishers[axis].put(encoded[axis])
         self.node.counters.add("frames_out", len(AXES))
 
-    def note_wake(self, wake_ns: int, deadline_ns: int) -> None:
+    def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> None:
         lateness = wake_ns - deadline_ns
         self.jitter.add(lateness)
         self._recent_jitter.add(lateness)
+        if lateness > self.worst_lateness_ns:
+            self.worst_lateness_ns = lateness
+            self.worst_lateness_sample = k
         if lateness > self.config.emulator.period_ns:
             self.node.counters.add("overruns")
         if self._first_wake_ns is None:
@@ -307,6 +322,8 @@ class _Loop:
         for prefix, histogram in (("jitter_recent", recent_jitter), ("latency_recent", recent_latency)):
             if histogram.count == 0:  # nothing in this window: no stale figure of an earlier one
                 figures.discard(*(f"{prefix}_{q}_us" for q in ("p50", "p99", "max")))
+        if self.worst_lateness_sample >= 0:
+            figures.set("jitter_max_sample", self.worst_lateness_sample)
         for name, value in {
             **self.jitter.summary_us("jitter"),
             **self.latency.summary_us("latency"),
@@ -332,8 +349,8 @@ class _Loop:
         return bool(self.node.stop) or (self.config.samples is not None and k >= self.config.samples)
 
     def run_realtime(self) -> None:
-        # The spin phase holds the GIL; Zenoh's callback thread (which queues arriving commands) would
-        # wait up to the default 5 ms switch interval for it. A short interval bounds that wait.
+        # A thread of ours that holds the GIL when the loop wakes (health, record flush) would make the
+        # loop wait up to the default 5 ms switch interval for it. A short interval bounds that wait.
         previous_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(previous_interval_s, _SWITCH_INTERVAL_S))
         previous_slack_ns = _set_timer_slack_ns(_TIMER_SLACK_NS)
@@ -345,32 +362,25 @@ class _Loop:
                 _set_timer_slack_ns(previous_slack_ns)
 
     def _run_realtime(self) -> None:
+        """One drive cycle per sample: sleep to the deadline, latch what arrived, step, publish."""
         period_ns = self.config.emulator.period_ns
         spin_ns = self.config.emulator.timing.spin_ns
-        start_ns = time.monotonic_ns() + period_ns
-        wall_start_ns = time.time_ns() + period_ns
         if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            # Under a real-time policy the kernel wakes a sleeper within ~10-20 us (measured wake-up
-            # jitter p99 25 us with rc-hil up --rt-priority): a long spin would only burn a core. A 20 s
-            # run at 2 kHz with 10 instead of 50 us: late + missing 39 -> 25 %, overruns 1045 -> 584.
-            spin_ns = min(spin_ns, _RT_SPIN_NS)
-        newest = self._newest_seq
+            spin_ns = 0  # the kernel wakes a real-time sleeper on time; a spin only starves the peers
+        clock_ns = time.monotonic_ns
+        sleep = time.sleep
+        start_ns = clock_ns() + period_ns
+        wall_start_ns = time.time_ns() + period_ns
         k = 0
         while not self._done(k):
             deadline_ns = start_ns + k * period_ns
-            wait_until_ns = deadline_ns - spin_ns
-            # Wait inside Zenoh for each drive's command for sample k-1 (so its arrival time is exact),
-            # bounded by the spin phase; once both are in, sleep to it.
-            while (now_ns := time.monotonic_ns()) < wait_until_ns:
-                missing = Axis.A if newest[Axis.A] < k - 1 else Axis.B if newest[Axis.B] < k - 1 else None
-                if missing is None:
-                    time.sleep((wait_until_ns - now_ns) / 1e9)
-                    break
-                self.drain(missing, (wait_until_ns - now_ns) / 1e9)
-            self.poll_all()  # also when behind schedule: commands must not pile up unread
-            while (now_ns := time.monotonic_ns()) < deadline_ns:
-                self.poll_all()
-            self.note_wake(now_ns, deadline_ns)
+            nap_ns = deadline_ns - spin_ns - clock_ns()
+            if nap_ns > 0:
+                sleep(nap_ns / 1e9)
+            while spin_ns and clock_ns() < deadline_ns:
+                pass
+            self.note_wake(clock_ns(), deadline_ns, k)
+            self.poll_all(timed=False)  # the commands latched at this cycle boundary
             self.step_and_publish(wall_start_ns + k * period_ns)
             k += 1
 

@@ -334,19 +334,21 @@ def test_recent_timing_figures_cover_only_the_last_health_period() -> None:
     with run_node(SERVICE, NodeOptions(), bus=bus, counters=counters, install_signals=False) as node:
         loop = _Loop(EmulatorNodeConfig(), node)
         try:
-            for lateness_ns in (5_000,) * 99 + (900_000,):
-                loop.note_wake(1_000_000 + lateness_ns, 1_000_000)
+            for k, lateness_ns in enumerate((5_000,) * 99 + (900_000,)):
+                loop.note_wake(1_000_000 + lateness_ns, 1_000_000, k)
             loop.publish_figures()
             first = node.figures.snapshot()
             assert first["jitter_recent_p50_us"] == first["jitter_p50_us"] == 6.0  # upper edge of a 1 us bin
             assert first["jitter_recent_max_us"] == 900.0
+            assert first["jitter_max_sample"] == 99, "the longest stall names its sample"
 
-            for _ in range(100):  # a calm window after the spike
-                loop.note_wake(1_002_000, 1_000_000)
+            for k in range(100, 200):  # a calm window after the spike
+                loop.note_wake(1_002_000, 1_000_000, k)
             loop.publish_figures()
             second = node.figures.snapshot()
             assert second["jitter_recent_p99_us"] == second["jitter_recent_max_us"] == 2.0  # max-capped
             assert second["jitter_max_us"] == 900.0  # the whole run still holds the spike
+            assert second["jitter_max_sample"] == 99
 
             loop.publish_figures()  # a window with no samples: no recent figure of an older window
             third = node.figures.snapshot()

@@ -31,6 +31,7 @@ from protocols.node import (
     TotalsMirror,
     run_node,
 )
+from protocols.timing import AnswerLatency
 from services.controller.core import ControllerConfig, ControllerError, PositionController
 from services.controller.position_stream import ControlLaw, make_controller
 from services.controller.shutdown import serve_then_quick_stop
@@ -43,6 +44,7 @@ SERVICE = "controller"
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
+_FIGURES_EVERY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -120,6 +122,8 @@ class _Loop:
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
+        self.latency = AnswerLatency()
+        self._next_figures = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
 
@@ -178,6 +182,7 @@ class _Loop:
             self.wait_for_setpoint(feedback.seq)
         self.last_command = self.core.step(feedback).encode()
         self.out.put(self.last_command)
+        self.latency.note(feedback.timestamp_ns, time.time_ns())
         self.node.counters.add("frames_out")
         self.sync()
 
@@ -187,6 +192,10 @@ class _Loop:
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
+        if force or now >= self._next_figures:
+            self._next_figures = now + _FIGURES_EVERY_S
+            for name, value in self.latency.figures().items():
+                self.node.figures.set(name, value)
         grown = self._mirror.update(self.core.counters())
         if "setpoints_stale" in grown:
             self.node.counters.add("late_inputs", grown["setpoints_stale"])

@@ -26,6 +26,7 @@ from protocols.node import (
     TotalsMirror,
     run_node,
 )
+from protocols.timing import AnswerLatency
 from services.controller.core import ControllerError
 from services.controller.shutdown import serve_then_quick_stop
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
@@ -38,6 +39,7 @@ SERVICE = "disturbance"
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
+_FIGURES_EVERY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,8 @@ class _Loop:
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
+        self.latency = AnswerLatency()
+        self._next_figures = 0.0
 
     def serve(self, running: Callable[[], bool]) -> None:
         """Answer drive B's feedback frames while ``running()``."""
@@ -117,6 +121,7 @@ class _Loop:
             self.last_seq = feedback.seq
             self.last_command = self.core.step(feedback).encode()
             self.out.put(self.last_command)
+            self.latency.note(feedback.timestamp_ns, time.time_ns())
             self.node.counters.add("frames_out")
             self.sync()
 
@@ -126,6 +131,10 @@ class _Loop:
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
+        if force or now >= self._next_figures:
+            self._next_figures = now + _FIGURES_EVERY_S
+            for name, value in self.latency.figures().items():
+                self.node.figures.set(name, value)
         self._mirror.update(self.core.counters())
         if self.node.stop:
             status = HealthStatus.STOPPING

@@ -1,4 +1,8 @@
-"""Timing statistics of the emulator node (pure: values are passed in, no clock is read here)."""
+"""Timing statistics of the nodes (pure: values are passed in, no clock is read here).
+
+:class:`DurationHistogram` keeps a distribution of durations cheaply enough to add one every sample;
+:class:`AnswerLatency` is the real-time loop's latency figure, measured where a command is made.
+"""
 
 from __future__ import annotations
 
@@ -102,3 +106,44 @@ class DurationHistogram:
             f"{prefix}_p99_us": p99 / 1e3,
             f"{prefix}_max_us": self._max_ns / 1e3,
         }
+
+
+#: A feedback stamp this close to the answering node's wall clock is a real-time (wall-clock) stamp;
+#: lockstep stamps are ``k·Ts`` (decades away), a real drive's its own wall clock.
+WALL_CLOCK_WINDOW_NS = 3_600 * 1_000_000_000
+
+
+class AnswerLatency:
+    """The answer latency of a control-path node: feedback sample instant -> put of its command.
+
+    The drive stamps each feedback frame with its nominal sample instant in wall-clock nanoseconds
+    (``DriveFeedback.timestamp_ns``); the node that answers takes the wall clock right after its put. The
+    figure so covers the drive's wake-up lateness, its publishing, the transport and the answer, and
+    needs no waiting on the drive's side (a drive latches its input at the cycle boundary and never sees
+    when a command arrived). Stamps outside :data:`WALL_CLOCK_WINDOW_NS` (lockstep's ``k·Ts``) are not
+    wall-clock instants and are skipped.
+    """
+
+    __slots__ = ("_recent", "_whole")
+
+    def __init__(self) -> None:
+        self._whole = DurationHistogram()
+        self._recent = DurationHistogram()
+
+    def note(self, stamp_ns: int, put_ns: int) -> None:
+        """Add one answer: ``stamp_ns`` of the feedback answered, ``put_ns`` when its command was put."""
+        age_ns = put_ns - stamp_ns
+        if -WALL_CLOCK_WINDOW_NS < age_ns < WALL_CLOCK_WINDOW_NS:
+            self._whole.add(age_ns)
+            self._recent.add(age_ns)
+
+    @property
+    def count(self) -> int:
+        """Answers measured so far."""
+        return self._whole.count
+
+    def figures(self) -> dict[str, float]:
+        """``answer_latency_{p50,p99,max}_us`` over the run and ``answer_latency_recent_*`` since the last
+        call (empty while nothing was measured)."""
+        recent, self._recent = self._recent, DurationHistogram()  # a swap: the loop may add meanwhile
+        return {**self._whole.summary_us("answer_latency"), **recent.summary_us("answer_latency_recent")}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator.timing import DurationHistogram
+from protocols.timing import AnswerLatency, DurationHistogram
 
 
 @pytest.mark.parametrize("scale_ns", [50_000, 3_000_000, 40_000_000])
@@ -36,3 +36,23 @@ def test_empty_negative_and_huge_values() -> None:
     assert hist.percentile_ns(1.0) == 5_000_000_000
     with pytest.raises(ValueError, match="q"):
         hist.percentile_ns(0.0)
+
+
+def test_answer_latency_counts_wall_clock_stamps_only() -> None:
+    latency = AnswerLatency()
+    wall_ns = 1_765_000_000_000_000_000  # a wall-clock instant (2025)
+    for age_us in (100, 200, 300):
+        latency.note(wall_ns, wall_ns + age_us * 1_000)
+    latency.note(5 * 500_000, wall_ns)  # a lockstep stamp k·Ts: not an instant on the wall clock
+    assert latency.count == 3
+    first = latency.figures()
+    assert first["answer_latency_max_us"] == 300.0 and first["answer_latency_recent_max_us"] == 300.0
+    latency.note(wall_ns, wall_ns + 50_000)
+    second = latency.figures()
+    assert second["answer_latency_max_us"] == 300.0, "the whole run keeps its maximum"
+    assert second["answer_latency_recent_max_us"] == 50.0, "the recent window only what came since"
+    assert set(latency.figures()) == {
+        "answer_latency_p50_us",
+        "answer_latency_p99_us",
+        "answer_latency_max_us",
+    }
