@@ -18,6 +18,7 @@ from typing import Any
 import compose_spec
 import pytest
 import yaml
+from lockfile import locked_versions
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
@@ -60,11 +61,18 @@ def test_security_override_merges_into_a_valid_file() -> None:
 
 
 def test_router_is_the_pinned_eclipse_zenoh_image_matching_the_python_binding() -> None:
-    router = _load(COMPOSE)["services"]["router"]
-    image, _, tag = router["image"].partition(":")
-    assert image == "eclipse/zenoh"
-    assert re.fullmatch(r"\d+\.\d+\.\d+", tag), f"router image must pin a release, got {router['image']!r}"
-    assert tag.split(".")[:2] == version("eclipse-zenoh").split(".")[:2]
+    locked = locked_versions()["eclipse-zenoh"]
+    assert version("eclipse-zenoh") == locked
+    secured = _merge(_load(COMPOSE), _load(SECURITY_OVERRIDE))
+    for spec in (_load(COMPOSE), secured):
+        router = spec["services"]["router"]
+        image, _, tag = router["image"].partition(":")
+        assert image == "eclipse/zenoh"
+        assert re.fullmatch(r"\d+\.\d+\.\d+", tag), f"router image must pin a release: {router['image']!r}"
+        assert tag == locked, f"router image {router['image']!r}, locked eclipse-zenoh {locked}"
+    # The README names the same image for routers across machines.
+    named = set(re.findall(r"eclipse/zenoh:([\w.]+)", (ROOT / "README.md").read_text()))
+    assert named <= {locked}, named
 
 
 def test_every_service_is_built_from_the_one_dockerfile_and_talks_to_the_router() -> None:
