@@ -466,8 +466,8 @@ def benchmark(
 ) -> int:
     from faults_harness import RunHarness
 
+    from protocols.realtime import RtPriority, make_realtime
     from services.launcher.run_config import TimingMode
-    from services.launcher.up import REALTIME_OFFSETS, make_realtime
 
     counts_file = out_dir / "fuzz_counts.json"
     if realtime_ts_s is None:
@@ -480,8 +480,9 @@ def benchmark(
         run.start_loop(observer, services=("monitor", "disturbance", "controller", "trajectory"))
         if rt_priority:
             # As rc-hil up --rt-priority runs them; the router and the fuzzer stay at normal priority.
-            for name, offset in REALTIME_OFFSETS.items():
-                if not make_realtime(run.group.processes[name].pid, min(rt_priority + offset, 99)):
+            setting = RtPriority(rt_priority)
+            for name in ("emulator", "controller", "disturbance", "trajectory", "monitor"):
+                if not make_realtime(run.group.processes[name].pid, setting.for_service(name)):
                     raise SystemExit(f"--rt-priority {rt_priority}: not permitted for {name}")
         mode = "lockstep" if realtime_ts_s is None else f"real time, Ts = {realtime_ts_s * 1e6:.0f} us"
         priority = f"SCHED_FIFO {rt_priority}" if rt_priority else "normal"

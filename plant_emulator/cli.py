@@ -15,6 +15,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -106,6 +107,7 @@ def emulator(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """Emulate the bench: two LinMot-style drives on one rigid axis, feedback every Ts."""
@@ -117,7 +119,7 @@ def emulator(
             samples=samples,
             duration_s=duration,
             startup_timeout_s=startup_timeout,
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             command_mode=command_mode,
             linudp_port_a=linudp_port_a,
             linudp_port_b=linudp_port_b,

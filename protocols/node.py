@@ -47,6 +47,13 @@ import typer
 from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
 from protocols.frames import HealthFrame, HealthStatus
 from protocols.keys import DEFAULT_RIG, RigKeys, validate_name
+from protocols.realtime import (
+    CAPABILITY_HINT,
+    RealtimeRefusedError,
+    RtPriority,
+    make_realtime,
+    realtime_permitted,
+)
 from protocols.session import SessionSettings, resolve_settings
 from protocols.zenoh_bus import ZenohBus
 
@@ -60,10 +67,13 @@ __all__ = [
     "ListenOption",
     "NodeContext",
     "NodeOptions",
+    "RealtimeRefusedError",
     "RigOption",
+    "RtPriorityOption",
     "StopFlag",
     "TotalsMirror",
     "ZenohModeOption",
+    "apply_rt_priority",
     "print_config",
     "run_node",
     "signals_set_stop",
@@ -96,6 +106,14 @@ ZenohModeOption = Annotated[
         "--zenoh-mode", help="Zenoh session mode: peer or client. Env RC_HIL_ZENOH_MODE; default peer."
     ),
 ]
+RtPriorityOption = Annotated[
+    str,
+    typer.Option(
+        "--rt-priority",
+        help="auto (SCHED_FIFO where permitted, else a warning naming CAP_SYS_NICE), off, or a base "
+        "priority 1..99 (refused where not permitted). This service runs at base + its offset.",
+    ),
+]
 CheckConfigOption = Annotated[
     bool,
     typer.Option(
@@ -107,7 +125,7 @@ CheckConfigOption = Annotated[
 
 @dataclass(frozen=True, slots=True)
 class NodeOptions:
-    """The options every node shares (``--rig --connect --listen --zenoh-mode``).
+    """The options every node shares (``--rig --connect --listen --zenoh-mode --rt-priority``).
 
     ``connect`` / ``listen`` / ``zenoh_mode`` left empty fall back to the environment and then the
     defaults of :func:`protocols.session.resolve_settings` when :meth:`session_settings` is called.
@@ -117,9 +135,11 @@ class NodeOptions:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     zenoh_mode: str | None = None
+    rt_priority: RtPriority = field(default_factory=RtPriority)
 
     def __post_init__(self) -> None:
         validate_name(self.rig, "rig")
+        object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
         for name in ("connect", "listen"):
             value = getattr(self, name)
             if isinstance(value, str):
@@ -133,9 +153,12 @@ class NodeOptions:
         connect: Iterable[str] | None = None,
         listen: Iterable[str] | None = None,
         zenoh_mode: str | None = None,
+        rt_priority: str = "off",
     ) -> NodeOptions:
         """Build from typer option values (``None`` for an option not given) and validate the session part."""
-        options = cls(rig, tuple(connect or ()), tuple(listen or ()), zenoh_mode)
+        options = cls(
+            rig, tuple(connect or ()), tuple(listen or ()), zenoh_mode, RtPriority.parse(rt_priority)
+        )
         options.session_settings()
         return options
 
@@ -150,7 +173,11 @@ class NodeOptions:
 
     def to_dict(self, env: Mapping[str, str] | None = None) -> dict[str, Any]:
         """Effective configuration, JSON-ready (``--check-config``)."""
-        return {"rig": self.rig, "zenoh": self.session_settings(env).to_dict()}
+        return {
+            "rig": self.rig,
+            "zenoh": self.session_settings(env).to_dict(),
+            "rt_priority": self.rt_priority.cli_value(),
+        }
 
 
 def print_config(config: Mapping[str, Any]) -> None:
@@ -453,6 +480,7 @@ def run_node(
     with signals_set_stop(stop) if install_signals else _no_signals():
         owned = bus is None
         if bus is None:
+            apply_rt_priority(service, options.rt_priority)  # before the session's threads exist
             bus = open_bus(options) if open_bus is not None else _open_zenoh_bus(options)
         done = threading.Event()
         thread: threading.Thread | None = None
@@ -513,6 +541,24 @@ def run_node(
                 node._health_publisher = None
                 if owned:
                     bus.close()
+
+
+def apply_rt_priority(service: str, setting: RtPriority) -> int:
+    """Put this process under SCHED_FIFO as ``setting`` asks for ``service``; the priority it got (0: normal).
+
+    ``auto`` falls back to the normal policy with one warning naming the capability; an explicit
+    priority that is not permitted raises :class:`RealtimeRefusedError` (the user asked for it).
+    """
+    priority = setting.for_service(service)
+    if priority == 0:
+        return 0
+    if realtime_permitted(priority) and make_realtime(0, priority):
+        _log.info("%s: SCHED_FIFO priority %d", service, priority)
+        return priority
+    if setting.auto:
+        _log.warning("%s: --rt-priority auto: normal priority. %s", service, CAPABILITY_HINT)
+        return 0
+    raise RealtimeRefusedError(f"{service}: --rt-priority {setting.base}: {CAPABILITY_HINT}")
 
 
 @contextmanager

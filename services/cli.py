@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import typer
 
+from protocols.realtime import RealtimeRefusedError
 from services import __version__
 
 #: name -> (module, attribute, is a typer group of further subcommands)
@@ -65,7 +66,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Console-script entry point."""
     args = list(sys.argv[1:] if argv is None else argv)
     only = args[0] if args and args[0] in SUBCOMMANDS else None
-    build_app(only)(args=args, prog_name="rc-hil")
+    try:
+        build_app(only)(args=args, prog_name="rc-hil")
+    except RealtimeRefusedError as exc:  # an explicit --rt-priority this process may not have
+        typer.echo(f"rc-hil: {exc}", err=True)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -101,7 +101,10 @@ def test_node_options_validate_and_print_effective_config() -> None:
     assert options.to_dict(env={}) == {
         "rig": "rig1",
         "zenoh": {"mode": "peer", "connect": ["tcp/127.0.0.1:7500"], "listen": ["tcp/127.0.0.1:0"]},
+        "rt_priority": "off",
     }
+    with pytest.raises(ValueError, match=r"^rt_priority"):
+        NodeOptions.from_cli("rig1", rt_priority="realtime")
     with pytest.raises(ValueError, match=r"^rig"):
         NodeOptions.from_cli("bad/rig")
     with pytest.raises(ValueError, match=r"^connect"):

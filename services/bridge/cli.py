@@ -14,6 +14,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -76,6 +77,7 @@ def linudp(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """Bridge one axis to a LinMot drive over LinUDP V2."""
@@ -96,7 +98,7 @@ def linudp(
                 current_command_id=_command_id(current_command_id),
                 demand_current_channel=demand_current_channel,
             ),
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             bridge=BridgeConfig(mode, command_timeout_samples, lost_after_samples),
             axis=Axis(axis.upper()),
             period_s=ts_us * 1e-6,

@@ -15,6 +15,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -77,6 +78,7 @@ def controller(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """Position controller of motor A (P position / PI velocity cascade, integral off by default)."""
@@ -87,7 +89,7 @@ def controller(
             mode = "lockstep"
         document = read_document(config_file)
         config = ControllerNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             controller=controller_config(
                 bench_from_document(document),
                 document,

@@ -15,6 +15,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -64,6 +65,7 @@ def disturbance(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """Load motor B: spring-damper F = -k q - c q' (paper §4) or a constant / periodic force."""
@@ -82,7 +84,7 @@ def disturbance(
             "knot_span_s": knot_span,
         }
         config = DisturbanceNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             disturbance=disturbance_config(
                 bench_from_document(document),
                 document,

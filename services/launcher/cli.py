@@ -72,13 +72,14 @@ def up(
         float, typer.Option("--drive-wait", help="--no-emulator: longest wait (s) for drive feedback.")
     ] = 10.0,
     rt_priority: Annotated[
-        int,
+        str,
         typer.Option(
             "--rt-priority",
-            help="Run emulator, controller, disturbance and trajectory SCHED_FIFO at this priority "
-            "(1..99; 0: off). Needs CAP_SYS_NICE; without it the run goes on at normal priority.",
+            help="auto: the real-time loop's services SCHED_FIFO where permitted (else one warning naming "
+            "CAP_SYS_NICE; lockstep at normal priority); off; or a base priority 1..99 for both modes, "
+            "refused where not permitted.",
         ),
-    ] = 0,
+    ] = "auto",
     rig: Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")] = "bench",
     router_listen: Annotated[
         str, typer.Option("--router-listen", help="Endpoint of the embedded router.")

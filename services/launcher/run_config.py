@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from protocols.realtime import RtPriority
 from services.rc_trajectory.bspline import BSplineFilter
 
 
@@ -69,13 +70,10 @@ class RunConfig:
     n_via_points: int = 20
     drive_control: DriveControl = DriveControl.CURRENT
     drive_wait_s: float = 10.0
-    rt_priority: int = 0
+    rt_priority: RtPriority = field(default_factory=RtPriority)
 
     def __post_init__(self) -> None:
-        if isinstance(self.rt_priority, bool) or not 0 <= self.rt_priority <= 99:
-            raise ValueError(
-                f"rt_priority must be 0 (off) or a SCHED_FIFO priority 1..99, got {self.rt_priority!r}"
-            )
+        object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
         if self.degree < 1:
             raise ValueError(f"degree must be >= 1, got {self.degree}")
         if not (math.isfinite(self.ts_s) and self.ts_s > 0):
@@ -146,6 +144,7 @@ class RunConfig:
             elif isinstance(value, tuple):
                 value = list(value)
             out[key] = value
+        out["rt_priority"] = self.rt_priority.cli_value()
         out["samples_per_knot"] = self.samples_per_knot
         out["total_samples"] = self.total_samples
         return out

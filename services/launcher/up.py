@@ -18,8 +18,8 @@ Order of events (``--transport zenoh``):
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import os
 import socket
 import sys
 import time
@@ -30,11 +30,12 @@ from pathlib import Path
 from protocols.bus import Bus
 from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
+from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
-from services.launcher.run_config import DriveControl, RunConfig
+from services.launcher.run_config import DriveControl, RunConfig, TimingMode
 from services.launcher.summary import finish_run
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
@@ -55,7 +56,7 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
     service is told.
     """
     connect = list(config.connect) or [config.router_listen]
-    common = ["--rig", config.rig]
+    common = ["--rig", config.rig, "--rt-priority", config.rt_priority.cli_value()]
     for endpoint in connect:
         common += ["--connect", endpoint]
     ts = repr(config.ts_s)
@@ -219,56 +220,37 @@ class RunOutcome:
     interrupted: bool
 
 
-#: ``--rt-priority P`` runs every service but the router SCHED_FIFO at P plus these offsets: the answers
-#: to a feedback frame (controller, disturbance) before the set-point one sample ahead (trajectory), so on
-#: two cores the trajectory's step never sits between a feedback and its command; the monitor lowest but
-#: real-time too: starved by the others, its socket filled and the emulator's BLOCK puts to it stalled the
-#: loop (a priority inversion, seen as 100 % emulator CPU catching up).
-REALTIME_OFFSETS = {"emulator": 3, "controller": 2, "disturbance": 2, "trajectory": 1, "monitor": 0}
+def resolve_rt_priority(config: RunConfig) -> RtPriority:
+    """The scheduling the services get: ``auto`` is SCHED_FIFO in real time where permitted.
 
-
-def make_realtime(pid: int, priority: int) -> bool:
-    """Put process ``pid`` (every thread it has now) under SCHED_FIFO ``priority``; False if not permitted.
-
-    Threads the process starts later inherit the policy from the thread that starts them, so a child
-    changed right after it was started (before Python has even imported Zenoh) runs Zenoh's threads under
-    the same policy. On the shared 2-core box a normal-priority sleeper woke hundreds of microseconds late
-    whenever other jobs kept both cores busy: the emulator's wake-up jitter p50 was ~380 us at Ts = 500 us.
+    Lockstep has no deadline and runs as fast as the loop answers: under SCHED_FIFO its processes would
+    keep both cores from every normal-priority job (the launcher, a shell), so ``auto`` runs it at normal
+    priority; an explicit priority applies to both modes. Where SCHED_FIFO is not permitted, ``auto``
+    prints one warning and runs at normal priority, an explicit priority is refused before anything starts.
     """
-    param = os.sched_param(priority)
-    try:
-        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    except OSError:
-        tids = [pid]
-    try:
-        for tid in tids:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
-    except (PermissionError, ProcessLookupError, OSError):
-        return False
-    return True
-
-
-def _start(group: ProcessGroup, config: RunConfig, name: str, argv: list[str]) -> int:
-    """Start one service; with ``rt_priority`` a control-path service goes SCHED_FIFO at once."""
-    pid = group.start(name, argv).pid
-    offset = REALTIME_OFFSETS.get(name)
-    if (
-        config.rt_priority
-        and offset is not None
-        and not make_realtime(pid, min(config.rt_priority + offset, 99))
-    ):
+    setting = config.rt_priority
+    if not setting.enabled or (setting.auto and config.mode is TimingMode.LOCKSTEP):
+        return RtPriority()
+    if realtime_permitted(setting.for_service("emulator")):
+        return RtPriority(setting.base)  # checked: the children are told a plain priority
+    if setting.auto:
         print(
-            f"rc-hil up: --rt-priority {config.rt_priority} not permitted for {name}: normal priority",
+            f"rc-hil up: --rt-priority auto: the loop runs at normal priority. {CAPABILITY_HINT}",
             file=sys.stderr,
         )
-    return pid
+        return RtPriority()
+    raise LaunchError(f"--rt-priority {setting.base}: {CAPABILITY_HINT}")
+
+
+def _start(group: ProcessGroup, name: str, argv: list[str]) -> int:
+    return group.start(name, argv).pid
 
 
 def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
     """Run the loop with every service as a separate OS process over Zenoh."""
     out = config.out_dir
     write_run_config(config)
-    arguments = service_arguments(config)
+    arguments = service_arguments(dataclasses.replace(config, rt_priority=resolve_rt_priority(config)))
     interrupted = False
     pids: dict[str, int] = {}
     group = ProcessGroup(out / "logs")
@@ -287,14 +269,14 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
             # far along when the drive is enabled, a step the loop cannot follow).
             first = PEER_SERVICES[:-1] if config.no_emulator else PEER_SERVICES
             for name in first:
-                pids[name] = _start(group, config, name, arguments[name])
+                pids[name] = _start(group, name, arguments[name])
             wait_alive(bus, group, first, ALIVE_TIMEOUT_S)
             if config.no_emulator:
                 wait_for_operation(bus, group, config.drive_wait_s)
-                pids["trajectory"] = _start(group, config, "trajectory", arguments["trajectory"])
+                pids["trajectory"] = _start(group, "trajectory", arguments["trajectory"])
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
             if not config.no_emulator:
-                pids["emulator"] = _start(group, config, "emulator", arguments["emulator"])
+                pids["emulator"] = _start(group, "emulator", arguments["emulator"])
             try:
                 _follow_cycles(bus, group, config, show_progress)
             except KeyboardInterrupt:

@@ -16,6 +16,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -79,6 +80,7 @@ def monitor(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """Record every frame of the rig to Rerun, count frames and gaps, write summary.json at the end."""
@@ -88,7 +90,7 @@ def monitor(
             raise ValueError(f"--ts must be > 0, got {ts!r}")
         config = MonitorNodeConfig(
             out_dir=out if out is not None else Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             monitor=MonitorConfig(
                 rig=rig,
                 period_ns=period_ns,

@@ -15,6 +15,7 @@ from protocols.node import (
     ListenOption,
     NodeOptions,
     RigOption,
+    RtPriorityOption,
     ZenohModeOption,
     print_config,
 )
@@ -78,6 +79,7 @@ def trajectory(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
+    rt_priority: RtPriorityOption = "off",
     check_config: CheckConfigOption = False,
 ) -> None:
     """RC-trajectory streamer: B-spline set-points for motor A, control points learned every period."""
@@ -100,7 +102,7 @@ def trajectory(
         )
         lookahead = default_lookahead_samples(streamer) if lookahead_samples is None else lookahead_samples
         config = TrajectoryNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode),
+            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
             streamer=dataclasses.replace(streamer, lookahead_samples=lookahead),
             metres_per_count=metres_per_count,
             frequency_response_file=frequency_response,
