@@ -42,7 +42,6 @@ from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup, ServiceProcess
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
-from services.monitor.rerun_sink import readable_rrd
 from services.rc_trajectory.streamer import default_via_points
 
 T = TypeVar("T")
@@ -440,12 +439,12 @@ def rrd_rows(path: Path) -> Counter[str]:
     """Rows per (non-static) entity of an ``.rrd`` file, read with ``rr.chunk.RrdReader``.
 
     A file whose writer was killed has no footer (the reader warns about that, which is expected here)
-    and may end in a torn message, which is left out (:func:`~services.monitor.rerun_sink.readable_rrd`).
+    and may end in a torn message, which the reader leaves out.
     """
     rows: Counter[str] = Counter()
-    with warnings.catch_warnings(), readable_rrd(path) as readable:
+    with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*footer.*")
-        for chunk in rr.chunk.RrdReader(readable).stream():
+        for chunk in rr.chunk.RrdReader(path).stream():
             if not chunk.is_static:
                 rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
     return rows

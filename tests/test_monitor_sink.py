@@ -36,9 +36,7 @@ from services.monitor.rerun_sink import (
     existing_recording_id,
     next_recording_path,
     port_is_free,
-    readable_rrd,
     recording_paths,
-    rrd_complete_length,
 )
 
 KEYS = RigKeys("bench")
@@ -79,10 +77,10 @@ def read_rows(path: Path) -> tuple[Counter[str], set[str]]:
     """Non-static rows per entity path and the timelines seen, from an .rrd with or without footer."""
     rows: Counter[str] = Counter()
     timelines: set[str] = set()
-    with warnings.catch_warnings(), readable_rrd(path) as readable:
+    with warnings.catch_warnings():
         # A file whose writer was killed has no footer; Rerun warns that it falls back to a scan.
         warnings.filterwarnings("ignore", message=".*no footer.*")
-        for chunk in rr.chunk.RrdReader(readable).stream():
+        for chunk in rr.chunk.RrdReader(path).stream():
             if chunk.is_static:
                 continue
             rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
@@ -224,9 +222,10 @@ def test_rrd_is_on_disk_within_a_second_and_survives_sigkill(tmp_path: Path) -> 
             child.join(timeout=10)
 
 
-def test_a_torn_last_message_loses_only_that_message(tmp_path: Path) -> None:
-    """A monitor killed while appending leaves a partial message; Rerun's reader refuses such a file
-    whole, so it is read up to its last complete message, and the restarted monitor still finds the id."""
+def test_a_killed_monitors_recording_reads_up_to_its_last_complete_message(tmp_path: Path) -> None:
+    """A monitor killed while appending leaves a file without footer ending in a partial message. Every
+    complete message is still read (Rerun's reader skips the torn one, with a warning on stderr), and the
+    restarted monitor finds the run's recording id in it; the file itself is not changed."""
     path = tmp_path / "recording.rrd"
     sink = RerunSink(path, recording_id="torn-run", period_ns=TS_NS)
     core = MonitorCore(MonitorConfig(block_rows=200))
@@ -237,25 +236,25 @@ def test_a_torn_last_message_loses_only_that_message(tmp_path: Path) -> None:
             sent.extend(blocks)
             sink.write(blocks)
     sink.flush(blocking=True)
-    complete = path.read_bytes()  # no footer yet: the sink is still open, as when a monitor is killed
+    complete = path.stat().st_size  # no footer yet: the sink is still open, as when a monitor is killed
+    # One more block, of an entity already written (a new one would add its style message): one message.
+    entities = {block.entity for block in sent}
+    last = next(block for block in core.close() if block.entity in entities)
+    sink.write([last])
+    sink.flush(blocking=True)
+    appended = path.read_bytes()
     sink.close()
     whole, _ = read_rows(path)
-    assert whole == expected_rows(sent)
-    assert rrd_complete_length(path) < path.stat().st_size  # the closed file ends with its footer
+    assert whole == expected_rows([*sent, last])
 
-    torn = tmp_path / "torn" / "recording.rrd"
-    torn.parent.mkdir()
-    cut = len(complete) - 100  # inside the last message
-    torn.write_bytes(complete[:cut])
-    with warnings.catch_warnings(), pytest.raises(Exception, match=r"(?i)decode|read"):
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        list(rr.chunk.RrdReader(torn).stream())  # why the reader needs the complete prefix
-    length = rrd_complete_length(torn)
-    assert 0 < length < cut
-    rows, _ = read_rows(torn)
-    assert 0 < sum(rows.values()) <= sum(whole.values())
-    assert torn.stat().st_size == cut  # reading changed nothing
-    assert existing_recording_id(torn.parent) == "torn-run"
+    for cut in (complete + 1, (complete + len(appended)) // 2, len(appended) - 1):  # inside that message
+        torn = tmp_path / f"killed-at-{cut}" / "recording.rrd"
+        torn.parent.mkdir()
+        torn.write_bytes(appended[:cut])
+        rows, _ = read_rows(torn)
+        assert rows == expected_rows(sent), cut
+        assert existing_recording_id(torn.parent) == "torn-run"
+        assert torn.stat().st_size == cut  # reading changed nothing
 
 
 def test_recording_paths_order_and_restart_naming(tmp_path: Path) -> None:

@@ -11,17 +11,12 @@ application and recording id, so a viewer opening all files sees one recording.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import re
-import shutil
 import socket
-import struct
 import subprocess
 import sys
-import tempfile
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from pathlib import Path
 
 import rerun as rr
@@ -70,67 +65,18 @@ def next_recording_path(out_dir: Path) -> Path:
     return Path(out_dir) / f"{RECORDING_STEM}-{number + 1}.rrd"
 
 
-_RRD_MAGIC = b"RRF2"
-_RRD_FOOTER_MAGIC = b"RRF2FOOT"  # a cleanly closed file ends with its footer: this, then 4 version bytes
-_RRD_FILE_HEADER_BYTES = 12  # the magic, the writer's version, the encoding options
-_RRD_MESSAGE_HEADER = struct.Struct("<QQ")  # each message: kind, payload length; then the payload
-
-
-def rrd_complete_length(path: Path) -> int:
-    """Bytes of the ``.rrd`` file ``path`` up to the end of its last complete message; 0 if it does not
-    start as an RRD file.
-
-    A monitor killed in the middle of a write leaves a torn last message, and Rerun's reader then refuses
-    the whole file (seen with rerun-sdk 0.41: ``Failed to decode frame``), although every message before
-    it is intact.
-    """
-    size = path.stat().st_size
-    with path.open("rb") as f:
-        if f.read(len(_RRD_MAGIC)) != _RRD_MAGIC or size < _RRD_FILE_HEADER_BYTES:
-            return 0
-        end = _RRD_FILE_HEADER_BYTES
-        while True:
-            f.seek(end)
-            header = f.read(_RRD_MESSAGE_HEADER.size)
-            if len(header) < _RRD_MESSAGE_HEADER.size:
-                return end
-            _kind, length = _RRD_MESSAGE_HEADER.unpack(header)
-            if end + _RRD_MESSAGE_HEADER.size + length > size:
-                return end  # torn: the writer died while appending this message
-            end += _RRD_MESSAGE_HEADER.size + length
-
-
-@contextlib.contextmanager
-def readable_rrd(path: Path) -> Iterator[Path]:
-    """``path`` itself, or, when it ends in a torn message, a temporary copy of its complete messages, for
-    ``rr.chunk.RrdReader``. The recording itself is never changed."""
-    size = path.stat().st_size
-    with path.open("rb") as f:
-        f.seek(max(0, size - len(_RRD_FOOTER_MAGIC) - 4))
-        closed_cleanly = f.read(len(_RRD_FOOTER_MAGIC)) == _RRD_FOOTER_MAGIC
-    length = size if closed_cleanly else rrd_complete_length(path)
-    if length in (0, size):
-        yield path
-        return
-    with tempfile.TemporaryDirectory(prefix="rc_hil_rrd_") as tmp:
-        copy = Path(tmp) / path.name
-        shutil.copyfile(path, copy)
-        os.truncate(copy, length)
-        yield copy
-
-
 def existing_recording_id(out_dir: Path) -> str | None:
     """Recording id stored in the run's first recording file, or ``None`` if there is none readable.
 
-    A monitor killed with SIGKILL leaves a file without footer, and maybe a torn last message; its first
-    messages are still read (Rerun warns that a file without footer is a legacy layout, which is expected
-    here and silenced).
+    A monitor killed with SIGKILL leaves a file without footer, and maybe a torn last message. Rerun's
+    reader (since rerun-sdk 0.46) reads such a file up to its last complete message; it warns that the
+    footer is missing, which is expected here and silenced.
     """
     for path in recording_paths(out_dir):
         try:
-            with warnings.catch_warnings(), readable_rrd(path) as readable:
+            with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                entries = rr.chunk.RrdReader(readable).recordings()
+                entries = rr.chunk.RrdReader(path).recordings()
         except Exception:  # a foreign file: try the next one
             continue
         for entry in entries:
