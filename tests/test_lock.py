@@ -2,14 +2,18 @@
 
 The lock is a pip constraints file compiled from ``pyproject.toml`` with every extra (the command is in the
 README). It must pin every package pyproject names, inside pyproject's range; this test environment must
-be installed from it (every distribution rc-hil pulls in, at its pinned version); and every documented
-install (README, ``.ci/run``, ``Dockerfile``) must go through it.
+be installed from it (every distribution rc-hil pulls in, at its pinned version); every documented
+install (README, ``.ci/run``, ``Dockerfile``) must go through it; and what the benchmarks import must come
+with an extra (``bench`` holds their profilers).
 """
 
 from __future__ import annotations
 
+import ast
 import re
+import sys
 from importlib import metadata
+from pathlib import Path
 
 from lockfile import LOCK, ROOT, lock_requirements, locked_versions, pinned_version, project_requirements
 from packaging.markers import Marker
@@ -109,3 +113,33 @@ def test_every_documented_install_goes_through_the_lock() -> None:
     dockerfile = (ROOT / "Dockerfile").read_text()
     assert re.search(rf"^COPY .*\b{re.escape(LOCK.name)}\b", dockerfile, flags=re.MULTILINE)
     assert re.search(rf"pip install .*-c {re.escape(LOCK.name)} ", dockerfile)
+
+
+def _imported_top_level_modules(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.partition(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.partition(".")[0])
+    return names
+
+
+def test_every_module_a_benchmark_imports_comes_with_an_extra() -> None:
+    # The benchmarks run after `pip install -c requirements.lock -e '.[test,bench]'` (README): each
+    # third-party module they import is provided by a package pyproject names or one of its dependencies.
+    local = {p.stem for folder in ("benchmarks", "tests") for p in (ROOT / folder).glob("*.py")}
+    local |= {"protocols", "plant_emulator", "services"}
+    named = {canonicalize_name(r.name) for group in project_requirements().values() for r in group}
+    providers = metadata.packages_distributions()
+    pins = locked_versions()
+    scripts = sorted((ROOT / "benchmarks").glob("*.py"))
+    assert scripts
+    for script in scripts:
+        for module in sorted(_imported_top_level_modules(script) - local - set(sys.stdlib_module_names)):
+            distributions = {canonicalize_name(d) for d in providers.get(module, [])}
+            if distributions:  # installed: from a locked package
+                assert distributions & set(pins), (script.name, module, distributions)
+            else:  # not installed here (the bench extra): pyproject must name it
+                assert canonicalize_name(module) in named, (script.name, module)
