@@ -37,7 +37,7 @@ services:
     command: ["emulator", "--mode", "realtime", "--ts", "0.0005",
               "--command-mode", "${RC_HIL_DRIVE_CONTROL:-current}"]
 
-  bridge:
+  bridge-a:
     <<: *rc-hil
     profiles: ["real-drive"]
     command: ["bridge", "linudp", "--axis", "A", "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}",

@@ -6,7 +6,8 @@ Who may put what is derived from :class:`~protocols.keys.RigKeys`, never from ha
 service        may put (ingress ``put``)                       may subscribe to (``declare_subscriber``)
 =============  ==============================================  ==============================================
 emulator       ``drive/A/feedback``, ``drive/B/feedback``      ``drive/A/command``, ``drive/B/command``
-bridge         (same as emulator: the real-drive bridge)       (same as emulator)
+bridge-a       ``drive/A/feedback``                            ``drive/A/command``
+bridge-b       ``drive/B/feedback``                            ``drive/B/command``
 controller     ``drive/A/command``                             ``drive/A/feedback``, ``trajectory/A/setpoint``
 disturbance    ``drive/B/command``                             ``drive/B/feedback``
 trajectory     ``trajectory/{A,B}/{setpoint,knot,cycle}``      ``drive/{A,B}/feedback`` and their record keys
@@ -17,12 +18,13 @@ launcher       (nothing)                                       ``hil/{rig}/**``
 A service that may put a control key (feedback, command, set-point) may also put that key's record copy
 ``record/<key>`` (:meth:`~protocols.keys.RigKeys.record`), which the monitor records, and nobody else may.
 
-Every service may also put its own health key ``service/{name}/health``, declare its liveliness token
-there, subscribe to and query every service's health key. The router's ``default_permission`` is
-``deny``: anything not granted above is dropped by the router, in both directions (ingress: what a
-service sends to the router; egress: what the router forwards to a service). The Zenoh user name of a
-service is its service name, so the router knows which grant applies; unauthenticated sessions are
-refused at connection time.
+The drive bridges (``rc-hil bridge linudp --axis A|B``, one real drive each) are one identity per axis,
+named as they publish health (``bridge-a``, ``bridge-b``). Every service may also put its own health key
+``service/{name}/health``, declare its liveliness token there, subscribe to and query every service's
+health key. The router's ``default_permission`` is ``deny``: anything not granted above is dropped by
+the router, in both directions (ingress: what a service sends to the router; egress: what the router
+forwards to a service). The Zenoh user name of a service is its service name, so the router knows which
+grant applies; unauthenticated sessions are refused at connection time.
 
 This module is pure (no ``zenoh`` import): it returns plain dicts / JSON5 text and ``(path, value)`` pairs
 that :mod:`protocols.session` and :mod:`protocols.router` insert into a ``zenoh.Config``. The settings
@@ -106,7 +108,8 @@ class Service(StrEnum):
     """The identities the access-control list knows; the value is the Zenoh user name and service name."""
 
     EMULATOR = "emulator"
-    BRIDGE = "bridge"
+    BRIDGE_A = "bridge-a"
+    BRIDGE_B = "bridge-b"
     CONTROLLER = "controller"
     DISTURBANCE = "disturbance"
     TRAJECTORY = "trajectory"
@@ -169,7 +172,9 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
     )
     table = {
         Service.EMULATOR: (drive_feedback, drive_commands),
-        Service.BRIDGE: (drive_feedback, drive_commands),
+        # One real drive per bridge: its axis only, as `rc-hil bridge linudp --axis` serves.
+        Service.BRIDGE_A: ((keys.feedback(Axis.A),), (keys.command(Axis.A),)),
+        Service.BRIDGE_B: ((keys.feedback(Axis.B),), (keys.command(Axis.B),)),
         Service.CONTROLLER: ((keys.command(Axis.A),), (keys.feedback(Axis.A), keys.setpoint(Axis.A))),
         Service.DISTURBANCE: ((keys.command(Axis.B),), (keys.feedback(Axis.B),)),
         # Drive feedback directly, or batched from its record key (with a set-point lookahead).

@@ -77,7 +77,9 @@ def test_router_is_the_pinned_eclipse_zenoh_image_matching_the_python_binding() 
 
 def test_every_service_is_built_from_the_one_dockerfile_and_talks_to_the_router() -> None:
     services = _rc_hil_services(_load(COMPOSE))
-    assert {"emulator", "controller", "disturbance", "trajectory", "monitor", "bridge"} <= set(services)
+    assert {"emulator", "controller", "disturbance", "trajectory", "monitor", "bridge-a", "bridge-b"} <= set(
+        services
+    )
     assert (ROOT / "Dockerfile").exists()
     for name, svc in services.items():
         assert svc["build"] == ".", name
@@ -98,7 +100,7 @@ def test_monitor_publishes_the_web_viewer_and_keeps_runs_in_a_volume() -> None:
 def test_emulator_and_real_drive_bridge_are_exclusive_profiles() -> None:
     services = _load(COMPOSE)["services"]
     assert services["emulator"]["profiles"] == ["emulated"]
-    assert services["bridge"]["profiles"] == ["real-drive"]
+    assert services["bridge-a"]["profiles"] == services["bridge-b"]["profiles"] == ["real-drive"]
     assert "COMPOSE_PROFILES=emulated" in (ROOT / ".env").read_text().splitlines()
 
 

@@ -147,7 +147,9 @@ def test_only_the_controller_may_put_drive_a_commands_and_only_the_disturbance_d
     assert [u for u, g in grants.items() if KEYS.command(Axis.B) in g.publishes] == ["disturbance"]
     for axis in Axis:
         writers = {u for u, g in grants.items() if KEYS.feedback(axis) in g.publishes}
-        assert writers == {"emulator", "bridge"}
+        assert writers == {"emulator", f"bridge-{axis.value.lower()}"}
+        readers = {u for u, g in grants.items() if KEYS.command(axis) in g.subscribes}
+        assert readers == {"emulator", f"bridge-{axis.value.lower()}"}
     assert [u for u, g in grants.items() if KEYS.setpoint(Axis.A) in g.publishes] == ["trajectory"]
     assert grants["monitor"].subscribes == KEYS.monitored()
     assert grants["monitor"].publishes == ()
@@ -293,11 +295,51 @@ def test_drive_b_commands_only_from_the_disturbance_service(rig: Rig) -> None:
 
 def test_feedback_only_from_the_emulator_or_bridge(rig: Rig) -> None:
     controller_in = Inbox(rig.client("controller"), KEYS.feedback(Axis.A))
-    emulator, bridge = rig.client("emulator"), rig.client("bridge")
+    emulator, bridge = rig.client("emulator"), rig.client("bridge-a")
     assert _deliver(lambda: emulator.put(KEYS.feedback(Axis.A), b"emu-fb"), controller_in, b"emu-fb")
     assert _deliver(lambda: bridge.put(KEYS.feedback(Axis.A), b"bridge-fb"), controller_in, b"bridge-fb")
-    for user in (Service.MONITOR, Service.TRAJECTORY, Service.DISTURBANCE):
+    for user in (Service.MONITOR, Service.TRAJECTORY, Service.DISTURBANCE, Service.BRIDGE_B):
         assert _refused(rig.client(user), KEYS.feedback(Axis.A), controller_in, f"fb-{user}".encode())
+
+
+def _bridge_service(axis: Axis) -> str:
+    """The service name ``rc-hil bridge linudp --axis`` publishes health as (its ``--check-config``)."""
+    argv = ["bridge", "linudp", "--axis", axis.value, "--drive-address", "127.0.0.1", "--check-config"]
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    return str(json.loads(result.stdout)["service"])
+
+
+@pytest.mark.parametrize("axis", list(Axis))
+def test_each_bridge_with_its_own_credentials_serves_its_drive_and_reports_health(
+    rig: Rig, axis: Axis
+) -> None:
+    other = Axis.B if axis is Axis.A else Axis.A
+    service = _bridge_service(axis)
+    bridge = rig.client(service)  # the identity `security init` wrote is the name the bridge runs as
+    launcher = rig.client("launcher")
+    health = Inbox(launcher, KEYS.all_health())
+    payload = f"{service}-health".encode()
+    assert _deliver(lambda: bridge.put(KEYS.health(service), payload), health, payload)
+    token = bridge.liveliness().declare_token(KEYS.health(service))
+    alive: set[str | None] = set()
+    deadline = time.monotonic() + DELIVER_TIMEOUT_S
+    while service not in alive and time.monotonic() < deadline:
+        replies = launcher.liveliness().get(KEYS.all_health(), timeout=1.0)
+        alive = {parse_key(str(r.ok.key_expr)).service for r in replies if r.ok is not None}
+    assert service in alive
+    token.undeclare()
+    # Its own drive's feedback out and commands in; the other drive's feedback is refused.
+    reader = rig.client("controller" if axis is Axis.A else "disturbance")
+    feedback = Inbox(reader, KEYS.feedback(axis))
+    assert _deliver(lambda: bridge.put(KEYS.feedback(axis), b"bridge-fb"), feedback, b"bridge-fb")
+    commands = Inbox(bridge, KEYS.command(axis))
+    assert _deliver(lambda: reader.put(KEYS.command(axis), b"bridge-cmd"), commands, b"bridge-cmd")
+    trajectory_in = Inbox(rig.client("trajectory"), KEYS.feedback(other))
+    assert _deliver(lambda: rig.client("emulator").put(KEYS.feedback(other), b"emu"), trajectory_in, b"emu")
+    assert _refused(bridge, KEYS.feedback(other), trajectory_in, b"wrong-drive")
 
 
 def test_legitimate_streams_reach_controller_and_monitor(rig: Rig) -> None:
@@ -444,7 +486,9 @@ def test_example_router_config_is_what_init_writes_for_compose(tmp_path: Path) -
 def test_compose_override_gives_each_service_only_its_own_credentials() -> None:
     text = (DEPLOY / "docker-compose.security.yml").read_text()
     assert 'command: ["-c", "/etc/rc-hil/security/router.json5"]' in text
-    for service in ("emulator", "controller", "disturbance", "trajectory", "monitor"):
+    services = ("emulator", "bridge-a", "bridge-b", "controller", "disturbance", "trajectory", "monitor")
+    for service in services:
+        assert Service(service)  # a compose service name is the identity it runs as
         mounted = f"/etc/rc-hil/security/{service}.credentials.toml"
         assert f"{ENV_CREDENTIALS}: {mounted}" in text
         assert f"./deploy/security/local/{service}.credentials.toml:{mounted}:ro" in text

@@ -6,7 +6,9 @@
 #   chown 1000 deploy/security/local/*.credentials.toml   # the rc-hil image runs as uid 1000
 #
 # then: docker compose -f docker-compose.yml -f deploy/security/docker-compose.security.yml up
-# Service names must match the top-level docker-compose.yml. Each service mounts only its own file.
+# Service names must match the top-level docker-compose.yml and are the Zenoh identities (the drive
+# bridges bridge-a and bridge-b too: their health keys carry those names). Each service mounts only its
+# own file.
 
 x-secure-client: &secure-client
   RC_HIL_ZENOH_MODE: client          # peers would bypass the router's ACL (docs/security.md)
@@ -25,6 +27,20 @@ services:
       RC_HIL_ZENOH_CREDENTIALS: /etc/rc-hil/security/emulator.credentials.toml
     volumes:
       - ./deploy/security/local/emulator.credentials.toml:/etc/rc-hil/security/emulator.credentials.toml:ro
+
+  bridge-a:
+    environment:
+      <<: *secure-client
+      RC_HIL_ZENOH_CREDENTIALS: /etc/rc-hil/security/bridge-a.credentials.toml
+    volumes:
+      - ./deploy/security/local/bridge-a.credentials.toml:/etc/rc-hil/security/bridge-a.credentials.toml:ro
+
+  bridge-b:
+    environment:
+      <<: *secure-client
+      RC_HIL_ZENOH_CREDENTIALS: /etc/rc-hil/security/bridge-b.credentials.toml
+    volumes:
+      - ./deploy/security/local/bridge-b.credentials.toml:/etc/rc-hil/security/bridge-b.credentials.toml:ro
 
   controller:
     environment:
