@@ -465,6 +465,29 @@ def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
     assert summary["recording_id"] == "r"
 
 
+def test_summary_top_level_rejected_frames_is_the_whole_rigs_total() -> None:
+    core = MonitorCore()
+    core.step(KEYS.health("controller"), health("controller", {"rejected_frames": 7172}, {}).encode(), 0)
+    core.step(KEYS.health("emulator"), health("emulator", {"rejected_frames": 7172}, {}).encode(), 0)
+    core.step(KEYS.health("bridge-b"), health("bridge-b", {"rejected_frames": 3}, {}).encode(), 0)
+    core.step(KEYS.health("trajectory"), health("trajectory", {"frames_in": 10}, {}).encode(), 0)
+    # The monitor's own health frame lags; its count in the summary is its accounting's, now.
+    core.step(KEYS.health("monitor"), health("monitor", {"rejected_frames": 0}, {}).encode(), 0)
+    core.step(KEYS.feedback(Axis.A), b"\xc1", 0)
+    core.step(KEYS.cycle(Axis.A), b"\xc1", 0)
+    for summary in (core.summary({}, monitor_pid=77), core.summary({})):
+        counts = {name: entry.get("rejected_frames") for name, entry in summary["services"].items()}
+        assert counts == {
+            "controller": 7172,
+            "emulator": 7172,
+            "bridge-b": 3,
+            "trajectory": None,
+            "monitor": 2,
+        }
+        assert summary["rejected_frames"] == 7172 + 7172 + 3 + 2
+    assert MonitorCore().summary({})["rejected_frames"] == 0
+
+
 def test_summary_reports_the_first_unstable_cycle_and_missing_timing() -> None:
     core = MonitorCore()
     core.step(KEYS.cycle(Axis.A), CycleFrame(0, 1e-3, 1e-3, 1e-3, True, True, "").encode(), 0)

@@ -6,15 +6,19 @@ import json
 import socket
 import subprocess
 import sys
+import threading
 import warnings
 from collections import Counter
 from pathlib import Path
 
 import pytest
 import rerun as rr
+import zenoh
 
+from protocols.keys import Axis, RigKeys
+from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import RunConfig, TimingMode
-from services.launcher.up import service_arguments, write_run_config
+from services.launcher.up import service_arguments, wait_for_port, write_run_config
 
 SUMMARY_KEYS = {
     "config",
@@ -109,3 +113,54 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
     position_entities = [e for e in rows if "position" in e]
     assert position_entities, sorted(rows)
     assert max(rows[e] for e in position_entities) >= total
+
+
+MALFORMED = b"\xc1 is never a msgpack byte"
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+def test_summary_counts_what_every_service_refused_at_the_top(tmp_path: Path) -> None:
+    """An outside client puts malformed frames on the command, set-point and feedback keys of a running
+    ``rc-hil up``: each service refuses the ones on the keys it reads, and the top-level
+    ``rejected_frames`` of ``summary.json`` is the whole rig's total, not the monitor's own count (the
+    monitor reads none of these keys)."""
+    out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{_free_port()}"
+    argv = ["up", "--mode", "lockstep", "--cycles", "2", "--knot-span", "0.05", "--out", str(out)]
+    argv += ["--router-listen", endpoint, "--grpc-port", "0"]
+    keys, per_key = RigKeys(), 100
+    # Who reads each key in this run: the emulator the commands, the controller drive A's feedback and
+    # set-points, the disturbance service drive B's feedback (the trajectory may read A's feedback too).
+    readers = {
+        keys.command(Axis.A): "emulator",
+        keys.command(Axis.B): "emulator",
+        keys.setpoint(Axis.A): "controller",
+        keys.feedback(Axis.A): "controller",
+        keys.feedback(Axis.B): "disturbance",
+    }
+    with (tmp_path / "up.log").open("w") as log:
+        up = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log, stderr=log)
+        try:
+            wait_for_port(endpoint, 60.0, lambda: up.poll() is None)
+            settings = resolve_settings(connect=[endpoint], mode="client", env={})
+            with zenoh.open(zenoh_config(settings)) as session:
+                running = threading.Event()
+                feedback = session.declare_subscriber(keys.feedback(Axis.A), lambda _sample: running.set())
+                assert running.wait(60.0), "the loop never published feedback"  # emulator starts last
+                publishers = [session.declare_publisher(key) for key in readers]
+                for _ in range(per_key):
+                    for publisher in publishers:
+                        publisher.put(MALFORMED)
+                feedback.undeclare()
+            assert up.wait(timeout=120) == 0
+        finally:
+            if up.poll() is None:
+                up.kill()
+                up.wait()
+    summary = json.loads((out / "summary.json").read_text())
+    refused = {name: entry.get("rejected_frames", 0) for name, entry in summary["services"].items()}
+    assert summary["rejected_frames"] == sum(refused.values()), refused
+    for service in set(readers.values()):
+        want = per_key * sum(1 for reader in readers.values() if reader == service)
+        assert refused[service] >= want, (service, refused)
+    assert summary["rejected_frames"] >= per_key * len(readers) > refused["monitor"]

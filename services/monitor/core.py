@@ -1109,7 +1109,10 @@ def build_summary(
     -------
     dict
         JSON-ready: ``config``, ``services``, ``cycles``, ``stable``, ``stability_reason``, ``timing``,
-        ``streams``, ``rejected_frames``, plus ``extra``.
+        ``streams``, ``rejected_frames``, plus ``extra``. ``rejected_frames`` is the whole rig's count of
+        refused frames, the sum of every service's ``rejected_frames`` in ``services`` (each service
+        counts what it refused on the keys it reads; the monitor's count is ``accounting``'s, exact at
+        this moment, also where no monitor entry was given).
     """
     services: dict[str, dict[str, Any]] = {}
     for name, frame in sorted(health.items()):
@@ -1121,6 +1124,8 @@ def build_summary(
         }
     if monitor_entry is not None:
         services["monitor"] = dict(monitor_entry)
+    if accounting.rejected_total or "monitor" in services:
+        services.setdefault("monitor", {})["rejected_frames"] = accounting.rejected_total
 
     axes = list(cycle_axes) if cycle_axes is not None else []
     several_axes = len(set(axes)) > 1
@@ -1169,6 +1174,6 @@ def build_summary(
         "stability_reason": reason,
         "timing": timing,
         "streams": {key: stats.as_dict() for key, stats in sorted(accounting.streams.items())},
-        "rejected_frames": accounting.rejected_total,
+        "rejected_frames": sum(int(entry.get("rejected_frames", 0)) for entry in services.values()),
         **extra,
     }
