@@ -1,4 +1,4 @@
-"""Wire frames of rc-hil: frozen dataclasses encoded as compact msgpack arrays.
+"""Wire frames of rc-hil: frozen msgspec structs encoded as compact msgpack arrays.
 
 Every frame is encoded as ``[SCHEMA_VERSION, FrameType, field1, field2, ...]`` with the fields in the order
 of docs/architecture.md. Decoding checks the version, the type tag, the field count, every field's type and
@@ -8,10 +8,34 @@ The drive frames mirror the cyclic process data of a LinMot drive (control word 
 warn word / error code, position in encoder counts, currents in mA) so that a bridge to a real drive maps
 them one to one. Set-points and trajectory frames carry SI units as float64.
 
-Validation runs in ``__post_init__``, so a frame built in code is held to the same rules as a decoded one:
-integers within their wire range, floats finite, ``None`` only where the field is Optional. Integer-like
-values (``numpy.int64``) are accepted for int fields and real numbers (``int``, ``numpy.float32``) for
-float fields and normalised to ``int`` / ``float``; ``bool`` is never accepted as a number.
+How the rules are held
+    Each field's type says everything about it at once (``_U32 = Annotated[int, msgspec.Meta(ge=0, le=...),
+    _Rule(...)]``): msgspec's constraint, checked in C by one typed decoder per frame class (created once);
+    and a :class:`_Rule`, which Python applies only where msgspec cannot or should not: to word the message
+    of a refused frame (the first field that breaks its rule, by name), and to normalise values that
+    msgspec does not take (``numpy`` scalars).
+    ``msgspec.Meta(ge=-max, le=max)`` on a float refuses NaN as well as the infinities (msgspec tests
+    ``not x >= ge``; a test holds it to that).
+
+Decoding
+    msgspec writes an array-like struct's tag first; the wire has the schema version before it. The fast
+    path therefore takes a canonically encoded frame (fixarray header of the class's length, version byte
+    ``0x01``), swaps the header for msgspec's (the version dropped: one small copy) and decodes it in C.
+    Anything else (a refused frame, or a valid one encoded unusually, say with an ``array16`` header or the
+    version as ``uint8``) takes the slow path: msgspec's untyped decoder, then the rules in order, which
+    either name the field or build the frame.
+
+Frames built in code
+    ``__init__`` of a msgspec struct is generated in C and checks nothing, and msgspec calls a
+    ``__post_init__`` after every *decode* as well, so a check there would put per-field Python back on the
+    decoding path this module moved into C. A frame is therefore checked when it is encoded: ``encode()``
+    runs ``msgspec.convert`` (C) over its values, which refuses what the decoder refuses and normalises an
+    ``int`` in a float field to ``float`` (so the bytes are those of the float, as before); on a refusal
+    (or ``numpy`` scalars, which msgspec does not take) the rules normalise (``numpy.int64`` -> ``int``,
+    ``numpy.float32`` -> ``float``; ``bool`` never counts as a number) or raise :class:`ProtocolError`
+    naming the field. So no invalid frame reaches the wire, and what reaches it is byte for byte what the
+    same values always encoded to. A frame that never leaves its process (the in-process runner) is not
+    checked: its values stay as the step object built them.
 """
 
 from __future__ import annotations
@@ -19,12 +43,14 @@ from __future__ import annotations
 import math
 import numbers
 import operator
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from enum import IntEnum, IntFlag, StrEnum
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
 
-import msgpack
+import msgspec
+from msgspec.structs import astuple
 
 __all__ = [
     "MAX_BATCH_FRAMES",
@@ -56,8 +82,12 @@ SCHEMA_VERSION = 1
 MAX_FRAME_BYTES = 65536
 """Largest payload a decoder looks at; every rc-hil frame is far smaller."""
 
+MAX_BATCH_FRAMES = 256
+"""Most frames one :class:`FrameBatch` carries (a publisher sends a batch well before this)."""
+
 _MAX_STR_LEN = 1024
 _MAX_MAP_LEN = 256
+_MAX_KEY_LEN = 128
 
 U16_MAX = 0xFFFF
 U32_MAX = 0xFFFF_FFFF
@@ -207,215 +237,180 @@ class HealthStatus(StrEnum):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Field kinds. A field's kind lives in its dataclass metadata as (kind, lo, hi); __post_init__ walks them.
+# Field rules. Each wire type below is an Annotated alias: msgspec's constraint (checked in C) and a _Rule
+# (the Python wording of the same rule, and numpy normalisation).
 _INT, _OPT_INT, _FLOAT, _BOOL, _STR, _ENUM, _COUNTERS, _FIGURES, _BLOBS = range(9)
-#: Most frames one FrameBatch carries (a publisher sends a batch well before this).
-MAX_BATCH_FRAMES = 256
 
+
+@dataclass(frozen=True, slots=True)
+class _Rule:
+    """One field's rule as Python applies it."""
+
+    kind: int
+    lo: int = 0
+    hi: int = 0
+    choices: frozenset[Any] | None = None
+
+
+_FINITE = msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)  # also refuses NaN (not NaN >= ge)
 _DRIVE_STATES = frozenset(int(s) for s in DriveState)
 _HEALTH_STATUSES = frozenset(s.value for s in HealthStatus)
 
+_U16 = Annotated[int, msgspec.Meta(ge=0, le=U16_MAX), _Rule(_INT, 0, U16_MAX)]
+_U32 = Annotated[int, msgspec.Meta(ge=0, le=U32_MAX), _Rule(_INT, 0, U32_MAX)]
+# msgspec's integer bounds must fit an int64; msgpack has no integer above U64_MAX, so ge=0 is the whole rule.
+_U64 = Annotated[int, msgspec.Meta(ge=0), _Rule(_INT, 0, U64_MAX)]
+_I32 = Annotated[int, msgspec.Meta(ge=I32_MIN, le=I32_MAX), _Rule(_INT, I32_MIN, I32_MAX)]
+_OPT_I32 = Annotated[
+    Annotated[int, msgspec.Meta(ge=I32_MIN, le=I32_MAX)] | None,
+    _Rule(_OPT_INT, I32_MIN, I32_MAX),
+]
+_INDEX_OR_NONE = Annotated[int, msgspec.Meta(ge=-1, le=I32_MAX), _Rule(_INT, -1, I32_MAX)]
+_F64 = Annotated[float, _FINITE, _Rule(_FLOAT)]
+_BOOL_FIELD = Annotated[bool, _Rule(_BOOL)]
+_TEXT = Annotated[str, msgspec.Meta(max_length=_MAX_STR_LEN), _Rule(_STR, 0, _MAX_STR_LEN)]
+_STATE = Annotated[
+    Literal[tuple(sorted(_DRIVE_STATES))],  # type: ignore[valid-type]
+    _Rule(_ENUM, 0, U16_MAX, _DRIVE_STATES),
+]
+_STATUS = Annotated[
+    Literal[tuple(s.value for s in HealthStatus)],  # type: ignore[valid-type]
+    _Rule(_STR, 0, _MAX_STR_LEN, _HEALTH_STATUSES),
+]
+_KEY = Annotated[str, msgspec.Meta(min_length=1, max_length=_MAX_KEY_LEN)]
+_COUNTER_MAP = Annotated[
+    dict[_KEY, Annotated[int, msgspec.Meta(ge=0)]],
+    msgspec.Meta(max_length=_MAX_MAP_LEN),
+    _Rule(_COUNTERS, 0, U64_MAX),
+]
+_FIGURE_MAP = Annotated[
+    dict[_KEY, Annotated[float, _FINITE]], msgspec.Meta(max_length=_MAX_MAP_LEN), _Rule(_FIGURES)
+]
+_BLOBS_FIELD = Annotated[
+    tuple[bytes, ...],
+    msgspec.Meta(min_length=1, max_length=MAX_BATCH_FRAMES),
+    _Rule(_BLOBS, 1, MAX_BATCH_FRAMES),
+]
 
-def _int(lo: int, hi: int, enum: frozenset[int] | None = None) -> Any:
-    return field(metadata={"kind": (_INT if enum is None else _ENUM, lo, hi, enum)})
 
-
-def _u16() -> Any:
-    return _int(0, U16_MAX)
-
-
-def _u32() -> Any:
-    return _int(0, U32_MAX)
-
-
-def _u64() -> Any:
-    return _int(0, U64_MAX)
-
-
-def _i32() -> Any:
-    return _int(I32_MIN, I32_MAX)
-
-
-def _opt_i32() -> Any:
-    return field(default=None, metadata={"kind": (_OPT_INT, I32_MIN, I32_MAX, None)})
-
-
-def _f64() -> Any:
-    return field(metadata={"kind": (_FLOAT, 0, 0, None)})
-
-
-def _bool() -> Any:
-    return field(metadata={"kind": (_BOOL, 0, 0, None)})
-
-
-def _str(choices: frozenset[str] | None = None) -> Any:
-    return field(metadata={"kind": (_STR, 0, _MAX_STR_LEN, choices)})
-
-
-def _fail(frame: object, name: str, message: str, value: object) -> ProtocolError:
+def _fail(cls_name: str, name: str, message: str, value: object) -> ProtocolError:
     text = repr(value)
     if len(text) > 80:
         text = text[:77] + "..."
-    return ProtocolError(f"{type(frame).__name__}.{name}: {message}, got {type(value).__name__} {text}")
+    return ProtocolError(f"{cls_name}.{name}: {message}, got {type(value).__name__} {text}")
 
 
-def _as_int(frame: object, name: str, value: object) -> int:
+def _as_int(cls_name: str, name: str, value: object) -> int:
     """Normalise an integer-like value (numpy integers); reject bool, float and everything else."""
     if isinstance(value, bool | float):
-        raise _fail(frame, name, "expected an integer", value)
+        raise _fail(cls_name, name, "expected an integer", value)
     try:
         return operator.index(value)  # type: ignore[arg-type]
     except TypeError:
-        raise _fail(frame, name, "expected an integer", value) from None
+        raise _fail(cls_name, name, "expected an integer", value) from None
 
 
-def _as_float(frame: object, name: str, value: object) -> float:
+def _as_float(cls_name: str, name: str, value: object) -> float:
     """Normalise a real number (int, numpy floats) to float; reject bool and everything else."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise _fail(frame, name, "expected a float", value)
+        raise _fail(cls_name, name, "expected a float", value)
     return float(value)
 
 
-def _check_key(frame: object, name: str, key: object) -> None:
-    if type(key) is not str or not key or len(key) > 128:
-        raise _fail(frame, name, "map keys must be non-empty strings of at most 128 characters", key)
-
-
-def _check_field(frame: object, name: str, kind: int, lo: int, hi: int, choices: Any, value: object) -> Any:
-    """The complete rule for one field: return ``value`` normalised, or raise ProtocolError naming it.
-
-    The per-class validators compiled by :func:`_compile_validator` only call this when their inline
-    fast check (exact type, in range) fails, so every message and coercion rule lives here.
-    """
+def _check_field(cls_name: str, name: str, rule: _Rule, value: object) -> Any:
+    """The complete rule for one field: return ``value`` normalised, or raise ProtocolError naming it."""
+    kind, lo, hi, choices = rule.kind, rule.lo, rule.hi, rule.choices
     if kind in (_INT, _ENUM) or (kind == _OPT_INT and value is not None):
         if type(value) is not int:
-            value = _as_int(frame, name, value)
+            value = _as_int(cls_name, name, value)
         if value < lo or value > hi:  # type: ignore[operator]
-            raise _fail(frame, name, f"expected an integer in [{lo}, {hi}]", value)
-        if kind == _ENUM and value not in choices:
-            raise _fail(frame, name, "not a known value", value)
+            raise _fail(cls_name, name, f"expected an integer in [{lo}, {hi}]", value)
+        if kind == _ENUM and value not in choices:  # type: ignore[operator]
+            raise _fail(cls_name, name, "not a known value", value)
         return value
     if kind == _FLOAT:
         if type(value) is not float:
-            value = _as_float(frame, name, value)
+            value = _as_float(cls_name, name, value)
         if not math.isfinite(value):  # type: ignore[arg-type]
-            raise _fail(frame, name, "expected a finite float", value)
+            raise _fail(cls_name, name, "expected a finite float", value)
         return value
     if kind == _BOOL:
         if type(value) is not bool:
-            raise _fail(frame, name, "expected a bool", value)
+            raise _fail(cls_name, name, "expected a bool", value)
         return value
     if kind == _STR:
         if type(value) is not str:
             if not isinstance(value, str):
-                raise _fail(frame, name, "expected a string", value)
+                raise _fail(cls_name, name, "expected a string", value)
             value = str(value.value) if isinstance(value, StrEnum) else str.__str__(value)
         if len(value) > hi:
-            raise _fail(frame, name, f"expected at most {hi} characters", len(value))
+            raise _fail(cls_name, name, f"expected at most {hi} characters", len(value))
         if choices is not None and value not in choices:
-            raise _fail(frame, name, f"expected one of {sorted(choices)}", value)
+            raise _fail(cls_name, name, f"expected one of {sorted(choices)}", value)
         return value
     if kind in (_COUNTERS, _FIGURES):
         if not isinstance(value, Mapping):
-            raise _fail(frame, name, "expected a map", value)
+            raise _fail(cls_name, name, "expected a map", value)
         if len(value) > _MAX_MAP_LEN:
-            raise _fail(frame, name, f"expected at most {_MAX_MAP_LEN} entries", len(value))
+            raise _fail(cls_name, name, f"expected at most {_MAX_MAP_LEN} entries", len(value))
         clean: dict[str, int | float] = {}
+        entry_rule = _Rule(_INT, lo, hi) if kind == _COUNTERS else _Rule(_FLOAT)
         for key, item in value.items():
-            _check_key(frame, name, key)
-            entry = f"{name}[{key!r}]"
-            if kind == _COUNTERS:
-                clean[key] = _check_field(frame, entry, _INT, lo, hi, None, item)
-            else:
-                clean[key] = _check_field(frame, entry, _FLOAT, 0, 0, None, item)
+            if type(key) is not str or not key or len(key) > _MAX_KEY_LEN:
+                raise _fail(
+                    cls_name,
+                    name,
+                    f"map keys must be non-empty strings of at most {_MAX_KEY_LEN} characters",
+                    key,
+                )
+            clean[key] = _check_field(cls_name, f"{name}[{key!r}]", entry_rule, item)
         return clean
     if kind == _BLOBS:
         if not isinstance(value, list | tuple):
-            raise _fail(frame, name, "expected an array of frames", value)
+            raise _fail(cls_name, name, "expected an array of frames", value)
         if not lo <= len(value) <= hi:
-            raise _fail(frame, name, f"expected {lo} to {hi} frames", len(value))
+            raise _fail(cls_name, name, f"expected {lo} to {hi} frames", len(value))
         for i, item in enumerate(value):
             if type(item) is not bytes:
-                raise _fail(frame, f"{name}[{i}]", "expected bytes", item)
+                raise _fail(cls_name, f"{name}[{i}]", "expected bytes", item)
         return tuple(value)
     return value  # _OPT_INT holding None: the marked "absent" value
 
 
-def _compile_validator(specs: tuple[tuple[str, int, int, int, Any], ...]) -> Callable[[Any], None]:
-    """Build a ``__post_init__`` with one straight-line fast check per field (no loop, no getattr).
-
-    Decoding is on every control sample's path, so the common case (exact type, in range) costs a type
-    test and two compares per field; anything else goes to :func:`_check_field`, which normalises or
-    raises. Frames are frozen, hence ``object.__setattr__`` for a normalised value.
-    """
-    lines = ["def __post_init__(self):"]
-    namespace: dict[str, Any] = {"_set": object.__setattr__, "_check": _check_field}
-    for i, (name, kind, lo, hi, choices) in enumerate(specs):
-        namespace[f"spec{i}"] = (name, kind, lo, hi, choices)
-        namespace[f"choices{i}"] = choices
-        fix = f"_set(self, {name!r}, _check(self, *spec{i}, v))"
-        lines.append(f"    v = self.{name}")
-        if kind == _INT:
-            lines.append(f"    if type(v) is not int or v < {lo} or v > {hi}: {fix}")
-        elif kind == _ENUM:
-            lines.append(f"    if type(v) is not int or v not in choices{i}: {fix}")
-        elif kind == _OPT_INT:
-            lines.append(f"    if v is not None and (type(v) is not int or v < {lo} or v > {hi}): {fix}")
-        elif kind == _FLOAT:
-            lines.append(f"    if type(v) is not float or v - v != 0.0: {fix}")  # v - v is nan for nan/inf
-        elif kind == _BOOL:
-            lines.append(f"    if type(v) is not bool: {fix}")
-        else:
-            lines.append(f"    {fix}")
-    exec("\n".join(lines), namespace)  # source built only from field names and int literals above
-    return namespace["__post_init__"]  # type: ignore[no-any-return]
-
-
+# ---------------------------------------------------------------------------------------------------------
+# The codec.
 F = TypeVar("F", bound="Frame")
 
-_PACK = msgpack.packb
-# msgpack's unpackb bounds every length by len(data) already (capped at MAX_FRAME_BYTES before the call),
-# and passing keyword arguments costs more than the whole unpack of a feedback frame, so none are passed:
-# defaults are raw=False (str), strict_map_key=True, arrays as lists.
-_UNPACK = msgpack.unpackb
+_ENCODE = msgspec.msgpack.Encoder().encode
+_UNTYPED = msgspec.msgpack.Decoder()
+_FIXARRAY = 0x90
+_CONVERT_ERRORS = (msgspec.ValidationError, TypeError, OverflowError)
 
 
-def _unpack(data: object) -> list[Any]:
-    """msgpack bytes -> the field tuple, checking size, array shape, schema version and leaving the tag."""
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise ProtocolError(f"frame: expected bytes, got {type(data).__name__}")
-    if len(data) > MAX_FRAME_BYTES:
-        raise ProtocolError(f"frame: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
-    try:
-        obj = _UNPACK(data)
-    except Exception as exc:  # msgpack raises a zoo of types on corrupt input; all mean the same here
-        raise ProtocolError(f"frame: not a valid msgpack message ({type(exc).__name__}: {exc})") from None
-    if type(obj) is not list:
-        raise ProtocolError(f"frame: expected a msgpack array, got {type(obj).__name__}")
-    if len(obj) < 2:
-        raise ProtocolError("frame: expected [schema_version, frame_type, ...], got fewer than 2 elements")
-    version = obj[0]
-    if type(version) is not int or version != SCHEMA_VERSION:
-        raise ProtocolError(f"schema_version: expected {SCHEMA_VERSION}, got {version!r}")
-    return obj
+class Frame(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=True, gc=False):
+    """Base of every frame: msgpack encoding, typed decoding, the rules of its fields.
 
+    ``gc=False``: frames hold numbers, strings, bytes and (health) maps of them, never a reference back to
+    an object that could hold the frame, so the cyclic garbage collector need not track them.
+    """
 
-class Frame:
-    """Base of every frame: msgpack encoding, decoding and validation driven by the field metadata."""
-
-    __slots__ = ()
     frame_type: ClassVar[FrameType]
-    _SPEC: ClassVar[tuple[tuple[str, int, int, int, Any], ...]]
-    _NAMES: ClassVar[tuple[str, ...]]
-    _GET: ClassVar[Callable[[Any], tuple[Any, ...]]]
-    _HEADER: ClassVar[tuple[int, int]]
-
-    def __post_init__(self) -> None:  # replaced per class by _compile_validator
-        raise NotImplementedError
+    _rules: ClassVar[tuple[tuple[str, _Rule], ...]]
+    _tag: ClassVar[int]
+    _wire_head: ClassVar[int]  # first byte of a canonical encoding: fixarray of 2 + field count
+    _encode_head: ClassVar[bytes]  # that byte and the version byte, in front of msgspec's [tag, fields]
+    _body_head: ClassVar[bytes]  # msgspec's own fixarray header of [tag, fields]
+    _fast: ClassVar[Callable[[bytes], Any]]  # msgspec's typed decode of [tag, fields]
 
     def encode(self) -> bytes:
-        """Encode as ``[SCHEMA_VERSION, frame_type, *fields]`` in msgpack."""
-        return _PACK(self._HEADER + self._GET(self))
+        """Check, normalise and encode as ``[SCHEMA_VERSION, frame_type, *fields]`` in msgpack.
+
+        Raises
+        ------
+        ProtocolError
+            If a field breaks its rule (the message names it): out of range, not finite, wrong type.
+        """
+        return _wire(_normalised(self))
 
     @classmethod
     def decode(cls: type[F], data: bytes) -> F:
@@ -427,144 +422,249 @@ class Frame:
             On any malformed input: not msgpack, wrong version or tag, missing or extra fields, a field of
             the wrong type, out of range, or not finite. Never any other exception.
         """
-        obj = _unpack(data)
-        tag = obj[1]
-        if tag != cls.frame_type or type(tag) is not int:
-            raise ProtocolError(f"frame_type: expected {int(cls.frame_type)} ({cls.__name__}), got {tag!r}")
-        return cls._from_values(obj)
-
-    @classmethod
-    def _from_values(cls: type[F], obj: list[Any]) -> F:
-        names = cls._NAMES
-        if len(obj) != len(names) + 2:
-            got = len(obj) - 2
-            if got < len(names):
-                raise ProtocolError(
-                    f"{cls.__name__}.{names[got]}: missing field ({got} of {len(names)} fields present)"
-                )
-            raise ProtocolError(f"{cls.__name__}: {got - len(names)} unexpected extra field(s)")
-        return cls(*obj[2:])
+        if (
+            type(data) is bytes
+            and 2 < len(data) <= MAX_FRAME_BYTES
+            and data[0] == cls._wire_head
+            and data[1] == SCHEMA_VERSION
+        ):
+            try:
+                return cls._fast(cls._body_head + data[2:])  # type: ignore[no-any-return]
+            except Exception:  # refused: the slow path below names the field
+                pass
+        return _decode_slowly(data, cls)
 
 
-def _frame(frame_type: FrameType) -> Callable[[type[F]], type[F]]:
-    """Class decorator: attach the tag, field spec and fast getter of a frame dataclass."""
+def _normalised(frame: F) -> F:
+    """``frame`` with every field checked and normalised (a new struct), or ProtocolError naming the field."""
+    cls = type(frame)
+    values = astuple(frame)
+    try:
+        return msgspec.convert((cls._tag, *values), cls)
+    except _CONVERT_ERRORS:  # numpy scalars, or a broken rule: the rules normalise or name it
+        return _build(cls, _check_values(cls, values))
 
-    def attach(cls: type[F]) -> type[F]:
-        specs = tuple((f.name, *f.metadata["kind"]) for f in fields(cls))  # type: ignore[arg-type]
-        cls.frame_type = frame_type
-        cls._SPEC = specs
-        cls.__post_init__ = _compile_validator(specs)  # type: ignore[method-assign]
-        cls._NAMES = tuple(s[0] for s in specs)
-        getter = operator.attrgetter(*cls._NAMES)
-        # attrgetter of one name returns the bare value, not a 1-tuple
-        cls._GET = getter if len(cls._NAMES) > 1 else staticmethod(lambda frame: (getter(frame),))
-        cls._HEADER = (SCHEMA_VERSION, int(frame_type))
-        _BY_TAG[int(frame_type)] = cls
-        return cls
 
-    return attach
+def _wire(frame: Frame) -> bytes:
+    """The wire bytes of a checked frame: our header and version, then msgspec's ``[tag, *fields]``."""
+    cls = type(frame)
+    try:
+        body = _ENCODE(frame)
+    except OverflowError:  # an integer above U64_MAX (msgspec's u64 bound is only ge=0): name the field
+        _check_values(cls, astuple(frame))
+        raise
+    return cls._encode_head + body[1:]
+
+
+def _check_values(cls: type[Frame], values: Sequence[Any]) -> tuple[Any, ...]:
+    name = cls.__name__
+    return tuple(
+        _check_field(name, field, rule, v) for (field, rule), v in zip(cls._rules, values, strict=True)
+    )
+
+
+def _build(cls: type[F], values: tuple[Any, ...]) -> F:
+    """The frame of values that passed the rules (msgspec converts them once more, as the decoder would)."""
+    try:
+        frame = msgspec.convert((cls._tag, *values), cls)
+    except msgspec.ValidationError as exc:  # the rules and msgspec's constraints disagree: say where
+        raise ProtocolError(f"{cls.__name__}: {_where(cls, str(exc))}") from None
+    return frame
+
+
+def _where(cls: type[Frame], message: str) -> str:
+    """msgspec's message with its ``$[i]`` path (i = 0 is the tag) replaced by the field name."""
+    marker = "`$["
+    start = message.find(marker)
+    if start >= 0:
+        end = message.find("]", start)
+        index = message[start + len(marker) : end]
+        if index.isdigit() and 0 < int(index) <= len(cls._rules):
+            return f"{cls._rules[int(index) - 1][0]}: {message}"
+    return message
+
+
+def _unpack(data: object) -> list[Any]:
+    """msgpack bytes -> the element list, checking size, array shape and schema version."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise ProtocolError(f"frame: expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_FRAME_BYTES:
+        raise ProtocolError(f"frame: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
+    try:
+        obj = _UNTYPED.decode(data)
+    except Exception as exc:  # corrupt input: truncated, invalid bytes, nested too deep; all mean the same
+        raise ProtocolError(f"frame: not a valid msgpack message ({type(exc).__name__}: {exc})") from None
+    if type(obj) is not list:
+        raise ProtocolError(f"frame: expected a msgpack array, got {type(obj).__name__}")
+    if len(obj) < 2:
+        raise ProtocolError("frame: expected [schema_version, frame_type, ...], got fewer than 2 elements")
+    version = obj[0]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise ProtocolError(f"schema_version: expected {SCHEMA_VERSION}, got {version!r}")
+    return obj
+
+
+def _decode_slowly(data: object, expected: type[F] | None) -> F:
+    """Decode without the fast path: the refusal names what is wrong, a valid frame is built."""
+    obj = _unpack(data)
+    tag = obj[1]
+    if expected is not None:
+        if type(tag) is not int or tag != expected._tag:
+            raise ProtocolError(f"frame_type: expected {expected._tag} ({expected.__name__}), got {tag!r}")
+        cls: type[Frame] = expected
+    else:
+        found = _BY_TAG.get(tag) if type(tag) is int else None
+        if found is None:
+            raise ProtocolError(f"frame_type: unknown frame type tag {tag!r}")
+        cls = found
+    rules = cls._rules
+    got = len(obj) - 2
+    if got < len(rules):
+        raise ProtocolError(
+            f"{cls.__name__}.{rules[got][0]}: missing field ({got} of {len(rules)} fields present)"
+        )
+    if got > len(rules):
+        raise ProtocolError(f"{cls.__name__}: {got - len(rules)} unexpected extra field(s)")
+    return _build(cls, _check_values(cls, obj[2:]))  # type: ignore[return-value]
+
+
+def _peek_tag(data: object) -> tuple[int | None, object]:
+    """The type tag of a frame (``None`` if it is not an integer) and the tag as found, for messages."""
+    if (
+        type(data) is bytes
+        and 2 < len(data) <= MAX_FRAME_BYTES
+        and _FIXARRAY + 2 <= data[0] <= _FIXARRAY + 15
+        and data[1] == SCHEMA_VERSION
+        and data[2] < 0x80
+    ):
+        return data[2], data[2]
+    tag = _unpack(data)[1]
+    return (tag if type(tag) is int else None), tag
 
 
 _BY_TAG: dict[int, type[Frame]] = {}
 
 
+def _frame(frame_type: FrameType) -> Callable[[type[F]], type[F]]:
+    """Class decorator: attach the tag, the rules, the header bytes and the typed decoder of a frame."""
+
+    def attach(cls: type[F]) -> type[F]:
+        tag = int(frame_type)
+        if cls.__struct_config__.tag != tag:
+            raise TypeError(f"{cls.__name__}: msgspec tag {cls.__struct_config__.tag!r} is not {tag}")
+        hints = get_type_hints(cls, include_extras=True)
+        rules = []
+        for name in cls.__struct_fields__:
+            found = [m for m in getattr(hints[name], "__metadata__", ()) if isinstance(m, _Rule)]
+            if not found:
+                raise TypeError(f"{cls.__name__}.{name}: its type carries no _Rule")
+            rules.append((name, found[-1]))
+        fields = len(rules)
+        if fields + 2 > 15:
+            raise TypeError(f"{cls.__name__}: more than 13 fields do not fit a fixarray header")
+        cls.frame_type = frame_type
+        cls._rules = tuple(rules)
+        cls._tag = tag
+        cls._wire_head = _FIXARRAY + fields + 2
+        cls._encode_head = bytes((_FIXARRAY + fields + 2, SCHEMA_VERSION))
+        cls._body_head = bytes((_FIXARRAY + fields + 1,))
+        cls._fast = staticmethod(msgspec.msgpack.Decoder(cls).decode)
+        _BY_TAG[tag] = cls
+        return cls
+
+    return attach
+
+
 @_frame(FrameType.DRIVE_FEEDBACK)
-@dataclass(frozen=True, slots=True)
-class DriveFeedback(Frame):
+class DriveFeedback(Frame, tag=int(FrameType.DRIVE_FEEDBACK)):
     """Cyclic drive -> controller process data of one sample (one per axis per Ts).
 
     ``seq`` is the sample index k; ``timestamp_ns`` the drive's sample time stamp; ``position_counts`` the
     actual position in encoder counts (convert with :class:`protocols.EncoderScale`).
     """
 
-    seq: int = _u32()
-    timestamp_ns: int = _u64()
-    status_word: int = _u16()
-    state: int = _int(0, U16_MAX, _DRIVE_STATES)
-    warn_word: int = _u16()
-    error_code: int = _u16()
-    position_counts: int = _i32()
-    current_ma: int = _i32()
-    demand_current_ma: int = _i32()
+    seq: _U32
+    timestamp_ns: _U64
+    status_word: _U16
+    state: _STATE
+    warn_word: _U16
+    error_code: _U16
+    position_counts: _I32
+    current_ma: _I32
+    demand_current_ma: _I32
 
 
 @_frame(FrameType.DRIVE_COMMAND)
-@dataclass(frozen=True, slots=True)
-class DriveCommand(Frame):
+class DriveCommand(Frame, tag=int(FrameType.DRIVE_COMMAND)):
     """Cyclic controller -> drive process data answering feedback ``seq``.
 
     ``demand_position_counts`` is ``None`` except in position-stream mode.
     """
 
-    seq: int = _u32()
-    control_word: int = _u16()
-    demand_current_ma: int = _i32()
-    demand_position_counts: int | None = _opt_i32()
+    seq: _U32
+    control_word: _U16
+    demand_current_ma: _I32
+    demand_position_counts: _OPT_I32 = None
 
 
 @_frame(FrameType.SETPOINT)
-@dataclass(frozen=True, slots=True)
-class Setpoint(Frame):
+class Setpoint(Frame, tag=int(FrameType.SETPOINT)):
     """Trajectory set-point for sample ``sample`` (published at least one sample ahead, alone or in a
     :class:`FrameBatch`)."""
 
-    sample: int = _u32()
-    position_m: float = _f64()
-    velocity_m_s: float = _f64()
-    cycle: int = _u32()
-    rc_active: bool = _bool()
+    sample: _U32
+    position_m: _F64
+    velocity_m_s: _F64
+    cycle: _U32
+    rc_active: _BOOL_FIELD
 
 
 @_frame(FrameType.KNOT)
-@dataclass(frozen=True, slots=True)
-class KnotFrame(Frame):
+class KnotFrame(Frame, tag=int(FrameType.KNOT)):
     """One frame per knot: via-point ``knot`` of ``cycle`` reached at ``sample``, and the RC update.
 
     ``updated_index`` is the control point updated at this knot (-1 if none).
     """
 
-    cycle: int = _u32()
-    knot: int = _u32()
-    sample: int = _u32()
-    target_m: float = _f64()
-    measured_m: float = _f64()
-    error_m: float = _f64()
-    updated_index: int = _int(-1, I32_MAX)
-    control_point_before_m: float = _f64()
-    control_point_after_m: float = _f64()
-    rc_active: bool = _bool()
+    cycle: _U32
+    knot: _U32
+    sample: _U32
+    target_m: _F64
+    measured_m: _F64
+    error_m: _F64
+    updated_index: _INDEX_OR_NONE
+    control_point_before_m: _F64
+    control_point_after_m: _F64
+    rc_active: _BOOL_FIELD
 
 
 @_frame(FrameType.CYCLE)
-@dataclass(frozen=True, slots=True)
-class CycleFrame(Frame):
+class CycleFrame(Frame, tag=int(FrameType.CYCLE)):
     """One frame per trajectory period: via-point and inter-sample errors; ``reason`` is "" when stable."""
 
-    cycle: int = _u32()
-    via_error_max_m: float = _f64()
-    via_error_rms_m: float = _f64()
-    intersample_error_max_m: float = _f64()
-    rc_active: bool = _bool()
-    stable: bool = _bool()
-    reason: str = _str()
+    cycle: _U32
+    via_error_max_m: _F64
+    via_error_rms_m: _F64
+    intersample_error_max_m: _F64
+    rc_active: _BOOL_FIELD
+    stable: _BOOL_FIELD
+    reason: _TEXT
 
 
 @_frame(FrameType.HEALTH)
-@dataclass(frozen=True, slots=True)
-class HealthFrame(Frame):
+class HealthFrame(Frame, tag=int(FrameType.HEALTH)):
     """Periodic status of one service: counters (non-negative ints) and figures (finite floats)."""
 
-    service: str = _str()
-    pid: int = _u32()
-    timestamp_ns: int = _u64()
-    status: str = _str(_HEALTH_STATUSES)
-    counters: dict[str, int] = field(metadata={"kind": (_COUNTERS, 0, U64_MAX, None)})
-    figures: dict[str, float] = field(metadata={"kind": (_FIGURES, 0, 0, None)})
+    service: _TEXT
+    pid: _U32
+    timestamp_ns: _U64
+    status: _STATUS
+    counters: _COUNTER_MAP
+    figures: _FIGURE_MAP
 
 
 @_frame(FrameType.FRAME_BATCH)
-@dataclass(frozen=True, slots=True)
-class FrameBatch(Frame):
+class FrameBatch(Frame, tag=int(FrameType.FRAME_BATCH)):
     """Frames of one key sent together, in order, each as it was encoded.
 
     Two uses: a record key (:meth:`protocols.keys.RigKeys.record`) carries the frames a publisher sent on
@@ -574,7 +674,29 @@ class FrameBatch(Frame):
     The inner frames are not decoded here.
     """
 
-    frames: tuple[bytes, ...] = field(metadata={"kind": (_BLOBS, 1, MAX_BATCH_FRAMES, None)})
+    frames: _BLOBS_FIELD
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Decoding helpers for readers of several frame types.
+
+
+def decode_any(data: bytes) -> Frame:
+    """Decode any rc-hil frame, dispatching on its type tag.
+
+    Raises
+    ------
+    ProtocolError
+        On malformed input or an unknown tag.
+    """
+    if type(data) is bytes and 2 < len(data) <= MAX_FRAME_BYTES and data[1] == SCHEMA_VERSION:
+        cls = _BY_TAG.get(data[2])  # a tag below 0x80 is its own (fixint) byte
+        if cls is not None and data[0] == cls._wire_head:
+            try:
+                return cls._fast(cls._body_head + data[2:])  # type: ignore[no-any-return]
+            except Exception:  # refused: the slow path names the field
+                pass
+    return _decode_slowly(data, None)
 
 
 def decode_frames(cls: type[F], data: bytes) -> list[F]:
@@ -586,36 +708,17 @@ def decode_frames(cls: type[F], data: bytes) -> list[F]:
         If ``data`` is neither, or any frame of the batch is not a valid ``cls`` frame (the message
         names its index): the batch is refused as a whole, as one bad frame.
     """
-    obj = _unpack(data)
-    tag = obj[1]
-    if tag == cls.frame_type and type(tag) is int:
-        return [cls._from_values(obj)]
-    if tag != FrameType.FRAME_BATCH or type(tag) is not int:
+    tag, found = _peek_tag(data)
+    if tag == cls._tag:
+        return [cls.decode(data)]
+    if tag != FrameType.FRAME_BATCH:
         raise ProtocolError(
-            f"frame_type: expected {int(cls.frame_type)} ({cls.__name__}) or a FrameBatch of them, "
-            f"got {tag!r}"
+            f"frame_type: expected {cls._tag} ({cls.__name__}) or a FrameBatch of them, got {found!r}"
         )
-    frames = FrameBatch._from_values(obj).frames
     out: list[F] = []
-    for i, inner in enumerate(frames):
+    for i, inner in enumerate(FrameBatch.decode(data).frames):
         try:
             out.append(cls.decode(inner))
         except ProtocolError as exc:
             raise ProtocolError(f"FrameBatch.frames[{i}]: {exc}") from None
     return out
-
-
-def decode_any(data: bytes) -> Frame:
-    """Decode any rc-hil frame, dispatching on its type tag.
-
-    Raises
-    ------
-    ProtocolError
-        On malformed input or an unknown tag.
-    """
-    obj = _unpack(data)
-    tag = obj[1]
-    cls = _BY_TAG.get(tag) if type(tag) is int else None
-    if cls is None:
-        raise ProtocolError(f"frame_type: unknown frame type tag {tag!r}")
-    return cls._from_values(obj)

@@ -2,13 +2,17 @@
 
 import contextlib
 import math
-from typing import Any
+import struct
+import sys
+from typing import Annotated, Any
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from msgspec.structs import astuple
 
 from protocols import (
     SCHEMA_VERSION,
@@ -57,7 +61,7 @@ FRAMES: dict[type[Frame], st.SearchStrategy[Any]] = {
         st.dictionaries(NAME, U64, max_size=8),
         st.dictionaries(NAME, F64, max_size=8),
     ),
-    FrameBatch: st.builds(FrameBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40)),
+    FrameBatch: st.builds(FrameBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40).map(tuple)),
 }
 
 
@@ -182,24 +186,44 @@ def test_decode_rejects_non_bytes_and_oversized_payloads() -> None:
         decode_any(b"\x00" * 70_000)
 
 
-def test_construction_validates_like_decoding() -> None:
-    with pytest.raises(ProtocolError, match=r"Setpoint\.position_m: expected a finite float"):
-        Setpoint(sample=0, position_m=math.nan, velocity_m_s=0.0, cycle=0, rc_active=False)
-    with pytest.raises(ProtocolError, match=r"DriveFeedback\.seq"):
-        feedback(seq=-1)
-    with pytest.raises(ProtocolError, match=r"DriveCommand\.control_word: expected an integer"):
-        DriveCommand(seq=0, control_word=1.0, demand_current_ma=0)  # type: ignore[arg-type]
-    with pytest.raises(ProtocolError, match=r"DriveCommand\.demand_current_ma: expected an integer"):
-        DriveCommand(seq=0, control_word=0, demand_current_ma=None)  # type: ignore[arg-type]
+def test_an_invalid_frame_built_in_code_is_refused_when_encoded() -> None:
+    # Construction is msgspec's C __init__ (no checks); encode() refuses, naming the field.
+    cases = [
+        (Setpoint(sample=0, position_m=math.nan, velocity_m_s=0.0, cycle=0, rc_active=False),
+         r"Setpoint\.position_m: expected a finite float"),
+        (feedback(seq=-1), r"DriveFeedback\.seq: expected an integer in"),
+        (feedback(timestamp_ns=2**64), r"DriveFeedback\.timestamp_ns: expected an integer in"),
+        (feedback(state=7), r"DriveFeedback\.state: not a known value"),
+        (DriveCommand(seq=0, control_word=1.0, demand_current_ma=0),  # type: ignore[arg-type]
+         r"DriveCommand\.control_word: expected an integer"),
+        (DriveCommand(seq=0, control_word=0, demand_current_ma=None),  # type: ignore[arg-type]
+         r"DriveCommand\.demand_current_ma: expected an integer"),
+        (Setpoint(0, 0.0, 0.0, 0, np.bool_(True)), r"Setpoint\.rc_active: expected a bool"),  # type: ignore[arg-type]
+        (HealthFrame("svc", 1, 2, "dancing", {}, {}), r"HealthFrame\.status: expected one of"),
+        (HealthFrame("svc", 1, 2, "running", {"n": -1}, {}), r"HealthFrame\.counters\['n'\]"),
+        (FrameBatch(tuple([b"x"] * 257)), r"FrameBatch.frames: expected 1 to 256 frames"),
+    ]  # fmt: skip
+    for frame, match in cases:
+        with pytest.raises(ProtocolError, match=match):
+            frame.encode()
 
 
-def test_numpy_scalars_are_normalised_to_python_types() -> None:
+def test_numpy_scalars_are_normalised_on_the_wire() -> None:
     sp = Setpoint(sample=np.uint32(4), position_m=np.float32(0.5), velocity_m_s=1, cycle=0, rc_active=True)
-    assert type(sp.sample) is int and type(sp.position_m) is float and type(sp.velocity_m_s) is float
-    assert Setpoint.decode(sp.encode()) == sp
+    assert (
+        sp.encode() == Setpoint(4, 0.5, 1.0, 0, True).encode() == msgpack.packb([1, 3, 4, 0.5, 1.0, 0, True])
+    )
+    decoded = Setpoint.decode(sp.encode())
+    assert (
+        type(decoded.sample) is int
+        and type(decoded.position_m) is float
+        and type(decoded.velocity_m_s) is float
+    )
+    assert decoded == sp and hash(decoded) == hash(sp)  # numpy scalars compare and hash like their values
     health = HealthFrame("svc", 1, 2, HealthStatus.RUNNING, {"n": np.int64(3)}, {"lat_us": np.float64(2.5)})
-    assert type(health.status) is str and type(health.counters["n"]) is int
-    assert HealthFrame.decode(health.encode()) == health
+    decoded_health = HealthFrame.decode(health.encode())
+    assert type(decoded_health.status) is str and type(decoded_health.counters["n"]) is int
+    assert decoded_health == health
 
 
 def test_integer_on_the_wire_is_accepted_for_a_float_field() -> None:
@@ -228,7 +252,7 @@ def test_encoder_scale_converts_with_the_given_scale() -> None:
         scale.to_counts(math.inf)
 
 
-def test_record_batch_carries_frames_verbatim_and_checks_its_shape() -> None:
+def test_frame_batch_carries_frames_verbatim_and_checks_its_shape() -> None:
     inner = (feedback().encode(), b"\x00not a frame", DriveCommand(7, 0, 1).encode())
     batch = FrameBatch(inner)
     assert FrameBatch.decode(batch.encode()).frames == inner
@@ -237,8 +261,94 @@ def test_record_batch_carries_frames_verbatim_and_checks_its_shape() -> None:
     with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected 1 to 256 frames"):
         FrameBatch.decode(wire(FrameType.FRAME_BATCH, []))
     with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected 1 to 256 frames"):
-        FrameBatch(tuple([b"x"] * 257))
+        FrameBatch(tuple([b"x"] * 257)).encode()
     with pytest.raises(ProtocolError, match=r"FrameBatch.frames\[1\]: expected bytes"):
         FrameBatch.decode(wire(FrameType.FRAME_BATCH, [b"x", "text"]))
     with pytest.raises(ProtocolError, match=r"FrameBatch.frames: expected an array"):
         FrameBatch.decode(wire(FrameType.FRAME_BATCH, 3))
+
+
+# ------------------------------------------------------------------------ the wire against msgpack itself
+def msgpack_reference(frame: Frame) -> bytes:
+    """The frame as msgpack-python packs ``[SCHEMA_VERSION, tag, *fields]``: the independent encoder."""
+    return msgpack.packb([SCHEMA_VERSION, int(frame.frame_type), *astuple(frame)])
+
+
+@pytest.mark.parametrize("cls", list(FRAMES))
+@given(data=st.data())
+@settings(max_examples=60, deadline=None)
+def test_encoding_is_byte_identical_to_msgpack_and_msgpack_bytes_decode(
+    cls: type[Frame], data: st.DataObject
+) -> None:
+    frame = data.draw(FRAMES[cls])
+    reference = msgpack_reference(frame)
+    assert frame.encode() == reference
+    assert cls.decode(reference) == frame and decode_any(reference) == frame
+
+
+def test_a_typical_drive_feedback_on_the_wire() -> None:
+    frame = DriveFeedback(
+        123456, 1_700_000_000_000_000_000, 0x1013, DriveState.OPERATION_ENABLED, 0, 0, -123456, 1500, 1520
+    )
+    assert frame.encode() == msgpack.packb(
+        [1, 1, 123456, 1_700_000_000_000_000_000, 0x1013, 8, 0, 0, -123456, 1500, 1520]
+    )
+
+
+def array16(*elements: Any) -> bytes:
+    """A msgpack array with a 3-byte ``array16`` header: valid msgpack no encoder writes for short arrays."""
+    return b"\xdc" + struct.pack(">H", len(elements)) + b"".join(msgpack.packb(e) for e in elements)
+
+
+def outcome(data: bytes) -> object:
+    try:
+        return decode_any(data)
+    except ProtocolError as exc:
+        return str(exc)
+
+
+@given(st.sampled_from(list(FrameType)), st.lists(ANY_SCALAR, max_size=12))
+@settings(max_examples=400, deadline=None)
+def test_typed_decoder_and_the_rules_agree(tag: int, fields: list[Any]) -> None:
+    # A canonical message takes msgspec's typed decoder, the array16 form of the same message the rules:
+    # the same frame or the same refusal either way.
+    assert outcome(wire(tag, *fields)) == outcome(array16(SCHEMA_VERSION, int(tag), *fields))
+
+
+@pytest.mark.parametrize("cls", list(FRAMES))
+@given(data=st.data())
+@settings(max_examples=30, deadline=None)
+def test_unusually_encoded_valid_frames_decode(cls: type[Frame], data: st.DataObject) -> None:
+    frame = data.draw(FRAMES[cls])
+    elements = msgpack.unpackb(frame.encode())
+    assert decode_any(array16(*elements)) == frame
+    head = frame.encode()
+    widened = bytes([head[0]]) + b"\xcc\x01" + head[2:]  # the version as uint8 instead of a fixint
+    assert cls.decode(widened) == frame
+
+
+@pytest.mark.parametrize("value", [math.nan, -math.nan, math.inf, -math.inf])
+def test_a_finite_bound_refuses_nan_and_infinities_in_msgspec_itself(value: float) -> None:
+    # protocols.frames relies on this (its float fields carry exactly this bound): msgspec tests
+    # `not x >= ge`, so NaN fails a `ge` bound as the infinities fail one of the two.
+    decoder = msgspec.msgpack.Decoder(
+        Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+    )
+    with pytest.raises(msgspec.ValidationError):
+        decoder.decode(msgpack.packb(value))
+    with pytest.raises(ProtocolError, match=r"Setpoint\.position_m: expected a finite float"):
+        Setpoint.decode(msgpack.packb([1, 3, 0, value, 0.0, 0, True]))
+    with pytest.raises(ProtocolError, match=r"HealthFrame\.figures\['f'\]: expected a finite float"):
+        HealthFrame.decode(msgpack.packb([1, 6, "svc", 1, 2, "running", {}, {"f": value}]))
+
+
+def test_frames_are_frozen_hashable_and_compare_by_value() -> None:
+    frame = feedback()
+    with pytest.raises(AttributeError):
+        frame.seq = 8  # type: ignore[misc]
+    assert frame == feedback() and hash(frame) == hash(feedback()) and frame != feedback(seq=8)
+    assert msgspec.structs.replace(frame, seq=8) == feedback(seq=8)
+    assert DriveCommand(1, 2, 3) == DriveCommand(
+        seq=1, control_word=2, demand_current_ma=3, demand_position_counts=None
+    )
+    assert type(DriveFeedback.decode(frame.encode()).state) is int  # an enum field decodes as a plain int
