@@ -8,10 +8,15 @@ prints the time per call (best of 5 repeats of timeit, in µs) of
 * ``build+enc``: both, the path of every frame a node sends;
 * ``decode``: ``cls.decode(data)`` including every check, and ``decode_any(data)``;
 
-each as ``old / new``. The old codec is ``protocols/frames.py`` at ``--old-rev`` (default: the last commit of
-the hand-written codec), read with ``git show`` and imported under another name, so the repository keeps
-one codec. Before timing, both encode every sample frame to the same bytes and decode each other's bytes to
-equal values; the run stops if they do not.
+each as ``old / new``; then a record batch of ``--rows`` drive feedback frames as a publisher sends it
+and the monitor reads it: old, a :class:`~protocols.frames.FrameBatch` of encoded frames (encode each,
+batch; decode the batch and every frame in it), new, :class:`~protocols.frames.RecordColumns` (columns
+from the held frames; decode and check every column: ``decode_record_table``).
+
+The old codec is ``protocols/frames.py`` at ``--old-rev`` (default: the last commit of the hand-written
+codec), read with ``git show`` and imported under another name, so the repository keeps one codec. Before
+timing, both encode every sample frame to the same bytes and decode each other's bytes to equal values,
+and both record batches carry the same frames; the run stops if they do not.
 """
 
 from __future__ import annotations
@@ -123,17 +128,50 @@ def bench_frames(old: ModuleType, number: int) -> None:
         print(row)
 
 
+def bench_records(old: ModuleType, rows: int, number: int) -> None:
+    values = sample_values()["DriveFeedback"]
+    held_old = [old.DriveFeedback(values[0] + k, *values[1:]) for k in range(rows)]
+    held_new = [new.DriveFeedback(values[0] + k, *values[1:]) for k in range(rows)]
+
+    def old_send() -> bytes:
+        return old.FrameBatch(tuple(frame.encode() for frame in held_old)).encode()
+
+    def old_read(data: bytes) -> object:
+        return [old.decode_any(inner) for inner in old.FrameBatch.decode(data).frames]
+
+    def new_send() -> bytes:
+        return new.record_payloads(held_new)[0]
+
+    old_data, new_data = old_send(), new_send()
+    if [astuple(f) for f in new.decode_record(new.DriveFeedback, new_data)] != [
+        dataclasses.astuple(f)
+        for f in old_read(old_data)  # type: ignore[attr-defined]
+    ]:
+        raise SystemExit("the record batches do not carry the same frames")
+    print(f"\nrecord batch of {rows} DriveFeedback rows (best of 5 x {number}), us per batch: old / new")
+    print(f"  {'bytes':>14}{'send':>18}{'read':>18}")
+    send = (best_us(old_send, number), best_us(new_send, number))
+    read = (
+        best_us(lambda: old_read(old_data), number),
+        best_us(lambda: new.decode_record_table(new_data), number),
+    )
+    sizes = f"{len(old_data):>7} /{len(new_data):>5}"
+    print(f"  {sizes}{send[0]:>10.1f} /{send[1]:>6.1f}{read[0]:>10.1f} /{read[1]:>6.1f}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer iterations")
     parser.add_argument("--number", type=int, default=None, help="calls per timeit repeat")
     parser.add_argument("--old-rev", default=OLD_CODEC_REV, help="commit of the hand-written codec")
+    parser.add_argument("--rows", type=int, default=20, help="frames per record batch (1..256)")
     args = parser.parse_args()
     number = args.number or (2_000 if args.quick else 20_000)
     with tempfile.TemporaryDirectory() as tmp:
         old = load_old_codec(args.old_rev, Path(tmp))
         check_same_wire(old)
         bench_frames(old, number)
+        bench_records(old, args.rows, max(1, number // args.rows))
     return 0
 
 

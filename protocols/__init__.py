@@ -48,11 +48,15 @@ from protocols.frames import HealthFrame as HealthFrame
 from protocols.frames import HealthStatus as HealthStatus
 from protocols.frames import KnotFrame as KnotFrame
 from protocols.frames import ProtocolError as ProtocolError
+from protocols.frames import RecordColumns as RecordColumns
+from protocols.frames import RecordTable as RecordTable
 from protocols.frames import Setpoint as Setpoint
 from protocols.frames import StatusWord as StatusWord
 from protocols.frames import WarnWord as WarnWord
 from protocols.frames import decode_any as decode_any
 from protocols.frames import decode_frames as decode_frames
+from protocols.frames import decode_record as decode_record
+from protocols.frames import decode_record_table as decode_record_table
 from protocols.keys import DEFAULT_RIG as DEFAULT_RIG
 from protocols.keys import Axis as Axis
 from protocols.keys import KeyKind as KeyKind

@@ -12,8 +12,9 @@ How the rules are held
     Each field's type says everything about it at once (``_U32 = Annotated[int, msgspec.Meta(ge=0, le=...),
     _Rule(...)]``): msgspec's constraint, checked in C by one typed decoder per frame class (created once);
     and a :class:`_Rule`, which Python applies only where msgspec cannot or should not: to word the message
-    of a refused frame (the first field that breaks its rule, by name), and to normalise values that
-    msgspec does not take (``numpy`` scalars).
+    of a refused frame (the first field that breaks its rule, by name), to normalise values that
+    msgspec does not take (``numpy`` scalars), and to give a record column its dtype
+    (:class:`RecordColumns`).
     ``msgspec.Meta(ge=-max, le=max)`` on a float refuses NaN as well as the infinities (msgspec tests
     ``not x >= ge``; a test holds it to that).
 
@@ -47,9 +48,11 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag, StrEnum
+from itertools import groupby
 from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
 
 import msgspec
+import numpy as np
 from msgspec.structs import astuple
 
 __all__ = [
@@ -69,11 +72,16 @@ __all__ = [
     "HealthStatus",
     "KnotFrame",
     "ProtocolError",
+    "RecordColumns",
+    "RecordTable",
     "Setpoint",
     "StatusWord",
     "WarnWord",
     "decode_any",
     "decode_frames",
+    "decode_record",
+    "decode_record_table",
+    "record_payloads",
 ]
 
 SCHEMA_VERSION = 1
@@ -83,11 +91,13 @@ MAX_FRAME_BYTES = 65536
 """Largest payload a decoder looks at; every rc-hil frame is far smaller."""
 
 MAX_BATCH_FRAMES = 256
-"""Most frames one :class:`FrameBatch` carries (a publisher sends a batch well before this)."""
+"""Most frames one :class:`FrameBatch`, and most rows one :class:`RecordColumns`, carries (a publisher
+sends a batch well before this)."""
 
 _MAX_STR_LEN = 1024
 _MAX_MAP_LEN = 256
 _MAX_KEY_LEN = 128
+_MAX_COLUMNS = 32
 
 U16_MAX = 0xFFFF
 U32_MAX = 0xFFFF_FFFF
@@ -110,6 +120,7 @@ class FrameType(IntEnum):
     CYCLE = 5
     HEALTH = 6
     FRAME_BATCH = 7
+    RECORD_COLUMNS = 8
 
 
 class ControlWord(IntFlag):
@@ -238,40 +249,42 @@ class HealthStatus(StrEnum):
 
 # ---------------------------------------------------------------------------------------------------------
 # Field rules. Each wire type below is an Annotated alias: msgspec's constraint (checked in C) and a _Rule
-# (the Python wording of the same rule, and numpy normalisation).
+# (the Python wording of the same rule, numpy normalisation, the record column dtype).
 _INT, _OPT_INT, _FLOAT, _BOOL, _STR, _ENUM, _COUNTERS, _FIGURES, _BLOBS = range(9)
 
 
 @dataclass(frozen=True, slots=True)
 class _Rule:
-    """One field's rule as Python applies it."""
+    """One field's rule as Python applies it; ``dtype`` is its column in a :class:`RecordColumns`."""
 
     kind: int
     lo: int = 0
     hi: int = 0
     choices: frozenset[Any] | None = None
+    dtype: str | None = None
+    noun: str = "frames"
 
 
 _FINITE = msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)  # also refuses NaN (not NaN >= ge)
 _DRIVE_STATES = frozenset(int(s) for s in DriveState)
 _HEALTH_STATUSES = frozenset(s.value for s in HealthStatus)
 
-_U16 = Annotated[int, msgspec.Meta(ge=0, le=U16_MAX), _Rule(_INT, 0, U16_MAX)]
-_U32 = Annotated[int, msgspec.Meta(ge=0, le=U32_MAX), _Rule(_INT, 0, U32_MAX)]
+_U16 = Annotated[int, msgspec.Meta(ge=0, le=U16_MAX), _Rule(_INT, 0, U16_MAX, dtype="<u2")]
+_U32 = Annotated[int, msgspec.Meta(ge=0, le=U32_MAX), _Rule(_INT, 0, U32_MAX, dtype="<u4")]
 # msgspec's integer bounds must fit an int64; msgpack has no integer above U64_MAX, so ge=0 is the whole rule.
-_U64 = Annotated[int, msgspec.Meta(ge=0), _Rule(_INT, 0, U64_MAX)]
-_I32 = Annotated[int, msgspec.Meta(ge=I32_MIN, le=I32_MAX), _Rule(_INT, I32_MIN, I32_MAX)]
+_U64 = Annotated[int, msgspec.Meta(ge=0), _Rule(_INT, 0, U64_MAX, dtype="<u8")]
+_I32 = Annotated[int, msgspec.Meta(ge=I32_MIN, le=I32_MAX), _Rule(_INT, I32_MIN, I32_MAX, dtype="<i4")]
 _OPT_I32 = Annotated[
     Annotated[int, msgspec.Meta(ge=I32_MIN, le=I32_MAX)] | None,
-    _Rule(_OPT_INT, I32_MIN, I32_MAX),
+    _Rule(_OPT_INT, I32_MIN, I32_MAX, dtype="<i4"),
 ]
-_INDEX_OR_NONE = Annotated[int, msgspec.Meta(ge=-1, le=I32_MAX), _Rule(_INT, -1, I32_MAX)]
-_F64 = Annotated[float, _FINITE, _Rule(_FLOAT)]
-_BOOL_FIELD = Annotated[bool, _Rule(_BOOL)]
+_INDEX_OR_NONE = Annotated[int, msgspec.Meta(ge=-1, le=I32_MAX), _Rule(_INT, -1, I32_MAX, dtype="<i4")]
+_F64 = Annotated[float, _FINITE, _Rule(_FLOAT, dtype="<f8")]
+_BOOL_FIELD = Annotated[bool, _Rule(_BOOL, dtype="|u1")]
 _TEXT = Annotated[str, msgspec.Meta(max_length=_MAX_STR_LEN), _Rule(_STR, 0, _MAX_STR_LEN)]
 _STATE = Annotated[
     Literal[tuple(sorted(_DRIVE_STATES))],  # type: ignore[valid-type]
-    _Rule(_ENUM, 0, U16_MAX, _DRIVE_STATES),
+    _Rule(_ENUM, 0, U16_MAX, _DRIVE_STATES, dtype="<u2"),
 ]
 _STATUS = Annotated[
     Literal[tuple(s.value for s in HealthStatus)],  # type: ignore[valid-type]
@@ -290,6 +303,13 @@ _BLOBS_FIELD = Annotated[
     tuple[bytes, ...],
     msgspec.Meta(min_length=1, max_length=MAX_BATCH_FRAMES),
     _Rule(_BLOBS, 1, MAX_BATCH_FRAMES),
+]
+_ROW_TYPE = Annotated[int, msgspec.Meta(ge=0, le=0x7F), _Rule(_INT, 0, 0x7F)]
+_ROWS = Annotated[int, msgspec.Meta(ge=1, le=MAX_BATCH_FRAMES), _Rule(_INT, 1, MAX_BATCH_FRAMES)]
+_COLUMN_BLOBS = Annotated[
+    tuple[bytes, ...],
+    msgspec.Meta(min_length=1, max_length=_MAX_COLUMNS),
+    _Rule(_BLOBS, 1, _MAX_COLUMNS, noun="columns"),
 ]
 
 
@@ -367,9 +387,9 @@ def _check_field(cls_name: str, name: str, rule: _Rule, value: object) -> Any:
         return clean
     if kind == _BLOBS:
         if not isinstance(value, list | tuple):
-            raise _fail(cls_name, name, "expected an array of frames", value)
+            raise _fail(cls_name, name, f"expected an array of {rule.noun}", value)
         if not lo <= len(value) <= hi:
-            raise _fail(cls_name, name, f"expected {lo} to {hi} frames", len(value))
+            raise _fail(cls_name, name, f"expected {lo} to {hi} {rule.noun}", len(value))
         for i, item in enumerate(value):
             if type(item) is not bytes:
                 raise _fail(cls_name, f"{name}[{i}]", "expected bytes", item)
@@ -400,7 +420,7 @@ class Frame(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=
     _wire_head: ClassVar[int]  # first byte of a canonical encoding: fixarray of 2 + field count
     _encode_head: ClassVar[bytes]  # that byte and the version byte, in front of msgspec's [tag, fields]
     _body_head: ClassVar[bytes]  # msgspec's own fixarray header of [tag, fields]
-    _fast: ClassVar[Callable[[bytes], Any]]  # msgspec's typed decode of [tag, fields]
+    _fast: ClassVar[Callable[[bytes], Any]]  # msgspec's typed decode of [tag, fields] (+ a record's check)
 
     def encode(self) -> bytes:
         """Check, normalise and encode as ``[SCHEMA_VERSION, frame_type, *fields]`` in msgpack.
@@ -430,7 +450,7 @@ class Frame(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=
         ):
             try:
                 return cls._fast(cls._body_head + data[2:])  # type: ignore[no-any-return]
-            except Exception:  # refused: the slow path below names the field
+            except Exception:  # refused (msgspec's errors, a record's column check): named below
                 pass
         return _decode_slowly(data, cls)
 
@@ -469,6 +489,8 @@ def _build(cls: type[F], values: tuple[Any, ...]) -> F:
         frame = msgspec.convert((cls._tag, *values), cls)
     except msgspec.ValidationError as exc:  # the rules and msgspec's constraints disagree: say where
         raise ProtocolError(f"{cls.__name__}: {_where(cls, str(exc))}") from None
+    if cls is RecordColumns:
+        frame.table()  # type: ignore[attr-defined]
     return frame
 
 
@@ -667,14 +689,232 @@ class HealthFrame(Frame, tag=int(FrameType.HEALTH)):
 class FrameBatch(Frame, tag=int(FrameType.FRAME_BATCH)):
     """Frames of one key sent together, in order, each as it was encoded.
 
-    Two uses: a record key (:meth:`protocols.keys.RigKeys.record`) carries the frames a publisher sent on
-    its control key, for the monitor, which accounts each inner frame as if it had arrived on the control
-    key (a malformed inner frame is that key's refusal, not the batch's); and the set-point key carries
-    the trajectory's set-points, computed ahead, a batch at a time (:func:`decode_frames`).
+    Two uses: the set-point key carries the trajectory's set-points, computed ahead, a batch at a time
+    (:func:`decode_frames`); and a record key (:meth:`protocols.keys.RigKeys.record`) carries, in a
+    FrameBatch instead of a :class:`RecordColumns`, payloads its publisher sent that are not frames of a
+    columnar type (a bad payload is recorded as it was sent, so the monitor refuses it on the control key).
     The inner frames are not decoded here.
     """
 
     frames: _BLOBS_FIELD
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Record batches as columns.
+
+
+@dataclass(frozen=True, slots=True)
+class _Column:
+    """One column of a row type: the field it holds, its dtype, and whether it is an Optional's mask."""
+
+    name: str
+    index: int
+    rule: _Rule
+    dtype: np.dtype[Any]
+    mask: bool
+    choices: np.ndarray | None
+
+
+def _layout(cls: type[Frame]) -> tuple[_Column, ...] | None:
+    """The columns of ``cls`` rows in a RecordColumns (field order; an Optional adds its mask after its
+    values), or None if a field has no column dtype (strings, maps, blobs)."""
+    columns = []
+    for index, (name, rule) in enumerate(cls._rules):
+        if rule.dtype is None:
+            return None
+        choices = None if rule.choices is None else np.array(sorted(rule.choices))
+        columns.append(_Column(name, index, rule, np.dtype(rule.dtype), False, choices))
+        if rule.kind == _OPT_INT:
+            columns.append(
+                _Column(f"{name}_present", index, _Rule(_BOOL, dtype="|u1"), np.dtype("|u1"), True, None)
+            )
+    return tuple(columns)
+
+
+def _check_column(column: _Column, blob: object, rows: int) -> np.ndarray:
+    """The column ``blob`` as a read-only array of ``rows`` values, checked against the field's rule."""
+    where = f"RecordColumns.columns[{column.name}]"
+    if type(blob) is not bytes:
+        raise ProtocolError(f"{where}: expected bytes, got {type(blob).__name__}")
+    size = rows * column.dtype.itemsize
+    if len(blob) != size:
+        raise ProtocolError(
+            f"{where}: expected {size} bytes ({rows} rows of {column.dtype.str}), got {len(blob)}"
+        )
+    values = np.frombuffer(blob, dtype=column.dtype)
+    rule = column.rule
+    if rule.kind == _BOOL:
+        bad = values > 1
+        message = "expected 0 or 1"
+    elif rule.kind == _FLOAT:
+        bad = ~np.isfinite(values)
+        message = "expected a finite float"
+    elif rule.kind == _ENUM:
+        bad = ~np.isin(values, column.choices)  # type: ignore[arg-type]
+        message = "not a known value"
+    elif (rule.lo, rule.hi) != (np.iinfo(column.dtype).min, np.iinfo(column.dtype).max):
+        bad = (values < rule.lo) | (values > rule.hi)
+        message = f"expected an integer in [{rule.lo}, {rule.hi}]"
+    else:
+        return values  # the dtype is the wire range exactly
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ProtocolError(f"{where}: row {row}: {message}, got {values[row].item()!r}")
+    return values.view(np.bool_) if rule.kind == _BOOL else values
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RecordTable:
+    """A :class:`RecordColumns` as checked numpy columns (read-only views of the payload).
+
+    Attributes
+    ----------
+    frame_type
+        The frame class of the rows.
+    rows
+        Row count.
+    columns
+        Field name -> ``(rows,)`` array of the field's wire dtype (``<u4``, ``<f8``, ...; bool fields as
+        ``bool``). An Optional field gives two: its values (0 where absent) and ``{name}_present`` (bool).
+    """
+
+    frame_type: type[Frame]
+    rows: int
+    columns: dict[str, np.ndarray]
+
+    def frames(self, start: int = 0) -> list[Frame]:
+        """Rows ``start:`` as frames, with Python values (the slow path of a reader)."""
+        values: list[list[Any]] = []
+        for name, rule in self.frame_type._rules:
+            column = self.columns[name][start:].tolist()
+            if rule.kind == _OPT_INT:
+                present = self.columns[f"{name}_present"][start:].tolist()
+                column = [v if p else None for v, p in zip(column, present, strict=True)]
+            values.append(column)
+        return [self.frame_type(*row) for row in zip(*values, strict=True)]
+
+
+@_frame(FrameType.RECORD_COLUMNS)
+class RecordColumns(Frame, tag=int(FrameType.RECORD_COLUMNS)):
+    """Frames one publisher sent on a control key, as columns: the record copy on its record key.
+
+    ``row_type`` is the :class:`FrameType` of the rows (a frame whose fields all have a column: feedback,
+    command, set-point, knot), ``rows`` their count (1..``MAX_BATCH_FRAMES``), and ``columns`` one msgpack
+    bin per column, in the row type's field order: the packed little-endian array of that field, of dtype
+    ``<u2`` (u16), ``<u4`` (u32), ``<u8`` (u64), ``<i4`` (i32), ``<f8`` (f64) or ``|u1`` (bool, 0 or 1).
+    An Optional field (``DriveCommand.demand_position_counts``) is two columns: its values (``<i4``, 0
+    where absent) and then ``{name}_present`` (``|u1``, 0 or 1).
+
+    Decoding checks what the frames' own rules say, with a few numpy calls per column: the byte length is
+    ``rows`` x the itemsize, integers within their range where the dtype is wider than it, floats finite,
+    enums members, flags 0 or 1, values 0 where absent. A refusal names the column (and the first bad row).
+    """
+
+    row_type: _ROW_TYPE
+    rows: _ROWS
+    columns: _COLUMN_BLOBS
+
+    @classmethod
+    def from_rows(cls, frame_type: type[Frame], rows: Sequence[tuple[Any, ...]]) -> RecordColumns:
+        """The columns of ``rows``: field values of ``frame_type`` frames in field order (``astuple``).
+
+        The values are converted to the column dtypes as they are: give values a frame's ``encode()`` or
+        ``decode()`` accepted (``numpy`` scalars are fine). :meth:`encode` checks the columns.
+
+        Raises
+        ------
+        ProtocolError
+            If ``frame_type`` has no column layout, ``rows`` is empty or too long, a row has the wrong
+            length, or a value does not fit its column (the message names the column).
+        """
+        layout = _LAYOUTS.get(frame_type)
+        if layout is None:
+            raise ProtocolError(f"RecordColumns.row_type: {frame_type.__name__} frames have no column layout")
+        if not 1 <= len(rows) <= MAX_BATCH_FRAMES:
+            raise ProtocolError(f"RecordColumns.rows: expected 1 to {MAX_BATCH_FRAMES} rows, got {len(rows)}")
+        width = len(frame_type._rules)
+        if any(len(row) != width for row in rows):
+            raise ProtocolError(
+                f"RecordColumns.rows: every row of a {frame_type.__name__} has {width} values"
+            )
+        fields = list(zip(*rows, strict=True))
+        blobs = []
+        for column in layout:
+            values: Sequence[Any] = fields[column.index]
+            if column.mask:
+                values = [v is not None for v in values]
+            elif column.rule.kind == _OPT_INT:
+                values = [0 if v is None else v for v in values]
+            try:
+                blobs.append(np.array(values, dtype=column.dtype).tobytes())
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise ProtocolError(f"RecordColumns.columns[{column.name}]: {exc}") from None
+        return cls(frame_type._tag, len(rows), tuple(blobs))
+
+    @classmethod
+    def from_frames(cls, frames: Sequence[Frame]) -> RecordColumns:
+        """The columns of ``frames`` (all of one type), each checked as :meth:`Frame.encode` checks it."""
+        if not frames:
+            raise ProtocolError(f"RecordColumns.rows: expected 1 to {MAX_BATCH_FRAMES} rows, got 0")
+        frame_type = type(frames[0])
+        if any(type(f) is not frame_type for f in frames):
+            raise ProtocolError("RecordColumns.row_type: frames of one type only")
+        return cls.from_rows(frame_type, [astuple(_normalised(f)) for f in frames])
+
+    def table(self) -> RecordTable:
+        """The columns as checked numpy arrays.
+
+        Raises
+        ------
+        ProtocolError
+            If the row type has no layout, a column is missing, extra or of the wrong length, or a value
+            breaks its field's rule (the message names the column).
+        """
+        row_type, rows, blobs = self.row_type, self.rows, self.columns
+        cls = _BY_TAG.get(row_type) if type(row_type) is int else None
+        layout = None if cls is None else _LAYOUTS.get(cls)
+        if cls is None or layout is None:
+            raise ProtocolError(
+                f"RecordColumns.row_type: expected one of {sorted(c._tag for c in _LAYOUTS)} "
+                f"(frames with a column layout), got {row_type!r}"
+            )
+        if type(rows) is not int or not 1 <= rows <= MAX_BATCH_FRAMES:
+            raise ProtocolError(f"RecordColumns.rows: expected 1 to {MAX_BATCH_FRAMES}, got {rows!r}")
+        if not isinstance(blobs, tuple) or len(blobs) != len(layout):
+            names = ", ".join(c.name for c in layout)
+            got = len(blobs) if isinstance(blobs, tuple) else blobs
+            raise ProtocolError(f"RecordColumns.columns: expected {len(layout)} ({names}), got {got!r}")
+        columns = {c.name: _check_column(c, blob, rows) for c, blob in zip(layout, blobs, strict=True)}
+        for column in layout:
+            if column.mask:
+                name = column.name.removesuffix("_present")
+                values, absent = columns[name], ~columns[column.name]
+                if absent.any() and values[absent].any():
+                    row = int(np.flatnonzero(absent & (values != 0))[0])
+                    raise ProtocolError(
+                        f"RecordColumns.columns[{name}]: row {row}: expected 0 where {column.name} is 0, "
+                        f"got {values[row].item()!r}"
+                    )
+        return RecordTable(cls, rows, columns)
+
+    def encode(self) -> bytes:
+        """Check (fields, then every column) and encode; see :meth:`Frame.encode`."""
+        frame = _normalised(self)
+        frame.table()
+        return _wire(frame)
+
+
+def _decode_record_columns(body: bytes) -> RecordColumns:
+    frame: RecordColumns = _RECORD_DECODER(body)
+    frame.table()
+    return frame
+
+
+_RECORD_DECODER = RecordColumns._fast
+RecordColumns._fast = staticmethod(_decode_record_columns)  # type: ignore[method-assign,assignment]
+_LAYOUTS: dict[type[Frame], tuple[_Column, ...]] = {
+    cls: layout for cls in _BY_TAG.values() if (layout := _layout(cls)) is not None
+}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -721,4 +961,73 @@ def decode_frames(cls: type[F], data: bytes) -> list[F]:
             out.append(cls.decode(inner))
         except ProtocolError as exc:
             raise ProtocolError(f"FrameBatch.frames[{i}]: {exc}") from None
+    return out
+
+
+def decode_record_table(data: bytes) -> RecordTable:
+    """Decode a :class:`RecordColumns` and return its checked columns (one check, not two).
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is not a valid RecordColumns.
+    """
+    if (
+        type(data) is bytes
+        and 2 < len(data) <= MAX_FRAME_BYTES
+        and data[0] == RecordColumns._wire_head
+        and data[1] == SCHEMA_VERSION
+    ):
+        try:
+            frame: RecordColumns = _RECORD_DECODER(RecordColumns._body_head + data[2:])
+        except Exception:  # refused: the slow path names the field
+            pass
+        else:
+            return frame.table()
+    return _decode_slowly(data, RecordColumns).table()
+
+
+def decode_record(cls: type[F], data: bytes) -> list[F]:
+    """The ``cls`` frames of a record payload: a :class:`RecordColumns` of ``cls`` rows, or a
+    :class:`FrameBatch` of encoded ``cls`` frames (refused as a whole if any of them is not one).
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is neither, or holds frames of another type.
+    """
+    tag, found = _peek_tag(data)
+    if tag == FrameType.FRAME_BATCH:
+        return decode_frames(cls, data)
+    if tag != FrameType.RECORD_COLUMNS:
+        raise ProtocolError(
+            f"frame_type: expected a RecordColumns or FrameBatch of {cls.__name__}, got {found!r}"
+        )
+    table = decode_record_table(data)
+    if table.frame_type is not cls:
+        raise ProtocolError(
+            f"RecordColumns.row_type: expected {cls._tag} ({cls.__name__}), got {table.frame_type._tag} "
+            f"({table.frame_type.__name__})"
+        )
+    return table.frames()  # type: ignore[return-value]
+
+
+def record_payloads(held: Sequence[Frame | bytes]) -> list[bytes]:
+    """The record payloads of what a publisher held, in order: each run of frames of one columnar type as
+    :class:`RecordColumns`, each run of anything else (bytes that are not such a frame) as a
+    :class:`FrameBatch` of those bytes; at most ``MAX_BATCH_FRAMES`` rows or frames each.
+
+    Frames are turned into columns as they are (:meth:`RecordColumns.from_rows`): hold frames that
+    encoded.
+    """
+    out = []
+    for kind, run in groupby(held, key=lambda item: type(item) if type(item) in _LAYOUTS else bytes):
+        items = list(run)
+        for start in range(0, len(items), MAX_BATCH_FRAMES):
+            chunk = items[start : start + MAX_BATCH_FRAMES]
+            if kind is bytes:
+                blobs = tuple(item if type(item) is bytes else item.encode() for item in chunk)  # type: ignore[union-attr]
+                out.append(FrameBatch(blobs).encode())
+            else:
+                out.append(RecordColumns.from_rows(kind, [astuple(frame) for frame in chunk]).encode())  # type: ignore[arg-type]
     return out

@@ -30,6 +30,7 @@ from protocols import (
     HealthStatus,
     KnotFrame,
     ProtocolError,
+    RecordColumns,
     Setpoint,
     StatusWord,
     decode_any,
@@ -63,6 +64,9 @@ FRAMES: dict[type[Frame], st.SearchStrategy[Any]] = {
     ),
     FrameBatch: st.builds(FrameBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40).map(tuple)),
 }
+FRAMES[RecordColumns] = st.one_of(
+    *(st.lists(FRAMES[cls], min_size=1, max_size=20) for cls in (DriveFeedback, DriveCommand, Setpoint))
+).map(RecordColumns.from_frames)
 
 
 def feedback(**changes: Any) -> DriveFeedback:
