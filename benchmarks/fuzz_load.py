@@ -64,7 +64,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from bench_loop import process_cpu_s  # noqa: E402
 
-from protocols.bus import stream_class_of  # noqa: E402
+from protocols.bus import StreamClass, stream_class_of  # noqa: E402
 from protocols.frames import (  # noqa: E402
     MAX_FRAME_BYTES,
     CycleFrame,
@@ -283,7 +283,9 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         # whole run, and receiving the loop's ~8,000 frames/s for the whole run took a third of the fuzzer's
         # CPU (and a fan-out in the router) away from the loop it measures.
         inbox: Any = bus.inbox(replayable)
-        publishers = {key: bus.publisher(key, stream_class_of(key)) for key in keys}
+        # Every frame counted as sent must leave: the record keys' own class drops under a flood (so that
+        # a slow monitor never holds back the loop), so the fuzzer sends those with the monitor's BLOCK.
+        publishers = {key: bus.publisher(key, _blocking_class(key)) for key in keys}
         names = list(MALFORMED)
         weights = np.array([WEIGHTS[n] for n in names])
         weights /= weights.sum()
@@ -400,6 +402,11 @@ def expected_stale(
 
 def counter_value(counters: dict[str, int], spec: str) -> int:
     return sum(counters.get(name, 0) for name in spec.split("+"))
+
+
+def _blocking_class(key: str) -> StreamClass:
+    stream = stream_class_of(key)
+    return StreamClass.MONITOR if stream is StreamClass.RECORD else stream
 
 
 def run_publisher(

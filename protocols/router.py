@@ -15,7 +15,7 @@ from pathlib import Path
 import zenoh
 
 from protocols.node import StopFlag, signals_set_stop
-from protocols.session import limit_malloc_arenas, validate_endpoint
+from protocols.session import apply_tx_queue_settings, limit_malloc_arenas, validate_endpoint
 
 __all__ = [
     "DEFAULT_ROUTER_LISTEN",
@@ -85,6 +85,7 @@ def router_config(settings: RouterSettings) -> zenoh.Config:
         config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "true")
+    apply_tx_queue_settings(config)  # the router forwards the record copies of client sessions
     return config
 
 

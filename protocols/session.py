@@ -170,6 +170,24 @@ def resolve_settings(
     )
 
 
+#: Transmission-queue settings of every rc-hil session and router. The record copies of the control
+#: streams are the only DROP traffic (``protocols.zenoh_bus``, stream class RECORD, priority DATA_LOW):
+#: Zenoh's default DATA_LOW queue holds 2 batches and a DROP put waits 1 ms for room, so a loaded box
+#: lost record batches in normal runs (the monitor counted gaps) and a full queue held the loop thread
+#: 1 ms per put. 16 batches absorb a burst; 100 us bounds what a put can cost the loop when the consumer
+#: is really gone.
+TX_QUEUE_SETTINGS = (
+    ("transport/link/tx/queue/size/data_low", "16"),
+    ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "100"),
+)
+
+
+def apply_tx_queue_settings(config: zenoh.Config) -> None:
+    """Set :data:`TX_QUEUE_SETTINGS` on ``config``."""
+    for path, value in TX_QUEUE_SETTINGS:
+        config.insert_json5(path, value)
+
+
 def zenoh_config(settings: SessionSettings) -> zenoh.Config:
     """Build the ``zenoh.Config`` of a node session: mode, endpoints, multicast off, gossip on.
 
@@ -182,6 +200,7 @@ def zenoh_config(settings: SessionSettings) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "true")
+    apply_tx_queue_settings(config)
     if settings.credentials is not None:
         for path, value in client_config_entries(settings.credentials):
             config.insert_json5(path, value)

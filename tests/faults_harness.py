@@ -37,6 +37,7 @@ from protocols.frames import (
     decode_frames,
 )
 from protocols.keys import Axis, KeyKind, parse_key
+from protocols.realtime import RtPriority
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.processes import ProcessGroup, ServiceProcess
@@ -289,6 +290,8 @@ class RunHarness:
         The emulator's bounded wait for a missing command in lockstep (bench ``[timing]``).
     bench_overrides
         Extra TOML text appended to the run's bench file (e.g. ``[drive_a]`` settings).
+    rt_priority
+        ``--rt-priority`` of every service (``auto`` as ``rc-hil up`` deploys a real-time loop).
     """
 
     out_dir: Path
@@ -299,6 +302,7 @@ class RunHarness:
     ts_s: float = 0.0005
     lockstep_timeout_s: float = 0.05
     bench_overrides: str = ""
+    rt_priority: str = "off"
     port: int = field(default_factory=free_port)
     group: ProcessGroup = field(init=False)
     config: RunConfig = field(init=False)
@@ -322,6 +326,7 @@ class RunHarness:
             router_listen=self.endpoint,
             grpc_port=free_port(),
             config_file=bench,
+            rt_priority=RtPriority.parse(self.rt_priority),
         )
         write_run_config(self.config)
         self.arguments = service_arguments(self.config)
