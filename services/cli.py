@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import typer
 
+from protocols.lifetime import bind_to_parent
 from protocols.realtime import RealtimeRefusedError
 from services import __version__
 
@@ -64,6 +65,7 @@ def build_app(only: str | None = None) -> typer.Typer:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console-script entry point."""
+    bind_to_parent()  # a service started by rc-hil up stops when the launcher goes, however it goes
     args = list(sys.argv[1:] if argv is None else argv)
     only = args[0] if args and args[0] in SUBCOMMANDS else None
     try:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -26,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from protocols.lifetime import bind_to_parent
 from services.controller.frequency_response import FrequencyResponse, harmonic_convergence
 from services.launcher.inproc import InprocSetup, load_setup, simulate
 from services.launcher.run_config import RunConfig, Transport
@@ -310,9 +312,15 @@ def run_sweep(
             if on_done is not None:
                 on_done(outcome)
     else:
-        # spawn: a clean interpreter per worker (no inherited threads or locks from the parent).
+        # spawn: a clean interpreter per worker (no inherited threads or locks from the parent). Each
+        # worker is bound to this process: it stops when the sweep's process dies, however it dies.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=context,
+            initializer=bind_to_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             futures = {pool.submit(_run, (specs[i], response)): i for i in order}
             for future in as_completed(futures):
                 outcome = future.result()

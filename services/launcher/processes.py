@@ -2,7 +2,9 @@
 
 Every child runs ``python -m services.cli <subcommand> ...`` with its output in ``<out>/logs/<name>.log``.
 Stopping sends SIGTERM, waits for the node to close its Zenoh session, and only then escalates to SIGKILL,
-so a run never leaves a process behind, also on Ctrl-C.
+so a run never leaves a process behind, also on Ctrl-C. Every child is also bound to this process
+(:mod:`protocols.lifetime`): should the launcher die without stopping them (SIGKILL, a crash), the kernel
+sends each one SIGTERM.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
+
+from protocols.lifetime import child_environment
 
 
 @dataclass
@@ -77,10 +81,13 @@ class ProcessGroup:
         log_path = self._log_dir / f"{name}.log"
         log_file = log_path.open("ab")
         argv = [sys.executable, "-m", "services.cli", *subcommand_args]
+        # Forked from the calling thread: call start() from the main thread only, since the kernel's
+        # parent-death signal follows the thread that forked, not the process (protocols.lifetime).
+        env = {**self._env, **child_environment()}
         # A new session keeps Ctrl-C in the terminal from reaching children directly: the launcher
         # decides the shutdown order (producers last) and escalates only if a child ignores SIGTERM.
         popen = subprocess.Popen(
-            argv, stdout=log_file, stderr=subprocess.STDOUT, env=self._env, start_new_session=True
+            argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         process = ServiceProcess(name=name, argv=argv, popen=popen, log_path=log_path, _log_file=log_file)
         self._processes[name] = process

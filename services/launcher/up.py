@@ -13,17 +13,22 @@ Order of events (``--transport zenoh``):
    once the cycles are done, or with an error when no cycle frame came for two cycles plus
    ``drive_wait_s`` (the drive stopped answering);
 4. shutdown in the reverse order of data flow: producers first, the monitor last so it records
-   everything and writes ``summary.json``; then the router. Ctrl-C takes the same path.
+   everything and writes ``summary.json``; then the router. Ctrl-C and SIGTERM take the same path; should
+   the launcher die without it (SIGKILL, a crash), each child gets SIGTERM from the kernel
+   (:mod:`protocols.lifetime`) and stops by itself.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import signal
 import socket
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -246,8 +251,30 @@ def _start(group: ProcessGroup, name: str, argv: list[str]) -> int:
     return group.start(name, argv).pid
 
 
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """SIGTERM raises ``KeyboardInterrupt`` in the main thread, so it takes Ctrl-C's orderly shutdown."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
     """Run the loop with every service as a separate OS process over Zenoh."""
+    with sigterm_interrupts():
+        return _run_zenoh(config, show_progress)
+
+
+def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
     out = config.out_dir
     write_run_config(config)
     arguments = service_arguments(dataclasses.replace(config, rt_priority=resolve_rt_priority(config)))
