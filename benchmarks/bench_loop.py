@@ -152,11 +152,30 @@ def figures_of(
     streams = summary.get("streams", {})
     gaps = {key: entry.get("gaps", 0) for key, entry in streams.items()}
     latency = timing.get("latency_us") or {}
+    services = summary.get("services", {})
+    answer = {
+        q: max(
+            (services.get(name, {}).get("figures", {}).get(f"answer_latency_{q}_us") or 0.0)
+            for name in ("controller", "disturbance")
+        )
+        or None
+        for q in ("p50", "p99", "max")
+    }
     return {
         "samples": samples,
         "late_commands": late,
         "missed_commands": missed,
         "late_missed_percent": 100.0 * (late + missed) / samples if samples else None,
+        # A late command also missed its slot: the slots (two drives a sample) not latched on time.
+        "missed_slots_percent": 100.0 * missed / (2 * samples) if samples else None,
+        "faults": int(emulator.get("faults_a", 0)) + int(emulator.get("faults_b", 0)),
+        "stable": summary.get("stable"),
+        "stability_reason": summary.get("stability_reason"),
+        "longest_stall_us": figures.get("jitter_max_us"),
+        "longest_stall_sample": figures.get("jitter_max_sample"),
+        "answer_latency_p50_us": answer["p50"],
+        "answer_latency_p99_us": answer["p99"],
+        "answer_latency_max_us": answer["max"],
         "latency_p50_us": latency.get("p50"),
         "latency_p99_us": latency.get("p99"),
         "latency_max_us": latency.get("max"),

@@ -1,27 +1,29 @@
 """Every rc-hil benchmark in one run: one table (figure, target, measured, pass/fail), also written as JSON.
 
-Run: ``.venv/bin/python benchmarks/run_all.py`` (60 s real-time run) or ``--quick`` (~10 s runs);
-``--out FILE`` for the JSON (default ``benchmarks/results/latest.json``, not committed).
+Run: ``.venv/bin/python benchmarks/run_all.py`` (60 s real-time runs) or ``--quick`` (~10 s runs);
+``--out FILE`` for the JSON (default ``benchmarks/results/latest.json``, not committed),
+``--markdown FILE`` to print a saved table as Markdown (``docs/performance.md`` holds the latest).
 
-Figures (issue 7), each with the box's 1-minute load average when it was measured (the machine is shared;
-wall-clock figures move with the load):
+Every timing row is measured beside its floor in the same run and given as a ratio to it. The floor
+(``bench_floor.py``) is rc-hil's real-time topology in bare zenoh-python: a ticker latching commands at
+each cycle boundary and publishing two feedback frames, two responders answering each, the same QoS and
+scheduling. Timing needs a quiet box: before each timing measurement the script waits (at most
+``--settle`` s) for the 1-minute load average to fall below 0.5, prints the load beside every figure,
+and never calls a timing row "pass" when the box was not quiet (its verdict is then ``noisy``).
 
-1. real time, Ts = 500 µs, the full loop over Zenoh (``rc-hil up --rt-priority 10``: router + five
-   processes, the control path SCHED_FIFO) for ``--duration`` s, and a shorter run without it: late +
-   missing commands in % of samples, feedback->command latency p50/p99, the emulator's wake-up jitter
-   p99, monitor gaps summed over every key; then the smallest Ts that holds <= 0.1 % misses: down
-   through 400, 300, 250 µs while 500 µs holds, otherwise up through 1, 2, 5 ms, so the table names the
-   rate the box does hold (300 µs runs with T = 0.24 s, since T / Ts must be whole);
-2. lockstep over Zenoh: the emulator's samples/s (``rc-hil up --mode lockstep``, with and without
-   ``--rt-priority``);
-3. lockstep in-process (``--transport inproc``): samples/s of the same step objects in one process;
-4. the monitor's CPU in % of one core during run 1 (``/proc/<pid>/stat``), and on the same 2 kHz stream
-   with the monitor alone on the box (``bench_monitor.py``'s ``zenoh`` measurement);
-5. core numerics: ``generate`` against scipy's ``BSpline`` (ratio), streaming µs per sample; the frame
-   codec (``DriveFeedback`` decode + ``DriveCommand`` encode, the per-sample wire work of a node).
+Rows (issue 17):
 
-Peers measured in the same run: raw Zenoh ping-pong between two bare Python processes (the floor of the
-control path; ratio = loop latency / ping-pong round trip), scipy for the numerics.
+1. the floor and ``rc-hil up --mode realtime`` with its defaults (Ts = 500 µs, ``--rt-priority auto``),
+   ``--duration`` s each: drive faults, stability, monitor gaps, missed command slots (of two per sample)
+   against max(0.1 %, 2x the floor's), CPU of emulator + controller + disturbance against 1.5x the
+   floor's three processes, the monitor (<= 10 % of a core) and the trajectory (<= 5 %), the longest
+   stall (largest wake-up lateness of the drive, <= 2 Ts) and its sample, the answer latency
+   (feedback stamp -> command put) beside the floor's, and whether the kernel logged RT throttling;
+2. the same at Ts = 250 µs;
+3. lockstep over Zenoh (normal priority, as ``auto`` runs it) against the floor's lockstep rate (>= 0.8x,
+   i.e. within 1.25x);
+4. lockstep in-process (``--transport inproc``) and the core numerics against scipy (no floor: ratios
+   to scipy in the same run).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import argparse
 import datetime as dt
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -45,21 +48,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import bench_floor  # noqa: E402
 import bench_loop  # noqa: E402
-import bench_monitor  # noqa: E402
-import bench_pingpong  # noqa: E402
 from bench_bspline import best_of_interleaved, streaming_cost_us  # noqa: E402
 
 from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState  # noqa: E402
 from services.rc_trajectory.bspline import generate, periodic_control_points  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "latest.json"
+QUIET_LOAD = 0.5
 MISS_LIMIT_PERCENT = 0.1
-SMALLER_TS_S = (0.0004, 0.0003, 0.00025)
-LARGER_TS_S = (0.001, 0.002, 0.005)  # searched when 500 us misses; each divides T = 0.25 s
-KNOT_SPAN_FOR_TS = {0.0003: 0.24}  # T / Ts must be a whole number of samples (eq. 1)
-RT_PRIORITY = 10
-RT = ("--rt-priority", str(RT_PRIORITY))  # rc-hil up option used for the headline figures
+FLOOR_RT_PRIORITY = 10  # the base rc-hil up's auto gives the loop: the floor runs as the loop does
+KNOT_SPAN_FOR_TS = {0.00025: 0.25, 0.0005: 0.25}
 
 
 def _row(figure: str, target: str, measured: str, passed: bool | None, **detail: Any) -> dict[str, Any]:
@@ -72,132 +72,160 @@ def _fmt(value: float | None, digits: int = 0, unit: str = "") -> str:
     return f"{value:,.{digits}f}{unit}"
 
 
-def realtime_rows(duration_s: float, search_s: float, pingpong: dict[str, float]) -> list[dict[str, Any]]:
-    """Figures 1 and 4 from one 500 µs run with ``--rt-priority``, one without, then the smallest Ts."""
-    run = bench_loop.run_up("realtime", 0.0005, duration_s=duration_s, extra=RT)
-    plain = bench_loop.run_up("realtime", 0.0005, duration_s=search_s)
-    load = run["load_avg_1m"]
+def _ratio(value: float | None, floor: float | None) -> str:
+    return "n/a" if value is None or not floor else f"{value / floor:.2f}x"
+
+
+def settle(limit_s: float) -> float:
+    """Wait (at most ``limit_s``) for the 1-minute load average to drop below :data:`QUIET_LOAD`."""
+    deadline = time.monotonic() + limit_s
+    while os.getloadavg()[0] >= QUIET_LOAD and time.monotonic() < deadline:
+        time.sleep(5.0)
+    return os.getloadavg()[0]
+
+
+def rt_throttling_messages() -> int | None:
+    """How many "RT throttling activated" lines the kernel log holds (None: unreadable).
+
+    The kernel prints the line only the first time per boot, so a count already above 0 before a run
+    cannot tell whether that run was throttled; the report says so.
+    """
+    try:
+        out = subprocess.run(["dmesg"], capture_output=True, text=True, timeout=10, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.count("RT throttling activated")
+
+
+def _verdict(passed: bool, quiet: bool) -> bool | str:
+    return passed if quiet else "noisy"
+
+
+def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[str, Any]]:
+    """The floor and the loop at ``ts_s``, one after the other, and the rows comparing them."""
+    label = f"{ts_s * 1e6:.0f} us"
+    load_floor = settle(settle_s)
+    floor = bench_floor.run_floor(ts_s, round(duration_s / ts_s), FLOOR_RT_PRIORITY)
+    floor["load_before"] = load_floor
+    throttled_before = rt_throttling_messages()
+    load_loop = settle(settle_s)
+    run = bench_loop.run_up(
+        "realtime", ts_s, duration_s=duration_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=()
+    )
+    throttled_after = rt_throttling_messages()
+    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD
+    load = max(load_floor, load_loop)
+    cpu = run["cpu_percent"]
+    loop_cpu = sum(cpu.get(name, 0.0) for name in ("emulator", "controller", "disturbance"))
+    floor_cpu = floor["cpu_loop_pct"]
+    miss_limit = max(MISS_LIMIT_PERCENT, 2 * floor["missed_slots_pct"])
+    missed = run["missed_slots_percent"]
+    stall = run["longest_stall_us"]
+    if throttled_before is None or throttled_after is None:
+        throttling = "unknown (kernel log unreadable)"
+    elif throttled_after > throttled_before:
+        throttling = "yes: the kernel logged RT throttling during the run"
+    elif throttled_before:
+        throttling = "cannot tell: the kernel logs it once per boot and already had"
+    else:
+        throttling = "no"
+    stability = "stable" if run["stable"] else f"UNSTABLE: {run['stability_reason']}"
+    decided = throttling == "no" or throttling.startswith("yes")
     rows = [
         _row(
-            "real time 500 us: late + missing commands",
-            "<= 0.1 % of samples",
-            f"{_fmt(run['late_missed_percent'], 3, ' %')} ({run['late_commands']} late, "
-            f"{run['missed_commands']} missing of {run['samples']:,}; without --rt-priority "
-            f"{_fmt(plain['late_missed_percent'], 3, ' %')} in {search_s:.0f} s)",
-            run["late_missed_percent"] is not None and run["late_missed_percent"] <= MISS_LIMIT_PERCENT,
+            f"floor {label}: bare zenoh-python, ticker + 2 responders, SCHED_FIFO {FLOOR_RT_PRIORITY}",
+            "(floor)",
+            f"missed slots {floor['missed_slots_pct']:.3f} %, CPU {floor_cpu:.0f} % "
+            f"(ticker {floor['cpu_pct']['ticker']:.0f}, responders {floor['cpu_pct']['responder_a']:.0f} + "
+            f"{floor['cpu_pct']['responder_b']:.0f}), answer latency p50/p99 "
+            f"{_fmt(floor['latency_p50_us'])} / {_fmt(floor['latency_p99_us'])} us, longest stall "
+            f"{_fmt(floor['lateness_max_us'])} us",
+            None,
+            load_avg_1m=load_floor,
+            floor=floor,
+        ),
+        _row(
+            f"real time {label}: drive faults, stability, monitor gaps",
+            "0 faults, stable, 0 gaps",
+            f"{run['faults']} faults, {stability}, {run['monitor_gaps_total']} gaps over "
+            f"{run['monitor_keys']} keys",
+            _verdict(run["faults"] == 0 and bool(run["stable"]) and run["monitor_gaps_total"] == 0, quiet),
             load_avg_1m=load,
             run=run,
-            without_rt_priority=plain,
         ),
         _row(
-            "real time 500 us: feedback->command latency p50 / p99",
-            "p99 <= 250 us",
-            f"{_fmt(run['latency_p50_us'])} / {_fmt(run['latency_p99_us'])} us "
-            f"(without --rt-priority {_fmt(plain['latency_p50_us'])} / {_fmt(plain['latency_p99_us'])}; "
-            f"ping-pong floor {pingpong['p50_us']:.0f} / {pingpong['p99_us']:.0f} us; "
-            f"ratio {_ratio(run['latency_p50_us'], pingpong['p50_us'])} / "
-            f"{_ratio(run['latency_p99_us'], pingpong['p99_us'])})",
-            run["latency_p99_us"] is not None and run["latency_p99_us"] <= 250.0,
-            load_avg_1m=load,
-            peer=pingpong,
-        ),
-        _row(
-            "real time 500 us: emulator wake-up jitter p99",
-            "<= 100 us",
-            f"{_fmt(run['jitter_p99_us'])} us (max {_fmt(run['jitter_max_us'])} us, "
-            f"{run['overruns']} overruns; without --rt-priority p99 {_fmt(plain['jitter_p99_us'])} us, "
-            f"{plain['overruns']} overruns)",
-            run["jitter_p99_us"] is not None and run["jitter_p99_us"] <= 100.0,
+            f"real time {label}: missed command slots",
+            f"<= max(0.1 %, 2x floor) = {miss_limit:.3f} %",
+            f"{_fmt(missed, 3, ' %')} ({run['missed_commands']} of {2 * run['samples']:,}; "
+            f"{_ratio(missed, floor['missed_slots_pct'])} the floor's)",
+            _verdict(missed is not None and missed <= miss_limit, quiet),
             load_avg_1m=load,
         ),
         _row(
-            "real time 500 us: monitor gaps on every key",
-            "0",
-            f"{run['monitor_gaps_total']} over {run['monitor_keys']} keys",
-            run["monitor_gaps_total"] == 0 and run["monitor_keys"] > 0,
+            f"real time {label}: CPU emulator + controller + disturbance",
+            f"<= 1.5x floor = {1.5 * floor_cpu:.0f} %",
+            f"{loop_cpu:.0f} % ({_ratio(loop_cpu, floor_cpu)}; emulator {cpu.get('emulator', 0):.0f}, "
+            f"controller {cpu.get('controller', 0):.0f}, disturbance {cpu.get('disturbance', 0):.0f}; "
+            f"router {cpu.get('router', 0):.0f})",
+            _verdict(loop_cpu <= 1.5 * floor_cpu, quiet),
             load_avg_1m=load,
         ),
         _row(
-            "monitor CPU inside the 2 kHz loop run (both cores shared with the loop)",
-            "< 25 % of one core",
-            f"{_fmt(run['cpu_percent'].get('monitor'), 1, ' %')} (all: "
-            + ", ".join(f"{k} {v:.0f}" for k, v in sorted(run["cpu_percent"].items()))
-            + ")",
-            run["cpu_percent"].get("monitor") is not None and run["cpu_percent"]["monitor"] < 25.0,
+            f"real time {label}: CPU monitor / trajectory",
+            "<= 10 % / <= 5 % of a core",
+            f"{cpu.get('monitor', 0):.1f} % / {cpu.get('trajectory', 0):.1f} %",
+            _verdict(cpu.get("monitor", 100.0) <= 10.0 and cpu.get("trajectory", 100.0) <= 5.0, quiet),
+            load_avg_1m=load,
+        ),
+        _row(
+            f"real time {label}: longest stall (largest wake-up lateness of the drive)",
+            f"<= 2 Ts = {2 * ts_s * 1e6:.0f} us",
+            f"{_fmt(stall)} us at sample {_fmt(run['longest_stall_sample'])} "
+            f"(floor {_fmt(floor['lateness_max_us'])} us; {_ratio(stall, floor['lateness_max_us'])})",
+            _verdict(stall is not None and stall <= 2 * ts_s * 1e6, quiet),
+            load_avg_1m=load,
+        ),
+        _row(
+            f"real time {label}: answer latency p50 / p99 (feedback stamp -> command put)",
+            "(report, vs floor)",
+            f"{_fmt(run['answer_latency_p50_us'])} / {_fmt(run['answer_latency_p99_us'])} us "
+            f"(floor {_fmt(floor['latency_p50_us'])} / {_fmt(floor['latency_p99_us'])}; "
+            f"{_ratio(run['answer_latency_p50_us'], floor['latency_p50_us'])} / "
+            f"{_ratio(run['answer_latency_p99_us'], floor['latency_p99_us'])})",
+            None,
+            load_avg_1m=load,
+        ),
+        _row(
+            f"real time {label}: RT throttling during the run",
+            "no",
+            throttling,
+            _verdict(throttling == "no", quiet) if decided else None,
             load_avg_1m=load,
         ),
     ]
-    held = 0.0005 if rows[0]["pass"] else None
-    tried = {}
-    searching_down = held is not None  # down from 500 us while it holds, else up until one holds
-    for ts_s in SMALLER_TS_S if searching_down else LARGER_TS_S:
-        other = bench_loop.run_up(
-            "realtime", ts_s, duration_s=search_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=RT
-        )
-        tried[f"{ts_s * 1e6:.0f} us"] = {
-            "late_missed_percent": other["late_missed_percent"],
-            "jitter_p99_us": other["jitter_p99_us"],
-            "latency_p99_us": other["latency_p99_us"],
-            "load_avg_1m": other["load_avg_1m"],
-        }
-        pct = other["late_missed_percent"]
-        holds = pct is not None and pct <= MISS_LIMIT_PERCENT
-        if holds:
-            held = ts_s
-        if holds != searching_down:  # down: stop at the first Ts that misses; up: at the first that holds
-            break
-    rows.append(
-        _row(
-            "smallest Ts holding <= 0.1 % misses",
-            "aim 250 us",
-            ("none" if held is None else f"{held * 1e6:.0f} us")
-            + " (500 us: "
-            + _fmt(run["late_missed_percent"], 3, " %")
-            + "".join(f"; {k}: {_fmt(v['late_missed_percent'], 3, ' %')}" for k, v in tried.items())
-            + ")",
-            held is not None and held <= 0.00025,
-            load_avg_1m=max([v["load_avg_1m"] for v in tried.values()] or [load]),
-            tried=tried,
-        )
-    )
     return rows
 
 
-def _ratio(value: float | None, floor: float) -> str:
-    return "n/a" if value is None or floor <= 0 else f"{value / floor:.1f}x"
-
-
-def lockstep_zenoh_row(cycles: int) -> dict[str, Any]:
-    run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles, extra=RT)
-    plain = bench_loop.run_up("lockstep", 0.0005, cycles=1)
-    rate = run["samples_per_s"]
-    return _row(
-        "lockstep over Zenoh",
-        ">= 5,000 samples/s (aim 10,000)",
-        f"{_fmt(rate)} samples/s ({run['samples']:,} samples, {run['lockstep_timeouts']} timeouts, "
-        f"latency p50 {_fmt(run['latency_p50_us'])} us; "
-        f"without --rt-priority {_fmt(plain['samples_per_s'])})",
-        rate is not None and rate >= 5000.0,
-        load_avg_1m=run["load_avg_1m"],
-        run=run,
-        without_rt_priority=plain,
-    )
-
-
-def monitor_alone_row(seconds: float) -> dict[str, Any]:
-    """Figure 4 as the issue words it: the whole 2 kHz stream, the monitor the only consumer of CPU."""
-    period_ns = 500_000
-    stream = bench_monitor.synthetic_stream(round(seconds * 1e9 / period_ns), period_ns)
-    with tempfile.TemporaryDirectory(prefix="run_all_monitor_") as tmp:
-        result = bench_monitor.bench_zenoh(stream, period_ns, Path(tmp))
-    return _row(
-        "monitor CPU, the whole 2 kHz stream over Zenoh, monitor alone (bench_monitor.py zenoh)",
-        "< 25 % of one core",
-        f"{result['cpu_percent']:.1f} % ({result['frames_received']:,} of {result['frames_sent']:,} frames, "
-        f"{result['gaps']} gaps)",
-        result["cpu_percent"] < 25.0 and result["gaps"] == 0,
-        load_avg_1m=os.getloadavg()[0],
-    )
+def lockstep_rows(samples: int, settle_s: float) -> list[dict[str, Any]]:
+    load_floor = settle(settle_s)
+    floor = bench_floor.run_floor(0.0005, samples, 0, lockstep=True)
+    load_loop = settle(settle_s)
+    cycles = max(1, round(samples / 10_000))  # a period is 20 knots of 500 samples at the defaults
+    run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles)
+    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD
+    rate, floor_rate = run["samples_per_s"], floor["samples_per_s"]
+    return [
+        _row(
+            "lockstep over Zenoh vs the floor's lockstep (normal priority)",
+            ">= 0.8x the floor (within 1.25x)",
+            f"{_fmt(rate)} vs {_fmt(floor_rate)} samples/s ({_ratio(rate, floor_rate)}; "
+            f"{run['lockstep_timeouts']} timeouts)",
+            _verdict(rate is not None and rate >= 0.8 * floor_rate, quiet),
+            load_avg_1m=max(load_floor, load_loop),
+            floor=floor,
+            run=run,
+        )
+    ]
 
 
 def lockstep_inproc_row(samples: int) -> dict[str, Any]:
@@ -277,7 +305,7 @@ def print_table(rows: list[dict[str, Any]]) -> None:
     print(head)
     print("-" * len(head))
     for r in rows:
-        verdict = {True: "PASS", False: "FAIL", None: "-"}[r["pass"]]
+        verdict = {True: "PASS", False: "FAIL", None: "-", "noisy": "NOISY"}[r["pass"]]
         print(
             f"{r['figure']:<{widths[0]}}  {r['target']:<{widths[1]}}  {verdict:<4}  "
             f"{r['load_avg_1m']:>5.1f}  {r['measured']}"
@@ -288,7 +316,7 @@ def markdown_table(report: dict[str, Any]) -> str:
     """The table as Markdown (for the README's performance section)."""
     lines = ["| figure | target | measured | pass | load avg |", "|---|---|---|---|---|"]
     for r in report["rows"]:
-        verdict = {True: "pass", False: "**FAIL**", None: "-"}[r["pass"]]
+        verdict = {True: "pass", False: "**FAIL**", None: "-", "noisy": "noisy (load)"}[r["pass"]]
         lines.append(
             f"| {r['figure']} | {r['target']} | {r['measured']} | {verdict} | {r['load_avg_1m']:.1f} |"
         )
@@ -297,8 +325,9 @@ def markdown_table(report: dict[str, Any]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of the 500 us real-time run")
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds of each real-time run")
     parser.add_argument("--quick", action="store_true", help="~10 s runs instead of the full ones")
+    parser.add_argument("--settle", type=float, default=180.0, help="longest wait for a quiet box, s")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON file for the table")
     parser.add_argument("--markdown", type=Path, help="only print the table of this JSON file as Markdown")
     args = parser.parse_args()
@@ -306,23 +335,11 @@ def main() -> int:
         print(markdown_table(json.loads(args.markdown.read_text())))
         return 0
     duration = 10.0 if args.quick else args.duration
-    search = 5.0 if args.quick else 20.0
     started = time.monotonic()
-    pingpong = bench_pingpong.run(2000 if args.quick else 10_000, ("fifo",), ("peer",))
-    floor = pingpong["results"]["fifo/peer"]
-    rows = [
-        _row(
-            "peer: raw Zenoh ping-pong, two bare Python processes",
-            "(floor)",
-            f"{floor['p50_us']:.0f} / {floor['p99_us']:.0f} us round trip p50 / p99",
-            None,
-            load_avg_1m=pingpong["load_avg_1m"],
-            peer=floor,
-        )
-    ]
-    rows += realtime_rows(duration, search, floor)
-    rows.append(lockstep_zenoh_row(1 if args.quick else 3))
-    rows.append(monitor_alone_row(5.0 if args.quick else 10.0))
+    rows: list[dict[str, Any]] = []
+    for ts_s in (0.0005, 0.00025):
+        rows += realtime_rows(ts_s, duration, args.settle)
+    rows += lockstep_rows(20_000 if args.quick else 60_000, args.settle)
     rows.append(lockstep_inproc_row(20_000 if args.quick else 100_000))
     rows += numerics_rows(3 if args.quick else 7)
     print_table(rows)
