@@ -23,6 +23,8 @@ x-rc-hil: &rc-hil
     RC_HIL_CONNECT: tcp/router:7447
     RC_HIL_ZENOH_MODE: client
   stop_grace_period: 5s
+  # --rt-priority auto: SCHED_FIFO needs CAP_SYS_NICE in the container (else a warning, normal priority).
+  cap_add: ["SYS_NICE"]
 
 services:
   router:
@@ -34,37 +36,42 @@ services:
   emulator:
     <<: *rc-hil
     profiles: ["emulated"]
-    command: ["emulator", "--mode", "realtime", "--ts", "0.0005",
+    command: ["emulator", "--rt-priority", "auto", "--mode", "realtime", "--ts", "0.0005",
               "--command-mode", "${RC_HIL_DRIVE_CONTROL:-current}"]
 
   bridge-a:
     <<: *rc-hil
     profiles: ["real-drive"]
-    command: ["bridge", "linudp", "--axis", "A", "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}",
+    command: ["bridge", "linudp", "--rt-priority", "auto", "--axis", "A",
+              "--drive-address", "${LINMOT_DRIVE_ADDRESS:-192.168.1.10}",
               "--ts-us", "500", "--command-mode", "${RC_HIL_DRIVE_CONTROL:-current}"]
 
   bridge-b:
     <<: *rc-hil
     profiles: ["real-drive"]
-    command: ["bridge", "linudp", "--axis", "B", "--drive-address", "${LINMOT_DRIVE_B_ADDRESS:-192.168.1.11}",
+    command: ["bridge", "linudp", "--rt-priority", "auto", "--axis", "B",
+              "--drive-address", "${LINMOT_DRIVE_B_ADDRESS:-192.168.1.11}",
               "--ts-us", "500", "--command-mode", "current"]
 
   disturbance:
     <<: *rc-hil
-    command: ["disturbance", "--load", "spring_damper", "--stiffness", "500", "--damping", "100"]
+    command: ["disturbance", "--rt-priority", "auto", "--load", "spring_damper", "--stiffness", "500",
+              "--damping", "100"]
 
   controller:
     <<: *rc-hil
-    command: ["controller", "--mode", "realtime", "--law", "${RC_HIL_CONTROLLER_LAW:-cascade}"]
+    command: ["controller", "--rt-priority", "auto", "--mode", "realtime",
+              "--law", "${RC_HIL_CONTROLLER_LAW:-cascade}"]
 
   trajectory:
     <<: *rc-hil
-    command: ["trajectory", "--degree", "3", "--knot-span", "0.25", "--ts", "0.0005", "--gain", "1.0",
-              "--rc-start", "15"]
+    command: ["trajectory", "--rt-priority", "auto", "--degree", "3", "--knot-span", "0.25", "--ts", "0.0005",
+              "--gain", "1.0", "--rc-start", "15"]
 
   monitor:
     <<: *rc-hil
-    command: ["monitor", "--out", "/runs/compose", "--viewer", "web", "--web-port", "9090",
+    command: ["monitor", "--rt-priority", "auto", "--out", "/runs/compose", "--viewer", "web",
+              "--web-port", "9090",
               "--grpc-port", "9876", "--ts", "0.0005"]
     ports:
       - "9090:9090"

@@ -87,6 +87,15 @@ def test_every_service_is_built_from_the_one_dockerfile_and_talks_to_the_router(
         assert "router" in svc["depends_on"], name
 
 
+def test_the_loop_runs_real_time_where_the_container_may() -> None:
+    spec = _load(COMPOSE)
+    for name, service in _rc_hil_services(spec).items():
+        assert "SYS_NICE" in service.get("cap_add", []), f"{name}: SCHED_FIFO needs CAP_SYS_NICE"
+        command = service["command"]
+        i = command.index("--rt-priority")
+        assert command[i + 1] == "auto", f"{name}: --rt-priority auto, as rc-hil up runs the loop"
+
+
 def test_monitor_publishes_the_web_viewer_and_keeps_runs_in_a_volume() -> None:
     spec = _load(COMPOSE)
     monitor = spec["services"]["monitor"]
