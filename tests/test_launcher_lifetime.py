@@ -2,22 +2,29 @@
 processes leave nothing behind (issue 19).
 
 Children are collected from ``/proc/<launcher>/task/*/children`` before the launcher goes, and checked by
-pid in ``/proc`` after (a zombie counts as gone: it runs nothing and only waits to be reaped by init).
+pid in ``/proc`` after (``tests/launcher_harness.py``).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import free_port
+from launcher_harness import (
+    GONE_WITHIN_S,
+    UP_SERVICES,
+    children,
+    running,
+    start_up,
+    still_running_after,
+    stop,
+    wait_for_children,
+)
 
 from services.rc_trajectory.frequency_response import save_frequency_response
 
@@ -26,70 +33,6 @@ pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc"),
 ]
-
-UP_SERVICES = 6
-"""Children of a running ``rc-hil up``: router, monitor, disturbance, controller, trajectory, emulator."""
-GONE_WITHIN_S = 2.0
-
-
-def children(pid: int) -> set[int]:
-    """Pids of the direct children of process ``pid`` (every thread's list)."""
-    found: set[int] = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            found.update(int(p) for p in (task / "children").read_text().split())
-        except OSError:
-            continue  # the thread ended while we looked
-    return found
-
-
-def running(pid: int) -> bool:
-    """Whether ``pid`` is a process that still runs (not gone, not a zombie)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
-def wait_for_children(launcher: subprocess.Popen[bytes], count: int, timeout_s: float) -> set[int]:
-    """Wait until ``launcher`` has ``count`` running children; their pids."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert launcher.poll() is None, f"launcher exited with {launcher.returncode} during start-up"
-        pids = {p for p in children(launcher.pid) if running(p)}
-        if len(pids) >= count:
-            return pids
-        time.sleep(0.05)
-    raise AssertionError(
-        f"launcher had {sorted(children(launcher.pid))} children, not {count}, after {timeout_s} s"
-    )
-
-
-def still_running_after(pids: set[int], timeout_s: float) -> set[int]:
-    """The pids still running once ``timeout_s`` has passed (returns early when none is)."""
-    deadline = time.monotonic() + timeout_s
-    alive = {p for p in pids if running(p)}
-    while alive and time.monotonic() < deadline:
-        time.sleep(0.02)
-        alive = {p for p in alive if running(p)}
-    return alive
-
-
-def start_up(tmp_path: Path, rig: str, cycles: int = 200) -> tuple[subprocess.Popen[bytes], Path]:
-    out = tmp_path / rig
-    argv = ["up", "--mode", "lockstep", "--cycles", str(cycles), "--knot-span", "0.05", "--rig", rig]
-    argv += ["--router-listen", f"tcp/127.0.0.1:{free_port()}", "--grpc-port", "0", "--out", str(out)]
-    log = (tmp_path / f"{rig}.log").open("wb")
-    launcher = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log, stderr=log)
-    log.close()
-    return launcher, out
-
-
-def _kill_leftovers(pids: set[int]) -> None:
-    for pid in pids:
-        if running(pid):
-            os.kill(pid, signal.SIGKILL)
 
 
 def test_sigkill_of_up_leaves_no_service_behind(tmp_path: Path) -> None:
@@ -103,10 +46,7 @@ def test_sigkill_of_up_leaves_no_service_behind(tmp_path: Path) -> None:
         left = still_running_after(pids, GONE_WITHIN_S)
         assert not left, f"still running {GONE_WITHIN_S} s after SIGKILL of the launcher: {sorted(left)}"
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-        _kill_leftovers(pids)
+        stop(launcher, pids)
 
 
 def test_sigterm_of_up_takes_the_orderly_shutdown(tmp_path: Path) -> None:
@@ -120,10 +60,7 @@ def test_sigterm_of_up_takes_the_orderly_shutdown(tmp_path: Path) -> None:
         summary = json.loads((out / "summary.json").read_text())  # the monitor drained and wrote it
         assert summary["config"]["rig"] == "lifetime-term"
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-        _kill_leftovers(pids)
+        stop(launcher, pids)
 
 
 def test_sigkill_of_experiment_leaves_no_worker_behind(tmp_path: Path) -> None:
@@ -145,7 +82,4 @@ def test_sigkill_of_experiment_leaves_no_worker_behind(tmp_path: Path) -> None:
         left = still_running_after(pids, GONE_WITHIN_S)
         assert not left, f"workers still running {GONE_WITHIN_S} s after SIGKILL: {sorted(left)}"
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-        _kill_leftovers(pids)
+        stop(launcher, pids)

@@ -82,7 +82,11 @@ def up(
     ] = "auto",
     rig: Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")] = "bench",
     router_listen: Annotated[
-        str, typer.Option("--router-listen", help="Endpoint of the embedded router.")
+        str,
+        typer.Option(
+            "--router-listen",
+            help="Endpoint of the embedded router; auto: a free loopback port (for rigs side by side).",
+        ),
     ] = "tcp/127.0.0.1:7447",
     check_config: Annotated[
         bool, typer.Option("--check-config", help="Print the run configuration as JSON and exit.")

@@ -2,6 +2,8 @@
 
 Order of events (``--transport zenoh``):
 
+0. checks before anything starts (:mod:`services.launcher.preflight`): no live service of this rig on the
+   router, and a router port that is free (``--router-listen auto`` picks one) or a clear error;
 1. the embedded router (unless ``--connect`` names an existing one);
 2. monitor, disturbance, controller and trajectory, then a wait until each has declared its liveliness
    token (a child that exits early is an error with the tail of its log);
@@ -38,6 +40,8 @@ from protocols.keys import Axis
 from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
+from services.launcher.errors import LaunchError as LaunchError
+from services.launcher.preflight import AUTO, check_connect, prepare_router_endpoint
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
@@ -48,10 +52,6 @@ PEER_SERVICES = ("monitor", "disturbance", "controller", "trajectory")
 ALIVE_TIMEOUT_S = 60.0
 MONITOR_DRAIN_TIMEOUT_S = 20.0
 RUN_CONFIG_FILE = "run_config.json"
-
-
-class LaunchError(RuntimeError):
-    """A service failed to start or died during the run."""
 
 
 def service_arguments(config: RunConfig) -> dict[str, list[str]]:
@@ -275,6 +275,14 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
 
 
 def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
+    # Nothing starts (not even the run directory) until the rig and the router port are known free.
+    if config.connect:
+        check_connect(config.connect, config.rig)
+    else:
+        listen = prepare_router_endpoint(config.router_listen, config.rig)
+        if config.router_listen == AUTO:
+            print(f"rc-hil up: rig {config.rig!r}, router on {listen}", file=sys.stderr)
+        config = dataclasses.replace(config, router_listen=listen)
     out = config.out_dir
     write_run_config(config)
     arguments = service_arguments(dataclasses.replace(config, rt_priority=resolve_rt_priority(config)))
