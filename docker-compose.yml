@@ -11,6 +11,11 @@
 #
 # Live view: the monitor serves the Rerun web viewer on http://localhost:9090 (gRPC stream on 9876);
 # recordings and summary.json land in the "runs" volume (/runs/compose inside the monitor).
+#
+# No open door by default: the router (unauthenticated unless the security override is used) and the viewer
+# are published on 127.0.0.1 only; RC_HIL_PUBLISH_ADDRESS=0.0.0.0 publishes them on every interface. The
+# real-drive bridges refuse to serve a drive over the unauthenticated router: use the security override,
+# or opt out with RC_HIL_ALLOW_INSECURE=1 (each bridge logs a warning at every start).
 name: rc-hil
 
 x-rc-hil: &rc-hil
@@ -22,6 +27,7 @@ x-rc-hil: &rc-hil
   environment: &rc-hil-env
     RC_HIL_CONNECT: tcp/router:7447
     RC_HIL_ZENOH_MODE: client
+    RC_HIL_ALLOW_INSECURE: ${RC_HIL_ALLOW_INSECURE:-}
   stop_grace_period: 5s
   # --rt-priority auto: SCHED_FIFO needs CAP_SYS_NICE in the container (else a warning, normal priority).
   cap_add: ["SYS_NICE"]
@@ -31,7 +37,7 @@ services:
     image: eclipse/zenoh:1.10.2
     command: ["--listen", "tcp/[::]:7447", "--no-multicast-scouting"]
     ports:
-      - "7447:7447"
+      - "${RC_HIL_PUBLISH_ADDRESS:-127.0.0.1}:7447:7447"
 
   emulator:
     <<: *rc-hil
@@ -74,8 +80,8 @@ services:
               "--web-port", "9090",
               "--grpc-port", "9876", "--ts", "0.0005"]
     ports:
-      - "9090:9090"
-      - "9876:9876"
+      - "${RC_HIL_PUBLISH_ADDRESS:-127.0.0.1}:9090:9090"
+      - "${RC_HIL_PUBLISH_ADDRESS:-127.0.0.1}:9876:9876"
     volumes:
       - runs:/runs
 

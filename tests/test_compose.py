@@ -35,6 +35,17 @@ def _interpolate(value: str) -> str:
     return _VARIABLE.sub(lambda m: m.group("default") or "", value)
 
 
+def _interpolated(node: Any) -> Any:
+    """The file as compose reads it: every ``${VAR:-default}`` replaced, before the spec is checked."""
+    if isinstance(node, str):
+        return _interpolate(node)
+    if isinstance(node, dict):
+        return {key: _interpolated(value) for key, value in node.items()}
+    if isinstance(node, list):
+        return [_interpolated(value) for value in node]
+    return node
+
+
 def _rc_hil_services(spec: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {name: svc for name, svc in spec["services"].items() if "build" in svc}
 
@@ -50,12 +61,12 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
 
 
 def test_compose_file_is_valid_compose_spec() -> None:
-    spec = _load(COMPOSE)
+    spec = _interpolated(_load(COMPOSE))
     compose_spec.PyCompose.from_json(json.dumps(spec)).validate()
 
 
 def test_security_override_merges_into_a_valid_file() -> None:
-    merged = _merge(_load(COMPOSE), _load(SECURITY_OVERRIDE))
+    merged = _interpolated(_merge(_load(COMPOSE), _load(SECURITY_OVERRIDE)))
     compose_spec.PyCompose.from_json(json.dumps(merged)).validate()
     assert set(_load(SECURITY_OVERRIDE)["services"]) <= set(_load(COMPOSE)["services"])
 
@@ -101,7 +112,7 @@ def test_monitor_publishes_the_web_viewer_and_keeps_runs_in_a_volume() -> None:
     monitor = spec["services"]["monitor"]
     command = monitor["command"]
     web_port = command[command.index("--web-port") + 1]
-    assert f"{web_port}:{web_port}" in monitor["ports"]
+    assert f"127.0.0.1:{web_port}:{web_port}" in [_interpolate(p) for p in monitor["ports"]]
     assert any(v.split(":")[1] == "/runs" for v in monitor["volumes"])
     assert "runs" in spec["volumes"]
 
@@ -113,17 +124,67 @@ def test_emulator_and_real_drive_bridge_are_exclusive_profiles() -> None:
     assert "COMPOSE_PROFILES=emulated" in (ROOT / ".env").read_text().splitlines()
 
 
-@pytest.mark.parametrize("name", sorted(_rc_hil_services(_load(COMPOSE))))
-def test_service_command_is_a_real_entry_point_accepting_its_arguments(name: str) -> None:
-    svc = _rc_hil_services(_load(COMPOSE))[name]
+def test_every_published_port_is_loopback_unless_the_user_asks_otherwise() -> None:
+    published = {name: svc["ports"] for name, svc in _load(COMPOSE)["services"].items() if svc.get("ports")}
+    assert {"router", "monitor"} <= set(published)
+    for name, ports in published.items():
+        for port in ports:
+            assert str(port).startswith("${RC_HIL_PUBLISH_ADDRESS:-127.0.0.1}:"), (name, port)
+            host, _, _ = _interpolate(str(port)).partition(":")
+            assert host == "127.0.0.1", (name, port)
+
+
+def _check_config(svc: dict[str, Any], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     argv = [_interpolate(str(arg)) for arg in svc["command"]]
-    env = {**os.environ, **{k: _interpolate(str(v)) for k, v in svc["environment"].items()}}
-    result = subprocess.run(
+    return subprocess.run(
         [sys.executable, "-m", "services.cli", *argv, "--check-config"],
         capture_output=True,
         text=True,
-        env=env,
+        env={**os.environ, **{k: _interpolate(str(v)) for k, v in svc["environment"].items()}, **env},
         timeout=60,
     )
-    assert result.returncode == 0, f"{name}: {argv}\n{result.stdout}\n{result.stderr}"
+
+
+@pytest.mark.parametrize("name", sorted(_rc_hil_services(_load(COMPOSE))))
+def test_service_command_is_a_real_entry_point_accepting_its_arguments(name: str) -> None:
+    svc = _rc_hil_services(_load(COMPOSE))[name]
+    # The drive bridges need the security override or the explicit opt-out (next tests).
+    opt_out = {"RC_HIL_ALLOW_INSECURE": "1"} if "real-drive" in svc.get("profiles", ()) else {}
+    result = _check_config(svc, opt_out)
+    assert result.returncode == 0, f"{name}: {svc['command']}\n{result.stdout}\n{result.stderr}"
     json.loads(result.stdout)  # --check-config prints the effective configuration as JSON
+
+
+REAL_DRIVE = sorted(
+    n for n, s in _rc_hil_services(_load(COMPOSE)).items() if "real-drive" in s.get("profiles", ())
+)
+
+
+@pytest.mark.parametrize("name", REAL_DRIVE)
+def test_real_drive_refuses_the_unauthenticated_router_unless_opted_out_loudly(name: str) -> None:
+    svc = _rc_hil_services(_load(COMPOSE))[name]
+    refused = _check_config(svc, {})
+    assert refused.returncode != 0
+    assert "unauthenticated Zenoh on tcp/router:7447" in refused.stderr, refused.stderr
+    assert "docker-compose.security.yml" in refused.stderr and "RC_HIL_ALLOW_INSECURE=1" in refused.stderr
+    opted_out = _check_config(svc, {"RC_HIL_ALLOW_INSECURE": "1"})
+    assert opted_out.returncode == 0, opted_out.stderr
+    assert "WARNING: INSECURE" in opted_out.stderr
+
+
+@pytest.mark.parametrize("name", REAL_DRIVE)
+def test_real_drive_starts_with_the_security_override(name: str, tmp_path: Path) -> None:
+    mount = "/etc/rc-hil/security"
+    init = subprocess.run(
+        [sys.executable, "-m", "services.cli", "security", "init", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert init.returncode == 0, init.stderr
+    svc = _merge(_load(COMPOSE), _load(SECURITY_OVERRIDE))["services"][name]
+    # The override's mounts, seen from here: the container path maps to the files init just wrote.
+    env = {k: str(v).replace(mount, str(tmp_path)) for k, v in svc["environment"].items()}
+    result = _check_config({**svc, "environment": env}, {})
+    assert result.returncode == 0, result.stderr
+    assert "INSECURE" not in result.stderr

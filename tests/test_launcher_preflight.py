@@ -87,3 +87,20 @@ def test_auto_picks_a_free_loopback_port() -> None:
     assert host == "127.0.0.1"
     with socket.socket() as sock:
         sock.bind((host, int(port)))  # free: the router can bind it
+
+
+@pytest.mark.multiprocess
+def test_no_emulator_over_a_non_loopback_router_needs_credentials_or_a_loud_opt_out(tmp_path: Path) -> None:
+    remote = "tcp/192.0.2.1:7447"  # TEST-NET-1: never reached, the refusal comes first
+    argv = ["up", "--no-emulator", "--connect", remote, "--rig", "preflight-remote", "--drive-wait", "0.5"]
+    argv += ["--out", str(tmp_path / "run")]
+    refused, took_s = _up(argv)
+    assert refused.returncode != 0 and took_s < REFUSED_WITHIN_S
+    assert f"unauthenticated Zenoh on {remote}" in refused.stderr, refused.stderr
+    assert "--allow-insecure" in refused.stderr
+    # Opted out: the warning is printed and the run goes on to its next check (the router is unreachable).
+    opted_out, took_s = _up([*argv, "--allow-insecure"])
+    assert opted_out.returncode != 0 and took_s < REFUSED_WITHIN_S
+    assert "WARNING: INSECURE" in opted_out.stderr, opted_out.stderr
+    assert "no Zenoh router answered" in opted_out.stderr, opted_out.stderr
+    assert not (tmp_path / "run").exists()

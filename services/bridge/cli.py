@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from typing import Annotated
 
 import typer
 
 from protocols import Axis
+from protocols.exposure import (
+    ENV_ALLOW_INSECURE,
+    InsecureDriveError,
+    allow_insecure_from_env,
+    drive_exposure_warning,
+)
 from protocols.keys import DEFAULT_RIG
 from protocols.node import (
     CheckConfigOption,
@@ -78,9 +85,21 @@ def linudp(
     listen: ListenOption = None,
     zenoh_mode: ZenohModeOption = None,
     rt_priority: RtPriorityOption = "off",
+    allow_insecure: Annotated[
+        bool,
+        typer.Option(
+            "--allow-insecure",
+            help="Serve the drive over unauthenticated Zenoh on a non-loopback endpoint anyway (logged "
+            f"as a warning). Env {ENV_ALLOW_INSECURE}=1.",
+        ),
+    ] = False,
     check_config: CheckConfigOption = False,
 ) -> None:
-    """Bridge one axis to a LinMot drive over LinUDP V2."""
+    """Bridge one axis to a LinMot drive over LinUDP V2.
+
+    Over a non-loopback Zenoh endpoint the session must authenticate (the secure overlay) unless
+    ``--allow-insecure`` says otherwise: whoever reaches the router could command the drive.
+    """
     try:
         mode = CommandMode(command_mode)
         link = LinUdpLinkConfig(
@@ -105,6 +124,17 @@ def linudp(
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
+    try:
+        warning = drive_exposure_warning(
+            "rc-hil bridge linudp",
+            config.node.session_settings(),
+            allow_insecure or allow_insecure_from_env(os.environ),
+        )
+    except InsecureDriveError as exc:
+        typer.secho(str(exc), fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    if warning is not None:
+        typer.secho(warning, fg=typer.colors.YELLOW, err=True)
     if check_config:
         print_config(config.to_dict())
         return

@@ -88,6 +88,14 @@ def up(
             help="Endpoint of the embedded router; auto: a free loopback port (for rigs side by side).",
         ),
     ] = "tcp/127.0.0.1:7447",
+    allow_insecure: Annotated[
+        bool,
+        typer.Option(
+            "--allow-insecure",
+            help="--no-emulator over a non-loopback router without credentials: run anyway (logged "
+            "as a warning). Env RC_HIL_ALLOW_INSECURE=1.",
+        ),
+    ] = False,
     check_config: Annotated[
         bool, typer.Option("--check-config", help="Print the run configuration as JSON and exit.")
     ] = False,
@@ -120,6 +128,7 @@ def up(
             drive_control=drive_control,
             rt_priority=rt_priority,
             drive_wait_s=drive_wait,
+            allow_insecure=allow_insecure,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

@@ -8,7 +8,9 @@ rig's router would lose its router when that run ends. So, before the first proc
   something that does not complete Zenoh's handshake is an error naming the port, a Zenoh router with
   live services of this rig is a refusal naming them (service and pid, from their liveliness tokens and
   health frames), any other Zenoh router is an error saying so (``--router-listen auto`` or ``--connect``);
-* with ``--connect`` the given router is checked for live services of this rig the same way.
+* with ``--connect`` the given router is checked for live services of this rig the same way;
+* ``--no-emulator`` (a real drive) over a non-loopback router needs credentials or ``--allow-insecure``
+  (:mod:`protocols.exposure`).
 
 Every wait here is bounded (:data:`PROBE_TIMEOUT_S`, :data:`HEALTH_WAIT_S`) and its error says what it
 waited for.
@@ -26,6 +28,7 @@ from pathlib import Path
 
 import zenoh
 
+from protocols.exposure import InsecureDriveError, allow_insecure_from_env, drive_exposure_warning
 from protocols.frames import HealthFrame, ProtocolError
 from protocols.session import limit_malloc_arenas, resolve_settings, zenoh_config
 from protocols.zenoh_bus import DEFAULT_RUNTIME, RUNTIME_ENV, ZenohBus
@@ -37,6 +40,7 @@ __all__ = [
     "PROBE_TIMEOUT_S",
     "LiveService",
     "check_connect",
+    "check_drive_exposure",
     "free_loopback_endpoint",
     "live_services",
     "prepare_router_endpoint",
@@ -223,3 +227,17 @@ def prepare_router_endpoint(listen: str, rig: str) -> str:
         "router of its own: pass --router-listen auto for a free port, or --connect "
         f"{listen} to run rig {rig!r} through that router."
     )
+
+
+def check_drive_exposure(endpoints: Sequence[str], allow_insecure: bool) -> str | None:
+    """``--no-emulator``: refuse a real drive over a non-loopback router without credentials.
+
+    Returns the warning to print when the user opted out (``--allow-insecure`` or the environment).
+    """
+    settings = resolve_settings(list(endpoints), None, "client")
+    try:
+        return drive_exposure_warning(
+            "rc-hil up --no-emulator", settings, allow_insecure or allow_insecure_from_env(os.environ)
+        )
+    except InsecureDriveError as exc:
+        raise LaunchError(str(exc)) from None

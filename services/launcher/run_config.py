@@ -71,6 +71,8 @@ class RunConfig:
     drive_control: DriveControl = DriveControl.CURRENT
     drive_wait_s: float = 10.0
     rt_priority: RtPriority = field(default_factory=RtPriority)
+    allow_insecure: bool = False
+    """``--no-emulator`` over a non-loopback router without credentials: run anyway (logged loudly)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))

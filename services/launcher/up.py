@@ -41,7 +41,12 @@ from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.errors import LaunchError as LaunchError
-from services.launcher.preflight import AUTO, check_connect, prepare_router_endpoint
+from services.launcher.preflight import (
+    AUTO,
+    check_connect,
+    check_drive_exposure,
+    prepare_router_endpoint,
+)
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
@@ -276,6 +281,10 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
 
 def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
     # Nothing starts (not even the run directory) until the rig and the router port are known free.
+    if config.no_emulator:
+        warning = check_drive_exposure(list(config.connect) or [config.router_listen], config.allow_insecure)
+        if warning is not None:
+            print(f"rc-hil up: {warning}", file=sys.stderr)
     if config.connect:
         check_connect(config.connect, config.rig)
     else:
