@@ -72,9 +72,11 @@ from protocols.frames import (  # noqa: E402
     DriveFeedback,
     Frame,
     FrameBatch,
+    FrameType,
     HealthFrame,
     KnotFrame,
     ProtocolError,
+    RecordColumns,
     Setpoint,
     decode_any,
 )
@@ -109,13 +111,16 @@ FRAME_OF_KIND: dict[KeyKind, type[Frame]] = {
     KeyKind.CYCLE: CycleFrame,
     KeyKind.HEALTH: HealthFrame,
 }
-ALL_FRAME_TYPES: tuple[type[Frame], ...] = (*FRAME_OF_KIND.values(), FrameBatch)
+ALL_FRAME_TYPES: tuple[type[Frame], ...] = (*FRAME_OF_KIND.values(), FrameBatch, RecordColumns)
+# What a key's readers take besides its own type: a record key also takes a FrameBatch (the bytes its
+# publisher could not put in columns), which is then accounted frame by frame, not refused.
+ALSO_ACCEPTED: dict[type[Frame], tuple[type[Frame], ...]] = {RecordColumns: (FrameBatch,)}
 
 
 def frame_type_of(key: str) -> type[Frame]:
-    """The frame type a key carries (a record key carries FrameBatch)."""
+    """The frame type a key carries (a record key carries RecordColumns)."""
     parsed = parse_key(key)
-    return FrameBatch if parsed.record else FRAME_OF_KIND[parsed.kind]
+    return RecordColumns if parsed.record else FRAME_OF_KIND[parsed.kind]
 
 
 POOL_PER_CATEGORY = 24
@@ -155,6 +160,9 @@ def sample_frame(cls: type[Frame], rng: np.random.Generator) -> Frame:
         return CycleFrame(k, 1e-4, 5e-5, 2e-4, True, True, "")
     if cls is FrameBatch:
         return FrameBatch((sample_frame(DriveFeedback, rng).encode(),))
+    if cls is RecordColumns:
+        rows = sample_frame(Setpoint if rng.random() < 0.5 else DriveFeedback, rng)
+        return RecordColumns.from_frames([rows, rows])
     return HealthFrame("fuzz", 1, k, "running", {"frames_in": k}, {"latency_p50_us": 100.0})
 
 
@@ -185,8 +193,10 @@ def _candidate(category: str, cls: type[Frame], rng: np.random.Generator) -> byt
         values[1] = int(rng.choice([0, 7, 99, 255, -3]))
         return _pack(values)
     if category == "other_frame_type":
-        others = [c for c in ALL_FRAME_TYPES if c is not cls]
+        others = [c for c in ALL_FRAME_TYPES if c is not cls and c not in ALSO_ACCEPTED.get(cls, ())]
         return sample_frame(others[int(rng.integers(0, len(others)))], rng).encode()
+    if cls is RecordColumns and category in ("nan_inf", "out_of_range") and rng.random() < 0.5:
+        return _bad_column(category, rng)  # a well-formed record with one bad value in a column
     if category == "nan_inf":
         values[int(rng.choice(fields))] = float(rng.choice([math.nan, math.inf, -math.inf]))
         return _pack(values)
@@ -201,19 +211,38 @@ def _candidate(category: str, cls: type[Frame], rng: np.random.Generator) -> byt
     raise ValueError(f"category {category!r} is not one of {MALFORMED}")
 
 
+def _bad_column(category: str, rng: np.random.Generator) -> bytes:
+    """A well-formed record of two rows with one bad value in a column: NaN / inf in ``position_m`` of
+    set-point rows (``nan_inf``), or a drive state that is no ``DriveState`` (``out_of_range``)."""
+    cls = Setpoint if category == "nan_inf" else DriveFeedback
+    frame = RecordColumns.from_frames([sample_frame(cls, rng), sample_frame(cls, rng)])
+    columns = list(frame.columns)
+    row = int(rng.integers(0, frame.rows))
+    if cls is Setpoint:  # position_m, the second column
+        values = np.frombuffer(columns[1], dtype="<f8").copy()
+        values[row] = float(rng.choice([math.nan, math.inf, -math.inf]))
+        columns[1] = values.tobytes()
+    else:  # state, the fourth column
+        values = np.frombuffer(columns[3], dtype="<u2").copy()
+        values[row] = int(rng.choice([7, 22, 0xFFFF]))
+        columns[3] = values.tobytes()
+    return _pack([1, int(FrameType.RECORD_COLUMNS), frame.row_type, frame.rows, columns])
+
+
 def is_refused(payload: bytes, cls: type[Frame]) -> bool:
-    """Whether the key's decoder refuses ``payload`` and ``decode_any`` does not yield a ``cls`` frame."""
-    try:
-        cls.decode(payload)
-    except ProtocolError:
-        pass
-    else:
+    """Whether the key's decoders refuse ``payload`` and ``decode_any`` yields no frame the key takes."""
+    accepted = (cls, *ALSO_ACCEPTED.get(cls, ()))
+    for kind in accepted:
+        try:
+            kind.decode(payload)
+        except ProtocolError:
+            continue
         return False
     try:
         other = decode_any(payload)
     except ProtocolError:
         return True
-    return not isinstance(other, cls)
+    return not isinstance(other, accepted)
 
 
 def malformed_pool(cls: type[Frame], rng: np.random.Generator) -> dict[str, list[bytes]]:

@@ -15,9 +15,10 @@ key                                           frame                       who ->
 ``hil/{rig}/trajectory/{axis}/cycle``         :class:`CycleFrame`         trajectory -> monitor, per period
 ``hil/{rig}/service/{name}/health``           :class:`HealthFrame`        every service -> monitor, ~2 Hz;
                                                                           also its liveliness token
-``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`FrameBatch`         publisher of that control key ->
-                                                                          monitor (and the trajectory:
-                                                                          feedback A), every ~20 frames
+``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`RecordColumns`      publisher of that control key ->
+                                              (a :class:`FrameBatch`      monitor (and the trajectory:
+                                              for bytes that are not a    feedback A), every ~20 frames
+                                              frame)
 ``hil/{rig}/service/*/health``                (query / subscription)      alive services
 ============================================  ==========================  ===============================
 

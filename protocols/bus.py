@@ -27,13 +27,21 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from types import TracebackType
 from typing import Protocol, Self
 
-from protocols.frames import MAX_BATCH_FRAMES, FrameBatch
+from protocols.frames import (
+    MAX_BATCH_FRAMES,
+    Frame,
+    FrameBatch,
+    ProtocolError,
+    RecordColumns,
+    decode_any,
+    record_payloads,
+)
 from protocols.keys import DEFAULT_RIG, KeyKind, RigKeys, parse_key
 
 __all__ = [
@@ -119,22 +127,34 @@ class Publisher(Protocol):
     def wait_matched(self, timeout_s: float) -> bool: ...
 
 
-def _encoded_batches(frames: Sequence[bytes]) -> Iterator[bytes]:
-    """``frames`` as encoded :class:`~protocols.frames.FrameBatch` frames of at most ``MAX_BATCH_FRAMES``."""
-    for start in range(0, len(frames), MAX_BATCH_FRAMES):
-        yield FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode()
+def _recordable(payload: bytes) -> Frame | bytes:
+    """What the record holds for ``payload``: its frame if it is one of a columnar type, else the bytes."""
+    payload = bytes(payload)
+    try:
+        frame = decode_any(payload)
+    except ProtocolError:
+        return payload
+    return frame if RecordColumns.holds(type(frame)) else payload
 
 
 class RecordingPublisher:
     """A control-stream publisher that also sends what it published, batched, on the key's record key.
 
-    The loop's frames reach the monitor as :class:`~protocols.frames.FrameBatch` frames of up to
-    ``frames_per_batch`` payloads instead of one delivery each: on these machines a Zenoh delivery costs
-    ~30 us of CPU and a put ~40-60 us, against ~3 us to decode a frame, and at 2 kHz the monitor's five
-    per-sample subscriptions were a quarter of both cores. A batch goes out when full, when a put finds
-    the oldest held payload ``max_age_s`` old, and on :meth:`flush_stale` / :meth:`flush` (a node calls
-    the first every ``max_age_s`` from a thread of its own, so the end of a stream that paused or stopped
-    reaches the recording within about twice that).
+    The loop's frames reach the monitor as :class:`~protocols.frames.RecordColumns` frames of up to
+    ``frames_per_batch`` rows (one little-endian array per field) instead of one delivery each: on these
+    machines a Zenoh delivery costs ~30 us of CPU and a put ~40-60 us, and at 2 kHz the monitor's five
+    per-sample subscriptions were a quarter of both cores; as columns, the monitor also accounts and
+    records a batch with a few numpy calls instead of decoding every frame in Python. A batch goes out
+    when full, when a put finds the oldest held frame ``max_age_s`` old, and on :meth:`flush_stale` /
+    :meth:`flush` (a node calls the first every ``max_age_s`` from a thread of its own, so the end of a
+    stream that paused or stopped reaches the recording within about twice that).
+
+    What is held per sample is the frame itself (immutable), appended to a list; the columns are built
+    once per batch (:func:`~protocols.frames.record_payloads`). :meth:`put_frame` holds the frame it
+    encoded; :meth:`put` and :meth:`put_batch`, for callers that have only bytes, decode each payload
+    once (msgspec, in C) to hold its frame, and hold a payload that is not a frame of a columnar type as
+    it is: it goes to the record in a :class:`~protocols.frames.FrameBatch`, in its place in the stream,
+    so the monitor refuses it on the control key as the control key's reader did.
 
     Parameters
     ----------
@@ -143,23 +163,23 @@ class RecordingPublisher:
     record
         The publisher on ``RigKeys.record(control.key)``.
     frames_per_batch
-        Payloads per batch (1..256).
+        Frames per batch (1..256).
     max_age_s
-        Longest a payload waits for its batch while the stream flows (> 0).
+        Longest a frame waits for its batch while the stream flows (> 0).
     """
 
     def __init__(
         self, control: Publisher, record: Publisher, frames_per_batch: int = 20, max_age_s: float = 0.02
     ) -> None:
-        if isinstance(frames_per_batch, bool) or not 1 <= frames_per_batch <= 256:
-            raise ValueError(f"frames_per_batch must be in 1..256, got {frames_per_batch!r}")
+        if isinstance(frames_per_batch, bool) or not 1 <= frames_per_batch <= MAX_BATCH_FRAMES:
+            raise ValueError(f"frames_per_batch must be in 1..{MAX_BATCH_FRAMES}, got {frames_per_batch!r}")
         if not max_age_s > 0:
             raise ValueError(f"max_age_s must be > 0, got {max_age_s!r}")
         self._control = control
         self._record = record
         self._frames_per_batch = frames_per_batch
         self._max_age_s = max_age_s
-        self._pending: list[bytes] = []
+        self._pending: list[Frame | bytes] = []
         self._oldest_s = 0.0
         # put (loop thread) and flush_stale (the node's flush thread) both take the pending list.
         self._lock = threading.Lock()
@@ -173,10 +193,16 @@ class RecordingPublisher:
     def record_key(self) -> str:
         return self._record.key
 
+    def put_frame(self, frame: Frame) -> None:
+        """Encode ``frame`` (:class:`~protocols.frames.ProtocolError` names a bad field), publish it on
+        the control key, then hold it for the record batch."""
+        self._control.put(frame.encode())
+        self._hold((frame,))
+
     def put(self, payload: bytes) -> None:
-        """Publish ``payload`` on the control key, then hold it for the record batch."""
+        """Publish ``payload`` on the control key, then hold it (decoded once) for the record batch."""
         self._control.put(payload)
-        self._hold((bytes(payload),))
+        self._hold((_recordable(payload),))
 
     def put_batch(self, payloads: Sequence[bytes]) -> None:
         """Publish several frames on the control key as one :class:`~protocols.frames.FrameBatch` (a
@@ -188,35 +214,35 @@ class RecordingPublisher:
             self.put(payloads[0])
             return
         frames = [bytes(p) for p in payloads]
-        for batch in _encoded_batches(frames):
-            self._control.put(batch)
-        self._hold(frames)
+        for start in range(0, len(frames), MAX_BATCH_FRAMES):
+            self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        self._hold([_recordable(p) for p in frames])
 
-    def _hold(self, frames: Sequence[bytes]) -> None:
+    def _hold(self, items: Sequence[Frame | bytes]) -> None:
         now_s = time.monotonic()
         with self._lock:
             pending = self._pending
             if not pending:
                 self._oldest_s = now_s
-            pending.extend(frames)
+            pending.extend(items)
             if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
                 self._send_locked()
 
     def flush(self) -> None:
-        """Send the held payloads now (no-op when none are held)."""
+        """Send the held frames now (no-op when none are held)."""
         with self._lock:
             if self._pending:
                 self._send_locked()
 
     def flush_stale(self) -> None:
-        """Send the held payloads if the oldest is ``max_age_s`` old (a stream that paused or ended)."""
+        """Send the held frames if the oldest is ``max_age_s`` old (a stream that paused or ended)."""
         with self._lock:
             if self._pending and time.monotonic() - self._oldest_s >= self._max_age_s:
                 self._send_locked()
 
     def _send_locked(self) -> None:
-        frames, self._pending = self._pending, []
-        for batch in _encoded_batches(frames):
+        items, self._pending = self._pending, []
+        for batch in record_payloads(items):
             self._record.put(batch)
             self.batches += 1
 

@@ -814,6 +814,11 @@ class RecordColumns(Frame, tag=int(FrameType.RECORD_COLUMNS)):
     rows: _ROWS
     columns: _COLUMN_BLOBS
 
+    @staticmethod
+    def holds(frame_type: type[Frame]) -> bool:
+        """Whether frames of ``frame_type`` can be the rows (every field has a column)."""
+        return frame_type in _LAYOUTS
+
     @classmethod
     def from_rows(cls, frame_type: type[Frame], rows: Sequence[tuple[Any, ...]]) -> RecordColumns:
         """The columns of ``rows``: field values of ``frame_type`` frames in field order (``astuple``).

@@ -177,9 +177,9 @@ class RigKeys:
         """``hil/{rig}/record/{group}/{axis}/{kind}``: the batched copy of control key ``key``.
 
         Every publisher of a control stream (feedback, command, set-point) also publishes the frames it
-        sent, batched (:class:`~protocols.frames.FrameBatch`), on this key; the monitor records those
-        instead of subscribing to the control keys, so a sample's frames are not delivered once more
-        each (a Zenoh delivery costs far more CPU than decoding a frame).
+        sent, batched as columns (:class:`~protocols.frames.RecordColumns`), on this key; the monitor
+        records those instead of subscribing to the control keys, so a sample's frames are not delivered
+        once more each (a Zenoh delivery costs far more CPU than decoding a frame).
 
         Raises
         ------

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -21,6 +22,7 @@ from protocols import (
     FrameBatch,
     HealthFrame,
     KnotFrame,
+    RecordColumns,
     RigKeys,
     Setpoint,
 )
@@ -216,28 +218,42 @@ def test_record_batches_are_accounted_on_their_control_key() -> None:
     core = MonitorCore()
     key = KEYS.feedback(Axis.A)
     record = KEYS.record(key)
-    frames = [feedback(seq, counts=seq).encode() for seq in range(60)]
-    core.step(record, FrameBatch(tuple(frames[:20])).encode(), 0)
+    frames = [feedback(seq, counts=seq) for seq in range(60)]
+    core.step(record, RecordColumns.from_frames(frames[:20]).encode(), 0)
     # Batch 20..39 lost on the way: its 20 sequence numbers are the key's gaps.
-    core.step(record, FrameBatch(tuple(frames[40:])).encode(), 0)
-    core.step(record, FrameBatch((frames[59], b"\x00junk", frames[40])).encode(), 0)
+    core.step(record, RecordColumns.from_frames(frames[40:]).encode(), 0)
+    core.step(record, RecordColumns.from_frames([frames[59], frames[40]]).encode(), 0)  # repeat, stale
+    # What the publisher could not put in columns comes as a FrameBatch: refused on the control key.
+    core.step(record, FrameBatch((b"\x00junk",)).encode(), 0)
     core.step(record, b"\x91\x01", 0)  # not a batch: the record key's own refusal
     core.step(record, feedback(61).encode(), 0)  # a frame, but not a batch
+    core.step(record, RecordColumns.from_frames([DriveCommand(0, 0, 0)]).encode(), 0)  # another key's rows
+    bad_column = msgpack.packb([1, 8, 1, 1, [b"\x00" * 4] * 9])  # 4 bytes where timestamp_ns needs 8
+    core.step(record, bad_column, 0)
     streams = core.accounting.streams
     stats = streams[key]
     assert (stats.received, stats.gaps, stats.duplicates) == (40, 20, 1)
     assert stats.rejected == {"malformed": 1, "stale_sequence": 1}
-    assert streams[record].rejected == {"malformed": 1, "wrong_frame_type": 1}
+    assert streams[record].rejected == {"malformed": 2, "wrong_frame_type": 2}
+    assert "timestamp_ns" in streams[record].last_error
     assert streams[record].received == 0
     rows = rows_by_entity(core.close())
     assert rows["axis_A/feedback/position_m"][0].tolist() == [*range(20), *range(40, 60)]
+
+
+def test_a_record_frame_batch_of_frames_is_accounted_like_columns() -> None:
+    core = MonitorCore()
+    key = KEYS.command(Axis.B)
+    commands = [DriveCommand(seq, 0x3F, seq) for seq in range(5)]
+    core.step(KEYS.record(key), FrameBatch(tuple(c.encode() for c in commands)).encode(), 0)
+    assert core.accounting.streams[key].received == 5
 
 
 def test_a_record_key_of_another_rig_is_refused() -> None:
     core = MonitorCore()
     other = RigKeys("other")
     record = other.record(other.command(Axis.A))
-    core.step(record, FrameBatch((DriveCommand(0, 0, 0).encode(),)).encode(), 0)
+    core.step(record, RecordColumns.from_frames([DriveCommand(0, 0, 0)]).encode(), 0)
     assert core.accounting.streams[record].rejected == {"unknown_key": 1}
     assert core.accounting.received_total == 0
 

@@ -10,7 +10,19 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols import Axis, DriveCommand, FrameBatch, RigKeys
+from protocols import (
+    Axis,
+    DriveCommand,
+    DriveFeedback,
+    FrameBatch,
+    ProtocolError,
+    RecordColumns,
+    RigKeys,
+    Setpoint,
+    decode_any,
+    decode_record,
+    decode_record_table,
+)
 from protocols.bus import (
     BusClosedError,
     InprocBus,
@@ -182,16 +194,46 @@ def test_recording_publisher_sends_each_frame_once_and_a_batched_record() -> Non
         control_in = bus.inbox([key])
         record_in = bus.inbox([KEYS.record(key)])
         recorder = _recorder(bus, key, frames_per_batch=4, max_age_s=60.0)
-        frames = [DriveCommand(seq, 0x3F, seq).encode() for seq in range(10)]
-        for frame in frames:
-            recorder.put(frame)
-        assert _drain(control_in) == frames  # the loop's path: every frame at once
-        batches = [FrameBatch.decode(p).frames for p in _drain(record_in)]
-        assert batches == [tuple(frames[0:4]), tuple(frames[4:8])]
+        commands = [DriveCommand(seq, 0x3F, seq, None if seq % 3 else -seq) for seq in range(10)]
+        for command in commands[:5]:
+            recorder.put(command.encode())  # bytes: decoded once for the record
+        for command in commands[5:]:
+            recorder.put_frame(command)  # the frame itself
+        assert _drain(control_in) == [c.encode() for c in commands]  # the loop's path: every frame at once
+        batches = [decode_record(DriveCommand, p) for p in _drain(record_in)]
+        assert batches == [commands[0:4], commands[4:8]]  # columns (RecordColumns), in order
         recorder.flush()
         recorder.flush()  # nothing held: no empty batch
-        assert [FrameBatch.decode(p).frames for p in _drain(record_in)] == [tuple(frames[8:])]
+        assert [decode_record(DriveCommand, p) for p in _drain(record_in)] == [commands[8:]]
         assert recorder.batches == 3 and recorder.key == key
+
+
+def test_recording_publisher_records_bytes_that_are_not_frames_in_their_place() -> None:
+    key = KEYS.feedback(Axis.A)
+    with InprocBus() as bus:
+        record_in = bus.inbox([KEYS.record(key)])
+        recorder = _recorder(bus, key, frames_per_batch=5, max_age_s=60.0)
+        feedback = [DriveFeedback(seq, seq, 0, 8, 0, 0, 0, 0, 0) for seq in range(4)]
+        recorder.put_frame(feedback[0])
+        recorder.put_frame(feedback[1])
+        recorder.put(b"\xc1garbage")
+        recorder.put(DriveCommand(1, 0, 0).encode())  # a frame, but of another key
+        recorder.put_frame(feedback[2])
+        payloads = _drain(record_in)  # five held: one batch of runs, in order
+        assert [type(decode_any(p)) for p in payloads] == [
+            RecordColumns,
+            FrameBatch,
+            RecordColumns,
+            RecordColumns,
+        ]
+        assert decode_record(DriveFeedback, payloads[0]) == feedback[:2]
+        assert FrameBatch.decode(payloads[1]).frames == (b"\xc1garbage",)
+        assert decode_record_table(payloads[2]).frame_type is DriveCommand  # the monitor refuses it there
+        assert decode_record(DriveFeedback, payloads[3]) == feedback[2:3]
+        with pytest.raises(ProtocolError, match=r"Setpoint\.position_m"):
+            recorder.put_frame(Setpoint(0, float("nan"), 0.0, 0, False))  # never reaches either key
+        recorder.flush()
+        assert _drain(record_in) == []
 
 
 def test_recording_publisher_sends_a_partial_batch_once_it_is_old() -> None:

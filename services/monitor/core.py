@@ -11,9 +11,11 @@ Accounting (per key)
     its key with a :class:`RejectReason`. A byte-identical repeat of one of the key's last 4 accepted
     frames is a retransmission (lockstep re-publishes a sample until it is answered): counted as
     ``duplicates``, neither recorded again nor refused; a repeated number with other content is refused.
-    The control streams arrive as :class:`~protocols.frames.FrameBatch` frames on their record keys
-    (``hil/{rig}/record/...``): each frame of a batch is accounted under the control key as if it had
-    arrived there; only a batch that is not one is refused under the record key.
+    The control streams arrive as :class:`~protocols.frames.RecordColumns` batches on their record keys
+    (``hil/{rig}/record/...``), and what their publisher could not put in columns (bytes that are not a
+    frame) as a :class:`~protocols.frames.FrameBatch`: each row or frame of a batch is accounted under
+    the control key as if it had arrived there; a payload that is not a valid batch of the key's frames
+    is refused, as one frame, under the record key.
 
 Batching
     Each accepted frame becomes one row in the buffer of its series group (several entities that share a
@@ -28,7 +30,6 @@ their own (cycle, health) are placed at the newest sample seen so far.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import re
 from array import array
@@ -59,7 +60,7 @@ from protocols import (
     decode_any,
     parse_key,
 )
-from protocols.frames import FrameBatch
+from protocols.frames import FrameBatch, RecordColumns, decode_record_table
 
 __all__ = [
     "TIMING_COUNTERS",
@@ -710,21 +711,55 @@ class MonitorCore:
             self._dispatch(key, route, frame, payload)
 
     def _take_batch(self, key: str, source: str, payload: bytes) -> None:
-        """A record key's batch: each frame is accounted as if it had arrived on the control key."""
+        """A record key's batch: each row or frame is accounted as if it had arrived on the control key."""
+        try:
+            table = decode_record_table(payload)
+        except ProtocolError:
+            self._take_frame_batch(key, source, payload)
+            return
+        route = self._routes.get(source) or self._route(source)
+        if route is None:
+            return
+        if table.frame_type is not route.frame_type:
+            self.accounting.reject(
+                key,
+                RejectReason.WRONG_FRAME_TYPE,
+                f"RecordColumns of {table.frame_type.__name__} on the record key of a {route.kind.value} key "
+                f"(expects {route.frame_type.__name__})",
+            )
+            return
+        for frame in table.frames():
+            self._take_row(source, route, frame)
+
+    def _take_frame_batch(self, key: str, source: str, payload: bytes) -> None:
+        """A record key's FrameBatch (payloads its publisher could not put in columns), or a refusal."""
         try:
             batch = FrameBatch.decode(payload)
-        except ProtocolError as exc:
-            reason = RejectReason.MALFORMED
-            with contextlib.suppress(ProtocolError):
-                decode_any(payload)
-                reason = RejectReason.WRONG_FRAME_TYPE
-            self.accounting.reject(key, reason, str(exc))
+        except ProtocolError:
+            try:
+                frame = decode_any(payload)
+            except ProtocolError as exc:
+                self.accounting.reject(key, RejectReason.MALFORMED, str(exc))
+            else:
+                self.accounting.reject(
+                    key,
+                    RejectReason.WRONG_FRAME_TYPE,
+                    f"{type(frame).__name__} on a record key (expects RecordColumns or FrameBatch)",
+                )
             return
         route = self._routes.get(source) or self._route(source)
         if route is None:
             return
         for frame in batch.frames:
             self._take(source, route, frame)
+
+    def _take_row(self, key: str, route: _Route, frame: Frame) -> None:
+        """One row of a record batch, as :meth:`_take` takes the frame's bytes (the same duplicate check)."""
+        payload = frame.encode()
+        if payload in route.recent:
+            route.stats.duplicates += 1
+            return
+        self._dispatch(key, route, frame, payload)
 
     def step_frame(self, key: str, frame: Frame, t_ns: int) -> list[ColumnBlock]:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
@@ -765,7 +800,7 @@ class MonitorCore:
         frame_type, handler = self._handlers[parsed.kind]
         if parsed.record:
             # No stats of its own unless a batch is refused: the frames count on the control key.
-            route = _Route(parsed, FrameBatch, handler, StreamStats())
+            route = _Route(parsed, RecordColumns, handler, StreamStats())
             route.source = parsed.source
             self._routes[key] = route
             return route

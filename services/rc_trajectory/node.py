@@ -35,11 +35,11 @@ from protocols.frames import (
     CycleFrame,
     DriveFeedback,
     DriveState,
-    FrameBatch,
     HealthStatus,
     KnotFrame,
     ProtocolError,
     Setpoint,
+    decode_record,
 )
 from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
@@ -260,21 +260,16 @@ class _Loop:
             if message is None:
                 self.sync()
                 continue
-            if self.record_input:
-                try:
-                    payloads: tuple[bytes, ...] = FrameBatch.decode(message.payload).frames
-                except ProtocolError:
-                    self.node.counters.add("rejected_frames")
-                    continue
-            else:
-                payloads = (message.payload,)
+            try:
+                if self.record_input:  # columns (or a FrameBatch), refused as a whole if one is bad
+                    feedbacks = decode_record(DriveFeedback, message.payload)
+                else:
+                    feedbacks = [DriveFeedback.decode(message.payload)]
+            except ProtocolError:
+                self.node.counters.add("rejected_frames")
+                feedbacks = []
             setpoints: list[bytes] = []
-            for payload in payloads:
-                try:
-                    feedback = DriveFeedback.decode(payload)
-                except ProtocolError:
-                    self.node.counters.add("rejected_frames")
-                    continue
+            for feedback in feedbacks:
                 self.node.counters.add("frames_in")
                 setpoints += self.answer(feedback)
             setpoint_out.put_batch(setpoints)
