@@ -27,16 +27,30 @@ import sys
 import threading
 from collections.abc import MutableMapping
 
-__all__ = ["PARENT_PID_ENV", "bind_to_parent", "child_environment"]
+__all__ = ["PARENT_PID_ENV", "ServiceRunningError", "bind_to_parent", "bound_parent", "child_environment"]
 
 PARENT_PID_ENV = "RC_HIL_PARENT_PID"
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _POLL_PERIOD_S = 0.2
+_bound_parent: int | None = None  # a fact about this process, set once by bind_to_parent
+
+
+class ServiceRunningError(RuntimeError):
+    """A service started by hand whose name already holds a liveliness token on its rig
+    (raised by :func:`protocols.node.refuse_if_running`)."""
 
 
 def child_environment(parent_pid: int | None = None) -> dict[str, str]:
     """The environment entry that binds a child to ``parent_pid`` (this process by default)."""
     return {PARENT_PID_ENV: str(os.getpid() if parent_pid is None else parent_pid)}
+
+
+def bound_parent() -> int | None:
+    """The launcher this process is bound to (:func:`bind_to_parent`), or None for a service started by hand.
+
+    A launcher checks its rig before it starts anything; a service started by hand checks for itself.
+    """
+    return _bound_parent
 
 
 def bind_to_parent(parent_pid: int | None = None, env: MutableMapping[str, str] | None = None) -> str | None:
@@ -62,6 +76,8 @@ def bind_to_parent(parent_pid: int | None = None, env: MutableMapping[str, str] 
         if text is None or not text.strip().isdigit():
             return None
         parent_pid = int(text)
+    global _bound_parent
+    _bound_parent = parent_pid
     how = "pdeathsig" if _set_pdeathsig(signal.SIGTERM) else "poll"
     if how == "poll":
         threading.Thread(target=_poll_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()

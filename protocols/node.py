@@ -45,8 +45,9 @@ from typing import Annotated, Any
 import typer
 
 from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
-from protocols.frames import HealthFrame, HealthStatus
+from protocols.frames import HealthFrame, HealthStatus, ProtocolError
 from protocols.keys import DEFAULT_RIG, RigKeys, validate_name
+from protocols.lifetime import ServiceRunningError, bound_parent
 from protocols.realtime import (
     CAPABILITY_HINT,
     RealtimeRefusedError,
@@ -70,11 +71,13 @@ __all__ = [
     "RealtimeRefusedError",
     "RigOption",
     "RtPriorityOption",
+    "ServiceRunningError",
     "StopFlag",
     "TotalsMirror",
     "ZenohModeOption",
     "apply_rt_priority",
     "print_config",
+    "refuse_if_running",
     "run_node",
     "signals_set_stop",
 ]
@@ -415,6 +418,38 @@ def _record_flush_loop(node: NodeContext, period_s: float, done: threading.Event
         node.flush_records(stale_only=True)
 
 
+#: How long a service started by hand looks for a running namesake (liveliness query, then its health).
+DUPLICATE_CHECK_S = 1.0
+
+
+def refuse_if_running(service: str, bus: Bus, keys: RigKeys, timeout_s: float = DUPLICATE_CHECK_S) -> None:
+    """Raise :class:`ServiceRunningError` if ``service`` already runs on the rig (its liveliness token).
+
+    The liveliness query is bounded by the bus (1 s on Zenoh); the message names the pid from the running
+    one's health frames, waited for at most ``timeout_s`` more.
+    """
+    alive = getattr(bus, "alive_services", None)
+    if not callable(alive) or service not in alive():
+        return
+    pid: int | None = None
+    inbox = bus.inbox([keys.health(service)])
+    try:
+        deadline = time.monotonic() + timeout_s
+        while pid is None and (remaining := deadline - time.monotonic()) > 0:
+            message = inbox.recv(min(remaining, 0.2))
+            if message is not None:
+                with suppress(ProtocolError):
+                    pid = HealthFrame.decode(message.payload).pid
+    finally:
+        inbox.close()
+    who = f"pid {pid}" if pid is not None else "pid not reported"
+    raise ServiceRunningError(
+        f"{service} is already running on rig {keys.rig!r} ({who}): one rig name, one running loop. "
+        f"Stop it first (kill -TERM {pid if pid is not None else '<pid>'}; SIGTERM quick-stops a drive), "
+        "or choose another --rig."
+    )
+
+
 @contextmanager
 def signals_set_stop(stop: StopFlag) -> Iterator[None]:
     """SIGINT/SIGTERM set ``stop``; a second one raises KeyboardInterrupt. Main thread only."""
@@ -495,6 +530,8 @@ def run_node(
             figures=Figures(),
         )
         try:
+            if owned and bound_parent() is None:  # rc-hil up checked the rig before starting its children
+                refuse_if_running(service, bus, options.keys)
             token = bus.declare_alive(service)
             node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
             router_count = getattr(bus, "router_count", None)

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import typer
 
-from protocols.lifetime import bind_to_parent
+from protocols.lifetime import ServiceRunningError, bind_to_parent
 from protocols.realtime import RealtimeRefusedError
 from services import __version__
 
@@ -70,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     only = args[0] if args and args[0] in SUBCOMMANDS else None
     try:
         build_app(only)(args=args, prog_name="rc-hil")
-    except RealtimeRefusedError as exc:  # an explicit --rt-priority this process may not have
+    except (RealtimeRefusedError, ServiceRunningError) as exc:  # refused before its loop started
         typer.echo(f"rc-hil: {exc}", err=True)
         raise SystemExit(2) from None
 

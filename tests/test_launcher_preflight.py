@@ -15,7 +15,10 @@ import pytest
 from faults_harness import free_port
 from launcher_harness import UP_SERVICES, running, start_up, stop, up_argv, wait_for_children
 
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
 from services.launcher.preflight import AUTO, prepare_router_endpoint
+from services.launcher.up import wait_for_port
 
 REFUSED_WITHIN_S = 30.0
 """A refusal is a start-up check (bounded probes of a few seconds), never the 60 s alive wait."""
@@ -104,3 +107,35 @@ def test_no_emulator_over_a_non_loopback_router_needs_credentials_or_a_loud_opt_
     assert "WARNING: INSECURE" in opted_out.stderr, opted_out.stderr
     assert "no Zenoh router answered" in opted_out.stderr, opted_out.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.multiprocess
+def test_a_service_started_by_hand_is_refused_while_its_namesake_runs(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rig = "preflight-hand"
+    node = [sys.executable, "-m", "services.cli", "disturbance", "--rig", rig, "--connect", endpoint]
+    with (tmp_path / "router.log").open("wb") as log:
+        router = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "router", "--listen", endpoint], stdout=log, stderr=log
+        )
+    first: subprocess.Popen[bytes] | None = None
+    try:
+        wait_for_port(endpoint, 60.0, lambda: router.poll() is None)
+        with (tmp_path / "first.log").open("wb") as log:
+            first = subprocess.Popen(node, stdout=log, stderr=log)
+        settings = resolve_settings([endpoint], None, "client", env={})
+        with ZenohBus.open(settings, rig) as bus:
+            deadline = time.monotonic() + 60.0
+            while "disturbance" not in bus.alive_services() and time.monotonic() < deadline:
+                assert first.poll() is None, (tmp_path / "first.log").read_text()
+                time.sleep(0.05)
+        second = subprocess.run(node, capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2, second.stderr
+        assert f"disturbance is already running on rig '{rig}' (pid {first.pid})" in second.stderr
+        assert "--rig" in second.stderr
+        assert first.poll() is None  # the running one is untouched
+    finally:
+        for process in (first, router):
+            if process is not None and process.poll() is None:
+                process.terminate()
+                process.wait(timeout=30)
