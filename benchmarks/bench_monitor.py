@@ -2,10 +2,11 @@
 
 Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by default). Measurements:
 
-1. ``core``: in this process, frames paced in real time at 1/Ts through ``MonitorCore.step`` (decode,
-   accounting, batching) into ``RerunSink`` (file + hosted gRPC server). CPU = process CPU time (all
-   threads, Rerun's included) over wall time; the pacing loop's own cost is included, so it is an upper
-   bound.
+1. ``core``: in this process, the stream as the monitor receives it (the control frames in the record
+   batches their publishers send, ``protocols.bus.publisher_for`` on an in-memory bus, made before the
+   run) paced in real time at 1/Ts through ``MonitorCore.step`` (decode, accounting, batching) into
+   ``RerunSink`` (file + hosted gRPC server). CPU = process CPU time (all threads, Rerun's included) over
+   wall time; the pacing loop's own cost is included, so it is an upper bound.
 2. ``zenoh``: ``rc-hil router`` and ``rc-hil monitor`` as separate processes; this process publishes the
    same stream over Zenoh the way the services do (``protocols.bus.publisher_for``: each control frame
    on its key, and batched on its record key, which is what the monitor subscribes to). CPU = the monitor
@@ -29,6 +30,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,7 +50,7 @@ from protocols import (
     RigKeys,
     Setpoint,
 )
-from protocols.bus import publisher_for
+from protocols.bus import InprocBus, publisher_for
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorCore
@@ -102,6 +104,24 @@ def synthetic_stream(
     return out
 
 
+def as_monitored(stream: list[list[tuple[str, bytes]]]) -> list[list[tuple[str, bytes]]]:
+    """Per sample, the messages the monitor receives for it: record batches of the control keys (sent
+    by ``publisher_for``'s recording publishers, 20 rows or 20 ms), the other keys' frames as they are."""
+    out: list[list[tuple[str, bytes]]] = []
+    with InprocBus() as bus:
+        inbox = bus.inbox(list(KEYS.monitored()))
+        publishers: dict[str, Any] = {}
+        for frames in stream:
+            for key, payload in frames:
+                publisher = publishers.get(key) or publishers.setdefault(key, publisher_for(bus, key))
+                publisher.put(payload)
+            out.append([(m.key, m.payload) for m in iter(lambda: inbox.recv(0), None)])
+        for publisher in publishers.values():
+            getattr(publisher, "flush", lambda: None)()
+        out[-1] += [(m.key, m.payload) for m in iter(lambda: inbox.recv(0), None)]
+    return out
+
+
 def paced(stream: list[list[tuple[str, bytes]]], period_ns: int, handle) -> float:
     """Hand every sample's frames to ``handle`` at its due time; returns the wall time used (s)."""
     start = time.monotonic_ns()
@@ -134,6 +154,8 @@ def bench_pacing(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir:
 
 
 def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
+    frames = sum(len(f) for f in stream)
+    stream = as_monitored(stream)
     core = MonitorCore()
     sink = RerunSink(
         out_dir / "recording.rrd",
@@ -153,12 +175,12 @@ def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: P
     sink.write(core.close())
     sink.close()
     cpu = time.process_time() - cpu0
-    frames = sum(len(f) for f in stream)
     return {
         "wall_s": wall,
         "cpu_s": cpu,
         "cpu_percent": 100 * cpu / wall,
         "frames_per_s": frames / wall,
+        "messages_per_s": sum(len(m) for m in stream) / wall,
         "rows_per_s": sink.rows_written / wall,
         "send_columns_calls_per_s": sink.blocks_written / wall,
         "gaps": core.accounting.gaps_total,

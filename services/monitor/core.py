@@ -15,11 +15,16 @@ Accounting (per key)
     (``hil/{rig}/record/...``), and what their publisher could not put in columns (bytes that are not a
     frame) as a :class:`~protocols.frames.FrameBatch`: each row or frame of a batch is accounted under
     the control key as if it had arrived there; a payload that is not a valid batch of the key's frames
-    is refused, as one frame, under the record key.
+    is refused, as one frame, under the record key. A batch whose sequence numbers all step forward
+    within the window (the normal case) is accounted at once from its columns
+    (:meth:`FrameAccounting.accept_run`: gaps from the diffs); one with a repeat, a step back or a jump is
+    taken row by row, as frames are, so either way the counts are the same.
 
 Batching
     Each accepted frame becomes one row in the buffer of its series group (several entities that share a
-    time index). A group is turned into numpy columns when it holds ``block_rows`` rows, when
+    time index); the rows of a record batch taken at once go in as one array, built from its columns (the
+    change-only series from where the column changes). A group is turned into numpy columns when it holds
+    ``block_rows`` rows (a block is cut there, however its rows came), when
     ``flush_interval_ns`` has passed since the last time flush (so nothing waits longer than that), or on
     :meth:`MonitorCore.close`.
 
@@ -60,7 +65,7 @@ from protocols import (
     decode_any,
     parse_key,
 )
-from protocols.frames import FrameBatch, RecordColumns, decode_record_table
+from protocols.frames import FrameBatch, RecordColumns, RecordTable, decode_record_table
 
 __all__ = [
     "TIMING_COUNTERS",
@@ -99,9 +104,9 @@ _CYCLE_MAX_JUMP = 1_000
 _MAX_INDEXED_SERIES = 256
 _MAX_HEALTH_SERIES = 64
 _MAX_SERVICES = 64
-# Samples held for the tracking-error join: a sample's set-point and feedback come in record batches of
-# different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
-# plus a batch age earlier.
+# Ring slots (samples) of the tracking-error join: a sample's set-point and feedback come in record batches
+# of different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
+# plus a batch age earlier; either half waits until the sample this many later takes its slot.
 _JOIN_WINDOW = 1024
 # Accepted frames per key remembered for recognising retransmissions.
 _RECENT_FRAMES = 4
@@ -342,6 +347,41 @@ class FrameAccounting:
         stats.received += 1
         return None
 
+    def accept_run(self, key: str, positions: np.ndarray) -> bool:
+        """Account the frames of ``key`` at ``positions`` (``(n,)`` int64, arrival order) at once.
+
+        The run is taken only if :meth:`accept` would accept every frame of it: each step (from the key's
+        last position to the first, then frame to frame) in ``1..max_jump``; then ``received`` grows by
+        ``n`` and ``gaps`` by the numbers skipped, as frame by frame. Otherwise nothing changes and
+        ``False`` is returned: some frame is a repeat, stale or a jump, and the caller takes the frames one
+        by one.
+        """
+        if not len(positions):
+            return True
+        sequence = self._sequences.get(key)
+        max_jump = self._max_jump if sequence is None else sequence.max_jump
+        steps = np.diff(positions)
+        if steps.size and (steps.min() < 1 or steps.max() > max_jump):
+            return False
+        skipped_first = 0
+        if sequence is not None and sequence.last is not None:
+            if sequence.pairs:
+                return False
+            first = int(positions[0]) - sequence.last
+            if not 1 <= first <= max_jump:
+                return False
+            skipped_first = first - 1
+        if sequence is None:
+            sequence = self._sequences[key] = _Sequence(max_jump, False)
+        sequence._take(int(positions[-1]))
+        stats = self._stats.get(key) or self.stats(key)
+        stats.received += len(positions)
+        gaps = int(steps.sum()) - (len(steps)) + skipped_first
+        if gaps:
+            stats.gaps += gaps
+            stats.gap_events += int(np.count_nonzero(steps > 1)) + (skipped_first > 0)
+        return True
+
     def reject(self, key: str, reason: RejectReason, message: str = "") -> None:
         """Count one refused frame of ``key``; ``message`` is kept as the key's last error."""
         if key not in self._stats and reason is RejectReason.UNKNOWN_KEY:
@@ -377,10 +417,12 @@ class SeriesGroup:
     """Row buffer of entities that share one time index; full buffers go to the batcher's ready list.
 
     Rows of a scalar group are ``(sample, [cycle,] value_0, value_1, ...)``, one value per entity; rows of
-    a text group are ``(sample, text, level)``.
+    a text group are ``(sample, text, level)``. A scalar group also takes rows a block at a time
+    (:meth:`extend`: an ``(n, width)`` float64 array of such rows, from a record batch's columns); rows
+    keep their order either way and a block is cut at ``block_rows`` rows as it is row by row.
     """
 
-    __slots__ = ("_batcher", "cycle", "entities", "kind", "rows")
+    __slots__ = ("_batcher", "_chunk_rows", "chunks", "cycle", "entities", "kind", "limit", "rows")
 
     def __init__(
         self, batcher: ColumnBatcher, entities: tuple[str, ...], cycle: bool, kind: BlockKind
@@ -390,23 +432,54 @@ class SeriesGroup:
         self.cycle = cycle
         self.kind = kind
         self.rows: list[tuple[Any, ...]] = []
+        self.chunks: list[np.ndarray] = []  # held before ``rows``, in order
+        self._chunk_rows = 0
+        self.limit = batcher.block_rows  # rows the list may reach before the group is a block
+
+    @property
+    def held(self) -> int:
+        """Rows held (appended and extended), not yet emitted."""
+        return len(self.rows) + self._chunk_rows
 
     def append(self, row: tuple[Any, ...]) -> None:
         """Add one row; a full group is turned into blocks at once."""
         rows = self.rows
         rows.append(row)
-        if len(rows) >= self._batcher.block_rows:
+        if len(rows) >= self.limit:
             self._batcher._emit(self)
+
+    def extend(self, table: np.ndarray) -> None:
+        """Add the rows of ``table`` (``(n, width)`` float64, laid out as :meth:`append` rows)."""
+        block_rows = self._batcher.block_rows
+        while len(table):
+            if self.rows:  # rows appended earlier go first
+                self.chunks.append(np.array(self.rows, dtype=np.float64))
+                self._chunk_rows += len(self.rows)
+                self.rows = []
+            part, table = table[: block_rows - self._chunk_rows], table[block_rows - self._chunk_rows :]
+            self.chunks.append(part)
+            self._chunk_rows += len(part)
+            if self._chunk_rows >= block_rows:
+                self._batcher._emit(self)
+        self.limit = block_rows - self._chunk_rows
 
     def take(self) -> list[ColumnBlock]:
         """The held rows as one block per entity (empties the group)."""
         rows, self.rows = self.rows, []
+        chunks, self.chunks = self.chunks, []
+        self._chunk_rows = 0
+        self.limit = self._batcher.block_rows
         if self.kind is BlockKind.TEXT:
             sample = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
             text = np.array([r[1] for r in rows], dtype=object)
             levels = np.array([r[2] for r in rows], dtype=object)
             return [ColumnBlock(self.entities[0], BlockKind.TEXT, sample, text, levels=levels)]
-        table = np.array(rows, dtype=np.float64)
+        if chunks:
+            if rows:
+                chunks.append(np.array(rows, dtype=np.float64))
+            table = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+        else:
+            table = np.array(rows, dtype=np.float64)
         sample = table[:, 0].astype(np.int64)
         first = 1
         cycle = None
@@ -417,6 +490,14 @@ class SeriesGroup:
             ColumnBlock(entity, BlockKind.SCALARS, sample, np.ascontiguousarray(table[:, first + i]), cycle)
             for i, entity in enumerate(self.entities)
         ]
+
+
+def _stack(*columns: Any) -> np.ndarray:
+    """Equal-length columns as the ``(n, len(columns))`` float64 rows :meth:`SeriesGroup.extend` takes."""
+    out = np.empty((len(columns[0]), len(columns)))
+    for i, column in enumerate(columns):
+        out[:, i] = column
+    return out
 
 
 class ColumnBatcher:
@@ -470,7 +551,7 @@ class ColumnBatcher:
         self._groups[name].append(row)
 
     def _emit(self, group: SeriesGroup) -> None:
-        self.rows_out += len(group.rows)
+        self.rows_out += group.held
         self._ready.extend(group.take())
 
     def poll(self, t_ns: int) -> list[ColumnBlock]:
@@ -489,7 +570,7 @@ class ColumnBatcher:
     def drain(self) -> list[ColumnBlock]:
         """Every row held, as blocks, now."""
         for group in self._groups.values():
-            if group.rows:
+            if group.held:
                 self._emit(group)
         ready, self._ready = self._ready, []
         return ready
@@ -502,7 +583,7 @@ class ColumnBatcher:
     @property
     def pending_rows(self) -> int:
         """Rows held and not yet emitted (blocks ready but not yet handed out count as emitted)."""
-        return sum(len(g.rows) for g in self._groups.values())
+        return sum(g.held for g in self._groups.values())
 
 
 @dataclass(frozen=True)
@@ -587,6 +668,8 @@ class _Route:
         "parsed",
         "prefix",
         "recent",
+        "recent_table",
+        "rows_handler",
         "source",
         "stats",
     )
@@ -600,6 +683,10 @@ class _Route:
         # is a retransmission, not a bad frame. Lockstep re-publishes feedback k until it is answered and
         # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.
         self.recent: deque[object] = deque(maxlen=_RECENT_FRAMES)
+        # A record batch taken at once leaves its last rows here; they become bytes in ``recent`` only
+        # when a frame has to be checked against them (MonitorCore._settle_recent).
+        self.recent_table: RecordTable | None = None
+        self.rows_handler: Callable[..., bool] | None = None  # a record batch's rows at once
         self.kind = parsed.kind
         self.axis = parsed.axis
         self.frame_type = frame_type
@@ -608,6 +695,54 @@ class _Route:
         self.groups: dict[str, SeriesGroup] = {}
         self.last: Any = None  # last change-only value (drive words, control word, rc_active)
         self.source: str | None = None  # a record key's control key
+
+
+class _Join:
+    """Set-point and measured position of each sample of one axis, held until both arrived.
+
+    One ring of ``_JOIN_WINDOW`` slots per side, by sample index: a sample waits for its other half
+    until a sample ``_JOIN_WINDOW`` later takes its slot. A sample is joined (and its slots freed) when
+    the second half arrives; the tracking error is set-point minus position.
+    """
+
+    __slots__ = ("samples", "values")
+
+    SETPOINT = 0
+    POSITION = 1
+
+    def __init__(self) -> None:
+        self.samples = np.full((2, _JOIN_WINDOW), -1, dtype=np.int64)
+        self.values = np.zeros((2, _JOIN_WINDOW))
+
+    def one(self, side: int, sample: int, value: float) -> tuple[float, float] | None:
+        """Hold ``value`` of ``sample``; ``(set-point, position)`` if the other half was already held."""
+        slot = sample % _JOIN_WINDOW
+        other = 1 - side
+        if self.samples[other, slot] == sample:
+            self.samples[other, slot] = -1
+            held = float(self.values[other, slot])
+            return (value, held) if side == self.SETPOINT else (held, value)
+        self.samples[side, slot] = sample
+        self.values[side, slot] = value
+        return None
+
+    def many(
+        self, side: int, samples: np.ndarray, values: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`one` for ``(n,)`` increasing samples spanning less than the window: the joined
+        ``(samples, set-points, positions)``, in arrival order."""
+        slots = samples % _JOIN_WINDOW
+        other = 1 - side
+        hit = self.samples[other, slots] == samples
+        joined, joined_slots = samples[hit], slots[hit]
+        held = self.values[other, joined_slots]
+        self.samples[other, joined_slots] = -1
+        waiting = ~hit
+        self.samples[side, slots[waiting]] = samples[waiting]
+        self.values[side, slots[waiting]] = values[waiting]
+        if side == self.SETPOINT:
+            return joined, values[hit], held
+        return joined, held, values[hit]
 
 
 _EVENTS = "events"
@@ -662,9 +797,13 @@ class MonitorCore:
         self.cycles: list[CycleFrame] = []
         self.cycle_axes: list[str] = []
         # Tracking-error join per axis prefix: set-point and measured position by sample index.
-        self._pending_setpoint: dict[str, dict[int, float]] = {}
-        self._pending_position: dict[str, dict[int, float]] = {}
+        self._joins: dict[str, _Join] = {}
         self._tracking: dict[str, SeriesGroup] = {}
+        self._rows_handlers: dict[KeyKind, Callable[..., bool]] = {
+            KeyKind.FEEDBACK: self._feedback_rows,
+            KeyKind.COMMAND: self._command_rows,
+            KeyKind.SETPOINT: self._setpoint_rows,
+        }
         axis = self.config.trace_axis
         self._trace_prefix = None if axis is None else f"axis_{Axis(axis).value}"
         self._trace_sample = array("q")
@@ -700,6 +839,8 @@ class MonitorCore:
         return self.poll(t_ns)
 
     def _take(self, key: str, route: _Route, payload: bytes) -> None:
+        if route.recent_table is not None:
+            self._settle_recent(route)
         if payload in route.recent:
             route.stats.duplicates += 1
             return
@@ -728,6 +869,15 @@ class MonitorCore:
                 f"(expects {route.frame_type.__name__})",
             )
             return
+        rows_handler = route.rows_handler
+        if rows_handler is not None and rows_handler(source, route, table.columns):
+            # Taken at once; its last rows are the key's most recent frames (a batch shorter than that
+            # keeps the ones before it).
+            if route.recent_table is not None and table.rows < _RECENT_FRAMES:
+                self._settle_recent(route)
+            route.recent_table = table
+            return
+        self._settle_recent(route)
         for frame in table.frames():
             self._take_row(source, route, frame)
 
@@ -753,6 +903,13 @@ class MonitorCore:
         for frame in batch.frames:
             self._take(source, route, frame)
 
+    @staticmethod
+    def _settle_recent(route: _Route) -> None:
+        """The last rows of the batch taken at once, as bytes in ``route.recent`` (for the next check)."""
+        table, route.recent_table = route.recent_table, None
+        if table is not None:
+            route.recent.extend(frame.encode() for frame in table.frames(max(0, table.rows - _RECENT_FRAMES)))
+
     def _take_row(self, key: str, route: _Route, frame: Frame) -> None:
         """One row of a record batch, as :meth:`_take` takes the frame's bytes (the same duplicate check)."""
         payload = frame.encode()
@@ -765,6 +922,8 @@ class MonitorCore:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
         route = self._routes.get(key) or self._route(key)
         if route is not None:
+            if route.recent_table is not None:
+                self._settle_recent(route)
             if frame in route.recent:
                 route.stats.duplicates += 1
             else:
@@ -805,12 +964,12 @@ class MonitorCore:
             self._routes[key] = route
             return route
         route = _Route(parsed, frame_type, handler, self.accounting.stats(key))
+        route.rows_handler = self._rows_handlers.get(parsed.kind)
         p = route.prefix
         group = self.batcher.group
         if parsed.kind is KeyKind.FEEDBACK:
             # Either stream may arrive first (they come in batches from different publishers).
-            self._pending_setpoint.setdefault(p, {})
-            self._pending_position.setdefault(p, {})
+            self._joins.setdefault(p, _Join())
             route.groups["main"] = group(
                 f"{p}/feedback",
                 (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),
@@ -833,8 +992,7 @@ class MonitorCore:
                 f"{p}/setpoint", (f"{p}/setpoint/position_m", f"{p}/setpoint/velocity_m_s")
             )
             route.groups["rc_active"] = group(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
-            self._pending_setpoint.setdefault(p, {})
-            self._pending_position.setdefault(p, {})
+            self._joins.setdefault(p, _Join())
             self._tracking[p] = group(f"{p}/tracking", (f"{p}/tracking_error_m",))
         elif parsed.kind is KeyKind.KNOT:
             route.groups["main"] = group(
@@ -875,28 +1033,38 @@ class MonitorCore:
             group = route.groups[name] = self.batcher.group(entity, (entity,), cycle=True)
         return group
 
-    @staticmethod
-    def _remember(table: dict[int, float], sample: int, value: float) -> None:
-        table[sample] = value
-        if len(table) > _JOIN_WINDOW:
-            oldest = sample - _JOIN_WINDOW // 2
-            for stale in [k for k in table if k < oldest]:
-                del table[stale]
+    def _joined(self, prefix: str, sample: int, reference: float, measured: float) -> None:
+        """Sample ``sample``'s set-point and measured position are both known: its tracking error."""
+        self._tracking[prefix].append((sample, reference - measured))
+        if prefix == self._trace_prefix:
+            if len(self._trace_sample) < self.config.trace_max_samples:
+                self._trace_sample.append(sample)
+                self._trace_setpoint.append(reference)
+                self._trace_position.append(measured)
+            else:
+                self.trace_truncated = True
 
-    def _join(self, prefix: str, sample: int) -> None:
-        """Tracking error of ``sample`` once both its set-point and its measured position are known."""
-        setpoints = self._pending_setpoint[prefix]
-        positions = self._pending_position[prefix]
-        if sample in setpoints and sample in positions:
-            reference, measured = setpoints.pop(sample), positions.pop(sample)
-            self._tracking[prefix].append((sample, reference - measured))
-            if prefix == self._trace_prefix:
-                if len(self._trace_sample) < self.config.trace_max_samples:
-                    self._trace_sample.append(sample)
-                    self._trace_setpoint.append(reference)
-                    self._trace_position.append(measured)
-                else:
-                    self.trace_truncated = True
+    def _join_rows(self, prefix: str, side: int, samples: np.ndarray, values: np.ndarray) -> None:
+        """:meth:`_joined` for a record batch's rows (``samples`` increasing, as an accepted run is)."""
+        join = self._joins[prefix]
+        if samples[-1] - samples[0] >= _JOIN_WINDOW:  # rows would share ring slots: one at a time
+            for sample, value in zip(samples.tolist(), values.tolist(), strict=True):
+                pair = join.one(side, sample, value)
+                if pair is not None:
+                    self._joined(prefix, sample, *pair)
+            return
+        joined, references, measured = join.many(side, samples, values)
+        if not len(joined):
+            return
+        self._tracking[prefix].extend(_stack(joined, references - measured))
+        if prefix == self._trace_prefix:
+            room = self.config.trace_max_samples - len(self._trace_sample)
+            if len(joined) > room:
+                self.trace_truncated = True
+                joined, references, measured = joined[:room], references[:room], measured[:room]
+            self._trace_sample.frombytes(joined.astype(np.int64).tobytes())
+            self._trace_setpoint.frombytes(references.astype(np.float64).tobytes())
+            self._trace_position.frombytes(measured.astype(np.float64).tobytes())
 
     # ----------------------------------------------------------------------------------------- handlers
     def _on_feedback(self, key: str, route: _Route, frame: DriveFeedback) -> None:
@@ -915,24 +1083,24 @@ class MonitorCore:
             route.last = drive
             groups["drive"].append((seq, *drive))
             if previous is None or previous[0] != frame.state or previous[3] != frame.error_code:
-                self._drive_event(route, frame)
+                self._drive_event(route, seq, frame.state, frame.error_code)
         prefix = route.prefix
-        if prefix in self._pending_position:
-            self._remember(self._pending_position[prefix], seq, position_m)
-            self._join(prefix, seq)
+        pair = self._joins[prefix].one(_Join.POSITION, seq, position_m)
+        if pair is not None:
+            self._joined(prefix, seq, *pair)
 
-    def _drive_event(self, route: _Route, frame: DriveFeedback) -> None:
+    def _drive_event(self, route: _Route, seq: int, state_value: int, error_code: int) -> None:
         try:
-            state = DriveState(frame.state).name
+            state = DriveState(state_value).name
         except ValueError:
-            state = str(frame.state)
-        text = f"drive {route.axis}: {state} at sample {frame.seq}"
+            state = str(state_value)
+        text = f"drive {route.axis}: {state} at sample {seq}"
         level = "INFO"
-        if frame.error_code:
+        if error_code:
             try:
-                error = ErrorCode(frame.error_code).name
+                error = ErrorCode(error_code).name
             except ValueError:
-                error = f"0x{frame.error_code:04x}"
+                error = f"0x{error_code:04x}"
             text += f", error {error}"
             level = "WARN"
         self._event(text, level)
@@ -959,8 +1127,82 @@ class MonitorCore:
             route.last = frame.rc_active
             groups["rc_active"].append((sample, frame.cycle, float(frame.rc_active)))
         prefix = route.prefix
-        self._remember(self._pending_setpoint[prefix], sample, frame.position_m)
-        self._join(prefix, sample)
+        pair = self._joins[prefix].one(_Join.SETPOINT, sample, frame.position_m)
+        if pair is not None:
+            self._joined(prefix, sample, *pair)
+
+    # A record batch's rows at once: the same rows, accounting and events as the handlers above give them
+    # frame by frame, from a few numpy calls. Each returns False, having changed nothing, when the run is
+    # not one the accounting takes at once (FrameAccounting.accept_run); the rows are then taken one by one.
+    def _feedback_rows(self, key: str, route: _Route, columns: dict[str, np.ndarray]) -> bool:
+        seq = columns["seq"].astype(np.int64)
+        if not self.accounting.accept_run(key, seq):
+            return False
+        groups = route.groups
+        position_m = columns["position_counts"] * self._scale
+        groups["main"].extend(_stack(seq, position_m, columns["current_ma"], columns["demand_current_ma"]))
+        drive = np.column_stack(
+            (columns["state"], columns["status_word"], columns["warn_word"], columns["error_code"])
+        ).astype(np.int64)
+        previous = route.last
+        changed = np.empty(len(seq), dtype=bool)
+        changed[0] = previous is None or tuple(drive[0].tolist()) != previous
+        np.any(drive[1:] != drive[:-1], axis=1, out=changed[1:])
+        if changed.any():
+            rows = np.flatnonzero(changed)
+            groups["drive"].extend(_stack(seq[rows], *drive[rows].T))
+            route.last = tuple(drive[-1].tolist())
+            # An event where the state or the error code changed (or on the key's first row).
+            event = np.empty(len(seq), dtype=bool)
+            event[0] = previous is None or previous[0] != drive[0, 0] or previous[3] != drive[0, 3]
+            event[1:] = (drive[1:, 0] != drive[:-1, 0]) | (drive[1:, 3] != drive[:-1, 3])
+            for i in np.flatnonzero(event).tolist():
+                sample = int(seq[i])
+                if sample > self.latest_sample:  # as frame by frame: the event is stamped at its row
+                    self.latest_sample = sample
+                self._drive_event(route, sample, int(drive[i, 0]), int(drive[i, 3]))
+        last = int(seq[-1])
+        self.last_feedback_seq = last
+        if last > self.latest_sample:
+            self.latest_sample = last
+        self._join_rows(route.prefix, _Join.POSITION, seq, position_m)
+        return True
+
+    def _command_rows(self, key: str, route: _Route, columns: dict[str, np.ndarray]) -> bool:
+        seq = columns["seq"].astype(np.int64)
+        if not self.accounting.accept_run(key, seq):
+            return False
+        groups = route.groups
+        groups["main"].extend(_stack(seq, columns["demand_current_ma"]))
+        word = columns["control_word"]
+        changed = np.empty(len(seq), dtype=bool)
+        changed[0] = route.last is None or int(word[0]) != route.last
+        np.not_equal(word[1:], word[:-1], out=changed[1:])
+        if changed.any():
+            groups["control_word"].extend(_stack(seq[changed], word[changed]))
+            route.last = int(word[-1])
+        present = columns["demand_position_counts_present"]
+        if present.any():
+            counts = columns["demand_position_counts"][present]
+            groups["position"].extend(_stack(seq[present], counts * self._scale))
+        return True
+
+    def _setpoint_rows(self, key: str, route: _Route, columns: dict[str, np.ndarray]) -> bool:
+        sample = columns["sample"].astype(np.int64)
+        if not self.accounting.accept_run(key, sample):
+            return False
+        groups = route.groups
+        position_m = columns["position_m"]
+        groups["main"].extend(_stack(sample, position_m, columns["velocity_m_s"]))
+        active = columns["rc_active"]
+        changed = np.empty(len(sample), dtype=bool)
+        changed[0] = route.last is None or bool(active[0]) != route.last
+        np.not_equal(active[1:], active[:-1], out=changed[1:])
+        if changed.any():
+            groups["rc_active"].extend(_stack(sample[changed], columns["cycle"][changed], active[changed]))
+            route.last = bool(active[-1])
+        self._join_rows(route.prefix, _Join.SETPOINT, sample, position_m)
+        return True
 
     def _on_knot(self, key: str, route: _Route, frame: KnotFrame) -> None:
         position = (frame.cycle, frame.knot)
