@@ -209,7 +209,7 @@ def run(
                     reading = endpoint.exchange(core.demand())
                     feedback = core.on_reading(reading, time.time_ns())
                     if feedback is not None:
-                        feedback_out.put(feedback.encode())
+                        feedback_out.put_frame(feedback)
                     now = time.monotonic_ns()
                     if now >= next_health:
                         health.update()
