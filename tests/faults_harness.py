@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import msgspec
 import rerun as rr
 
 from protocols.frames import (
@@ -468,5 +469,7 @@ def rss_kib(pid: int) -> int | None:
 
 
 def replace(row: Any, **changes: Any) -> Any:
-    """``dataclasses.replace`` re-exported for the tests' frame edits."""
+    """``row`` with ``changes``: a frame (msgspec struct) or one of the harness's dataclass rows."""
+    if isinstance(row, msgspec.Struct):
+        return msgspec.structs.replace(row, **changes)
     return dataclasses.replace(row, **changes)
