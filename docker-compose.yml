@@ -28,6 +28,9 @@ x-rc-hil: &rc-hil
     RC_HIL_CONNECT: tcp/router:7447
     RC_HIL_ZENOH_MODE: client
     RC_HIL_ALLOW_INSECURE: ${RC_HIL_ALLOW_INSECURE:-}
+    # A service ends 2 s after its router went (the controller quick-stops; a bridge's command timeout
+    # already drives its axis safe): none runs on headless outside the deployment it belongs to.
+    RC_HIL_ROUTER_LOSS_STOP_S: ${RC_HIL_ROUTER_LOSS_STOP_S:-2}
   stop_grace_period: 5s
   # --rt-priority auto: SCHED_FIFO needs CAP_SYS_NICE in the container (else a warning, normal priority).
   cap_add: ["SYS_NICE"]

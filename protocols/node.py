@@ -139,9 +139,13 @@ class NodeOptions:
     listen: tuple[str, ...] = ()
     zenoh_mode: str | None = None
     rt_priority: RtPriority = field(default_factory=RtPriority)
+    router_loss_stop_s: float | None = None
+    """Stop the node once its router has been gone this long (``None``: run on; peers may still link)."""
 
     def __post_init__(self) -> None:
         validate_name(self.rig, "rig")
+        if self.router_loss_stop_s is not None and not 0 < self.router_loss_stop_s < float("inf"):
+            raise ValueError(f"router_loss_stop_s must be > 0 s, got {self.router_loss_stop_s!r}")
         object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
         for name in ("connect", "listen"):
             value = getattr(self, name)
@@ -160,7 +164,12 @@ class NodeOptions:
     ) -> NodeOptions:
         """Build from typer option values (``None`` for an option not given) and validate the session part."""
         options = cls(
-            rig, tuple(connect or ()), tuple(listen or ()), zenoh_mode, RtPriority.parse(rt_priority)
+            rig,
+            tuple(connect or ()),
+            tuple(listen or ()),
+            zenoh_mode,
+            RtPriority.parse(rt_priority),
+            _router_loss_stop_from_env(os.environ),
         )
         options.session_settings()
         return options
@@ -180,7 +189,23 @@ class NodeOptions:
             "rig": self.rig,
             "zenoh": self.session_settings(env).to_dict(),
             "rt_priority": self.rt_priority.cli_value(),
+            "router_loss_stop_s": self.router_loss_stop_s,
         }
+
+
+ENV_ROUTER_LOSS_STOP = "RC_HIL_ROUTER_LOSS_STOP_S"
+"""Seconds without a router after which a node stops (docker compose sets it: its services are clients,
+nothing reaches them without the router, and a service must not outlive the deployment it belongs to)."""
+
+
+def _router_loss_stop_from_env(env: Mapping[str, str]) -> float | None:
+    text = env.get(ENV_ROUTER_LOSS_STOP, "").strip()
+    if not text:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{ENV_ROUTER_LOSS_STOP} must be a number of seconds, got {text!r}") from None
 
 
 def print_config(config: Mapping[str, Any]) -> None:
@@ -369,12 +394,18 @@ class _RouterWatch:
     """Follows a bus's router link count between health frames (``router_links`` / ``router_losses``)."""
 
     def __init__(
-        self, node: NodeContext, count: Callable[[], int], peers: Callable[[], int] | None = None
+        self,
+        node: NodeContext,
+        count: Callable[[], int],
+        peers: Callable[[], int] | None = None,
+        stop_after_s: float | None = None,
     ) -> None:
         self._node = node
         self._count = count
         self._peers = peers
+        self._stop_after_s = stop_after_s
         self._linked: bool | None = None
+        self._lost_since: float | None = None
         node.counters.declare(ROUTER_LOSSES)
         self.check()
 
@@ -395,7 +426,15 @@ class _RouterWatch:
             _log.warning("%s: lost the link to the router", self._node.service)
         elif self._linked is False and linked and self._node.counters[ROUTER_LOSSES] > 0:
             _log.info("%s: linked to a router again", self._node.service)
+        if linked:
+            self._lost_since = None
+        elif self._linked and self._lost_since is None:
+            self._lost_since = time.monotonic()
         self._linked = linked
+        lost_s = 0.0 if self._lost_since is None else time.monotonic() - self._lost_since
+        if self._stop_after_s is not None and lost_s >= self._stop_after_s and not self._node.stop:
+            _log.error("%s: no router for %.1f s: stopping", self._node.service, lost_s)
+            self._node.stop.set("router lost")
 
 
 #: How often a node sends the record batches held longer than their age limit.
@@ -537,7 +576,12 @@ def run_node(
             router_count = getattr(bus, "router_count", None)
             peer_count = getattr(bus, "peer_count", None)
             watch = (
-                _RouterWatch(node, router_count, peer_count if callable(peer_count) else None)
+                _RouterWatch(
+                    node,
+                    router_count,
+                    peer_count if callable(peer_count) else None,
+                    options.router_loss_stop_s,
+                )
                 if callable(router_count)
                 else None
             )

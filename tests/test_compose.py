@@ -134,6 +134,26 @@ def test_every_published_port_is_loopback_unless_the_user_asks_otherwise() -> No
             assert host == "127.0.0.1", (name, port)
 
 
+def test_every_service_ends_when_the_router_goes() -> None:
+    for name, svc in _rc_hil_services(_load(COMPOSE)).items():
+        stop_after_s = float(_interpolate(str(svc["environment"]["RC_HIL_ROUTER_LOSS_STOP_S"])))
+        assert 0 < stop_after_s <= 5, (name, stop_after_s)
+        result = _check_config(svc, {"RC_HIL_ALLOW_INSECURE": "1"})
+        assert result.returncode == 0, result.stderr
+        assert _find(json.loads(result.stdout), "router_loss_stop_s") == stop_after_s, name
+
+
+def _find(node: Any, key: str) -> Any:
+    """The value of ``key`` anywhere in a nested configuration (each service nests its node options)."""
+    if isinstance(node, dict):
+        if key in node:
+            return node[key]
+        for value in node.values():
+            if (found := _find(value, key)) is not None:
+                return found
+    return None
+
+
 def _check_config(svc: dict[str, Any], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     argv = [_interpolate(str(arg)) for arg in svc["command"]]
     return subprocess.run(

@@ -102,6 +102,7 @@ def test_node_options_validate_and_print_effective_config() -> None:
         "rig": "rig1",
         "zenoh": {"mode": "peer", "connect": ["tcp/127.0.0.1:7500"], "listen": ["tcp/127.0.0.1:0"]},
         "rt_priority": "off",
+        "router_loss_stop_s": None,
     }
     with pytest.raises(ValueError, match=r"^rt_priority"):
         NodeOptions.from_cli("rig1", rt_priority="realtime")
