@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher
-from protocols.frames import DriveCommand, DriveState, HealthStatus, ProtocolError
+from protocols.bus import Bus, Inbox, RecordingPublisher
+from protocols.frames import DriveCommand, DriveFeedback, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.timing import DurationHistogram
@@ -75,6 +75,7 @@ _CORE_COUNTERS = tuple(
 EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *_CORE_COUNTERS)
 """Counters beyond :data:`protocols.node.STANDARD_COUNTERS` in the emulator's health frames."""
 
+_ERROR = int(DriveState.ERROR)
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 _STARTUP_REPUBLISH_S = 0.1
 _SWITCH_INTERVAL_S = 50e-6
@@ -200,9 +201,11 @@ class _Loop:
         # One single-key inbox per drive: waiting for one drive's command then blocks inside Zenoh.
         self.inboxes: dict[Axis, Inbox] = {axis: node.bus.inbox([keys.command(axis)]) for axis in AXES}
         self._newest_seq: dict[Axis, int] = dict.fromkeys(AXES, -1)
-        self.publishers: dict[Axis, Publisher] = {
+        self.publishers: dict[Axis, RecordingPublisher] = {
             axis: node.control_publisher(keys.feedback(axis)) for axis in AXES
         }
+        self._put_a = self.publishers[Axis.A].put_frame
+        self._put_b = self.publishers[Axis.B].put_frame
         self.axis_of_key = {keys.command(axis): axis for axis in AXES}
         self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
         self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
@@ -269,29 +272,32 @@ class _Loop:
             inbox.close()
 
     # -- one sample -------------------------------------------------------------------------------------
-    def step_and_publish(self, t_ns: int) -> dict[Axis, bytes]:
+    def step_and_publish(self, t_ns: int) -> Mapping[Axis, DriveFeedback]:
         """Step the emulator with everything received, publish both feedback frames (A then B)."""
-        feedback = self.emulator.step(self.pending, t_ns, self.rejected)
-        self.pending = {axis: [] for axis in AXES}
-        self.rejected = dict.fromkeys(AXES, 0)
-        encoded = {axis: feedback[axis].encode() for axis in AXES}
+        pending, rejected = self.pending, self.rejected
+        feedback = self.emulator.step(pending, t_ns, rejected)
+        for commands in pending.values():  # step is done with them: reuse the lists, no new objects
+            commands.clear()
         for axis in AXES:
-            self.publishers[axis].put(encoded[axis])
+            rejected[axis] = 0
+        frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
+        self._put_a(frame_a)
+        self._put_b(frame_b)
         sent_ns = time.monotonic_ns()
-        seq = feedback[Axis.A].seq
+        seq = frame_a.seq
         slot = seq % _LATENCY_RING
         self._sent_seq[slot] = seq
         self._sent_ns[slot] = sent_ns
-        self.node.counters.add("frames_out", len(AXES))
-        faulted = any(frame.state == DriveState.ERROR for frame in feedback.values())
+        self.node.counters.add("frames_out", 2)
+        faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
         if faulted != self._faulted:
             self._faulted = faulted
             self.node.set_status(HealthStatus.FAULTED if faulted else HealthStatus.RUNNING)
-        return encoded
+        return feedback
 
-    def republish(self, encoded: Mapping[Axis, bytes]) -> None:
+    def republish(self, feedback: Mapping[Axis, DriveFeedback]) -> None:
         for axis in AXES:
-            self.publishers[axis].put(encoded[axis])
+            self.publishers[axis].put_frame(feedback[axis])
         self.node.counters.add("frames_out", len(AXES))
 
     def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> None:
@@ -388,13 +394,13 @@ class _Loop:
         period_ns = self.config.emulator.period_ns
         k = 0
         while not self._done(k):
-            encoded = self.step_and_publish(k * period_ns)
+            feedback = self.step_and_publish(k * period_ns)
             k += 1
             if self._done(k):
                 break
-            self._await_commands(k - 1, encoded, startup=(k == 1))
+            self._await_commands(k - 1, feedback, startup=(k == 1))
 
-    def _await_commands(self, seq: int, encoded: Mapping[Axis, bytes], *, startup: bool) -> None:
+    def _await_commands(self, seq: int, feedback: Mapping[Axis, DriveFeedback], *, startup: bool) -> None:
         """Lockstep: wait (bounded) until commands with ``seq`` arrived for both drives."""
         self.poll_all()
         have = {axis: any(c.seq == seq for c in self.pending[axis]) for axis in AXES}
@@ -411,7 +417,7 @@ class _Loop:
             wait_s = deadline - now
             if startup:
                 if now >= next_republish:
-                    self.republish(encoded)
+                    self.republish(feedback)
                     next_republish = now + _STARTUP_REPUBLISH_S
                 wait_s = min(wait_s, max(next_republish - now, 0.0))
             # Bounded by the stop check too: a stop request ends the wait within 0.1 s.
@@ -489,7 +495,7 @@ def run_linudp(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     def on_feedback(feedback: Mapping[Axis, Any]) -> None:
         nonlocal next_sync_ns
         for axis in native:
-            publishers[axis].put(feedback[axis].encode())
+            publishers[axis].put_frame(feedback[axis])
         if native:
             node.counters.add("frames_out", len(native))
         now_ns = time.monotonic_ns()

@@ -19,8 +19,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher
-from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError, Setpoint, decode_frames
+from protocols.bus import Bus, Inbox, RecordingPublisher
+from protocols.frames import (
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    HealthStatus,
+    ProtocolError,
+    Setpoint,
+    decode_frames,
+)
 from protocols.keys import Axis
 from protocols.node import (
     STANDARD_COUNTERS,
@@ -106,7 +114,12 @@ class _Loop:
     """The node body: decode, pair, step, publish; counters mirrored into the node's health."""
 
     def __init__(
-        self, node: NodeContext, config: ControllerNodeConfig, inbox: Inbox, out: Publisher, setpoints: Inbox
+        self,
+        node: NodeContext,
+        config: ControllerNodeConfig,
+        inbox: Inbox,
+        out: RecordingPublisher,
+        setpoints: Inbox,
     ) -> None:
         self.node = node
         self.config = config
@@ -118,7 +131,7 @@ class _Loop:
             self.core.acknowledge_fault()
         self.pending: deque[DriveFeedback] = deque()
         self.last_seq = -1
-        self.last_command: bytes | None = None
+        self.last_command: DriveCommand | None = None
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
@@ -172,7 +185,7 @@ class _Loop:
             # A re-published sample (the emulator repeats sample 0 until its peers answer): answer it
             # again without stepping the core twice.
             self.node.counters.add("feedback_duplicates")
-            self.out.put(self.last_command)
+            self.out.put_frame(self.last_command)
             return
         if feedback.seq < self.last_seq:
             self.node.counters.add("feedback_out_of_order")
@@ -180,8 +193,8 @@ class _Loop:
         self.last_seq = feedback.seq
         if self.config.lockstep and not self.core.sequencer.quick_stop_requested:
             self.wait_for_setpoint(feedback.seq)
-        self.last_command = self.core.step(feedback).encode()
-        self.out.put(self.last_command)
+        self.last_command = self.core.step(feedback)
+        self.out.put_frame(self.last_command)
         self.latency.note(feedback.timestamp_ns, time.time_ns())
         self.node.counters.add("frames_out")
         self.sync()

@@ -14,8 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocols.bus import Bus, Inbox, Publisher
-from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
+from protocols.bus import Bus, Inbox, RecordingPublisher
+from protocols.frames import DriveCommand, DriveFeedback, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis
 from protocols.node import (
     STANDARD_COUNTERS,
@@ -80,7 +80,7 @@ class DisturbanceNodeConfig:
 
 class _Loop:
     def __init__(
-        self, node: NodeContext, config: DisturbanceNodeConfig, inbox: Inbox, out: Publisher
+        self, node: NodeContext, config: DisturbanceNodeConfig, inbox: Inbox, out: RecordingPublisher
     ) -> None:
         self.node = node
         self.inbox = inbox
@@ -89,7 +89,7 @@ class _Loop:
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
         self.last_seq = -1
-        self.last_command: bytes | None = None
+        self.last_command: DriveCommand | None = None
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
@@ -113,14 +113,14 @@ class _Loop:
             if feedback.seq == self.last_seq and self.last_command is not None:
                 # A re-published sample: answer it again without stepping the core twice.
                 self.node.counters.add("feedback_duplicates")
-                self.out.put(self.last_command)
+                self.out.put_frame(self.last_command)
                 continue
             if feedback.seq < self.last_seq:
                 self.node.counters.add("feedback_out_of_order")
                 continue
             self.last_seq = feedback.seq
-            self.last_command = self.core.step(feedback).encode()
-            self.out.put(self.last_command)
+            self.last_command = self.core.step(feedback)
+            self.out.put_frame(self.last_command)
             self.latency.note(feedback.timestamp_ns, time.time_ns())
             self.node.counters.add("frames_out")
             self.sync()
