@@ -474,11 +474,34 @@ def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
     assert summary["timing"]["late_commands"] == 3
     assert summary["timing"]["missed_commands"] == 4
     assert summary["timing"]["latency_us"] == {"p50": 120.0, "p99": 480.5, "max": 900.0}
+    assert summary["timing"]["latency_source"] == "emulator"
     assert summary["streams"][KEYS.feedback(Axis.A)]["received"] == 199
     assert summary["streams"][KEYS.feedback(Axis.A)]["gaps"] == 1
     assert summary["streams"][KEYS.feedback(Axis.B)] == {"received": 200, "gaps": 0}
     assert summary["rejected_frames"] == 1
     assert summary["recording_id"] == "r"
+
+
+def test_summary_real_time_latency_is_the_answering_services_and_names_the_longest_stall() -> None:
+    core = MonitorCore()
+    emulator = health(
+        "emulator",
+        {"samples": 120_000, "missed_a": 3, "missed_b": 1},
+        {"jitter_max_us": 612.5, "jitter_max_sample": 81_234.0, "jitter_p99_us": 40.0},
+    )
+    core.step(KEYS.health("emulator"), emulator.encode(), 0)
+    answers = {"controller": (210.0, 390.0, 1100.0), "disturbance": (190.0, 420.0, 800.0)}
+    for name, (p50, p99, top) in answers.items():
+        figures = {"answer_latency_p50_us": p50, "answer_latency_p99_us": p99, "answer_latency_max_us": top}
+        core.step(KEYS.health(name), health(name, {}, figures).encode(), 0)
+    timing = core.summary({})["timing"]
+    assert timing["answer_latency_us"] == {
+        name: {"p50": p50, "p99": p99, "max": top} for name, (p50, p99, top) in answers.items()
+    }
+    assert timing["latency_us"] == {"p50": 210.0, "p99": 420.0, "max": 1100.0}, "the worst of the two"
+    assert timing["latency_source"].startswith("answer latency")
+    assert timing["longest_stall_us"] == 612.5 and timing["longest_stall_sample"] == 81_234
+    assert timing["missed_commands"] == 4
 
 
 def test_summary_top_level_rejected_frames_is_the_whole_rigs_total() -> None:
@@ -513,6 +536,7 @@ def test_summary_reports_the_first_unstable_cycle_and_missing_timing() -> None:
     assert summary["stability_reason"] == "cycle 1: diverging"
     assert summary["timing"]["samples"] is None
     assert summary["timing"]["latency_us"] == {"p50": None, "p99": None, "max": None}
+    assert summary["timing"]["longest_stall_us"] is None and summary["timing"]["latency_source"] is None
 
 
 def test_summary_unstable_from_health_status() -> None:

@@ -1373,8 +1373,12 @@ def build_summary(
     timing_service
         Service whose health supplies ``timing``: counters ``samples``, ``late_commands`` (or the
         per-drive ``late_a``, ``late_b``, ... added up), ``missed_commands`` (or ``missed_a``, ...)
-        and figures ``latency_p50_us``, ``latency_p99_us``, ``latency_max_us`` (``None`` where
-        that service did not report them, e.g. a real drive without the emulator).
+        and figures ``latency_p50_us``, ``latency_p99_us``, ``latency_max_us`` (lockstep: feedback
+        published -> command received), ``jitter_max_us`` and ``jitter_max_sample`` (the longest stall
+        of the drive's schedule and its sample). In real time the drive measures no latency (it never
+        waits for a command): ``latency_us`` is then the worst ``answer_latency_*`` (feedback stamp ->
+        command put) of the services that report one, each also under ``answer_latency_us``. ``None``
+        where nobody reported a figure, e.g. a real drive without the emulator.
     monitor_entry
         The monitor's own ``services`` entry (``pid`` and counters), if any.
     cycle_axes
@@ -1441,6 +1445,29 @@ def build_summary(
     timing["latency_us"] = {
         label: _finite_or_none(figures.get(name)) for label, name in TIMING_FIGURES.items()
     }
+    timing["latency_source"] = timing_service if timing["latency_us"]["p50"] is not None else None
+    # Real time: the drive measures no latency (it never waits); the answering services do.
+    answers = {
+        name: {
+            label: _finite_or_none(frame.figures.get(f"answer_{name_}"))
+            for label, name_ in TIMING_FIGURES.items()
+        }
+        for name, frame in sorted(health.items())
+        if "answer_latency_p50_us" in frame.figures
+    }
+    timing["answer_latency_us"] = answers
+    if timing["latency_source"] is None and answers:
+        timing["latency_us"] = {
+            label: max((entry[label] for entry in answers.values() if entry[label] is not None), default=None)
+            for label in TIMING_FIGURES
+        }
+        timing["latency_source"] = "answer latency (feedback stamp -> command put), worst of " + ", ".join(
+            sorted(answers)
+        )
+    stall = _finite_or_none(figures.get("jitter_max_us"))
+    timing["longest_stall_us"] = stall
+    sample = figures.get("jitter_max_sample")
+    timing["longest_stall_sample"] = int(sample) if stall is not None and sample is not None else None
     timing["source"] = timing_service if timing_frame is not None else None
 
     return {
