@@ -43,6 +43,7 @@ from types import FrameType as PyFrame
 from typing import Annotated, Any
 
 import typer
+import zenoh
 
 from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
 from protocols.frames import HealthFrame, HealthStatus, ProtocolError
@@ -55,8 +56,14 @@ from protocols.realtime import (
     make_realtime,
     realtime_permitted,
 )
-from protocols.session import SessionSettings, resolve_settings
-from protocols.zenoh_bus import ZenohBus
+from protocols.session import (
+    ENV_LISTEN,
+    SessionSettings,
+    limit_malloc_arenas,
+    resolve_settings,
+    zenoh_config,
+)
+from protocols.zenoh_bus import DEFAULT_RUNTIME, RUNTIME_ENV, ZenohBus
 
 __all__ = [
     "ROUTER_LOSSES",
@@ -464,11 +471,15 @@ DUPLICATE_CHECK_S = 1.0
 def refuse_if_running(service: str, bus: Bus, keys: RigKeys, timeout_s: float = DUPLICATE_CHECK_S) -> None:
     """Raise :class:`ServiceRunningError` if ``service`` already runs on the rig (its liveliness token).
 
-    The liveliness query is bounded by the bus (1 s on Zenoh); the message names the pid from the running
-    one's health frames, waited for at most ``timeout_s`` more.
+    Ask through a client session: a peer session just opened may not yet have the direct links to the
+    other peers that answer for their tokens (a query then finds nothing). The query is bounded by the
+    bus (1 s on Zenoh); the message names the pid from the running one's health frames, waited for at
+    most ``timeout_s`` more.
     """
     alive = getattr(bus, "alive_services", None)
-    if not callable(alive) or service not in alive():
+    if not callable(alive):
+        return
+    if service not in alive():
         return
     pid: int | None = None
     inbox = bus.inbox([keys.health(service)])
@@ -555,6 +566,8 @@ def run_node(
         owned = bus is None
         if bus is None:
             apply_rt_priority(service, options.rt_priority)  # before the session's threads exist
+            if open_bus is None and bound_parent() is None:  # rc-hil up checked its rig before its children
+                _refuse_if_running_by_hand(service, options)
             bus = open_bus(options) if open_bus is not None else _open_zenoh_bus(options)
         done = threading.Event()
         thread: threading.Thread | None = None
@@ -569,8 +582,6 @@ def run_node(
             figures=Figures(),
         )
         try:
-            if owned and bound_parent() is None:  # rc-hil up checked the rig before starting its children
-                refuse_if_running(service, bus, options.keys)
             token = bus.declare_alive(service)
             node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
             router_count = getattr(bus, "router_count", None)
@@ -645,6 +656,24 @@ def apply_rt_priority(service: str, setting: RtPriority) -> int:
 @contextmanager
 def _no_signals() -> Iterator[None]:
     yield
+
+
+def _refuse_if_running_by_hand(service: str, options: NodeOptions) -> None:
+    """:func:`refuse_if_running` through a short client session on the node's router (none answering
+    within :data:`DUPLICATE_CHECK_S`: nobody to ask, the node starts as before)."""
+    environ = {k: v for k, v in os.environ.items() if k != ENV_LISTEN}  # a client does not listen
+    config = zenoh_config(resolve_settings(options.connect, None, "client", environ))
+    timeout_ms = str(round(DUPLICATE_CHECK_S * 1000))
+    config.insert_json5("connect/timeout_ms", timeout_ms)
+    config.insert_json5("transport/unicast/open_timeout", timeout_ms)
+    os.environ.setdefault(RUNTIME_ENV, DEFAULT_RUNTIME)
+    limit_malloc_arenas()
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError:
+        return
+    with ZenohBus(session, options.rig) as probe:
+        refuse_if_running(service, probe, options.keys)
 
 
 def _open_zenoh_bus(options: NodeOptions) -> Bus:

@@ -43,6 +43,7 @@ __all__ = [
     "check_drive_exposure",
     "free_loopback_endpoint",
     "live_services",
+    "open_launcher_bus",
     "prepare_router_endpoint",
     "refusal",
 ]
@@ -107,6 +108,16 @@ def open_probe(endpoints: Sequence[str], rig: str, timeout_s: float = PROBE_TIME
     os.environ.setdefault(RUNTIME_ENV, DEFAULT_RUNTIME)
     limit_malloc_arenas()
     return ZenohBus(zenoh.open(config), rig)
+
+
+def open_launcher_bus(endpoints: Sequence[str], rig: str) -> ZenohBus:
+    """The launcher's own client bus, opened within :data:`PROBE_TIMEOUT_S` or a :class:`LaunchError`."""
+    try:
+        return open_probe(endpoints, rig)
+    except zenoh.ZError as exc:
+        raise LaunchError(
+            f"no Zenoh router answered on {' '.join(endpoints)} within {PROBE_TIMEOUT_S} s ({exc})"
+        ) from None
 
 
 def live_services(bus: ZenohBus, wait_s: float = HEALTH_WAIT_S) -> list[LiveService]:

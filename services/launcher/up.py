@@ -38,13 +38,12 @@ from protocols.bus import Bus
 from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
 from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
-from protocols.session import resolve_settings
-from protocols.zenoh_bus import ZenohBus
 from services.launcher.errors import LaunchError as LaunchError
 from services.launcher.preflight import (
     AUTO,
     check_connect,
     check_drive_exposure,
+    open_launcher_bus,
     prepare_router_endpoint,
 )
 from services.launcher.processes import ProcessGroup
@@ -304,8 +303,7 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
             router = group.start("router", ["router", "--listen", config.router_listen])
             pids["router"] = router.pid
             wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
-        settings = resolve_settings(list(config.connect) or [config.router_listen], None, "client")
-        with ZenohBus.open(settings, config.rig) as bus:
+        with open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus:
             if config.no_emulator:
                 wait_for_drives(bus, config.drive_wait_s)
             # A running drive has no sample 0 to start everyone together: the trajectory starts only once
