@@ -49,16 +49,20 @@ def test_sigkill_of_up_leaves_no_service_behind(tmp_path: Path) -> None:
         stop(launcher, pids)
 
 
-def test_sigterm_of_up_takes_the_orderly_shutdown(tmp_path: Path) -> None:
-    launcher, out = start_up(tmp_path, "lifetime-term")
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_of_up_takes_the_orderly_shutdown(tmp_path: Path, signum: int) -> None:
+    rig = f"lifetime-{signal.Signals(signum).name.lower()}"
+    launcher, out = start_up(tmp_path, rig)
     pids: set[int] = set()
     try:
         pids = wait_for_children(launcher, UP_SERVICES, 120.0)
-        launcher.send_signal(signal.SIGTERM)
-        assert launcher.wait(timeout=60) == 130  # the same path as Ctrl-C
-        assert not {p for p in pids if running(p)}
+        launcher.send_signal(
+            signum
+        )  # Ctrl-C reaches only the launcher: its children have sessions of their own
+        assert launcher.wait(timeout=60) == 130
+        assert not {p for p in pids if running(p)}  # each stopped by the launcher, in data-flow order
         summary = json.loads((out / "summary.json").read_text())  # the monitor drained and wrote it
-        assert summary["config"]["rig"] == "lifetime-term"
+        assert summary["config"]["rig"] == rig
     finally:
         stop(launcher, pids)
 
