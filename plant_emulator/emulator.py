@@ -74,6 +74,10 @@ class PlantEmulator:
         self._period_s = config.period_s
         self._sample = 0
         self._last_seq: dict[Axis, int] = {Axis.A: -1, Axis.B: -1}
+        self.cycle_missed: dict[Axis, bool] = {Axis.A: False, Axis.B: False}
+        """Per drive: the last ``step`` latched no on-time command (a *missed* slot)."""
+        self.cycle_late: dict[Axis, int] = {Axis.A: 0, Axis.B: 0}
+        """Per drive: commands of earlier samples the last ``step`` received (they missed their slot)."""
         self._counts: dict[str, int] = {}
         for axis in AXES:
             suffix = axis.value.lower()
@@ -178,6 +182,7 @@ class PlantEmulator:
         suffix = _SUFFIX[axis]
         newest: DriveCommand | None = None
         on_time = False
+        late = 0
         for command in received:
             if command.seq > expected_seq:
                 self._counts[f"rejected_{suffix}"] += 1
@@ -192,11 +197,15 @@ class PlantEmulator:
                 on_time = True
             else:
                 self._counts[f"late_{suffix}"] += 1
+                late += 1
             if newest is None or command.seq > newest.seq:
                 newest = command
         armed = self._last_seq[axis] >= 0 or newest is not None
-        if armed and not on_time:
+        missed = armed and not on_time
+        if missed:
             self._counts[f"missed_{suffix}"] += 1
+        self.cycle_missed[axis] = missed
+        self.cycle_late[axis] = late
         if newest is not None:
             self._last_seq[axis] = newest.seq
         return newest

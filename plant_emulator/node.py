@@ -55,7 +55,16 @@ from enum import StrEnum
 from typing import Any
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
-from protocols.frames import DriveCommand, DriveFeedback, DriveState, HealthStatus, ProtocolError
+from protocols.frames import (
+    U16_MAX,
+    U32_MAX,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    DriveTiming,
+    HealthStatus,
+    ProtocolError,
+)
 from protocols.keys import Axis
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.timing import DurationHistogram
@@ -206,6 +215,10 @@ class _Loop:
         }
         self._put_a = self.publishers[Axis.A].put_frame
         self._put_b = self.publishers[Axis.B].put_frame
+        # Real time: each sample's schedule (lateness, missed and late commands) for the recording.
+        self.timing: dict[Axis, RecordingPublisher] = {
+            axis: node.control_publisher(keys.timing(axis)) for axis in AXES
+        }
         self.axis_of_key = {keys.command(axis): axis for axis in AXES}
         self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
         self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
@@ -300,7 +313,8 @@ class _Loop:
             self.publishers[axis].put_frame(feedback[axis])
         self.node.counters.add("frames_out", len(AXES))
 
-    def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> None:
+    def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> int:
+        """Account the wake-up of sample ``k``; its lateness in ns."""
         lateness = wake_ns - deadline_ns
         self.jitter.add(lateness)
         self._recent_jitter.add(lateness)
@@ -312,6 +326,15 @@ class _Loop:
         if self._first_wake_ns is None:
             self._first_wake_ns = wake_ns
         self._last_wake_ns = wake_ns
+        return lateness
+
+    def record_timing(self, k: int, lateness_ns: int) -> None:
+        """Hold sample ``k``'s schedule for the recording (per drive: missed slot, late commands)."""
+        lateness = min(max(lateness_ns, 0), U32_MAX)
+        emulator = self.emulator
+        missed, late = emulator.cycle_missed, emulator.cycle_late
+        for axis, recorder in self.timing.items():
+            recorder.hold(DriveTiming(k, lateness, missed[axis], min(late[axis], U16_MAX)))
 
     def publish_figures(self) -> None:
         """Move the core's counters and the timing figures into the node's health."""
@@ -385,9 +408,10 @@ class _Loop:
                 sleep(nap_ns / 1e9)
             while spin_ns and clock_ns() < deadline_ns:
                 pass
-            self.note_wake(clock_ns(), deadline_ns, k)
+            lateness_ns = self.note_wake(clock_ns(), deadline_ns, k)
             self.poll_all(timed=False)  # the commands latched at this cycle boundary
             self.step_and_publish(wall_start_ns + k * period_ns)
+            self.record_timing(k, lateness_ns)
             k += 1
 
     def run_lockstep(self) -> None:

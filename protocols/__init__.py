@@ -41,6 +41,7 @@ from protocols.frames import CycleFrame as CycleFrame
 from protocols.frames import DriveCommand as DriveCommand
 from protocols.frames import DriveFeedback as DriveFeedback
 from protocols.frames import DriveState as DriveState
+from protocols.frames import DriveTiming as DriveTiming
 from protocols.frames import ErrorCode as ErrorCode
 from protocols.frames import Frame as Frame
 from protocols.frames import FrameBatch as FrameBatch

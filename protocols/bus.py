@@ -80,6 +80,7 @@ _STREAM_OF_KIND = {
     KeyKind.KNOT: StreamClass.MONITOR,
     KeyKind.CYCLE: StreamClass.MONITOR,
     KeyKind.HEALTH: StreamClass.MONITOR,
+    KeyKind.TIMING: StreamClass.RECORD,
 }
 
 
@@ -93,7 +94,8 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     """The publisher a service declares for rc-hil ``key``, with the key's stream class.
 
     A control key (feedback, command, set-point) gets a :class:`RecordingPublisher` (its frames also go,
-    batched, to the key's record key, which the monitor records); every other key a plain publisher.
+    batched, to the key's record key, which the monitor records); a drive's timing key one whose frames
+    go to the record key only (:meth:`RecordingPublisher.hold`); every other key a plain publisher.
     Call ``flush()`` on a recording publisher before a stream ends.
     """
     stream = stream_class_of(key)
@@ -101,7 +103,24 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
         return RecordingPublisher(
             bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.RECORD)
         )
+    if parse_key(key).kind is KeyKind.TIMING:
+        return RecordingPublisher(_RecordOnly(key), bus.publisher(bus.keys.record(key), StreamClass.RECORD))
     return bus.publisher(key, stream)
+
+
+class _RecordOnly:
+    """The control side of a stream that is published as its record copy only (a drive's timing)."""
+
+    __slots__ = ("key",)
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+
+    def put(self, payload: bytes) -> None:
+        raise ValueError(f"{self.key!r} is published as its record copy only: hold() its frames")
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        return False
 
 
 class BusClosedError(RuntimeError):
@@ -197,6 +216,10 @@ class RecordingPublisher:
         """Encode ``frame`` (:class:`~protocols.frames.ProtocolError` names a bad field), publish it on
         the control key, then hold it for the record batch."""
         self._control.put(frame.encode())
+        self._hold((frame,))
+
+    def hold(self, frame: Frame) -> None:
+        """Hold ``frame`` for the record batch only (a stream nobody reads in the loop: a drive's timing)."""
         self._hold((frame,))
 
     def put(self, payload: bytes) -> None:

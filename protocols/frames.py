@@ -64,6 +64,7 @@ __all__ = [
     "DriveCommand",
     "DriveFeedback",
     "DriveState",
+    "DriveTiming",
     "ErrorCode",
     "Frame",
     "FrameBatch",
@@ -121,6 +122,7 @@ class FrameType(IntEnum):
     HEALTH = 6
     FRAME_BATCH = 7
     RECORD_COLUMNS = 8
+    DRIVE_TIMING = 9
 
 
 class ControlWord(IntFlag):
@@ -683,6 +685,21 @@ class HealthFrame(Frame, tag=int(FrameType.HEALTH)):
     status: _STATUS
     counters: _COUNTER_MAP
     figures: _FIGURE_MAP
+
+
+@_frame(FrameType.DRIVE_TIMING)
+class DriveTiming(Frame, tag=int(FrameType.DRIVE_TIMING)):
+    """One cycle of a drive's schedule, for the recording (``hil/{rig}/record/drive/{axis}/timing``).
+
+    Sample ``seq`` started ``lateness_ns`` after its deadline (the wake-up lateness: a stall shows as a
+    run of large values); ``missed``: no command answering sample ``seq - 1`` was there at the cycle
+    boundary; ``late``: commands that came in this cycle for an earlier sample (they missed their slot).
+    """
+
+    seq: _U32
+    lateness_ns: _U32
+    missed: _BOOL_FIELD
+    late: _U16
 
 
 @_frame(FrameType.FRAME_BATCH)

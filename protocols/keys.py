@@ -49,6 +49,7 @@ class KeyKind(StrEnum):
     KNOT = "knot"
     CYCLE = "cycle"
     HEALTH = "health"
+    TIMING = "timing"
 
 
 # The chunk between rig and axis for each per-axis kind.
@@ -58,6 +59,7 @@ _AXIS_GROUP = {
     KeyKind.SETPOINT: "trajectory",
     KeyKind.KNOT: "trajectory",
     KeyKind.CYCLE: "trajectory",
+    KeyKind.TIMING: "drive",
 }
 
 
@@ -160,6 +162,12 @@ class RigKeys:
         """``hil/{rig}/trajectory/{axis}/cycle``: one frame per trajectory period."""
         return self._axis_key(KeyKind.CYCLE, axis)
 
+    def timing(self, axis: Axis | str) -> str:
+        """``hil/{rig}/drive/{axis}/timing``: the drive's schedule, a :class:`~protocols.frames.DriveTiming`
+        per sample. Nothing in the loop reads it: it is published only as its record copy
+        (:meth:`record`), for the recording."""
+        return self._axis_key(KeyKind.TIMING, axis)
+
     def health(self, service: str) -> str:
         """``hil/{rig}/service/{service}/health``: liveliness token and periodic status frame."""
         validate_name(service, "service")
@@ -226,8 +234,9 @@ class ParsedKey:
         return f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[self.kind]}/{self.axis.value}/{self.kind.value}"
 
 
-#: Kinds published every Ts on the control stream, whose publishers also publish a record copy.
-RECORDED_KINDS = frozenset({KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.SETPOINT})
+#: Kinds with a record copy: the control streams (published every Ts, their publishers also publish the
+#: copy) and the drive's timing (published as its record copy only).
+RECORDED_KINDS = frozenset({KeyKind.FEEDBACK, KeyKind.COMMAND, KeyKind.SETPOINT, KeyKind.TIMING})
 
 
 def parse_key(key: str) -> ParsedKey:

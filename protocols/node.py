@@ -351,7 +351,8 @@ class NodeContext:
     _recorders: list[RecordingPublisher] = field(default_factory=list, repr=False)
 
     def control_publisher(self, key: str) -> RecordingPublisher:
-        """Declare the publisher of control stream ``key`` (feedback, command or set-point).
+        """Declare the publisher of control stream ``key`` (feedback, command or set-point), or of a
+        record-only stream (a drive's timing, :meth:`~protocols.bus.RecordingPublisher.hold`).
 
         Its frames also go, batched, to the key's record key for the monitor
         (:class:`~protocols.bus.RecordingPublisher`); frames held longer than 20 ms are sent by the

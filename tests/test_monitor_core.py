@@ -19,6 +19,7 @@ from protocols import (
     DriveCommand,
     DriveFeedback,
     DriveState,
+    DriveTiming,
     FrameBatch,
     HealthFrame,
     KnotFrame,
@@ -424,6 +425,38 @@ def test_drive_fault_and_instability_become_events() -> None:
     texts = [t for b in events for t in b.values.tolist()]
     assert any("ERROR" in t and "COMMAND_WATCHDOG" in t for t in texts)
     assert any("via error grew 3 cycles" in t for t in texts)
+
+
+def _entities(blocks: list[ColumnBlock]) -> dict[str, tuple[list[int], list[float]]]:
+    out: dict[str, tuple[list[int], list[float]]] = {}
+    for block in blocks:
+        samples, values = out.setdefault(block.entity, ([], []))
+        samples += block.sample.tolist()
+        values += block.values.tolist()
+    return out
+
+
+@pytest.mark.parametrize("as_columns", [True, False])
+def test_the_drive_schedule_is_recorded_every_sample_with_missed_and_late_slots_as_events(
+    as_columns: bool,
+) -> None:
+    core = MonitorCore()
+    rows = [DriveTiming(k, 1_000 * k, k == 3, 2 if k == 4 else 0) for k in range(6)]
+    record_key = KEYS.record(KEYS.timing(Axis.A))
+    if as_columns:
+        blocks = core.step(record_key, RecordColumns.from_frames(rows).encode(), 0)
+    else:  # a record batch of frames (the fallback path), frame by frame
+        blocks = core.step(record_key, FrameBatch(tuple(r.encode() for r in rows)).encode(), 0)
+    series = _entities(blocks + core.close())
+    assert series["axis_A/timing/lateness_us"] == (list(range(6)), [float(k) for k in range(6)])
+    assert series["axis_A/timing/missed"] == ([3, 4], [1.0, 0.0])
+    assert series["axis_A/timing/late"] == ([3, 4], [0.0, 2.0])
+    stream = core.summary({})["streams"][KEYS.timing(Axis.A)]
+    assert stream == {"received": 6, "gaps": 0}
+    # A lost record batch is a gap of the schedule's stream, as of any recorded stream.
+    core.step(record_key, RecordColumns.from_frames([DriveTiming(9, 0, False, 0)]).encode(), 0)
+    gapped = core.summary({})["streams"][KEYS.timing(Axis.A)]
+    assert gapped["received"] == 7 and gapped["gaps"] == 3
 
 
 # --------------------------------------------------------------------------------------------- summary

@@ -21,6 +21,7 @@ from protocols import (
     DriveCommand,
     DriveFeedback,
     DriveState,
+    DriveTiming,
     EncoderScale,
     ErrorCode,
     Frame,
@@ -62,10 +63,14 @@ FRAMES: dict[type[Frame], st.SearchStrategy[Any]] = {
         st.dictionaries(NAME, U64, max_size=8),
         st.dictionaries(NAME, F64, max_size=8),
     ),
+    DriveTiming: st.builds(DriveTiming, U32, U32, st.booleans(), U16),
     FrameBatch: st.builds(FrameBatch, st.lists(st.binary(max_size=64), min_size=1, max_size=40).map(tuple)),
 }
 FRAMES[RecordColumns] = st.one_of(
-    *(st.lists(FRAMES[cls], min_size=1, max_size=20) for cls in (DriveFeedback, DriveCommand, Setpoint))
+    *(
+        st.lists(FRAMES[cls], min_size=1, max_size=20)
+        for cls in (DriveFeedback, DriveCommand, Setpoint, DriveTiming)
+    )
 ).map(RecordColumns.from_frames)
 
 

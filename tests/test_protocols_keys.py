@@ -111,3 +111,20 @@ def test_monitored_keys_cover_low_rate_streams() -> None:
     low_rate = [keys.knot(Axis.A), keys.cycle(Axis.B), keys.health("controller")]
     for key in low_rate:
         assert any(key_expr_matches(expr, key) for expr in keys.monitored()), key
+
+
+def test_the_drive_timing_key_is_recorded_only() -> None:
+    from protocols.bus import InprocBus, StreamClass, publisher_for, stream_class_of
+
+    keys = RigKeys("bench")
+    key = keys.timing(Axis.B)
+    assert key == "hil/bench/drive/B/timing"
+    assert parse_key(key) == ParsedKey(rig="bench", kind=KeyKind.TIMING, axis=Axis.B)
+    record = keys.record(key)
+    assert record == "hil/bench/record/drive/B/timing"
+    assert parse_key(record).record and parse_key(record).source == key
+    assert stream_class_of(key) is StreamClass.RECORD
+    with InprocBus() as bus:
+        publisher = publisher_for(bus, key)
+        with pytest.raises(ValueError, match="record copy only"):
+            publisher.put(b"x")  # type: ignore[union-attr]

@@ -187,7 +187,7 @@ def _floats(values: list[float]) -> bytes:
         # row type and row count
         (
             msgpack.packb([1, 8, 5, 1, [b"\x00" * 4]]),
-            r"RecordColumns\.row_type: expected one of \[1, 2, 3, 4\]",
+            r"RecordColumns\.row_type: expected one of \[1, 2, 3, 4, 9\]",
         ),
         (msgpack.packb([1, 8, 99, 1, [b"\x00" * 4]]), r"RecordColumns\.row_type"),
         (msgpack.packb([1, 8, 1, 0, [b""] * 9]), r"RecordColumns\.rows: expected an integer in \[1, 256\]"),

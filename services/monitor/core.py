@@ -52,6 +52,7 @@ from protocols import (
     DriveCommand,
     DriveFeedback,
     DriveState,
+    DriveTiming,
     EncoderScale,
     ErrorCode,
     Frame,
@@ -772,6 +773,8 @@ class MonitorCore:
     - ``axis_X/knot/{error_m, target_m, measured_m}`` (one row per knot), ``axis_X/knot_error/kNN`` (the
       interpolation error q̃_i = q*_i − q_i of via-point NN over cycles, paper Fig. 5),
       ``axis_X/control_points/pNN`` (control point p^r_NN after each RC update, eq. 8).
+    - ``axis_X/timing/lateness_us`` (the drive's wake-up lateness, every sample), ``axis_X/timing/{missed,
+      late}`` (only samples whose command slot was missed or that brought late commands).
     - ``axis_X/cycle/{via_error_max_m, via_error_rms_m, intersample_error_max_m, rc_active, stable}``.
     - ``timing/{service}/{counter or figure}`` from health frames, ``monitor/{received, gaps, rejected}``.
     - ``events``: text log of drive state changes, health status changes and instability reasons.
@@ -790,6 +793,7 @@ class MonitorCore:
             KeyKind.KNOT: (KnotFrame, self._on_knot),
             KeyKind.CYCLE: (CycleFrame, self._on_cycle),
             KeyKind.HEALTH: (HealthFrame, self._on_health),
+            KeyKind.TIMING: (DriveTiming, self._on_timing),
         }
         self.latest_sample = 0
         self.last_feedback_seq: int | None = None
@@ -803,6 +807,7 @@ class MonitorCore:
             KeyKind.FEEDBACK: self._feedback_rows,
             KeyKind.COMMAND: self._command_rows,
             KeyKind.SETPOINT: self._setpoint_rows,
+            KeyKind.TIMING: self._timing_rows,
         }
         axis = self.config.trace_axis
         self._trace_prefix = None if axis is None else f"axis_{Axis(axis).value}"
@@ -994,6 +999,10 @@ class MonitorCore:
             route.groups["rc_active"] = group(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
             self._joins.setdefault(p, _Join())
             self._tracking[p] = group(f"{p}/tracking", (f"{p}/tracking_error_m",))
+        elif parsed.kind is KeyKind.TIMING:
+            route.groups["main"] = group(f"{p}/timing", (f"{p}/timing/lateness_us",))
+            # Only the samples whose slot was missed or that brought late commands: the events.
+            route.groups["slots"] = group(f"{p}/timing_slots", (f"{p}/timing/missed", f"{p}/timing/late"))
         elif parsed.kind is KeyKind.KNOT:
             route.groups["main"] = group(
                 f"{p}/knot", (f"{p}/knot/error_m", f"{p}/knot/target_m", f"{p}/knot/measured_m"), cycle=True
@@ -1117,6 +1126,14 @@ class MonitorCore:
         if frame.demand_position_counts is not None:
             groups["position"].append((seq, frame.demand_position_counts * self._scale))
 
+    def _on_timing(self, key: str, route: _Route, frame: DriveTiming) -> None:
+        seq = frame.seq
+        if self.accounting.accept(key, seq) is not None:
+            return
+        route.groups["main"].append((seq, frame.lateness_ns / 1e3))
+        if frame.missed or frame.late:
+            route.groups["slots"].append((seq, float(frame.missed), frame.late))
+
     def _on_setpoint(self, key: str, route: _Route, frame: Setpoint) -> None:
         sample = frame.sample
         if self.accounting.accept(key, sample) is not None:
@@ -1185,6 +1202,17 @@ class MonitorCore:
         if present.any():
             counts = columns["demand_position_counts"][present]
             groups["position"].extend(_stack(seq[present], counts * self._scale))
+        return True
+
+    def _timing_rows(self, key: str, route: _Route, columns: dict[str, np.ndarray]) -> bool:
+        seq = columns["seq"].astype(np.int64)
+        if not self.accounting.accept_run(key, seq):
+            return False
+        route.groups["main"].extend(_stack(seq, columns["lateness_ns"] / 1e3))
+        missed, late = columns["missed"], columns["late"]
+        events = (missed != 0) | (late != 0)
+        if events.any():
+            route.groups["slots"].extend(_stack(seq[events], missed[events], late[events]))
         return True
 
     def _setpoint_rows(self, key: str, route: _Route, columns: dict[str, np.ndarray]) -> bool:

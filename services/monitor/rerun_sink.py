@@ -146,6 +146,11 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
         name="Drive state", origin="/", contents=[f"+ /{a}/drive/**", f"+ /{b}/drive/**"]
     )
     timing = rrb.TimeSeriesView(name="Timing counters", origin="/timing")
+    stalls = rrb.TimeSeriesView(
+        name="Drive schedule: lateness, missed / late commands",
+        origin="/",
+        contents=[f"+ /{a}/timing/**", f"+ /{b}/timing/**"],
+    )
     monitor = rrb.TimeSeriesView(name="Monitor", origin="/monitor")
     events = rrb.TextLogView(name="Events", origin="/events")
     return rrb.Blueprint(
@@ -153,7 +158,7 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
             position,
             rrb.Horizontal(tracking, knot_error),
             rrb.Horizontal(control_points, cycle),
-            rrb.Tabs(currents, drive, timing, monitor, events),
+            rrb.Tabs(currents, drive, stalls, timing, monitor, events),
             row_shares=[3, 2, 2, 2],
         ),
         collapse_panels=True,
