@@ -241,6 +241,19 @@ class RecordingPublisher:
             self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
         self._hold([_recordable(p) for p in frames])
 
+    def put_frames(self, frames: Sequence[Frame]) -> None:
+        """:meth:`put_batch` for frames the caller built: each is encoded once for the control key's
+        FrameBatch and held as it is for the record (no decoding)."""
+        if not frames:
+            return
+        if len(frames) == 1:
+            self.put_frame(frames[0])
+            return
+        encoded = [frame.encode() for frame in frames]
+        for start in range(0, len(encoded), MAX_BATCH_FRAMES):
+            self._control.put(FrameBatch(tuple(encoded[start : start + MAX_BATCH_FRAMES])).encode())
+        self._hold(frames)
+
     def _hold(self, items: Sequence[Frame | bytes]) -> None:
         now_s = time.monotonic()
         with self._lock:

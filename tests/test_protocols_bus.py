@@ -254,3 +254,21 @@ def test_recording_publisher_validates_its_parameters(frames_per_batch: int, max
         publisher = bus.publisher(KEYS.feedback(Axis.A), StreamClass.CONTROL)
         with pytest.raises(ValueError, match=r"frames_per_batch|max_age_s"):
             RecordingPublisher(publisher, publisher, frames_per_batch, max_age_s)
+
+
+def test_put_frames_sends_one_batch_on_the_control_key_and_holds_the_frames_for_the_record() -> None:
+    from protocols.frames import Setpoint, decode_frames, decode_record
+
+    with InprocBus() as bus:
+        key = KEYS.setpoint(Axis.A)
+        control = bus.inbox([key])
+        record = bus.inbox([KEYS.record(key)])
+        recorder = _recorder(bus, key, frames_per_batch=3, max_age_s=10.0)
+        frames = [Setpoint(k, 0.01 * k, 0.0, 0, False) for k in range(3)]
+        recorder.put_frames(frames)
+        sent = _drain(control)
+        assert len(sent) == 1 and decode_frames(Setpoint, sent[0]) == frames
+        batches = _drain(record)
+        assert len(batches) == 1 and decode_record(Setpoint, batches[0]) == frames
+        recorder.put_frames([])  # nothing to send
+        assert _drain(control) == []

@@ -201,7 +201,7 @@ class _Loop:
             self.streamer.restore_control_points(state)
             _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
 
-    def answer(self, feedback: DriveFeedback) -> list[bytes]:
+    def answer(self, feedback: DriveFeedback) -> list[Setpoint]:
         """Step the streamer on one feedback; publish its knot/cycle frames, return its set-points."""
         if self.saved is not None:
             self.resume(feedback.seq)
@@ -219,11 +219,11 @@ class _Loop:
             self.node.counters.add("drive_faults")
             self.streamer.report_fault(f"error code 0x{feedback.error_code:04x} at seq {feedback.seq}")
         frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
-        setpoints: list[bytes] = []
+        setpoints: list[Setpoint] = []
         for frame in frames:
             self.node.counters.add("frames_out")
             if isinstance(frame, Setpoint):
-                setpoints.append(frame.encode())
+                setpoints.append(frame)
                 continue
             self.publishers[type(frame)].put(frame.encode())
             if isinstance(frame, KnotFrame):
@@ -268,11 +268,11 @@ class _Loop:
             except ProtocolError:
                 self.node.counters.add("rejected_frames")
                 feedbacks = []
-            setpoints: list[bytes] = []
+            setpoints: list[Setpoint] = []
             for feedback in feedbacks:
                 self.node.counters.add("frames_in")
                 setpoints += self.answer(feedback)
-            setpoint_out.put_batch(setpoints)
+            setpoint_out.put_frames(setpoints)
             self.sync()
 
 
