@@ -729,7 +729,8 @@ class _Column:
     rule: _Rule
     dtype: np.dtype[Any]
     mask: bool
-    choices: np.ndarray | None
+    members: np.ndarray | None  # enums: bool table indexed by value, True for a member
+    in_range: bool  # integers: the dtype holds exactly the wire range, nothing to check
 
 
 def _layout(cls: type[Frame]) -> tuple[_Column, ...] | None:
@@ -739,12 +740,20 @@ def _layout(cls: type[Frame]) -> tuple[_Column, ...] | None:
     for index, (name, rule) in enumerate(cls._rules):
         if rule.dtype is None:
             return None
-        choices = None if rule.choices is None else np.array(sorted(rule.choices))
-        columns.append(_Column(name, index, rule, np.dtype(rule.dtype), False, choices))
+        dtype = np.dtype(rule.dtype)
+        members = None
+        in_range = False
+        if rule.kind == _ENUM:
+            if dtype.itemsize > 2:  # a table by value only for u8 / u16 enums (the drive state)
+                raise TypeError(f"{cls.__name__}.{name}: an enum column wider than 16 bits")
+            members = np.zeros(np.iinfo(dtype).max + 1, dtype=bool)
+            members[sorted(rule.choices or ())] = True
+        elif rule.kind in (_INT, _OPT_INT):
+            in_range = (rule.lo, rule.hi) == (np.iinfo(dtype).min, np.iinfo(dtype).max)
+        columns.append(_Column(name, index, rule, dtype, False, members, in_range))
         if rule.kind == _OPT_INT:
-            columns.append(
-                _Column(f"{name}_present", index, _Rule(_BOOL, dtype="|u1"), np.dtype("|u1"), True, None)
-            )
+            flag = _Rule(_BOOL, dtype="|u1")
+            columns.append(_Column(f"{name}_present", index, flag, np.dtype("|u1"), True, None, False))
     return tuple(columns)
 
 
@@ -767,9 +776,9 @@ def _check_column(column: _Column, blob: object, rows: int) -> np.ndarray:
         bad = ~np.isfinite(values)
         message = "expected a finite float"
     elif rule.kind == _ENUM:
-        bad = ~np.isin(values, column.choices)  # type: ignore[arg-type]
+        bad = ~column.members[values]  # type: ignore[index]
         message = "not a known value"
-    elif (rule.lo, rule.hi) != (np.iinfo(column.dtype).min, np.iinfo(column.dtype).max):
+    elif not column.in_range:
         bad = (values < rule.lo) | (values > rule.hi)
         message = f"expected an integer in [{rule.lo}, {rule.hi}]"
     else:
