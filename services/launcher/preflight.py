@@ -188,8 +188,16 @@ def refusal(rig: str, endpoint: str, services: Sequence[LiveService]) -> str:
     )
 
 
-def check_connect(endpoints: Sequence[str], rig: str) -> None:
-    """``--connect``: refuse when the router already has live services of ``rig``."""
+#: Drive endpoints a ``--no-emulator`` run expects to find running on its rig (they serve its drive keys).
+DRIVE_ENDPOINTS = ("emulator", "bridge", "bridge-a", "bridge-b")
+
+
+def check_connect(endpoints: Sequence[str], rig: str, drive_endpoints_expected: bool = False) -> None:
+    """``--connect``: refuse when the router already has live services of ``rig``.
+
+    With ``drive_endpoints_expected`` (``--no-emulator``) the drive side (:data:`DRIVE_ENDPOINTS`) is the
+    run's own drive, already running by design: only the services the run starts itself clash.
+    """
     try:
         bus = open_probe(endpoints, rig)
     except zenoh.ZError as exc:
@@ -198,6 +206,8 @@ def check_connect(endpoints: Sequence[str], rig: str) -> None:
         ) from None
     with bus:
         running = live_services(bus)
+    if drive_endpoints_expected:
+        running = [s for s in running if s.service not in DRIVE_ENDPOINTS]
     if running:
         raise LaunchError(refusal(rig, endpoints[0], running))
 

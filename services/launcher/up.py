@@ -285,7 +285,7 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
         if warning is not None:
             print(f"rc-hil up: {warning}", file=sys.stderr)
     if config.connect:
-        check_connect(config.connect, config.rig)
+        check_connect(config.connect, config.rig, drive_endpoints_expected=config.no_emulator)
     else:
         listen = prepare_router_endpoint(config.router_listen, config.rig)
         if config.router_listen == AUTO:
