@@ -27,7 +27,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from types import TracebackType
@@ -99,13 +99,26 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     Call ``flush()`` on a recording publisher before a stream ends.
     """
     stream = stream_class_of(key)
+    kind = parse_key(key).kind
+    rows, age_s = RECORD_BATCHING.get(kind, RECORD_BATCHING[None])
     if stream is StreamClass.CONTROL:
         return RecordingPublisher(
-            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.RECORD)
+            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.RECORD), rows, age_s
         )
-    if parse_key(key).kind is KeyKind.TIMING:
-        return RecordingPublisher(_RecordOnly(key), bus.publisher(bus.keys.record(key), StreamClass.RECORD))
+    if kind is KeyKind.TIMING:
+        record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
+        return RecordingPublisher(_RecordOnly(key), record, rows, age_s)
     return bus.publisher(key, stream)
+
+
+#: Rows and age of a record batch, per kind of the recorded stream. The feedback records also feed the
+#: trajectory service (its look-ahead of >= 60 samples must outlast a batch); every other record is read
+#: by the monitor only, where fewer, larger batches cost every process less (a put, a delivery and the
+#: columns' build and check are per batch) and give the recording larger chunks.
+RECORD_BATCHING: Mapping[KeyKind | None, tuple[int, float]] = {
+    KeyKind.FEEDBACK: (20, 0.02),
+    None: (100, 0.1),
+}
 
 
 class _RecordOnly:

@@ -355,8 +355,9 @@ class NodeContext:
         record-only stream (a drive's timing, :meth:`~protocols.bus.RecordingPublisher.hold`).
 
         Its frames also go, batched, to the key's record key for the monitor
-        (:class:`~protocols.bus.RecordingPublisher`); frames held longer than 20 ms are sent by the
-        node's flush thread every ``RECORD_FLUSH_PERIOD_S``, and all held frames when the node ends.
+        (:class:`~protocols.bus.RecordingPublisher`); frames held longer than their age limit
+        (``protocols.bus.RECORD_BATCHING``) are sent by the node's flush thread every
+        ``RECORD_FLUSH_PERIOD_S``, and all held frames when the node ends.
         """
         recorder = publisher_for(self.bus, key)
         if not isinstance(recorder, RecordingPublisher):
