@@ -277,7 +277,7 @@ class _Loop:
         """Take every command already received, of both drives, without waiting (``timed``: stamp each
         with the time it was taken, for the lockstep latency)."""
         for inbox in self.inboxes.values():
-            while (message := inbox.recv(0)) is not None:
+            for message in inbox.drain():
                 self.take(message.payload, message.key, time.monotonic_ns() if timed else None)
 
     def close(self) -> None:

@@ -304,6 +304,10 @@ class Inbox(Protocol):
 
     def recv(self, timeout_s: float | None) -> Message | None: ...
 
+    def drain(self) -> list[Message]:
+        """Every message already received, in order, without waiting (a drive latching its inputs)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -408,6 +412,12 @@ class _Fifo:
                     self._cond.wait(remaining)
             return self._items.popleft() if self._items else None
 
+    def drain(self) -> list[Message]:
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
     def close(self) -> None:
         with self._cond:
             self.closed = True
@@ -467,6 +477,9 @@ class _InprocInbox:
 
     def recv(self, timeout_s: float | None) -> Message | None:
         return self._fifo.get(timeout_s)
+
+    def drain(self) -> list[Message]:
+        return self._fifo.drain()
 
     def close(self) -> None:
         with self._network._lock:

@@ -40,8 +40,10 @@ class DurationHistogram:
         self._coarse_ns = coarse_ns
         self._n_fine = fine_range_ns // fine_ns
         n_coarse = -(-(coarse_range_ns - fine_range_ns) // coarse_ns)
-        self._bins = np.zeros(self._n_fine + n_coarse + 1, dtype=np.int64)
-        self._last = self._bins.size - 1
+        # A list, not an ndarray: one item increment a sample is ~4x cheaper on a Python int than on a
+        # numpy scalar; percentiles (every health period) convert it once.
+        self._bins = [0] * (self._n_fine + n_coarse + 1)
+        self._last = len(self._bins) - 1
         self._count = 0
         self._max_ns = 0
         self._sum_ns = 0
@@ -63,7 +65,7 @@ class DurationHistogram:
 
     def add(self, duration_ns: int) -> None:
         """Add one duration; negative values count as 0."""
-        value = max(int(duration_ns), 0)
+        value = duration_ns if duration_ns > 0 else 0
         if value < self._fine_range_ns:
             index = value // self._fine_ns
         else:
@@ -91,7 +93,7 @@ class DurationHistogram:
                 raise ValueError(f"q: must be in (0, 1], got {q}")
         if self._count == 0:
             return [0.0] * len(qs)
-        cumulative = np.cumsum(self._bins)
+        cumulative = np.cumsum(np.asarray(self._bins, dtype=np.int64))
         ranks = np.ceil(np.asarray(qs) * self._count)
         indices = np.searchsorted(cumulative, ranks)
         return [float(min(self._upper_edge_ns(int(i)), self._max_ns)) for i in indices]

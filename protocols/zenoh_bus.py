@@ -269,6 +269,23 @@ class _ZenohInbox:
             return None  # closed meanwhile in another thread (subscriber undeclared)
         return None
 
+    def drain(self) -> list[Message]:
+        """Every message already queued, in order, without waiting: one call per cycle instead of a
+        ``recv(0)`` per message (the emulator latches both drives' commands this way every sample)."""
+        if self._closed:
+            return []
+        out: list[Message] = []
+        token = self._token
+        try:
+            for subscriber, key in self._polls:
+                while (sample := subscriber.try_recv()) is not None:
+                    payload = sample.payload.to_bytes()
+                    if payload != token:
+                        out.append(Message(str(sample.key_expr) if key is None else key, payload))
+        except zenoh.ZError:
+            pass  # closed meanwhile in another thread (subscriber undeclared): what was taken stands
+        return out
+
     def recv(self, timeout_s: float | None) -> Message | None:
         """Next message, or ``None`` after ``timeout_s`` (``0`` polls) or once the inbox is closed."""
         if self._closed:
