@@ -459,6 +459,31 @@ def test_the_drive_schedule_is_recorded_every_sample_with_missed_and_late_slots_
     assert gapped["received"] == 7 and gapped["gaps"] == 3
 
 
+def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_value_changed() -> None:
+    from services.monitor.core import SLOW_FLUSHES
+
+    batcher = ColumnBatcher(block_rows=1000, flush_interval_ns=100)
+    fast = batcher.group("fast", ("fast",))
+    slow = batcher.group("slow", ("slow",), slow=True)
+    batcher.poll(0)
+    fast.append((1, 1.0))
+    slow.append((1, 2.0))
+    assert [b.entity for b in batcher.poll(100)] == ["fast"], "a slow group waits for its own flush"
+    emitted = [b.entity for t in range(2, SLOW_FLUSHES + 1) for b in batcher.poll(100 * t)]
+    assert emitted == ["slow"]
+    slow.append((2, 3.0))
+    assert [b.entity for b in batcher.drain()] == ["slow"], "drain (the end of a run) takes everything"
+
+    core = MonitorCore()
+    for samples in (10, 10, 20):
+        frame = health("emulator", {"samples": samples, "overruns": 0}, {"jitter_max_us": 5.0})
+        core.step(KEYS.health("emulator"), frame.encode(), 0)
+    series = _entities(core.close())
+    assert series["timing/emulator/samples"][1] == [10.0, 20.0]
+    assert series["timing/emulator/overruns"][1] == [0.0]
+    assert series["timing/emulator/jitter_max_us"][1] == [5.0]
+
+
 # --------------------------------------------------------------------------------------------- summary
 REQUIRED_KEYS = {
     "config",

@@ -423,15 +423,21 @@ class SeriesGroup:
     keep their order either way and a block is cut at ``block_rows`` rows as it is row by row.
     """
 
-    __slots__ = ("_batcher", "_chunk_rows", "chunks", "cycle", "entities", "kind", "limit", "rows")
+    __slots__ = ("_batcher", "_chunk_rows", "chunks", "cycle", "entities", "kind", "limit", "rows", "slow")
 
     def __init__(
-        self, batcher: ColumnBatcher, entities: tuple[str, ...], cycle: bool, kind: BlockKind
+        self,
+        batcher: ColumnBatcher,
+        entities: tuple[str, ...],
+        cycle: bool,
+        kind: BlockKind,
+        slow: bool = False,
     ) -> None:
         self._batcher = batcher
         self.entities = entities
         self.cycle = cycle
         self.kind = kind
+        self.slow = slow
         self.rows: list[tuple[Any, ...]] = []
         self.chunks: list[np.ndarray] = []  # held before ``rows``, in order
         self._chunk_rows = 0
@@ -501,6 +507,10 @@ def _stack(*columns: Any) -> np.ndarray:
     return out
 
 
+#: A slow group is flushed by time every this many flush intervals (2 s at the default 0.5 s).
+SLOW_FLUSHES = 4
+
+
 class ColumnBatcher:
     """Collects rows per series group and hands them out as :class:`ColumnBlock` columns.
 
@@ -511,7 +521,10 @@ class ColumnBatcher:
         ``rr.send_columns`` cheap per row); :meth:`poll` hands them out.
     flush_interval_ns
         :meth:`poll` also emits every non-empty group when this long has passed since its last time
-        flush (default 0.5 s), so no row waits longer than that before it reaches the sink.
+        flush (default 0.5 s), so no row waits longer than that before it reaches the sink; a *slow*
+        group (a few rows a second, e.g. health counters) only every :data:`SLOW_FLUSHES` of those.
+        Rerun's cost is per ``send_columns`` call: ~120 health series flushed at 2 Hz with a row or
+        two each were most of the monitor's Rerun work.
     """
 
     def __init__(self, block_rows: int = 200, flush_interval_ns: int = 500_000_000) -> None:
@@ -528,12 +541,22 @@ class ColumnBatcher:
         self._groups: dict[str, SeriesGroup] = {}
         self._ready: list[ColumnBlock] = []
         self._next_flush_ns: int | None = None
+        self._flushes = 0
         self.rows_out = 0
 
     def group(
-        self, name: str, entities: Sequence[str], *, cycle: bool = False, kind: BlockKind = BlockKind.SCALARS
+        self,
+        name: str,
+        entities: Sequence[str],
+        *,
+        cycle: bool = False,
+        kind: BlockKind = BlockKind.SCALARS,
+        slow: bool = False,
     ) -> SeriesGroup:
-        """Declare (once) a group of entities sharing a time index; returns it (the same one again)."""
+        """Declare (once) a group of entities sharing a time index; returns it (the same one again).
+
+        ``slow``: flushed by time only every :data:`SLOW_FLUSHES` intervals (still at once when full).
+        """
         existing = self._groups.get(name)
         entities = tuple(entities)
         if existing is not None:
@@ -544,7 +567,7 @@ class ColumnBatcher:
             raise ValueError(f"group {name!r}: entities must not be empty")
         if kind is BlockKind.TEXT and len(entities) != 1:
             raise ValueError(f"group {name!r}: a text group has exactly one entity, got {len(entities)}")
-        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind)
+        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind, slow)
         return group
 
     def append(self, name: str, row: tuple[Any, ...]) -> None:
@@ -562,7 +585,12 @@ class ColumnBatcher:
             self._next_flush_ns = t_ns + self.flush_interval_ns
         elif t_ns >= next_flush:
             self._next_flush_ns = t_ns + self.flush_interval_ns
-            return self.drain()
+            self._flushes += 1
+            if self._flushes % SLOW_FLUSHES == 0:
+                return self.drain()
+            for group in self._groups.values():
+                if group.held and not group.slow:
+                    self._emit(group)
         if not self._ready:
             return []
         ready, self._ready = self._ready, []
@@ -673,6 +701,7 @@ class _Route:
         "rows_handler",
         "source",
         "stats",
+        "values",
     )
 
     def __init__(
@@ -680,6 +709,7 @@ class _Route:
     ) -> None:
         self.parsed = parsed
         self.stats = stats
+        self.values: dict[str, float] = {}  # health: the last value written per series
         # The last few accepted frames (bytes, or the frames themselves in process): an identical repeat
         # is a retransmission, not a bad frame. Lockstep re-publishes feedback k until it is answered and
         # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.
@@ -1285,13 +1315,17 @@ class MonitorCore:
         self.accounting.accept(key)
         self.health[frame.service] = frame
         groups = route.groups
+        last = route.values
         for name, value in (*frame.counters.items(), *frame.figures.items()):
+            if last.get(name) == value:
+                continue  # a row only where the value changed: most counters stay put
             group = groups.get(name)
             if group is None:
                 if len(groups) >= _MAX_HEALTH_SERIES or not _ENTITY_PART.fullmatch(name):
                     continue
                 entity = f"{route.prefix}/{name}"
-                group = groups[name] = self.batcher.group(entity, (entity,))
+                group = groups[name] = self.batcher.group(entity, (entity,), slow=True)
+            last[name] = value
             group.append((self.latest_sample, value))
         if previous is None or previous.status != frame.status:
             level = "INFO" if frame.status in _OK_STATUSES else "WARN"
