@@ -334,7 +334,8 @@ class _Loop:
         emulator = self.emulator
         missed, late = emulator.cycle_missed, emulator.cycle_late
         for axis, recorder in self.timing.items():
-            recorder.hold(DriveTiming(k, lateness, missed[axis], min(late[axis], U16_MAX)))
+            # Within the fields' rules by construction (clamped above, bools): the fast column build.
+            recorder.hold(DriveTiming(k, lateness, missed[axis], min(late[axis], U16_MAX)), checked=True)
 
     def publish_figures(self) -> None:
         """Move the core's counters and the timing figures into the node's health."""

@@ -39,10 +39,11 @@ from protocols.frames import (
     FrameBatch,
     ProtocolError,
     RecordColumns,
+    checked_record_payload,
     decode_any,
     record_payloads,
 )
-from protocols.keys import DEFAULT_RIG, KeyKind, RigKeys, parse_key
+from protocols.keys import DEFAULT_RIG, Axis, KeyKind, RigKeys, parse_key
 
 __all__ = [
     "Bus",
@@ -99,15 +100,18 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     Call ``flush()`` on a recording publisher before a stream ends.
     """
     stream = stream_class_of(key)
-    kind = parse_key(key).kind
+    parsed = parse_key(key)
+    kind = parsed.kind
     rows, age_s = RECORD_BATCHING.get(kind, RECORD_BATCHING[None])
+    # One process publishes both drives' feedback and timing: their batch boundaries fall in different
+    # cycles (A at 0, B at half a batch; timing a quarter further on).
+    phase = (rows // 2 if parsed.axis is Axis.B else 0) + (rows // 4 if kind is KeyKind.TIMING else 0)
     if stream is StreamClass.CONTROL:
-        return RecordingPublisher(
-            bus.publisher(key, stream), bus.publisher(bus.keys.record(key), StreamClass.RECORD), rows, age_s
-        )
+        record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
+        return RecordingPublisher(bus.publisher(key, stream), record, rows, age_s, phase)
     if kind is KeyKind.TIMING:
         record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
-        return RecordingPublisher(_RecordOnly(key), record, rows, age_s)
+        return RecordingPublisher(_RecordOnly(key), record, rows, age_s, phase)
     return bus.publisher(key, stream)
 
 
@@ -201,7 +205,12 @@ class RecordingPublisher:
     """
 
     def __init__(
-        self, control: Publisher, record: Publisher, frames_per_batch: int = 20, max_age_s: float = 0.02
+        self,
+        control: Publisher,
+        record: Publisher,
+        frames_per_batch: int = 20,
+        max_age_s: float = 0.02,
+        phase: int = 0,
     ) -> None:
         if isinstance(frames_per_batch, bool) or not 1 <= frames_per_batch <= MAX_BATCH_FRAMES:
             raise ValueError(f"frames_per_batch must be in 1..{MAX_BATCH_FRAMES}, got {frames_per_batch!r}")
@@ -213,6 +222,11 @@ class RecordingPublisher:
         self._max_age_s = max_age_s
         self._pending: list[Frame | bytes] = []
         self._oldest_s = 0.0
+        # The first batch is `phase` rows short, so that a process's record streams reach their batch
+        # boundaries in different cycles instead of all in one (each boundary costs a build and a put).
+        self._limit = frames_per_batch - (phase % frames_per_batch)
+        # Every held item came through put_frame (checked by its encode): the fast column build applies.
+        self._checked = True
         # put (loop thread) and flush_stale (the node's flush thread) both take the pending list.
         self._lock = threading.Lock()
         self.batches = 0
@@ -229,11 +243,15 @@ class RecordingPublisher:
         """Encode ``frame`` (:class:`~protocols.frames.ProtocolError` names a bad field), publish it on
         the control key, then hold it for the record batch."""
         self._control.put(frame.encode())
-        self._hold((frame,))
+        self._hold((frame,), checked=True)
 
-    def hold(self, frame: Frame) -> None:
-        """Hold ``frame`` for the record batch only (a stream nobody reads in the loop: a drive's timing)."""
-        self._hold((frame,))
+    def hold(self, frame: Frame, checked: bool = False) -> None:
+        """Hold ``frame`` for the record batch only (a stream nobody reads in the loop: a drive's timing).
+
+        ``checked``: the caller built it within its fields' rules (as a put_frame's encode would have
+        checked); its batch then takes the fast column build. Otherwise the batch is checked as a whole.
+        """
+        self._hold((frame,), checked=checked)
 
     def put(self, payload: bytes) -> None:
         """Publish ``payload`` on the control key, then hold it (decoded once) for the record batch."""
@@ -265,16 +283,18 @@ class RecordingPublisher:
         encoded = [frame.encode() for frame in frames]
         for start in range(0, len(encoded), MAX_BATCH_FRAMES):
             self._control.put(FrameBatch(tuple(encoded[start : start + MAX_BATCH_FRAMES])).encode())
-        self._hold(frames)
+        self._hold(frames, checked=True)
 
-    def _hold(self, items: Sequence[Frame | bytes]) -> None:
+    def _hold(self, items: Sequence[Frame | bytes], checked: bool = False) -> None:
         now_s = time.monotonic()
         with self._lock:
             pending = self._pending
             if not pending:
                 self._oldest_s = now_s
             pending.extend(items)
-            if len(pending) >= self._frames_per_batch or now_s - self._oldest_s >= self._max_age_s:
+            if not checked:
+                self._checked = False
+            if len(pending) >= self._limit or now_s - self._oldest_s >= self._max_age_s:
                 self._send_locked()
 
     def flush(self) -> None:
@@ -291,7 +311,10 @@ class RecordingPublisher:
 
     def _send_locked(self) -> None:
         items, self._pending = self._pending, []
-        for batch in record_payloads(items):
+        checked, self._checked = self._checked, True
+        self._limit = self._frames_per_batch
+        payload = checked_record_payload(items) if checked else None  # type: ignore[arg-type]
+        for batch in [payload] if payload is not None else record_payloads(items):
             self._record.put(batch)
             self.batches += 1
 

@@ -78,6 +78,7 @@ __all__ = [
     "Setpoint",
     "StatusWord",
     "WarnWord",
+    "checked_record_payload",
     "decode_any",
     "decode_frames",
     "decode_record",
@@ -946,6 +947,7 @@ RecordColumns._fast = staticmethod(_decode_record_columns)  # type: ignore[metho
 _LAYOUTS: dict[type[Frame], tuple[_Column, ...]] = {
     cls: layout for cls in _BY_TAG.values() if (layout := _layout(cls)) is not None
 }
+_FAST_DTYPES: dict[type[Frame], np.dtype[Any]] = {}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -1043,6 +1045,32 @@ def decode_record(cls: type[F], data: bytes) -> list[F]:
     return table.frames()  # type: ignore[return-value]
 
 
+def _fast_layout(cls: type[Frame]) -> np.dtype[Any] | None:
+    """One structured dtype for the rows of ``cls``, or None where a column is a mask (an Optional)."""
+    layout = _LAYOUTS.get(cls)
+    if layout is None or any(c.mask for c in layout):
+        return None
+    return np.dtype([(c.name, c.dtype) for c in layout])
+
+
+def checked_record_payload(frames: Sequence[Frame]) -> bytes | None:
+    """The :class:`RecordColumns` of frames that each passed :meth:`Frame.encode` (a publisher's
+    ``put_frame``): all columns from one structured-array conversion and no second check of them (the
+    reader checks every column on decode). None where the frames' type has no such layout.
+
+    At 2 kHz a publisher builds a batch every few milliseconds on its loop thread, right after a put:
+    the checked path (a conversion per column, then the whole check again) took ~100-300 us there and,
+    run at the emulator's real-time priority, kept the answering services off both cores for it.
+    """
+    cls = type(frames[0])
+    dtype = _FAST_DTYPES.get(cls)
+    if dtype is None or not 1 <= len(frames) <= MAX_BATCH_FRAMES:
+        return None
+    rows = np.array([astuple(frame) for frame in frames], dtype=dtype)
+    blobs = tuple(rows[name].tobytes() for name in dtype.names)  # type: ignore[union-attr]
+    return _wire(RecordColumns(cls._tag, len(frames), blobs))
+
+
 def record_payloads(held: Sequence[Frame | bytes]) -> list[bytes]:
     """The record payloads of what a publisher held, in order: each run of frames of one columnar type as
     :class:`RecordColumns`, each run of anything else (bytes that are not such a frame) as a
@@ -1062,3 +1090,6 @@ def record_payloads(held: Sequence[Frame | bytes]) -> list[bytes]:
             else:
                 out.append(RecordColumns.from_rows(kind, [astuple(frame) for frame in chunk]).encode())  # type: ignore[arg-type]
     return out
+
+
+_FAST_DTYPES.update({cls: dtype for cls in _LAYOUTS if (dtype := _fast_layout(cls)) is not None})

@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from array import array
+
 import numpy as np
 
 
@@ -40,9 +42,10 @@ class DurationHistogram:
         self._coarse_ns = coarse_ns
         self._n_fine = fine_range_ns // fine_ns
         n_coarse = -(-(coarse_range_ns - fine_range_ns) // coarse_ns)
-        # A list, not an ndarray: one item increment a sample is ~4x cheaper on a Python int than on a
-        # numpy scalar; percentiles (every health period) convert it once.
-        self._bins = [0] * (self._n_fine + n_coarse + 1)
+        # An array.array, not an ndarray: an item increment a sample is ~4x cheaper than on a numpy
+        # scalar, and percentiles read it without a copy (np.frombuffer): converting a list of ~20,000
+        # bins held the GIL ~1 ms every health period, a stall of the emulator's loop thread.
+        self._bins = array("q", bytes(8 * (self._n_fine + n_coarse + 1)))
         self._last = len(self._bins) - 1
         self._count = 0
         self._max_ns = 0
@@ -93,7 +96,7 @@ class DurationHistogram:
                 raise ValueError(f"q: must be in (0, 1], got {q}")
         if self._count == 0:
             return [0.0] * len(qs)
-        cumulative = np.cumsum(np.asarray(self._bins, dtype=np.int64))
+        cumulative = np.cumsum(np.frombuffer(self._bins, dtype=np.int64))
         ranks = np.ceil(np.asarray(qs) * self._count)
         indices = np.searchsorted(cumulative, ranks)
         return [float(min(self._upper_edge_ns(int(i)), self._max_ns)) for i in indices]

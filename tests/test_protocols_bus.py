@@ -272,3 +272,27 @@ def test_put_frames_sends_one_batch_on_the_control_key_and_holds_the_frames_for_
         assert len(batches) == 1 and decode_record(Setpoint, batches[0]) == frames
         recorder.put_frames([])  # nothing to send
         assert _drain(control) == []
+
+
+def test_a_phase_shortens_the_first_batch_and_checked_frames_give_the_same_columns() -> None:
+    from protocols.frames import DriveFeedback, RecordColumns
+
+    with InprocBus() as bus:
+        key = KEYS.feedback(Axis.B)
+        record = bus.inbox([KEYS.record(key)])
+        recorder = RecordingPublisher(
+            bus.publisher(key, StreamClass.CONTROL),
+            bus.publisher(KEYS.record(key), StreamClass.RECORD),
+            frames_per_batch=10,
+            max_age_s=10.0,
+            phase=4,
+        )
+        frames = [DriveFeedback(k, 0, 0, 8, 0, 0, k, 0, 0) for k in range(16)]
+        for frame in frames:
+            recorder.put_frame(frame)
+        batches = _drain(record)
+        # 6 rows first (10 - phase 4), then full batches of 10; the fast build gives the checked bytes.
+        assert batches == [
+            RecordColumns.from_frames(frames[:6]).encode(),
+            RecordColumns.from_frames(frames[6:16]).encode(),
+        ]
