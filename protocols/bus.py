@@ -103,9 +103,9 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     parsed = parse_key(key)
     kind = parsed.kind
     rows, age_s = RECORD_BATCHING.get(kind, RECORD_BATCHING[None])
-    # One process publishes both drives' feedback and timing: their batch boundaries fall in different
-    # cycles (A at 0, B at half a batch; timing a quarter further on).
-    phase = (rows // 2 if parsed.axis is Axis.B else 0) + (rows // 4 if kind is KeyKind.TIMING else 0)
+    # Batch boundaries of the streams fall in different cycles (each costs its publisher a build and a
+    # put, and the monitor a delivery): by kind, and drive B half a batch after drive A.
+    phase = _RECORD_PHASE.get(kind, 0) * rows // 100 + (rows // 2 if parsed.axis is Axis.B else 0)
     if stream is StreamClass.CONTROL:
         record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
         return RecordingPublisher(bus.publisher(key, stream), record, rows, age_s, phase)
@@ -123,6 +123,8 @@ RECORD_BATCHING: Mapping[KeyKind | None, tuple[int, float]] = {
     KeyKind.FEEDBACK: (20, 0.02),
     None: (100, 0.1),
 }
+# Percent of a batch by which a kind's first batch is short (see publisher_for).
+_RECORD_PHASE = {KeyKind.FEEDBACK: 0, KeyKind.COMMAND: 10, KeyKind.TIMING: 20, KeyKind.SETPOINT: 35}
 
 
 class _RecordOnly:

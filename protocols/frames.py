@@ -947,7 +947,7 @@ RecordColumns._fast = staticmethod(_decode_record_columns)  # type: ignore[metho
 _LAYOUTS: dict[type[Frame], tuple[_Column, ...]] = {
     cls: layout for cls in _BY_TAG.values() if (layout := _layout(cls)) is not None
 }
-_FAST_DTYPES: dict[type[Frame], np.dtype[Any]] = {}
+_FAST_DTYPES: dict[type[Frame], tuple[np.dtype[Any], Callable[[Frame], tuple[Any, ...]]]] = {}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -1046,11 +1046,34 @@ def decode_record(cls: type[F], data: bytes) -> list[F]:
 
 
 def _fast_layout(cls: type[Frame]) -> np.dtype[Any] | None:
-    """One structured dtype for the rows of ``cls``, or None where a column is a mask (an Optional)."""
+    """One structured dtype for the rows of ``cls`` (an Optional's mask column right after its values)."""
     layout = _LAYOUTS.get(cls)
-    if layout is None or any(c.mask for c in layout):
+    if layout is None:
         return None
     return np.dtype([(c.name, c.dtype) for c in layout])
+
+
+def _row_values(cls: type[Frame]) -> Callable[[Frame], tuple[Any, ...]]:
+    """A frame's values in its column order: an Optional's value (0 where absent), then its mask."""
+    optional = [i for i, (_, rule) in enumerate(cls._rules) if rule.kind == _OPT_INT]
+    if not optional:
+        return astuple
+    only = optional[0] if len(optional) == 1 and optional[0] == len(cls._rules) - 1 else None
+
+    def values(frame: Frame) -> tuple[Any, ...]:
+        row = astuple(frame)
+        if only is not None:  # the common shape: one Optional, last (DriveCommand)
+            last = row[only]
+            return (*row[:only], 0 if last is None else last, last is not None)
+        out: list[Any] = []
+        for i, value in enumerate(row):
+            if i in optional:
+                out += (0 if value is None else value, value is not None)
+            else:
+                out.append(value)
+        return tuple(out)
+
+    return values
 
 
 def checked_record_payload(frames: Sequence[Frame]) -> bytes | None:
@@ -1063,10 +1086,11 @@ def checked_record_payload(frames: Sequence[Frame]) -> bytes | None:
     run at the emulator's real-time priority, kept the answering services off both cores for it.
     """
     cls = type(frames[0])
-    dtype = _FAST_DTYPES.get(cls)
-    if dtype is None or not 1 <= len(frames) <= MAX_BATCH_FRAMES:
+    fast = _FAST_DTYPES.get(cls)
+    if fast is None or not 1 <= len(frames) <= MAX_BATCH_FRAMES:
         return None
-    rows = np.array([astuple(frame) for frame in frames], dtype=dtype)
+    dtype, values = fast
+    rows = np.array([values(frame) for frame in frames], dtype=dtype)
     blobs = tuple(rows[name].tobytes() for name in dtype.names)  # type: ignore[union-attr]
     return _wire(RecordColumns(cls._tag, len(frames), blobs))
 
@@ -1092,4 +1116,6 @@ def record_payloads(held: Sequence[Frame | bytes]) -> list[bytes]:
     return out
 
 
-_FAST_DTYPES.update({cls: dtype for cls in _LAYOUTS if (dtype := _fast_layout(cls)) is not None})
+_FAST_DTYPES.update(
+    {cls: (dtype, _row_values(cls)) for cls in _LAYOUTS if (dtype := _fast_layout(cls)) is not None}
+)
