@@ -209,7 +209,6 @@ class _Loop:
         keys = node.keys
         # One single-key inbox per drive: waiting for one drive's command then blocks inside Zenoh.
         self.inboxes: dict[Axis, Inbox] = {axis: node.bus.inbox([keys.command(axis)]) for axis in AXES}
-        self._newest_seq: dict[Axis, int] = dict.fromkeys(AXES, -1)
         self.publishers: dict[Axis, RecordingPublisher] = {
             axis: node.control_publisher(keys.feedback(axis)) for axis in AXES
         }
@@ -233,7 +232,6 @@ class _Loop:
         self._last_wake_ns = 0
         self._started_ns = time.monotonic_ns()
         self._faulted = False
-        self.worst_lateness_ns = -1
         self.worst_lateness_sample = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
@@ -262,11 +260,9 @@ class _Loop:
             # feedback, or a replayed old command) arriving later would count its age as latency.
             self._sent_seq[slot] = -1
         self.pending[axis].append(command)
-        if command.seq > self._newest_seq[axis]:
-            self._newest_seq[axis] = command.seq
         return axis, command
 
-    def drain(self, axis: Axis, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
+    def wait_for_command(self, axis: Axis, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
         """Wait up to ``timeout_s`` for one command of ``axis`` and take it; ``None`` if none or invalid."""
         message = self.inboxes[axis].recv(timeout_s)
         if message is None:
@@ -296,17 +292,18 @@ class _Loop:
         frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
         self._put_a(frame_a)
         self._put_b(frame_b)
-        sent_ns = time.monotonic_ns()
-        seq = frame_a.seq
-        slot = seq % _LATENCY_RING
-        self._sent_seq[slot] = seq
-        self._sent_ns[slot] = sent_ns
         self.node.counters.add("frames_out", 2)
         faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
         if faulted != self._faulted:
             self._faulted = faulted
             self.node.set_status(HealthStatus.FAULTED if faulted else HealthStatus.RUNNING)
         return feedback
+
+    def note_sent(self, seq: int) -> None:
+        """Lockstep: feedback ``seq`` left now (its command's arrival then gives the latency)."""
+        slot = seq % _LATENCY_RING
+        self._sent_seq[slot] = seq
+        self._sent_ns[slot] = time.monotonic_ns()
 
     def republish(self, feedback: Mapping[Axis, DriveFeedback]) -> None:
         for axis in AXES:
@@ -316,11 +313,10 @@ class _Loop:
     def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> int:
         """Account the wake-up of sample ``k``; its lateness in ns."""
         lateness = wake_ns - deadline_ns
+        if self.worst_lateness_sample < 0 or lateness > self.jitter.max_ns:
+            self.worst_lateness_sample = k  # the sample of the histogram's maximum (jitter_max_us)
         self.jitter.add(lateness)
         self._recent_jitter.add(lateness)
-        if lateness > self.worst_lateness_ns:
-            self.worst_lateness_ns = lateness
-            self.worst_lateness_sample = k
         if lateness > self.config.emulator.period_ns:
             self.node.counters.add("overruns")
         if self._first_wake_ns is None:
@@ -420,6 +416,7 @@ class _Loop:
         k = 0
         while not self._done(k):
             feedback = self.step_and_publish(k * period_ns)
+            self.note_sent(feedback[Axis.A].seq)
             k += 1
             if self._done(k):
                 break
@@ -447,7 +444,7 @@ class _Loop:
                 wait_s = min(wait_s, max(next_republish - now, 0.0))
             # Bounded by the stop check too: a stop request ends the wait within 0.1 s.
             waiting_for = next(axis for axis in AXES if not have[axis])
-            taken = self.drain(waiting_for, min(wait_s, 0.1))
+            taken = self.wait_for_command(waiting_for, min(wait_s, 0.1))
             if taken is not None and taken[1].seq == seq:
                 have[taken[0]] = True
 
