@@ -106,13 +106,11 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
     # Batch boundaries of the streams fall in different cycles (each costs its publisher a build and a
     # put, and the monitor a delivery): by kind, and drive B half a batch after drive A.
     phase = _RECORD_PHASE.get(kind, 0) * rows // 100 + (rows // 2 if parsed.axis is Axis.B else 0)
-    if stream is StreamClass.CONTROL:
-        record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
-        return RecordingPublisher(bus.publisher(key, stream), record, rows, age_s, phase)
-    if kind is KeyKind.TIMING:
-        record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
-        return RecordingPublisher(_RecordOnly(key), record, rows, age_s, phase)
-    return bus.publisher(key, stream)
+    if stream is not StreamClass.CONTROL and kind is not KeyKind.TIMING:
+        return bus.publisher(key, stream)
+    control = bus.publisher(key, stream) if stream is StreamClass.CONTROL else _RecordOnly(key)
+    record = bus.publisher(bus.keys.record(key), StreamClass.RECORD)
+    return RecordingPublisher(control, record, rows, age_s, phase)
 
 
 #: Rows and age of a record batch, per kind of the recorded stream. The feedback records also feed the
@@ -270,8 +268,7 @@ class RecordingPublisher:
             self.put(payloads[0])
             return
         frames = [bytes(p) for p in payloads]
-        for start in range(0, len(frames), MAX_BATCH_FRAMES):
-            self._control.put(FrameBatch(tuple(frames[start : start + MAX_BATCH_FRAMES])).encode())
+        self._put_control_batches(frames)
         self._hold([_recordable(p) for p in frames])
 
     def put_frames(self, frames: Sequence[Frame]) -> None:
@@ -282,10 +279,13 @@ class RecordingPublisher:
         if len(frames) == 1:
             self.put_frame(frames[0])
             return
-        encoded = [frame.encode() for frame in frames]
+        self._put_control_batches([frame.encode() for frame in frames])
+        self._hold(frames, checked=True)
+
+    def _put_control_batches(self, encoded: Sequence[bytes]) -> None:
+        """``encoded`` frames on the control key as FrameBatch frames of at most ``MAX_BATCH_FRAMES``."""
         for start in range(0, len(encoded), MAX_BATCH_FRAMES):
             self._control.put(FrameBatch(tuple(encoded[start : start + MAX_BATCH_FRAMES])).encode())
-        self._hold(frames, checked=True)
 
     def _hold(self, items: Sequence[Frame | bytes], checked: bool = False) -> None:
         now_s = time.monotonic()

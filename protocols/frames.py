@@ -1079,7 +1079,8 @@ def _row_values(cls: type[Frame]) -> Callable[[Frame], tuple[Any, ...]]:
 def checked_record_payload(frames: Sequence[Frame]) -> bytes | None:
     """The :class:`RecordColumns` of frames that each passed :meth:`Frame.encode` (a publisher's
     ``put_frame``): all columns from one structured-array conversion and no second check of them (the
-    reader checks every column on decode). None where the frames' type has no such layout.
+    reader checks every column on decode). None where the frames' type has no such layout, or the frames
+    are not all of one type.
 
     At 2 kHz a publisher builds a batch every few milliseconds on its loop thread, right after a put:
     the checked path (a conversion per column, then the whole check again) took ~100-300 us there and,
@@ -1089,6 +1090,8 @@ def checked_record_payload(frames: Sequence[Frame]) -> bytes | None:
     fast = _FAST_DTYPES.get(cls)
     if fast is None or not 1 <= len(frames) <= MAX_BATCH_FRAMES:
         return None
+    if any(type(frame) is not cls for frame in frames):
+        return None  # frames of several types on one key: record_payloads cuts them into runs
     dtype, values = fast
     rows = np.array([values(frame) for frame in frames], dtype=dtype)
     blobs = tuple(rows[name].tobytes() for name in dtype.names)  # type: ignore[union-attr]

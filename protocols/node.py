@@ -54,7 +54,6 @@ from protocols.realtime import (
     RealtimeRefusedError,
     RtPriority,
     make_realtime,
-    realtime_permitted,
 )
 from protocols.session import (
     ENV_LISTEN,
@@ -646,7 +645,7 @@ def apply_rt_priority(service: str, setting: RtPriority) -> int:
     priority = setting.for_service(service)
     if priority == 0:
         return 0
-    if realtime_permitted(priority) and make_realtime(0, priority):
+    if make_realtime(0, priority):  # refused where not permitted: no separate probe needed
         _log.info("%s: SCHED_FIFO priority %d", service, priority)
         return priority
     if setting.auto:

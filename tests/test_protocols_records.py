@@ -272,3 +272,12 @@ def test_decode_record_refuses_other_row_types_and_takes_frame_batches() -> None
         decode_record(DriveCommand, batch)
     with pytest.raises(ProtocolError, match="expected a RecordColumns or FrameBatch"):
         decode_record(DriveFeedback, FEEDBACK[0].encode())
+
+
+def test_the_fast_build_takes_frames_of_one_type_only() -> None:
+    from protocols.frames import DriveCommand, DriveFeedback, checked_record_payload
+
+    feedback = DriveFeedback(1, 0, 0, 8, 0, 0, 0, 0, 0)
+    command = DriveCommand(1, 0, 0, None)
+    assert checked_record_payload([feedback, command]) is None, "mixed types go to record_payloads' runs"
+    assert checked_record_payload([feedback, feedback]) is not None
