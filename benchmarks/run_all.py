@@ -228,7 +228,7 @@ def lockstep_rows(samples: int, settle_s: float) -> list[dict[str, Any]]:
     ]
 
 
-def lockstep_inproc_row(samples: int) -> dict[str, Any]:
+def lockstep_inproc_row(samples: int, settle_s: float) -> dict[str, Any]:
     # The in-process runner's own entry (services/launcher/inproc.py), as bench_inproc.py measures it.
     from services.launcher.inproc import load_setup, simulate
     from services.launcher.run_config import RunConfig, Transport
@@ -236,6 +236,7 @@ def lockstep_inproc_row(samples: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         config = RunConfig(out_dir=Path(tmp), transport=Transport.INPROC, rc_start_cycle=1)
         setup = load_setup(config)
+    load = settle(settle_s)
     rates = []
     for record in (False, True):
         result = simulate(setup if not record else load_setup(config), samples, record=record)
@@ -244,12 +245,13 @@ def lockstep_inproc_row(samples: int) -> dict[str, Any]:
         "lockstep in-process (--transport inproc)",
         ">= 50,000 samples/s",
         f"{_fmt(rates[0])} samples/s ({_fmt(rates[1])} with the per-sample recording)",
-        rates[0] >= 50_000.0,
-        load_avg_1m=os.getloadavg()[0],
+        _verdict(rates[0] >= 50_000.0, load < QUIET_LOAD),
+        load_avg_1m=load,
     )
 
 
-def numerics_rows(repeats: int) -> list[dict[str, Any]]:
+def numerics_rows(repeats: int, settle_s: float) -> list[dict[str, Any]]:
+    load = settle(settle_s)
     n, n_per, periods, degree = 20, 500, 100, 3
     rng = np.random.default_rng(0)
     via = 0.05 + 0.04 * np.sin(2 * np.pi * np.arange(n) / n) + 0.002 * rng.standard_normal(n)
@@ -269,13 +271,13 @@ def numerics_rows(repeats: int) -> list[dict[str, Any]]:
     command = DriveCommand(123456, int(ControlWord.operate()), -1500)
     decode_us = _best_us(lambda: DriveFeedback.decode(data))
     encode_us = _best_us(command.encode)
-    load = os.getloadavg()[0]
+    quiet = load < QUIET_LOAD
     return [
         _row(
             "generate (p=3, 1e6 samples) vs scipy BSpline",
             ">= 10x faster",
             f"{t_scipy / t_ours:.1f}x ({t_ours * 1e3:.1f} ms vs scipy {t_scipy * 1e3:.1f} ms)",
-            t_scipy / t_ours >= 10.0,
+            _verdict(t_scipy / t_ours >= 10.0, quiet),
             load_avg_1m=load,
         ),
         _row(
@@ -340,8 +342,8 @@ def main() -> int:
     for ts_s in (0.0005, 0.00025):
         rows += realtime_rows(ts_s, duration, args.settle)
     rows += lockstep_rows(20_000 if args.quick else 60_000, args.settle)
-    rows.append(lockstep_inproc_row(20_000 if args.quick else 100_000))
-    rows += numerics_rows(3 if args.quick else 7)
+    rows.append(lockstep_inproc_row(20_000 if args.quick else 100_000, args.settle))
+    rows += numerics_rows(3 if args.quick else 7, args.settle)
     print_table(rows)
     report = {
         "generated": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
