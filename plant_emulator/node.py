@@ -233,6 +233,7 @@ class _Loop:
         self._started_ns = time.monotonic_ns()
         self._faulted = False
         self.worst_lateness_sample = -1
+        self._lockstep = config.mode is RunMode.LOCKSTEP  # the one mode that measures latency here
 
     # -- inputs ---------------------------------------------------------------------------------------
     def take(self, payload: bytes, key: str, now_ns: int | None) -> tuple[Axis, DriveCommand] | None:
@@ -292,6 +293,8 @@ class _Loop:
         frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
         self._put_a(frame_a)
         self._put_b(frame_b)
+        if self._lockstep:
+            self.note_sent(frame_a.seq)
         self.node.counters.add("frames_out", 2)
         faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
         if faulted != self._faulted:
@@ -416,7 +419,6 @@ class _Loop:
         k = 0
         while not self._done(k):
             feedback = self.step_and_publish(k * period_ns)
-            self.note_sent(feedback[Axis.A].seq)
             k += 1
             if self._done(k):
                 break
