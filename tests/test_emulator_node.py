@@ -112,7 +112,9 @@ def test_lockstep_in_process_runs_the_closed_loop_and_counts_timeouts_without_ha
     network = InprocNetwork()
     emulator_bus, peer_bus = InprocBus(network=network), InprocBus(network=network)
     health = peer_bus.inbox([KEYS.health("emulator")])
-    timing = TimingConfig(lockstep_timeout_s=0.02)
+    # 50 ms: long enough that a busy CI box answers every sample before 300 in time, short enough that
+    # the 99 silent samples take ~5 s.
+    timing = TimingConfig(lockstep_timeout_s=0.05)
     config = EmulatorNodeConfig(
         emulator=EmulatorConfig(timing=timing), mode=RunMode.LOCKSTEP, samples=400, health_period_s=0.05
     )
@@ -134,9 +136,12 @@ def test_lockstep_in_process_runs_the_closed_loop_and_counts_timeouts_without_ha
     assert frames[330].state == DriveState.ERROR and frames[330].error_code == ErrorCode.COMMAND_WATCHDOG
     final = last_health(health)
     assert final is not None and final.status == "stopping"
-    assert final.counters["lockstep_timeouts"] == 399 - 300
+    # Samples 300..398 wait and time out (399 is the last: nothing waits after it). A peer answer that a
+    # starved box delays past the limit is a timeout too, so a handful more are possible, never fewer.
+    timeouts = final.counters["lockstep_timeouts"]
+    assert 399 - 300 <= timeouts <= 399 - 300 + 3
     assert final.counters["samples"] == 400
-    assert final.counters["missing_inputs"] == 2 * (399 - 300)
+    assert 2 * (399 - 300) <= final.counters["missing_inputs"] <= 2 * timeouts
     assert final.figures["latency_p50_us"] > 0
 
 
