@@ -17,7 +17,7 @@ key                                           frame                       who ->
                                                                           also its liveliness token
 ``hil/{rig}/record/{group}/{axis}/{kind}``    :class:`RecordColumns`      publisher of that control key ->
                                               (a :class:`FrameBatch`      monitor (and the trajectory:
-                                              for bytes that are not a    feedback A), every ~20 frames
+                                              for bytes that are not a    feedback A), every 50 / 100 frames
                                               frame)
 ``hil/{rig}/service/*/health``                (query / subscription)      alive services
 ============================================  ==========================  ===============================

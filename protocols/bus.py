@@ -25,6 +25,7 @@ Semantics both implementations share
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -58,6 +59,7 @@ __all__ = [
     "Token",
     "key_expr_matches",
     "publisher_for",
+    "record_batch_rows",
     "stream_class_of",
 ]
 
@@ -114,13 +116,25 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
 
 
 #: Rows and age of a record batch, per kind of the recorded stream. The feedback records also feed the
-#: trajectory service (its look-ahead of >= 60 samples must outlast a batch); every other record is read
-#: by the monitor only, where fewer, larger batches cost every process less (a put, a delivery and the
+#: trajectory service, whose set-points run ahead of the measurements by a look-ahead that must outlast
+#: a few batches (``services.rc_trajectory.node``): 25 ms of them at most. Every other record is read by
+#: the monitor only, where fewer, larger batches cost every process less (a put, a delivery and the
 #: columns' build and check are per batch) and give the recording larger chunks.
 RECORD_BATCHING: Mapping[KeyKind | None, tuple[int, float]] = {
-    KeyKind.FEEDBACK: (20, 0.02),
+    KeyKind.FEEDBACK: (50, 0.025),
     None: (100, 0.1),
 }
+
+
+def record_batch_rows(kind: KeyKind, period_s: float) -> int:
+    """Most rows a record batch of ``kind`` holds when its stream flows at one frame per ``period_s``
+    (the row limit, or the age limit's worth of frames when that comes first)."""
+    rows, age_s = RECORD_BATCHING.get(kind, RECORD_BATCHING[None])
+    if not period_s > 0:
+        raise ValueError(f"period_s must be > 0, got {period_s!r}")
+    return max(1, min(rows, math.ceil(age_s / period_s)))
+
+
 # Percent of a batch by which a kind's first batch is short (see publisher_for).
 _RECORD_PHASE = {KeyKind.FEEDBACK: 0, KeyKind.COMMAND: 10, KeyKind.TIMING: 20, KeyKind.SETPOINT: 35}
 

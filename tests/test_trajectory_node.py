@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner, Result
 
-from protocols.bus import InprocBus, InprocNetwork, StreamClass, publisher_for
+from protocols.bus import InprocBus, InprocNetwork, StreamClass, publisher_for, record_batch_rows
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
@@ -31,7 +32,7 @@ from protocols.frames import (
     decode_any,
     decode_frames,
 )
-from protocols.keys import Axis, RigKeys
+from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.node import NodeOptions, StopFlag
 from services.cli import build_app
 from services.rc_trajectory.node import TrajectoryNodeConfig, run
@@ -281,6 +282,29 @@ def test_with_lookahead_the_node_reads_record_batches_and_answers_with_setpoint_
         stop.set("test")
         thread.join(WAIT_S)
     assert not thread.is_alive()
+
+
+@pytest.mark.parametrize(
+    ("ts_s", "lookahead_s", "record_input"),
+    [
+        (0.0005, 0.1, True),  # 200 samples ahead of 50-row batches
+        (0.00025, 0.1, True),
+        (0.001, 0.1, True),  # 25-row batches (25 ms), 100 samples ahead
+        (0.002, 0.1, False),  # 50 samples: under RECORD_INPUT_MIN_LOOKAHEAD, answered per frame
+        (0.0005, 0.05, False),  # 100 samples: only two 50-row batches
+    ],
+)
+def test_record_input_needs_a_lookahead_of_several_feedback_batches(
+    ts_s: float, lookahead_s: float, record_input: bool
+) -> None:
+    streamer = StreamerConfig(via_points_m=default_via_points(), ts_s=ts_s, knot_span_s=0.1)
+    streamer = dataclasses.replace(streamer, lookahead_samples=round(lookahead_s / ts_s))
+    config = TrajectoryNodeConfig(streamer=streamer)
+    batch = record_batch_rows(KeyKind.FEEDBACK, ts_s)
+    assert batch == min(50, math.ceil(0.025 / ts_s))
+    assert config.uses_record_input is record_input
+    if record_input:
+        assert streamer.lookahead_samples >= 3 * batch
 
 
 def test_via_point_files(tmp_path: Path) -> None:

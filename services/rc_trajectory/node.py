@@ -3,9 +3,10 @@
 Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node converts the position to metres,
 calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1+L)`` on the
 set-point key (control stream), knot and cycle frames on theirs (monitor stream). With a lookahead L of
-at least ``RECORD_INPUT_MIN_LOOKAHEAD`` samples the feedback comes batched from drive A's record key and
-the set-points of a batch go out as one :class:`~protocols.frames.FrameBatch`: the service then wakes
-~100 times a second instead of once per sample.  A feedback frame in
+at least ``RECORD_INPUT_MIN_LOOKAHEAD`` samples and ``RECORD_INPUT_MIN_BATCHES`` record batches the
+feedback comes batched from drive A's record key and the set-points of a batch go out as one
+:class:`~protocols.frames.FrameBatch`: at 2 kHz the service then wakes ~40 times a second instead of
+once per sample. A feedback frame in
 the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it pauses the
 RC update, keeping the learned control points) once the drive has operated; the health status turns
 ``unstable`` with the streamer. The drive back in operation (a restarted controller acknowledged the fault)
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from protocols.bus import Bus, Publisher, StreamClass
+from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
@@ -41,7 +42,7 @@ from protocols.frames import (
     Setpoint,
     decode_record,
 )
-from protocols.keys import Axis
+from protocols.keys import Axis, KeyKind
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.frequency_response import load_frequency_response
@@ -57,11 +58,13 @@ __all__ = ["TrajectoryNodeConfig", "default_lookahead_samples", "main", "run"]
 _log = logging.getLogger("rc_hil.trajectory")
 
 SERVICE = "trajectory"
-#: Default lead of the set-points over the measurements (s): covers a record batch (20 frames or 20 ms,
-#: sent by a 20 ms flusher) with room for a late delivery on a busy box.
+#: Default lead of the set-points over the measurements (s): covers a record batch of feedback (at most
+#: 25 ms, ``protocols.bus.RECORD_BATCHING``) with room for a late delivery on a busy box.
 DEFAULT_LOOKAHEAD_S = 0.1
-#: Smallest lookahead (samples) with which the node reads feedback from the record key.
+#: Smallest lookahead (samples) with which the node reads feedback from the record key ...
 RECORD_INPUT_MIN_LOOKAHEAD = 60
+#: ... and at least this many record batches of feedback (a batch waits for its last row, then travels).
+RECORD_INPUT_MIN_BATCHES = 3
 _COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
 
 
@@ -99,7 +102,9 @@ class TrajectoryNodeConfig:
     def uses_record_input(self) -> bool:
         """Whether drive A's feedback is read from its record key (batched) rather than the key itself:
         when the set-points run far enough ahead (``lookahead_samples``) to cover a record batch's delay."""
-        return self.streamer.lookahead_samples >= RECORD_INPUT_MIN_LOOKAHEAD
+        batch = record_batch_rows(KeyKind.FEEDBACK, self.streamer.ts_s)
+        needed = max(RECORD_INPUT_MIN_LOOKAHEAD, RECORD_INPUT_MIN_BATCHES * batch)
+        return self.streamer.lookahead_samples >= needed
 
     def __post_init__(self) -> None:
         EncoderScale(self.metres_per_count)  # ValueError naming metres_per_count
@@ -252,7 +257,7 @@ class _Loop:
         """Answer drive A's feedback: frame by frame from its key, or a record batch at a time (L > 0).
 
         The set-points one message yields go out as one FrameBatch: with the record input that is one
-        put per ~20 samples instead of one per sample.
+        put per record batch (up to 50 samples) instead of one per sample.
         """
         setpoint_out = self.publishers[Setpoint]
         while running():
