@@ -19,6 +19,10 @@ Semantics both implementations share
   the token is undeclared or the bus is closed; ``alive_services()`` lists the services holding one.
 * ``Publisher.wait_matched(timeout_s)`` waits until some inbox matches the key (start-up ordering
   without sleeps); it returns ``False`` on timeout.
+* ``queryable(key)`` serves Zenoh-style queries on concrete ``key``: its :class:`QueryInbox` hands out
+  each :class:`Query` once; ``Query.reply(payload)`` answers and finishes it. ``query(key, payload,
+  timeout_s)`` sends one to every queryable matching ``key`` and returns the replies that came within
+  ``timeout_s`` (an empty list when nobody serves the key: a service that is not running).
 * ``close()`` is idempotent and ends every inbox wait; a closed bus refuses new declarations.
 """
 
@@ -54,6 +58,8 @@ __all__ = [
     "InprocNetwork",
     "Message",
     "Publisher",
+    "Query",
+    "QueryInbox",
     "RecordingPublisher",
     "StreamClass",
     "Token",
@@ -84,6 +90,8 @@ _STREAM_OF_KIND = {
     KeyKind.CYCLE: StreamClass.MONITOR,
     KeyKind.HEALTH: StreamClass.MONITOR,
     KeyKind.TIMING: StreamClass.RECORD,
+    KeyKind.CONTROL: StreamClass.MONITOR,  # a queryable: its replies travel with the query's QoS
+    KeyKind.EVENT: StreamClass.MONITOR,
 }
 
 
@@ -350,6 +358,23 @@ class Inbox(Protocol):
     def close(self) -> None: ...
 
 
+class Query(Protocol):
+    """A received query: its payload, and one reply that finishes it."""
+
+    @property
+    def payload(self) -> bytes: ...
+
+    def reply(self, payload: bytes) -> None: ...
+
+
+class QueryInbox(Protocol):
+    """The queries sent to one queryable key, in arrival order."""
+
+    def recv(self, timeout_s: float | None) -> Query | None: ...
+
+    def close(self) -> None: ...
+
+
 class Token(Protocol):
     """A liveliness token; alive until undeclared or its bus closes."""
 
@@ -369,6 +394,10 @@ class Bus(Protocol):
     def declare_alive(self, service: str) -> Token: ...
 
     def alive_services(self) -> set[str]: ...
+
+    def queryable(self, key: str) -> QueryInbox: ...
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]: ...
 
     def close(self) -> None: ...
 
@@ -470,6 +499,7 @@ class InprocNetwork:
         self._lock = threading.Lock()
         self._subscriptions: list[tuple[list[str], _InprocInbox]] = []
         self._tokens: collections.Counter[str] = collections.Counter()
+        self._queryables: list[tuple[str, _InprocQueryInbox]] = []
 
     def _deliver(self, key: str, payload: bytes) -> None:
         chunks = key.split("/")
@@ -528,6 +558,54 @@ class _InprocInbox:
         self._fifo.close()
 
 
+class _InprocQuery:
+    """One query as a queryable sees it; the querier waits on ``answered``."""
+
+    __slots__ = ("_answer", "_replies", "payload")
+
+    def __init__(self, payload: bytes, replies: list[bytes], answer: threading.Semaphore) -> None:
+        self.payload = payload
+        self._replies = replies
+        self._answer = answer
+
+    def reply(self, payload: bytes) -> None:
+        self._replies.append(bytes(payload))
+        self._answer.release()
+
+
+class _InprocQueryInbox:
+    def __init__(self, network: InprocNetwork, key: str) -> None:
+        self._network = network
+        self._key = key
+        self._queue: collections.deque[_InprocQuery] = collections.deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        with network._lock:
+            network._queryables.append((key, self))
+
+    def _push(self, query: _InprocQuery) -> None:
+        with self._cond:
+            self._queue.append(query)
+            self._cond.notify()
+
+    def recv(self, timeout_s: float | None) -> _InprocQuery | None:
+        with self._cond:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not self._queue and not self._closed:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return self._queue.popleft() if self._queue else None
+
+    def close(self) -> None:
+        with self._network._lock:
+            self._network._queryables = [q for q in self._network._queryables if q[1] is not self]
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
 class _InprocToken:
     def __init__(self, network: InprocNetwork, key: str) -> None:
         self._network = network
@@ -563,6 +641,7 @@ class InprocBus:
         self.closed = False
         self._inboxes: list[_InprocInbox] = []
         self._tokens: list[_InprocToken] = []
+        self._queryables: list[_InprocQueryInbox] = []
         self._lock = threading.Lock()
 
     @property
@@ -610,14 +689,46 @@ class InprocBus:
         pattern = _check_key_expr(self._keys.all_health(), "key")
         return {parse_key(k).service or "" for k in keys if _match(pattern, k.split("/"))}
 
+    def queryable(self, key: str) -> _InprocQueryInbox:
+        """Serve queries on concrete ``key``."""
+        self._check_open("queryable")
+        chunks = _check_key_expr(key, "key")
+        if "*" in chunks or "**" in chunks:
+            raise ValueError(f"key {key!r} must be concrete (no wildcards) to serve queries on")
+        inbox = _InprocQueryInbox(self.network, key)
+        with self._lock:
+            self._queryables.append(inbox)
+        return inbox
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """Send ``payload`` to every queryable matching ``key``; their replies within ``timeout_s``."""
+        self._check_open("query")
+        pattern = _check_key_expr(key, "key")
+        with self.network._lock:
+            targets = [
+                inbox for served, inbox in self.network._queryables if _match(pattern, served.split("/"))
+            ]
+        replies: list[bytes] = []
+        answered = threading.Semaphore(0)
+        for inbox in targets:
+            inbox._push(_InprocQuery(bytes(payload), replies, answered))
+        deadline = time.monotonic() + timeout_s
+        for _ in targets:
+            if not answered.acquire(timeout=max(0.0, deadline - time.monotonic())):
+                break
+        return list(replies)
+
     def close(self) -> None:
-        """Close every inbox and token of this bus; idempotent."""
+        """Close every inbox, queryable and token of this bus; idempotent."""
         with self._lock:
             if self.closed:
                 return
             self.closed = True
             inboxes, self._inboxes = self._inboxes, []
             tokens, self._tokens = self._tokens, []
+            queryables, self._queryables = self._queryables, []
+        for queryable in queryables:
+            queryable.close()
         for inbox in inboxes:
             inbox.close()
         for token in tokens:

@@ -59,6 +59,9 @@ __all__ = [
     "MAX_BATCH_FRAMES",
     "MAX_FRAME_BYTES",
     "SCHEMA_VERSION",
+    "CommandEvent",
+    "ControlReply",
+    "ControlRequest",
     "ControlWord",
     "CycleFrame",
     "DriveCommand",
@@ -99,6 +102,7 @@ sends a batch well before this)."""
 _MAX_STR_LEN = 1024
 _MAX_MAP_LEN = 256
 _MAX_KEY_LEN = 128
+_MAX_DOCUMENT_LEN = 32768  # a JSON document in a control frame (a service's configuration)
 _MAX_COLUMNS = 32
 
 U16_MAX = 0xFFFF
@@ -124,6 +128,9 @@ class FrameType(IntEnum):
     FRAME_BATCH = 7
     RECORD_COLUMNS = 8
     DRIVE_TIMING = 9
+    CONTROL_REQUEST = 10
+    CONTROL_REPLY = 11
+    COMMAND_EVENT = 12
 
 
 class ControlWord(IntFlag):
@@ -285,6 +292,7 @@ _INDEX_OR_NONE = Annotated[int, msgspec.Meta(ge=-1, le=I32_MAX), _Rule(_INT, -1,
 _F64 = Annotated[float, _FINITE, _Rule(_FLOAT, dtype="<f8")]
 _BOOL_FIELD = Annotated[bool, _Rule(_BOOL, dtype="|u1")]
 _TEXT = Annotated[str, msgspec.Meta(max_length=_MAX_STR_LEN), _Rule(_STR, 0, _MAX_STR_LEN)]
+_DOCUMENT = Annotated[str, msgspec.Meta(max_length=_MAX_DOCUMENT_LEN), _Rule(_STR, 0, _MAX_DOCUMENT_LEN)]
 _STATE = Annotated[
     Literal[tuple(sorted(_DRIVE_STATES))],  # type: ignore[valid-type]
     _Rule(_ENUM, 0, U16_MAX, _DRIVE_STATES, dtype="<u2"),
@@ -701,6 +709,52 @@ class DriveTiming(Frame, tag=int(FrameType.DRIVE_TIMING)):
     lateness_ns: _U32
     missed: _BOOL_FIELD
     late: _U16
+
+
+@_frame(FrameType.CONTROL_REQUEST)
+class ControlRequest(Frame, tag=int(FrameType.CONTROL_REQUEST)):
+    """A live command to one service: the payload of a Zenoh query on ``hil/{rig}/service/{name}/control``.
+
+    ``args_json`` is a JSON object of the command's arguments (``"{}"`` for none): the service that owns
+    the command checks them (:mod:`protocols.control`). ``operator`` says who sent it (user, host, pid).
+    """
+
+    command: _TEXT
+    args_json: _DOCUMENT
+    operator: _TEXT
+
+
+@_frame(FrameType.CONTROL_REPLY)
+class ControlReply(Frame, tag=int(FrameType.CONTROL_REPLY)):
+    """A service's answer to a :class:`ControlRequest`.
+
+    ``taken``: whether the command was accepted; ``message`` says what it does or what is wrong.
+    ``effective_cycle`` / ``effective_sample``: the trajectory period or feedback sample at which it takes
+    (or took) effect, -1 where that does not apply. ``data_json``: a JSON object of what was asked for
+    (configuration, counters), ``"{}"`` otherwise.
+    """
+
+    service: _TEXT
+    command: _TEXT
+    taken: _BOOL_FIELD
+    message: _TEXT
+    effective_cycle: _INDEX_OR_NONE
+    effective_sample: _INDEX_OR_NONE
+    data_json: _DOCUMENT
+
+
+@_frame(FrameType.COMMAND_EVENT)
+class CommandEvent(Frame, tag=int(FrameType.COMMAND_EVENT)):
+    """An accepted live command, published by the service that took it (``hil/{rig}/service/{name}/event``)
+    for the recording: what, from whom, and the cycle / sample at which it takes effect (-1: at once)."""
+
+    service: _TEXT
+    command: _TEXT
+    args_json: _DOCUMENT
+    operator: _TEXT
+    effective_cycle: _INDEX_OR_NONE
+    effective_sample: _INDEX_OR_NONE
+    message: _TEXT
 
 
 @_frame(FrameType.FRAME_BATCH)

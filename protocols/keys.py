@@ -50,6 +50,8 @@ class KeyKind(StrEnum):
     CYCLE = "cycle"
     HEALTH = "health"
     TIMING = "timing"
+    CONTROL = "control"
+    EVENT = "event"
 
 
 # The chunk between rig and axis for each per-axis kind.
@@ -173,6 +175,22 @@ class RigKeys:
         validate_name(service, "service")
         return f"{KEY_ROOT}/{self.rig}/service/{service}/health"
 
+    def control(self, service: str) -> str:
+        """``hil/{rig}/service/{service}/control``: the service's queryable for live commands
+        (:class:`~protocols.frames.ControlRequest` in, :class:`~protocols.frames.ControlReply` back)."""
+        validate_name(service, "service")
+        return f"{KEY_ROOT}/{self.rig}/service/{service}/control"
+
+    def event(self, service: str) -> str:
+        """``hil/{rig}/service/{service}/event``: the live commands the service took
+        (:class:`~protocols.frames.CommandEvent`), for the recording."""
+        validate_name(service, "service")
+        return f"{KEY_ROOT}/{self.rig}/service/{service}/event"
+
+    def all_events(self) -> str:
+        """``hil/{rig}/service/*/event``: every service's command events."""
+        return f"{KEY_ROOT}/{self.rig}/service/*/event"
+
     def all_health(self) -> str:
         """``hil/{rig}/service/*/health``: every service's health key (liveliness queries)."""
         return f"{KEY_ROOT}/{self.rig}/service/*/health"
@@ -228,11 +246,14 @@ class ParsedKey:
     @property
     def source(self) -> str:
         """The key the frames were published on: the key itself, or a record key's control key."""
-        if self.kind is KeyKind.HEALTH:
-            return f"{KEY_ROOT}/{self.rig}/service/{self.service}/health"
+        if self.kind in SERVICE_KINDS:
+            return f"{KEY_ROOT}/{self.rig}/service/{self.service}/{self.kind.value}"
         assert self.axis is not None
         return f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[self.kind]}/{self.axis.value}/{self.kind.value}"
 
+
+#: Kinds whose keys belong to one service (``hil/{rig}/service/{name}/{kind}``) rather than an axis.
+SERVICE_KINDS = frozenset({KeyKind.HEALTH, KeyKind.CONTROL, KeyKind.EVENT})
 
 #: Kinds with a record copy: the control streams (published every Ts, their publishers also publish the
 #: copy) and the drive's timing (published as its record copy only).
@@ -275,9 +296,11 @@ def parse_key(key: str) -> ParsedKey:
     except ValueError:
         kinds = ", ".join(k.value for k in KeyKind)
         raise ValueError(f"key {key!r}: last chunk {last!r} is not one of {kinds}") from None
-    if kind is KeyKind.HEALTH:
+    if kind in SERVICE_KINDS:
         if group != "service":
-            raise ValueError(f"key {key!r}: a health key must be '{KEY_ROOT}/<rig>/service/<name>/health'")
+            raise ValueError(
+                f"key {key!r}: a {kind.value} key must be '{KEY_ROOT}/<rig>/service/<name>/{kind.value}'"
+            )
         return ParsedKey(rig=rig, kind=kind, service=validate_name(name, "service"))
     expected = _AXIS_GROUP[kind]
     if group != expected:

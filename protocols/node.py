@@ -46,6 +46,7 @@ import typer
 import zenoh
 
 from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
+from protocols.control import ControlDesk
 from protocols.frames import HealthFrame, HealthStatus, ProtocolError
 from protocols.keys import DEFAULT_RIG, RigKeys, validate_name
 from protocols.lifetime import ServiceRunningError, bound_parent
@@ -348,6 +349,19 @@ class NodeContext:
     _health_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _health_publisher: Any = field(default=None, repr=False)
     _recorders: list[RecordingPublisher] = field(default_factory=list, repr=False)
+    control: ControlDesk = field(init=False, repr=False)
+    """The service's live commands (:mod:`protocols.control`); :func:`run_node` serves them."""
+
+    def __post_init__(self) -> None:
+        self.control = ControlDesk(self.service, self.bus, self.keys, snapshot=self.status_snapshot)
+
+    def status_snapshot(self) -> dict[str, Any]:
+        """Status, counters and figures now (the ``counters`` live command)."""
+        return {
+            "status": self.status.value,
+            "counters": self.counters.snapshot(),
+            "figures": self.figures.snapshot(),
+        }
 
     def control_publisher(self, key: str) -> RecordingPublisher:
         """Declare the publisher of control stream ``key`` (feedback, command or set-point), or of a
@@ -532,6 +546,7 @@ def run_node(
     install_signals: bool = True,
     stop: StopFlag | None = None,
     open_bus: Callable[[NodeOptions], Bus] | None = None,
+    describe: Callable[[], Mapping[str, Any]] | None = None,
 ) -> Iterator[NodeContext]:
     """Run the body of node ``service`` with signals, bus, liveliness and health taken care of.
 
@@ -553,6 +568,8 @@ def run_node(
         Install the SIGINT/SIGTERM handlers (only possible in the main thread; ignored elsewhere).
     stop
         A stop flag to use (so a test or a runner can stop the node); a new one when ``None``.
+    describe
+        The service's effective configuration, for the ``config`` live command (:mod:`protocols.control`).
 
     Yields
     ------
@@ -582,6 +599,7 @@ def run_node(
             counters=Counters() if counters is None else counters,
             figures=Figures(),
         )
+        node.control.describe = describe
         try:
             token = bus.declare_alive(service)
             node._health_publisher = bus.publisher(options.keys.health(service), StreamClass.MONITOR)
@@ -598,6 +616,7 @@ def run_node(
                 else None
             )
             node.set_status(HealthStatus.RUNNING)
+            node.control.start()
             if owned:
                 # A node process: move everything imported and set up so far out of the collector's reach.
                 # A full collection walks every tracked object (~70,000 once numpy, zenoh and rerun are
@@ -620,6 +639,7 @@ def run_node(
             yield node
         finally:
             done.set()
+            node.control.close()
             if thread is not None:
                 thread.join(timeout=2.0)
             if flusher is not None:

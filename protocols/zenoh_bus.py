@@ -113,6 +113,8 @@ _FIFO_CAPACITY = 1 << 14
 _WILDCARD_FIFO_CAPACITY = 1 << 12
 _MULTI_NAP_S = 0.0005  # first nap between polls of a multi-key inbox ...
 _MULTI_NAP_MAX_S = 0.004  # ... doubling while nothing comes (an idle observer wakes 250, not 2000 times/s)
+_QUERY_FIFO_CAPACITY = 64  # queries waiting for a service (operator commands: a few at a time)
+_QUERY_NAP_S = 0.02  # poll period of a queryable: a command waits at most this long to be seen
 
 
 class _ZenohPublisher:
@@ -359,6 +361,61 @@ class _ZenohToken:
                 token.undeclare()
 
 
+class _ZenohQuery:
+    """A received query; :meth:`reply` answers on the queryable's key and finishes it."""
+
+    __slots__ = ("_key", "_query", "payload")
+
+    def __init__(self, key: str, query: zenoh.Query) -> None:
+        self._key = key
+        self._query = query
+        raw = query.payload
+        self.payload = b"" if raw is None else raw.to_bytes()
+
+    def reply(self, payload: bytes) -> None:
+        query, self._query = self._query, None
+        if query is None:
+            raise RuntimeError(f"query on {self._key!r} already answered")
+        try:
+            query.reply(self._key, bytes(payload))
+        except zenoh.ZError:
+            pass  # the querier gave up (timeout) or its session closed: nobody to answer
+        finally:
+            query.drop()  # finalises it: the querier's get() ends without waiting for its timeout
+
+
+class _ZenohQueryInbox:
+    """Queries of one queryable key. Queries are rare (operator commands), so a wait polls the FIFO with
+    short naps: a timed wait needs no wake token, and a close needs nothing to end a blocked thread."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._key = key
+        self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(_QUERY_FIFO_CAPACITY))
+        self._closed = False
+
+    def recv(self, timeout_s: float | None) -> _ZenohQuery | None:
+        deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
+        while not self._closed:
+            try:
+                query = self._queryable.try_recv()
+            except zenoh.ZError:
+                return None  # undeclared meanwhile
+            if query is not None:
+                return _ZenohQuery(self._key, query)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            time.sleep(min(remaining, _QUERY_NAP_S))
+        return None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+
+
 class ZenohBus:
     """:class:`protocols.bus.Bus` over one ``zenoh.Session``.
 
@@ -384,6 +441,7 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._inboxes: list[_ZenohInbox] = []
         self._tokens: list[_ZenohToken] = []
+        self._queryables: list[_ZenohQueryInbox] = []
         self._wake_token = b"rc-hil-wake:" + os.urandom(16)  # never a frame: frames are msgpack arrays
         self._waker = _Waker(session, self._wake_token)
         self.closed = False
@@ -462,6 +520,26 @@ class ZenohBus:
                     names.add(service)
         return names
 
+    def queryable(self, key: str) -> _ZenohQueryInbox:
+        """Serve queries on concrete ``key`` (a Zenoh queryable)."""
+        self._check_open("queryable")
+        if "*" in key:
+            raise ValueError(f"key {key!r} must be concrete (no wildcards) to serve queries on")
+        inbox = _ZenohQueryInbox(self._session, key)
+        with self._lock:
+            self._queryables.append(inbox)
+        return inbox
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """A Zenoh ``get`` on ``key`` with ``payload``: the replies within ``timeout_s`` (none: nobody
+        serves the key, or it did not answer in time). Error replies are left out."""
+        self._check_open("query")
+        replies: list[bytes] = []
+        for reply in self._session.get(key, payload=bytes(payload), timeout=timeout_s):
+            if reply.ok is not None:
+                replies.append(reply.ok.payload.to_bytes())
+        return replies
+
     def router_count(self) -> int:
         """Routers this session has a link to now (0 while the router is down or unreachable).
 
@@ -485,7 +563,10 @@ class ZenohBus:
             self.closed = True
             inboxes, self._inboxes = self._inboxes, []
             tokens, self._tokens = self._tokens, []
+            queryables, self._queryables = self._queryables, []
         try:
+            for queryable in queryables:
+                queryable.close()
             for token in tokens:
                 token.undeclare()
             for inbox in inboxes:

@@ -246,10 +246,43 @@ class RepetitiveUpdater:
         """Set :math:`p^r = p^*` again, keeping the measurement count, history and schedule."""
         self._p_r = list(self._p_star.tolist())
 
+    def set_gain(self, gain: float) -> None:
+        """Use :math:`K_p` = ``gain`` for the updates from now on (finite, > 0)."""
+        self._gain = check_positive_float(gain, "gain")
+
+    def set_via_points(self, via_points: npt.ArrayLike) -> None:
+        """Take new via-points :math:`q^*` (the same n): their :math:`p^*` (eq. 3) becomes the ideal, and
+        the targets of the measurements from now on. The control points :math:`p^r` are not touched (the
+        caller moves them when its generator reaches a period boundary, :meth:`set_control_points`)."""
+        values = as_finite_vector(via_points, "via_points")
+        if values.size != self._n:
+            raise ValueError(f"via_points must have n = {self._n} entries, got {values.size}")
+        self._q_star = values
+        self._q_star_list = tuple(values.tolist())
+        self._p_star = periodic_control_points(values, self._p)
+
+    def ideal_for(self, via_points: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """:math:`p^*` of other via-points of the same n (the exact solution of eq. 3), not taking them."""
+        values = as_finite_vector(via_points, "via_points")
+        if values.size != self._n:
+            raise ValueError(f"via_points must have n = {self._n} entries, got {values.size}")
+        return periodic_control_points(values, self._p)
+
+    def forget_errors(self) -> None:
+        """Zero the FIR window's errors: measurements made with other control points must not drive the
+        next updates (as before the first measurement, eq. 8's errors count as zero)."""
+        self._errors = deque([0.0] * (2 * self._r + 1), maxlen=2 * self._r + 1)
+
+    def hold_updates_before(self, measurement: int) -> None:
+        """Apply no update from a measurement with global index below ``measurement`` (the control
+        points were replaced for the period those updates would change)."""
+        self._hold_before = check_positive_int(measurement, "measurement", minimum=0)
+
     def reset(self) -> None:
         """Back to :math:`p^r = p^*`, no measurements, empty history (the schedule is kept)."""
         self._p_r = list(self._p_star.tolist())
         self._errors: deque[float] = deque([0.0] * (2 * self._r + 1), maxlen=2 * self._r + 1)
+        self._hold_before = 0
         self._g = 0
         self._cycle_errors: list[float] = []
         self._history: list[CycleStats] = []
@@ -306,7 +339,7 @@ class RepetitiveUpdater:
         index = u % self._n if u >= 0 else knot
         before = self._p_r[index]
         after = before
-        if active and u >= 0:
+        if active and u >= 0 and g >= self._hold_before:
             # p~_u = sum_k h(k) e_{u-k}; the deque runs e_{u-r} .. e_{u+r}, h is symmetric.
             correction = 0.0
             for tap, err in zip(self._h_list, self._errors, strict=True):

@@ -26,6 +26,18 @@ Divergence: while RC is active, when the per-cycle max via-point error has grown
 control points (and by default reverts to :math:`p^*`, the trajectory known to be safe), and every later
 CycleFrame says ``stable=False`` with the reason.
 
+Live changes (:meth:`TrajectoryStreamer.schedule`, the operator's commands): RC on / off (off also takes
+the learned correction away: the control points go back to :math:`p^*`, so the error returns to its
+no-RC level; on learns again from there), a new gain :math:`K_p`, a reset of the learned control points to
+:math:`p^*`, new via-points (the same n). Each takes
+effect at the next period boundary ``c``, the first period none of whose set-points are generated yet:
+the generator uses the new control points from control point ``c n`` on (set-point sample
+``origin + c n N``), and the via-point measurements of cycle ``c`` on (from sample ``(c n + m) N``) are
+judged and used by the new rule, so no cycle is half old and half new. After a reset, new via-points or
+RC off, the updates still due from the measurements of cycle ``c - 1`` are dropped and the FIR window
+starts from zero errors (they were made with the old control points); a reset also ends a divergence
+stop.
+
 Drive fault: when the node reports one, the update pauses and the learned control points are kept (a
 fault, e.g. the command watchdog of a crashed controller, says nothing about them); CycleFrames say
 ``stable=False`` while it lasts. Once the node reports the drive operating again, the update resumes at
@@ -54,6 +66,18 @@ from services.rc_trajectory.repetitive import (
 )
 
 STATE_VERSION = 1
+
+
+@dataclass
+class _Change:
+    """A live change waiting for its period boundary, on the generator, ideal and measurement sides."""
+
+    cycle: int
+    command: str
+    value: Any
+    generator_done: bool = False
+    ideal_done: bool = False
+    measurement_done: bool = False
 
 
 @dataclass(frozen=True)
@@ -205,6 +229,11 @@ class TrajectoryStreamer:
         self._last_stats: CycleStats | None = None
         self._last_setpoints: tuple[Setpoint, ...] = ()
         self._counters = {"duplicate_feedback": 0, "lost_feedback": 0, "missed_via_points": 0}
+        # The RC schedule the operator wants (rc_start_cycle, then live commands); a fault pause or a
+        # divergence stop overrides it in the updater, a recovery or reset restores it.
+        self._rc_start: int | None = config.rc_start_cycle
+        self._rc_stop: int | None = None
+        self._changes: list[_Change] = []
 
     # --- read-only views ----------------------------------------------------------------------------------
 
@@ -253,6 +282,137 @@ class TrajectoryStreamer:
         """Via-point statistics of every finished cycle."""
         return self._updater.cycle_history
 
+    @property
+    def gain(self) -> float:
+        """:math:`K_p` in use now."""
+        return self._updater.gain
+
+    @property
+    def via_points(self) -> npt.NDArray[np.float64]:
+        """:math:`q^*` in use now (the measurements' targets), shape (n,)."""
+        return self._updater.via_points
+
+    @property
+    def rc_schedule(self) -> tuple[int | None, int | None]:
+        """(first cycle with RC on, first cycle with it off again) as the operator set them."""
+        return self._rc_start, self._rc_stop
+
+    @property
+    def pending_changes(self) -> list[tuple[int, str]]:
+        """Scheduled live changes not fully applied yet: (cycle, command)."""
+        return [(change.cycle, change.command) for change in self._changes]
+
+    # --- live changes -----------------------------------------------------------------------------------
+
+    def next_boundary_cycle(self) -> int:
+        """The first period none of whose set-points are generated yet (0 before the first feedback)."""
+        if self._origin is None or self._generator_step == 0:
+            return 0
+        last_pushed = (self._generator_step - 1) // self._n_per  # pushes happen at steps 0, N, 2N, ...
+        return last_pushed // self._n + 1
+
+    def boundary_sample(self, cycle: int) -> int:
+        """Feedback seq of the set-point sample at which period ``cycle`` starts (origin + c n N)."""
+        return (self._origin or 0) + cycle * self._n * self._n_per
+
+    def schedule(self, command: str, value: Any = None) -> int:
+        """Schedule a live change for the next period boundary; returns its cycle.
+
+        ``command``: ``"rc"`` (``value`` True / False), ``"gain"`` (:math:`K_p` > 0), ``"reset"`` (learned
+        control points back to :math:`p^*`), ``"via_points"`` (n new via-points). Raises ``ValueError``
+        naming what is wrong; nothing changes then.
+        """
+        if command == "rc":
+            if not isinstance(value, bool):
+                raise ValueError(f"rc: expected True or False, got {value!r}")
+            if value and self._unstable_reason:
+                raise ValueError(f"RC stopped ({self._unstable_reason}); send reset first")
+        elif command == "gain":
+            value = check_positive_float(value, "gain")
+        elif command == "via_points":
+            via = as_finite_vector(value, "via_points_m", min_length=2)
+            if via.size != self._n:
+                raise ValueError(f"via_points_m: expected n = {self._n} via-points, got {via.size}")
+            value = (tuple(via.tolist()), self._updater.ideal_for(via).tolist())
+        elif command == "reset":
+            value = None
+        else:
+            raise ValueError(f"unknown change {command!r} (rc, gain, reset, via_points)")
+        cycle = self.next_boundary_cycle()
+        self._changes.append(_Change(cycle, command, value))
+        if self._origin is None:  # before the first sample: everything takes effect at once
+            self._apply_generator_side(0)
+            self._apply_ideal_side(0)
+            self._apply_measurement_side(0)
+        return cycle
+
+    def _apply_generator_side(self, index: int) -> None:
+        """Control point ``index`` is about to be pushed: changes of its period replace the control points."""
+        for change in self._changes:
+            if change.generator_done or index < change.cycle * self._n:
+                continue
+            change.generator_done = True
+            if change.command == "reset" or (change.command == "rc" and not change.value):
+                self._updater.revert_to_ideal()
+            elif change.command == "via_points":
+                self._updater.set_control_points(change.value[1])
+            else:
+                continue
+            self._updater.hold_updates_before(change.cycle * self._n)
+        self._forget_done()
+
+    def _apply_ideal_side(self, index: int) -> None:
+        for change in self._changes:
+            if change.ideal_done or index < change.cycle * self._n:
+                continue
+            change.ideal_done = True
+            if change.command == "via_points":
+                self._p_star = list(change.value[1])
+        self._forget_done()
+
+    def _apply_measurement_side(self, measurement: int) -> None:
+        """Via-point ``measurement`` is about to be fed: changes of its cycle take the measurement side."""
+        for change in self._changes:
+            if change.measurement_done or measurement < change.cycle * self._n:
+                continue
+            change.measurement_done = True
+            cycle = change.cycle
+            if change.command == "rc":
+                if change.value:
+                    self._rc_start, self._rc_stop = cycle, None
+                else:
+                    self._rc_stop = cycle if self._rc_start is not None else None
+                    self._updater.forget_errors()
+                self._restore_schedule()
+            elif change.command == "gain":
+                self._updater.set_gain(change.value)
+            elif change.command == "via_points":
+                self._updater.set_via_points(change.value[0])
+                self._updater.forget_errors()
+                self._config = dataclasses.replace(self._config, via_points_m=change.value[0])
+            elif change.command == "reset":
+                self._updater.forget_errors()
+                self._unstable_reason = ""
+                self._growth = 0
+                self._last_active_max = None
+                self._restore_schedule()
+        self._forget_done()
+
+    def _restore_schedule(self) -> None:
+        """Give the updater the operator's schedule, unless a fault pause or a divergence stop holds."""
+        if self.unstable_reason:
+            return
+        start, stop = self._rc_start, self._rc_stop
+        if start is not None and stop is not None and stop < start:
+            stop = start
+        self._updater.set_schedule(start, stop)
+
+    def _forget_done(self) -> None:
+        if any(c.generator_done and c.ideal_done and c.measurement_done for c in self._changes):
+            self._changes = [
+                c for c in self._changes if not (c.generator_done and c.ideal_done and c.measurement_done)
+            ]
+
     # --- the step ---------------------------------------------------------------------------------------
 
     def report_fault(self, reason: str) -> None:
@@ -273,13 +433,14 @@ class TrajectoryStreamer:
         self._paused_reason = ""
         if self._unstable_reason:
             return  # diverged meanwhile: that stop is final
-        start = self._config.rc_start_cycle
+        start, stop = self._rc_start, self._rc_stop
         if start is None:
             self._updater.set_schedule(None)
             return
         cycle, knot = divmod(self._updater.measurements, self._n)
         resume = cycle + 1 if self._n - knot >= 2 * self._config.r + 1 else cycle + 2
-        self._updater.set_schedule(max(start, resume))
+        first = max(start, resume)
+        self._updater.set_schedule(first, None if stop is None else max(stop, first))
 
     def step(self, feedback_position_m: float, seq: int) -> list[Frame]:
         """Handle drive feedback ``seq`` with its measured position; return the frames to publish."""
@@ -346,6 +507,8 @@ class TrajectoryStreamer:
         if offset >= 0 and (offset + 1) % (n * n_per) == 0:
             frames.append(self._cycle_frame((offset + 1) // (n * n_per) - 1))
         if self._ideal.needs_control_point:
+            if self._changes:
+                self._apply_ideal_side(j // n_per)
             self._ideal.push(self._p_star[(j // n_per) % n])
         self._ideal_sample = self._ideal.step()
         self._next_seq = seq + 1
@@ -354,6 +517,8 @@ class TrajectoryStreamer:
         while self._generator_step <= j + self._lookahead:
             step = self._generator_step
             if self._filter.needs_control_point:
+                if self._changes:
+                    self._apply_generator_side(step // n_per)
                 self._filter.push(self._updater.control_point(step // n_per))
             self._filter_sample = self._filter.step()
             self._generator_step = step + 1
@@ -365,6 +530,8 @@ class TrajectoryStreamer:
             self._counters["missed_via_points"] += 1
             # A lost measurement must not drive a correction: feed the target (zero error).
             measured = self._config.via_points_m[self._updater.measurements % self._n]
+        if self._changes:
+            self._apply_measurement_side(self._updater.measurements)
         update = self._updater.feed(measured)
         if update.cycle_stats is not None:
             self._last_stats = update.cycle_stats
