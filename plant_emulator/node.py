@@ -587,7 +587,13 @@ def main(
     """
     counters = Counters(*EXTRA_COUNTERS)
     with run_node(
-        SERVICE, config.node, bus=bus, counters=counters, health_period_s=config.health_period_s, stop=stop
+        SERVICE,
+        config.node,
+        bus=bus,
+        counters=counters,
+        health_period_s=config.health_period_s,
+        stop=stop,
+        describe=config.to_dict,
     ) as node:
         summary = run(config, node)
     if print_summary:

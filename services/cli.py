@@ -28,6 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, bool]] = {
     "monitor": ("services.monitor.cli", "monitor", False),
     "experiment": ("services.experiments.cli", "experiment", False),
     "bandwidth": ("services.experiments.cli", "bandwidth", False),
+    "ctl": ("services.operator_cli", "ctl", False),
+    "status": ("services.operator_cli", "status", False),
     "bridge": ("services.bridge.cli", "app", True),
     "security": ("services.security_cli", "app", True),
 }

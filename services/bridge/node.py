@@ -183,6 +183,7 @@ def run(
             health_period_s=health_period_s,
             install_signals=install_signals,
             stop=stop,
+            describe=config.to_dict,
         ) as node:
             inbox = node.bus.inbox([node.keys.command(config.axis)])
             feedback_out = node.control_publisher(node.keys.feedback(config.axis))

@@ -41,6 +41,7 @@ from protocols.node import (
 )
 from protocols.timing import AnswerLatency
 from services.controller.core import ControllerConfig, ControllerError, PositionController
+from services.controller.operator import drive_commands
 from services.controller.position_stream import ControlLaw, make_controller
 from services.controller.shutdown import serve_then_quick_stop
 
@@ -139,6 +140,9 @@ class _Loop:
         self._next_figures = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
+        self.control = node.control
+        for spec in drive_commands(self.core, node, "A", lambda: self.last_seq + 1):
+            self.control.register(spec)
 
     def take(self, key: str, payload: bytes) -> None:
         """Decode one message: set-points go to the core, feedback to ``pending``."""
@@ -228,7 +232,10 @@ class _Loop:
         Feedback and set-points come from two single-key inboxes, so the wait for feedback blocks inside
         Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken before each answer.
         """
+        control = self.control
         while running():
+            if control.pending:  # between two samples: a command never lands mid-step
+                control.apply_pending()
             while self.pending:
                 self.answer(self.pending.popleft())
             message = self.inbox.recv(0.05)
@@ -257,6 +264,7 @@ def run(
         health_period_s=health_period_s,
         install_signals=install_signals,
         stop=stop,
+        describe=config.to_dict,
     ) as node:
         keys = node.keys
         inbox = node.bus.inbox([keys.feedback(Axis.A)])

@@ -28,6 +28,7 @@ from protocols.node import (
 )
 from protocols.timing import AnswerLatency
 from services.controller.core import ControllerError
+from services.controller.operator import drive_commands
 from services.controller.shutdown import serve_then_quick_stop
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
 
@@ -95,11 +96,17 @@ class _Loop:
         self._next_sync = 0.0
         self.latency = AnswerLatency()
         self._next_figures = 0.0
+        self.control = node.control
+        for spec in drive_commands(self.core, node, "B", lambda: self.last_seq + 1):
+            self.control.register(spec)
 
     def serve(self, running: Callable[[], bool]) -> None:
         """Answer drive B's feedback frames while ``running()``."""
+        control = self.control
         while running():
             message = self.inbox.recv(0.05)
+            if control.pending:  # between two samples: a command never lands mid-step
+                control.apply_pending()
             if message is None:
                 self.sync()  # idle: keep the health counters current
                 continue
@@ -164,6 +171,7 @@ def run(
         health_period_s=health_period_s,
         install_signals=install_signals,
         stop=stop,
+        describe=config.to_dict,
     ) as node:
         inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
         out = node.control_publisher(node.keys.command(Axis.B))

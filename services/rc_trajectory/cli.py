@@ -107,6 +107,7 @@ def trajectory(
             metres_per_count=metres_per_count,
             frequency_response_file=frequency_response,
             state_file=state_file,
+            stroke_m=stroke,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

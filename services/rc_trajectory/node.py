@@ -20,6 +20,7 @@ points are taken.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
+from protocols.control import Arg, ArgKind, CommandRefusedError, CommandSpec, Outcome
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
@@ -87,6 +89,8 @@ class TrajectoryNodeConfig:
         JSON file for save/restore of the learned control points (``None``: no persistence).
     resume_max_gap_periods
         Largest gap in feedback numbering (periods) bridged by a full resume.
+    stroke_m
+        Drive A's stroke (low, high) in metres: via-points sent live must lie inside it (``None``: no check).
     """
 
     node: NodeOptions = field(default_factory=NodeOptions)
@@ -97,6 +101,7 @@ class TrajectoryNodeConfig:
     frequency_response_file: Path | None = None
     state_file: Path | None = None
     resume_max_gap_periods: int = 10
+    stroke_m: tuple[float, float] | None = None
 
     @property
     def uses_record_input(self) -> bool:
@@ -126,6 +131,7 @@ class TrajectoryNodeConfig:
             else str(self.frequency_response_file),
             "state_file": None if self.state_file is None else str(self.state_file),
             "resume_max_gap_periods": self.resume_max_gap_periods,
+            "stroke_m": None if self.stroke_m is None else list(self.stroke_m),
             "feedback_input": "record" if self.uses_record_input else "direct",
             "streamer": streamer,
             "eq9_prediction": self._prediction(),
@@ -177,6 +183,9 @@ class _Loop:
         self.record_input = config.uses_record_input
         self.faulted = False
         self.operating = False
+        self.control = node.control
+        for spec in self._commands():
+            self.control.register(spec)
         report = self.streamer.stability
         if report is not None:
             self.node.figures.set("eq9_margin", report.margin)
@@ -188,23 +197,82 @@ class _Loop:
                 "stable" if report.stable else "NOT guaranteed stable",
             )
 
+    # -- live commands (protocols.control): checked there, applied here on the loop thread ----------------
+    def _commands(self) -> list[CommandSpec]:
+        boundary = "at the next period boundary"
+        return [
+            CommandSpec(
+                "rc",
+                f"repetitive control on or off {boundary} (off: control points back to p*)",
+                self._rc,
+                (Arg("on", ArgKind.BOOL, help="on / off"),),
+            ),
+            CommandSpec(
+                "gain", f"the RC gain Kp (eq. 8) {boundary}", self._gain, (Arg("kp", ArgKind.POSITIVE),)
+            ),
+            CommandSpec("reset", f"the learned control points back to p* {boundary}", self._reset),
+            CommandSpec(
+                "via-points",
+                f"new via-points (the same n), {boundary}",
+                self._via_points,
+                (Arg("via_points_m", ArgKind.FLOATS, help="n via-points in metres"),),
+            ),
+        ]
+
+    def _scheduled(self, command: str, value: Any, what: str) -> Outcome:
+        try:
+            cycle = self.streamer.schedule(command, value)
+        except ValueError as exc:
+            raise CommandRefusedError(str(exc)) from None
+        sample = self.streamer.boundary_sample(cycle)
+        return Outcome(True, f"{what} from cycle {cycle} (set-point sample {sample})", cycle, sample)
+
+    def _rc(self, args: dict[str, Any]) -> Outcome:
+        return self._scheduled("rc", args["on"], "RC on" if args["on"] else "RC off")
+
+    def _gain(self, args: dict[str, Any]) -> Outcome:
+        kp = args["kp"]
+        outcome = self._scheduled("gain", kp, f"Kp = {kp:g}")
+        if self.config.frequency_response_file is None:
+            return outcome
+        omega, response = load_frequency_response(self.config.frequency_response_file)
+        report = stability_from_response(omega, response, self.config.streamer.knot_span_s, kp)
+        verdict = "stable" if report.stable else "NOT guaranteed stable"
+        message = f"{outcome.message}; eq. (9): |Kp G_wc - 1| = {report.margin:.3g} -> {verdict}"
+        return dataclasses.replace(outcome, message=message)
+
+    def _reset(self, args: dict[str, Any]) -> Outcome:
+        return self._scheduled("reset", None, "control points back to p*")
+
+    def _via_points(self, args: dict[str, Any]) -> Outcome:
+        via = tuple(args["via_points_m"])
+        if self.config.stroke_m is not None:
+            try:
+                stroke_check(via, self.config.stroke_m)
+            except ValueError as exc:
+                raise CommandRefusedError(f"via_points_m: {exc}") from None
+        return self._scheduled("via_points", via, f"{len(via)} new via-points")
+
     def resume(self, seq: int) -> None:
         """At the first feedback: resume the saved state, or take only its control points."""
         state, self.saved = self.saved, None
         if state is None:
             return
         gap = seq - int(state["next_seq"])
-        if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
-            try:
-                self.streamer.load_state_dict(state)
-            except ValueError as exc:  # e.g. saved with another lookahead: the control points still hold
-                _log.warning("cannot resume the saved timing (%s): taking its control points only", exc)
+        try:
+            if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
+                try:
+                    self.streamer.load_state_dict(state)
+                except ValueError as exc:  # e.g. saved with another lookahead: the control points still hold
+                    _log.warning("cannot resume the saved timing (%s): taking its control points only", exc)
+                    self.streamer.restore_control_points(state)
+                    return
+                _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
+            else:
                 self.streamer.restore_control_points(state)
-                return
-            _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
-        else:
-            self.streamer.restore_control_points(state)
-            _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
+                _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
+        except ValueError as exc:  # saved for other via-points (e.g. changed live): nothing of it applies
+            _log.warning("saved state not used (%s): starting from p*", exc)
 
     def answer(self, feedback: DriveFeedback) -> list[Setpoint]:
         """Step the streamer on one feedback; publish its knot/cycle frames, return its set-points."""
@@ -260,8 +328,11 @@ class _Loop:
         put per record batch (up to 50 samples) instead of one per sample.
         """
         setpoint_out = self.publishers[Setpoint]
+        control = self.control
         while running():
             message = inbox.recv(0.05)
+            if control.pending:  # between two steps: a live change never lands mid-step
+                control.apply_pending()
             if message is None:
                 self.sync()
                 continue
@@ -298,6 +369,7 @@ def run(
         health_period_s=health_period_s,
         install_signals=install_signals,
         stop=stop,
+        describe=config.to_dict,
     ) as node:
         keys = node.keys
         feedback_key = keys.feedback(Axis.A)
