@@ -47,7 +47,9 @@ __all__ = [
     "CommandSpec",
     "ControlDesk",
     "Outcome",
+    "check_args",
     "default_operator",
+    "event_record",
     "send_command",
 ]
 
@@ -382,6 +384,19 @@ class ControlDesk:
             for spec in self._specs.values()
         }
         return Outcome(True, f"{len(data)} commands", data=data)
+
+
+def event_record(event: CommandEvent) -> dict[str, Any]:
+    """A taken command as ``summary.json["commands"]`` lists it: what, from whom, when it takes effect."""
+    return {
+        "service": event.service,
+        "command": event.command,
+        "args": json.loads(event.args_json),
+        "operator": event.operator,
+        "effective_cycle": None if event.effective_cycle < 0 else event.effective_cycle,
+        "effective_sample": None if event.effective_sample < 0 else event.effective_sample,
+        "message": event.message,
+    }
 
 
 def send_command(

@@ -31,7 +31,7 @@ _DRIVE_LISTEN_S = 0.3
 
 def parse_args(words: list[str]) -> dict[str, Any]:
     """``NAME=VALUE`` words as command arguments; a value is JSON where it parses (numbers, lists,
-    true/false), else text. A single bare word is the value of the command's only argument (``value``)."""
+    true/false), else text. A single bare word is the value of the command's one required argument."""
     args: dict[str, Any] = {}
     for word in words:
         name, sep, text = word.partition("=")
@@ -63,13 +63,13 @@ def _open_client(rig: str, connect: list[str] | None) -> Bus:
 
 
 def _only_argument(bus: Bus, keys: RigKeys, service: str, command: str, timeout_s: float) -> str | None:
-    """The name of ``command``'s single argument (from the service's ``help``), for a bare value."""
+    """The name of ``command``'s single required argument (from the service's ``help``), for a bare value."""
     reply = send_command(bus, keys, service, "help", timeout_s=timeout_s)
     spec = json.loads(reply.data_json).get(command)
     if spec is None:
         return None
-    names = list(spec.get("args", {}))
-    return names[0] if len(names) == 1 else None
+    required = [name for name, arg in spec.get("args", {}).items() if arg.get("required")]
+    return required[0] if len(required) == 1 else None
 
 
 def ctl(

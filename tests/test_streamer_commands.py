@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 from scipy.interpolate import BSpline
+from test_streamer import VIA, config, delay_gain, of_type
 
 from protocols.frames import CycleFrame, Frame, KnotFrame, Setpoint
 from services.rc_trajectory.streamer import TrajectoryStreamer
-from tests.test_streamer import VIA, config, delay_gain, of_type
 
 N = 20  # samples per knot (config(): 0.01 s / 0.5 ms)
 n = len(VIA)
@@ -101,26 +101,41 @@ def test_rc_on_and_off_take_effect_at_the_next_period_boundary(lookahead: int) -
     assert loop.cycle_error(off_at + 2) == pytest.approx(no_rc_error, rel=1e-6)
 
 
-def test_a_period_is_never_half_old_half_new() -> None:
-    """After a reset scheduled mid-period, the set-points of the boundary period on equal those of a
-    streamer that never learned (same p*), and those before it still carry the learned correction."""
-    loop = Loop(TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=100)))
-    loop.run_to_cycle_end(5)
-    loop.run(PERIOD // 3)  # mid-period
-    reset_at = loop.streamer.schedule("reset")
-    boundary = loop.streamer.boundary_sample(reset_at)
-    learned = loop.streamer.control_points.copy()
-    assert not np.allclose(learned, loop.streamer.ideal_control_points)
+@pytest.mark.parametrize(
+    ("command", "value"),
+    [("reset", None), ("rc", False), ("gain", 0.3), ("via_points", (np.asarray(VIA) * 0.8 + 0.01).tolist())],
+)
+def test_a_cycle_is_never_half_old_half_new(command: str, value: object) -> None:
+    """Scheduled mid-cycle, a change leaves every via-point of the cycles before its boundary exactly as a
+    twin loop that never got it has them, and every set-point before its cut; from the boundary on the
+    via-points follow the new rule."""
+    make = lambda: TrajectoryStreamer(config(rc_start_cycle=1, lookahead_samples=100))  # noqa: E731
+    loop, twin = Loop(make()), Loop(make())
+    loop.run_to_cycle_end(4)
+    loop.run(PERIOD // 3)  # mid-cycle
+    twin.run(loop.k)
+    at = loop.streamer.schedule(command, value)
     loop.run(3 * PERIOD)
-    fresh = Loop(TrajectoryStreamer(config(rc_start_cycle=None, lookahead_samples=100)))
-    fresh.run(loop.k)
-    # Set-points depend on p+1 = 4 consecutive control points: from knot (c n + p) on only p* counts,
-    # until knot c n + n - r, the first one that cycle c's own updates (eq. 8: index g - r) change again.
-    settled = boundary + 4 * N
-    for sample in range(settled, boundary + (n - 4) * N):
-        assert loop.all_setpoints[sample] == pytest.approx(fresh.all_setpoints[sample], abs=1e-12), sample
-    before = [abs(loop.all_setpoints[s] - fresh.all_setpoints[s]) for s in range(boundary - PERIOD, boundary)]
-    assert max(before) > 1e-6  # the period before the boundary still had the learned points
+    twin.run(3 * PERIOD)
+    measured = lambda knots: [(k.sample, k.target_m, k.measured_m, k.error_m) for k in knots]  # noqa: E731
+    for cycle in range(at):
+        assert measured(loop.knots(cycle)) == measured(twin.knots(cycle)), cycle
+    # Cycle at - 1's updates still due when the generator passed the cut are dropped (they would change
+    # control points of the new rule's cycle), the earlier ones are kept; before it, nothing differs.
+    for cycle in range(at - 1):
+        assert loop.knots(cycle) == twin.knots(cycle), cycle
+    kept = [a == b for a, b in zip(loop.knots(at - 1), twin.knots(at - 1), strict=True)]
+    if command in ("reset", "rc", "via_points"):
+        assert kept[0] and not kept[-1] and kept == sorted(kept, reverse=True)
+    else:
+        assert all(kept)
+    m = 2
+    cut_sample = (at * n + m - 1) * N  # the generator's step that first pushes a new control point
+    for sample in range(cut_sample + 1):
+        assert loop.all_setpoints[sample] == twin.all_setpoints[sample], sample
+    assert loop.knots(at + 1) != twin.knots(at + 1)
+    assert loop.streamer.boundary_sample(at) == (at * n + m) * N
+    assert loop.knots(at)[0].sample == loop.streamer.boundary_sample(at)
 
 
 def test_reset_brings_the_control_points_back_to_p_star_and_rc_learns_again() -> None:

@@ -141,7 +141,8 @@ class _Loop:
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
         self.control = node.control
-        for spec in drive_commands(self.core, node, "A", lambda: self.last_seq + 1):
+        stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
+        for spec in drive_commands(self.core, "A", lambda: self.last_seq + 1, stopping):
             self.control.register(spec)
 
     def take(self, key: str, payload: bytes) -> None:

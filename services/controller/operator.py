@@ -12,7 +12,6 @@ from typing import Any, Protocol
 
 from protocols.control import CommandRefusedError, CommandSpec, Outcome
 from protocols.frames import DriveState
-from protocols.node import NodeContext
 from services.controller.drive_sequencer import DriveSequencer
 
 __all__ = ["drive_commands"]
@@ -35,15 +34,18 @@ def _state_name(state: int) -> str:
 
 
 def drive_commands(
-    core: OperatedCore, node: NodeContext, drive: str, next_sample: Callable[[], int]
+    core: OperatedCore,
+    drive: str,
+    next_sample: Callable[[], int],
+    stopping: Callable[[], str | None] = lambda: None,
 ) -> list[CommandSpec]:
-    """The three drive commands for ``core``; ``next_sample()`` is the first sample a change reaches."""
+    """The three drive commands for ``core``; ``next_sample()`` is the first sample a change reaches,
+    ``stopping()`` why the service is stopping (``None`` while it runs: it then refuses them all)."""
 
     def refuse_when_stopping() -> None:
-        if node.stop:
-            raise CommandRefusedError(
-                f"{node.service} is stopping ({node.stop.reason}): the drive stays stopped"
-            )
+        reason = stopping()
+        if reason is not None:
+            raise CommandRefusedError(f"the service is stopping ({reason}): drive {drive} stays stopped")
 
     def lost_trajectory() -> bool:
         return bool(getattr(core, "trajectory_lost", False))

@@ -97,7 +97,8 @@ class _Loop:
         self.latency = AnswerLatency()
         self._next_figures = 0.0
         self.control = node.control
-        for spec in drive_commands(self.core, node, "B", lambda: self.last_seq + 1):
+        stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
+        for spec in drive_commands(self.core, "B", lambda: self.last_seq + 1, stopping):
             self.control.register(spec)
 
     def serve(self, running: Callable[[], bool]) -> None:

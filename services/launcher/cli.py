@@ -43,6 +43,10 @@ def up(
     config: Annotated[
         Path | None, typer.Option("--config", help="TOML file for the bench and the controller.")
     ] = None,
+    script: Annotated[
+        Path | None,
+        typer.Option("--script", help="TOML file of live commands to apply at given cycles ([[command]])."),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Run directory (default runs/<timestamp>).")
     ] = None,
@@ -129,6 +133,7 @@ def up(
             rt_priority=rt_priority,
             drive_wait_s=drive_wait,
             allow_insecure=allow_insecure,
+            script_file=script,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

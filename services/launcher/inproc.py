@@ -32,7 +32,7 @@ import os
 import time
 import uuid
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,9 @@ import numpy as np
 from plant_emulator.config import EmulatorConfig, load_config
 from plant_emulator.emulator import PlantEmulator
 from plant_emulator.node import config_with_period
+from protocols.control import CommandRefusedError, check_args, event_record
 from protocols.frames import (
+    CommandEvent,
     CycleFrame,
     DriveState,
     ErrorCode,
@@ -54,14 +56,17 @@ from protocols.frames import (
 )
 from protocols.keys import Axis, RigKeys
 from services.controller.core import ControllerConfig, PositionController
+from services.controller.operator import drive_commands
 from services.controller.settings import controller_config, disturbance_config, read_document
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import RunConfig
+from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import SUMMARY_FILE, TRACE_FILE, RunTrace, finish_run
 from services.launcher.up import RunOutcome
 from services.monitor.core import BlockKind, ColumnBlock, FrameAccounting, build_summary
 from services.monitor.rerun_sink import RerunSink, default_blueprint
+from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer
 from services.rc_trajectory.viapoints import default_via_points, load_via_points
 
@@ -208,6 +213,7 @@ class InprocResult:
     unstable_reason: str
     wall_s: float
     recording: _Recording | None = None
+    commands: list[CommandEvent] = field(default_factory=list)
 
     @property
     def samples_per_s(self) -> float:
@@ -223,6 +229,7 @@ def simulate(
     on_cycle: Callable[[CycleFrame], None] | None = None,
     tap: Callable[[str, Frame], None] | None = None,
     rig: str = "bench",
+    script: Sequence[ScriptCommand] = (),
 ) -> InprocResult:
     """Play ``samples`` samples of the whole loop in this process (see the module docstring).
 
@@ -241,6 +248,10 @@ def simulate(
         of ``rig`` (to feed a :class:`~services.monitor.core.MonitorCore`, or a test).
     rig
         Rig of the keys given to ``tap``.
+    script
+        Live commands at given cycles (:mod:`services.launcher.script`), through the same command tables
+        as the services (the trajectory's carry their cycle; the others are applied when the cycle
+        before ends). A refused one raises ``ValueError``.
 
     Returns
     -------
@@ -289,8 +300,13 @@ def simulate(
         CycleFrame: keys.cycle(axis_a),
     }
 
+    next_sample = [0]
+    operator = _ScriptRunner(streamer, controller, disturbance, lambda: next_sample[0])
+    later = operator.apply_ahead(script)
+
     started = time.perf_counter()
     for k in range(samples):
+        next_sample[0] = k
         feedback = emulator_step(commands, k * period_ns)
         fb_a = feedback[axis_a]
         fb_b = feedback[axis_b]
@@ -330,6 +346,9 @@ def simulate(
                 cycle_samples.append(k)
                 if on_cycle is not None:
                     on_cycle(frame)
+                if later:  # the controller's and disturbance's commands of the next cycle
+                    next_sample[0] = k + 1
+                    later = operator.apply_due(later, frame.cycle + 1)
         command_a = controller_step(fb_a)
         command_b = disturbance_step(fb_b)
         commands = {axis_a: (command_a,), axis_b: (command_b,)}
@@ -388,7 +407,63 @@ def simulate(
         unstable_reason=streamer.unstable_reason,
         wall_s=wall_s,
         recording=rec,
+        commands=operator.events,
     )
+
+
+class _ScriptRunner:
+    """Applies a script's commands to the step objects with the services' own command tables."""
+
+    def __init__(
+        self,
+        streamer: TrajectoryStreamer,
+        controller: PositionController,
+        disturbance: DisturbanceService,
+        next_sample: Callable[[], int],
+    ) -> None:
+        tables = {
+            "trajectory": trajectory_commands(streamer),
+            "controller": drive_commands(controller, "A", next_sample),
+            "disturbance": drive_commands(disturbance, "B", next_sample),
+        }
+        self.specs = {(service, spec.name): spec for service, specs in tables.items() for spec in specs}
+        self.events: list[CommandEvent] = []
+
+    def apply_ahead(self, script: Sequence[ScriptCommand]) -> list[ScriptCommand]:
+        """Apply the commands that carry their cycle now; the others are returned for later."""
+        for command in script:
+            if command.service in CYCLE_ARGUMENT_SERVICES:
+                self.apply(command)
+        return [c for c in script if c.service not in CYCLE_ARGUMENT_SERVICES]
+
+    def apply_due(self, later: list[ScriptCommand], cycle: int) -> list[ScriptCommand]:
+        """Apply the commands of cycles up to ``cycle`` (which starts now); the rest are returned."""
+        for command in later:
+            if command.cycle <= cycle:
+                self.apply(command)
+        return [c for c in later if c.cycle > cycle]
+
+    def apply(self, command: ScriptCommand) -> None:
+        spec = self.specs.get((command.service, command.command))
+        if spec is None:
+            names = ", ".join(sorted(f"{s} {c}" for s, c in self.specs))
+            raise ValueError(f"--script, {command.describe()}: unknown in process (known: {names})")
+        try:
+            args = check_args(spec, command.request_args())
+            outcome = spec.handler(args)
+        except CommandRefusedError as exc:
+            raise ValueError(f"--script, {command.describe()}: refused: {exc}") from None
+        self.events.append(
+            CommandEvent(
+                command.service,
+                command.command,
+                json.dumps(args, sort_keys=True),
+                "script",
+                outcome.effective_cycle,
+                outcome.effective_sample,
+                outcome.message,
+            )
+        )
 
 
 # ------------------------------------------------------------------------------------------ recording
@@ -579,6 +654,7 @@ def inproc_summary(
         cycles=result.cycles,
         accounting=accounting,
         cycle_axes=["A"] * len(result.cycles),
+        commands=[event_record(event) for event in result.commands],
         **extra,
     )
 
@@ -604,7 +680,7 @@ def run_inproc(config: RunConfig, show_progress: bool = True) -> RunOutcome:
         def on_cycle(frame: CycleFrame) -> None:
             progress.update(task, completed=frame.cycle + 1, error=cycle_status(frame))
 
-        result = simulate(setup, config.total_samples, record=True, on_cycle=on_cycle)
+        result = simulate(setup, config.total_samples, record=True, on_cycle=on_cycle, script=config.script())
     written = write_recording(result, out / RECORDING_FILE, f"rc-hil {config.rig} {out.name} (inproc)")
     result.trace.save(out / TRACE_FILE)
     pid = os.getpid()

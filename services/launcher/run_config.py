@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from protocols.realtime import RtPriority
+from services.launcher.script import ScriptCommand, load_script
 from services.rc_trajectory.bspline import BSplineFilter
 
 
@@ -73,6 +74,8 @@ class RunConfig:
     rt_priority: RtPriority = field(default_factory=RtPriority)
     allow_insecure: bool = False
     """``--no-emulator`` over a non-loopback router without credentials: run anyway (logged loudly)."""
+    script_file: Path | None = None
+    """Live commands to apply at given cycles (:mod:`services.launcher.script`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
@@ -100,6 +103,12 @@ class RunConfig:
             raise ValueError(f"drive_wait_s must be a positive finite number, got {self.drive_wait_s}")
         if self.rc_start_cycle < 0:
             raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
+        if self.script_file is not None:
+            self.script()  # a bad script is refused before anything starts
+
+    def script(self) -> list[ScriptCommand]:
+        """The scripted commands (none without ``script_file``)."""
+        return [] if self.script_file is None else load_script(self.script_file)
 
     @property
     def samples_per_knot(self) -> int:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocols.bus import Bus
+from protocols.control import send_command
 from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
 from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
@@ -49,6 +50,7 @@ from services.launcher.preflight import (
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
+from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import finish_run
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
@@ -317,10 +319,12 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
                 wait_for_operation(bus, group, config.drive_wait_s)
                 pids["trajectory"] = _start(group, "trajectory", arguments["trajectory"])
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
+            # Before the first sample: each scripted trajectory command lands exactly on its cycle.
+            later = send_scripted(bus, config.script(), ahead=True)
             if not config.no_emulator:
                 pids["emulator"] = _start(group, "emulator", arguments["emulator"])
             try:
-                _follow_cycles(bus, group, config, show_progress)
+                _follow_cycles(bus, group, config, show_progress, later)
             except KeyboardInterrupt:
                 interrupted = True
         # Producers first, the monitor last (it drains and writes summary.json), the router at the end.
@@ -341,8 +345,32 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
     return RunOutcome(out_dir=out, exit_codes=codes, interrupted=interrupted)
 
 
-def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progress: bool) -> None:
-    """Show one progress step per cycle until the emulator is done (or the cycles are, without it)."""
+def send_scripted(bus: Bus, script: list[ScriptCommand], *, ahead: bool) -> list[ScriptCommand]:
+    """Send the scripted commands that go out now (``ahead``: those that carry their cycle, before the
+    run starts; else all given); returns the ones left for later. A refused one ends the run: the
+    experiment would not be the one the script describes."""
+    now = [c for c in script if not ahead or c.service in CYCLE_ARGUMENT_SERVICES]
+    for command in now:
+        try:
+            reply = send_command(bus, bus.keys, command.service, command.command, command.request_args())
+        except TimeoutError as exc:
+            raise LaunchError(f"--script, {command.describe()}: {exc}") from None
+        if not reply.taken:
+            raise LaunchError(f"--script, {command.describe()}: refused: {reply.message}")
+        print(f"rc-hil up: --script, {command.describe()}: {reply.message}", file=sys.stderr)
+    return [c for c in script if c not in now]
+
+
+def _follow_cycles(
+    bus: Bus,
+    group: ProcessGroup,
+    config: RunConfig,
+    show_progress: bool,
+    scripted: list[ScriptCommand] | None = None,
+) -> None:
+    """Show one progress step per cycle until the emulator is done (or the cycles are, without it);
+    send the ``scripted`` commands of cycle c when cycle c - 1 ends."""
+    scripted = list(scripted or [])
     inbox = bus.inbox([bus.keys.cycle(Axis.A)])
     expected = config.total_cycles
     seen = 0
@@ -364,6 +392,10 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                     last_progress = time.monotonic()
                 seen = max(seen, frame.cycle + 1)
                 progress.update(task, completed=min(seen, expected), error=cycle_status(frame))
+                due = [c for c in scripted if c.cycle <= seen]
+                if due:
+                    scripted = [c for c in scripted if c.cycle > seen]
+                    send_scripted(bus, due, ahead=False)
             dead = group.dead()
             if "emulator" in dead:
                 if dead["emulator"] != 0:

@@ -20,7 +20,6 @@ points are taken.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -33,7 +32,6 @@ from typing import Any
 import numpy as np
 
 from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
-from protocols.control import Arg, ArgKind, CommandRefusedError, CommandSpec, Outcome
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
@@ -47,6 +45,7 @@ from protocols.frames import (
 from protocols.keys import Axis, KeyKind
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
+from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.frequency_response import load_frequency_response
 from services.rc_trajectory.repetitive import stability_from_response
 from services.rc_trajectory.streamer import (
@@ -184,7 +183,10 @@ class _Loop:
         self.faulted = False
         self.operating = False
         self.control = node.control
-        for spec in self._commands():
+        commands = trajectory_commands(
+            self.streamer, stroke_m=config.stroke_m, frequency_response_file=config.frequency_response_file
+        )
+        for spec in commands:
             self.control.register(spec)
         report = self.streamer.stability
         if report is not None:
@@ -197,61 +199,21 @@ class _Loop:
                 "stable" if report.stable else "NOT guaranteed stable",
             )
 
-    # -- live commands (protocols.control): checked there, applied here on the loop thread ----------------
-    def _commands(self) -> list[CommandSpec]:
-        boundary = "at the next period boundary"
-        return [
-            CommandSpec(
-                "rc",
-                f"repetitive control on or off {boundary} (off: control points back to p*)",
-                self._rc,
-                (Arg("on", ArgKind.BOOL, help="on / off"),),
-            ),
-            CommandSpec(
-                "gain", f"the RC gain Kp (eq. 8) {boundary}", self._gain, (Arg("kp", ArgKind.POSITIVE),)
-            ),
-            CommandSpec("reset", f"the learned control points back to p* {boundary}", self._reset),
-            CommandSpec(
-                "via-points",
-                f"new via-points (the same n), {boundary}",
-                self._via_points,
-                (Arg("via_points_m", ArgKind.FLOATS, help="n via-points in metres"),),
-            ),
-        ]
-
-    def _scheduled(self, command: str, value: Any, what: str) -> Outcome:
-        try:
-            cycle = self.streamer.schedule(command, value)
-        except ValueError as exc:
-            raise CommandRefusedError(str(exc)) from None
-        sample = self.streamer.boundary_sample(cycle)
-        return Outcome(True, f"{what} from cycle {cycle} (set-point sample {sample})", cycle, sample)
-
-    def _rc(self, args: dict[str, Any]) -> Outcome:
-        return self._scheduled("rc", args["on"], "RC on" if args["on"] else "RC off")
-
-    def _gain(self, args: dict[str, Any]) -> Outcome:
-        kp = args["kp"]
-        outcome = self._scheduled("gain", kp, f"Kp = {kp:g}")
-        if self.config.frequency_response_file is None:
-            return outcome
-        omega, response = load_frequency_response(self.config.frequency_response_file)
-        report = stability_from_response(omega, response, self.config.streamer.knot_span_s, kp)
-        verdict = "stable" if report.stable else "NOT guaranteed stable"
-        message = f"{outcome.message}; eq. (9): |Kp G_wc - 1| = {report.margin:.3g} -> {verdict}"
-        return dataclasses.replace(outcome, message=message)
-
-    def _reset(self, args: dict[str, Any]) -> Outcome:
-        return self._scheduled("reset", None, "control points back to p*")
-
-    def _via_points(self, args: dict[str, Any]) -> Outcome:
-        via = tuple(args["via_points_m"])
-        if self.config.stroke_m is not None:
-            try:
-                stroke_check(via, self.config.stroke_m)
-            except ValueError as exc:
-                raise CommandRefusedError(f"via_points_m: {exc}") from None
-        return self._scheduled("via_points", via, f"{len(via)} new via-points")
+    def live_state(self) -> dict[str, Any]:
+        """What the live commands changed (read from the desk's thread: a snapshot, maybe mid-sample)."""
+        streamer = self.streamer
+        start, stop = streamer.rc_schedule
+        return {
+            "gain": streamer.gain,
+            "rc_start_cycle": start,
+            "rc_stop_cycle": stop,
+            "next_boundary_cycle": streamer.next_boundary_cycle(),
+            "pending_changes": [{"cycle": c, "command": name} for c, name in streamer.pending_changes],
+            "via_points_m": streamer.via_points.tolist(),
+            "control_points_m": streamer.control_points.tolist(),
+            "ideal_control_points_m": streamer.ideal_control_points.tolist(),
+            "unstable_reason": streamer.unstable_reason,
+        }
 
     def resume(self, seq: int) -> None:
         """At the first feedback: resume the saved state, or take only its control points."""
@@ -380,6 +342,7 @@ def run(
             CycleFrame: node.bus.publisher(keys.cycle(Axis.A), StreamClass.MONITOR),
         }
         loop = _Loop(node, config, publishers)
+        node.control.describe = lambda: {**config.to_dict(), "live": loop.live_state()}
         try:
             loop.serve(lambda: not node.stop, inbox)
         finally:

@@ -30,13 +30,14 @@ Live changes (:meth:`TrajectoryStreamer.schedule`, the operator's commands): RC 
 the learned correction away: the control points go back to :math:`p^*`, so the error returns to its
 no-RC level; on learns again from there), a new gain :math:`K_p`, a reset of the learned control points to
 :math:`p^*`, new via-points (the same n). Each takes
-effect at the next period boundary ``c``, the first period none of whose set-points are generated yet:
-the generator uses the new control points from control point ``c n`` on (set-point sample
-``origin + c n N``), and the via-point measurements of cycle ``c`` on (from sample ``(c n + m) N``) are
-judged and used by the new rule, so no cycle is half old and half new. After a reset, new via-points or
-RC off, the updates still due from the measurements of cycle ``c - 1`` are dropped and the FIR window
-starts from zero errors (they were made with the old control points); a reset also ends a divergence
-stop.
+effect at the next cycle boundary ``c``: the via-point measurements of cycle ``c`` on (from feedback
+sample ``(c n + m) N``) are judged and used by the new rule, and the generator uses the new control
+points from control point ``c n + m - 1`` on. A via-point depends on the p + 1 control points around it
+(``i - (p-1)/2 .. i + (p-1)/2``), so every via-point of cycle ``c - 1`` is still the old rule's and the
+spline moves smoothly to the new one over cycle ``c``'s first ``p - 1`` via-points: no cycle is half old
+and half new. After a reset, new via-points or RC off, the updates still due from the measurements of
+cycle ``c - 1`` are dropped and the FIR window starts from zero errors (they were made with the old
+control points); a reset also ends a divergence stop.
 
 Drive fault: when the node reports one, the update pauses and the learned control points are kept (a
 fault, e.g. the command watchdog of a crashed controller, says nothing about them); CycleFrames say
@@ -304,24 +305,37 @@ class TrajectoryStreamer:
 
     # --- live changes -----------------------------------------------------------------------------------
 
+    def _cut_index(self, cycle: int) -> int:
+        """First control point a change of ``cycle`` replaces: c n + m - 1. Via-point i depends on control
+        points i - (p-1)/2 .. i + (p-1)/2, so every via-point of cycle c - 1 still sees only old ones."""
+        return cycle * self._n + self._m - 1
+
     def next_boundary_cycle(self) -> int:
-        """The first period none of whose set-points are generated yet (0 before the first feedback)."""
+        """The first cycle whose control points from :meth:`_cut_index` on are not in the generator yet."""
         if self._origin is None or self._generator_step == 0:
             return 0
         last_pushed = (self._generator_step - 1) // self._n_per  # pushes happen at steps 0, N, 2N, ...
-        return last_pushed // self._n + 1
+        return max(0, (last_pushed - self._m + 1) // self._n + 1)
 
     def boundary_sample(self, cycle: int) -> int:
-        """Feedback seq of the set-point sample at which period ``cycle`` starts (origin + c n N)."""
-        return (self._origin or 0) + cycle * self._n * self._n_per
+        """Feedback seq of cycle ``cycle``'s first via-point, (c n + m) N after the origin: where its
+        CycleFrame period begins. Its set-points change from (c n + m - 1) N on, one knot before."""
+        return (self._origin or 0) + (cycle * self._n + self._m) * self._n_per
 
-    def schedule(self, command: str, value: Any = None) -> int:
-        """Schedule a live change for the next period boundary; returns its cycle.
+    def schedule(self, command: str, value: Any = None, cycle: int | None = None) -> int:
+        """Schedule a live change for the next period boundary (or the later ``cycle``); returns its cycle.
 
         ``command``: ``"rc"`` (``value`` True / False), ``"gain"`` (:math:`K_p` > 0), ``"reset"`` (learned
         control points back to :math:`p^*`), ``"via_points"`` (n new via-points). Raises ``ValueError``
-        naming what is wrong; nothing changes then.
+        naming what is wrong (also a ``cycle`` whose set-points are already generated); nothing changes.
         """
+        earliest = self.next_boundary_cycle()
+        if cycle is not None:
+            cycle = check_positive_int(cycle, "cycle", minimum=0)
+            if cycle < earliest:
+                raise ValueError(
+                    f"cycle {cycle}: its set-points are already out; the earliest cycle now is {earliest}"
+                )
         if command == "rc":
             if not isinstance(value, bool):
                 raise ValueError(f"rc: expected True or False, got {value!r}")
@@ -338,8 +352,9 @@ class TrajectoryStreamer:
             value = None
         else:
             raise ValueError(f"unknown change {command!r} (rc, gain, reset, via_points)")
-        cycle = self.next_boundary_cycle()
+        cycle = earliest if cycle is None else cycle
         self._changes.append(_Change(cycle, command, value))
+        self._changes.sort(key=lambda change: change.cycle)  # stable: same-cycle changes keep their order
         if self._origin is None:  # before the first sample: everything takes effect at once
             self._apply_generator_side(0)
             self._apply_ideal_side(0)
@@ -349,7 +364,7 @@ class TrajectoryStreamer:
     def _apply_generator_side(self, index: int) -> None:
         """Control point ``index`` is about to be pushed: changes of its period replace the control points."""
         for change in self._changes:
-            if change.generator_done or index < change.cycle * self._n:
+            if change.generator_done or index < self._cut_index(change.cycle):
                 continue
             change.generator_done = True
             if change.command == "reset" or (change.command == "rc" and not change.value):
@@ -363,7 +378,7 @@ class TrajectoryStreamer:
 
     def _apply_ideal_side(self, index: int) -> None:
         for change in self._changes:
-            if change.ideal_done or index < change.cycle * self._n:
+            if change.ideal_done or index < self._cut_index(change.cycle):
                 continue
             change.ideal_done = True
             if change.command == "via_points":
