@@ -187,6 +187,10 @@ class RigKeys:
         validate_name(service, "service")
         return f"{KEY_ROOT}/{self.rig}/service/{service}/event"
 
+    def all_control(self) -> str:
+        """``hil/{rig}/service/*/control``: every service's live-command queryable."""
+        return f"{KEY_ROOT}/{self.rig}/service/*/control"
+
     def all_events(self) -> str:
         """``hil/{rig}/service/*/event``: every service's command events."""
         return f"{KEY_ROOT}/{self.rig}/service/*/event"
@@ -223,12 +227,14 @@ class RigKeys:
         return f"{KEY_ROOT}/{self.rig}/{RECORD_GROUP}/**"
 
     def monitored(self) -> tuple[str, ...]:
-        """What the monitor subscribes to: the record keys and the low-rate keys (knot, cycle, health)."""
+        """What the monitor subscribes to: the record keys and the low-rate keys (knot, cycle, health,
+        command events)."""
         return (
             self.all_records(),
             f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[KeyKind.KNOT]}/*/{KeyKind.KNOT.value}",
             f"{KEY_ROOT}/{self.rig}/{_AXIS_GROUP[KeyKind.CYCLE]}/*/{KeyKind.CYCLE.value}",
             self.all_health(),
+            self.all_events(),
         )
 
 

@@ -115,6 +115,7 @@ class Service(StrEnum):
     TRAJECTORY = "trajectory"
     MONITOR = "monitor"
     LAUNCHER = "launcher"
+    OPERATOR = "operator"
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,15 +131,21 @@ class Grant:
     subscribes
         Key-expressions the identity may subscribe to (and the router may forward to it), besides every
         service's health key.
+    serves
+        Keys it may declare a queryable on and answer queries of (a service's own control key).
+    queries
+        Key-expressions it may send queries to (the operator's: every service's control key).
     """
 
     user: str
     publishes: tuple[str, ...] = ()
     subscribes: tuple[str, ...] = ()
+    serves: tuple[str, ...] = ()
+    queries: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _check_user(self.user, "user")
-        for name in ("publishes", "subscribes"):
+        for name in ("publishes", "subscribes", "serves", "queries"):
             value = getattr(self, name)
             if isinstance(value, str) or not all(isinstance(k, str) and k for k in value):
                 raise ValueError(f"{name} must be a sequence of non-empty key-expressions, got {value!r}")
@@ -181,7 +188,12 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
         Service.TRAJECTORY: (trajectory_out, drive_feedback + tuple(keys.record(k) for k in drive_feedback)),
         Service.MONITOR: ((), keys.monitored()),
         Service.LAUNCHER: ((), (keys.everything(),)),
+        # Live commands (protocols.control): only the operator asks; it reads what `rc-hil status` shows.
+        Service.OPERATOR: ((), tuple(keys.record(k) for k in drive_feedback)),
     }
+    # Every service but the two tools answers live commands on its own control key and records the
+    # ones it took on its own event key.
+    tools = (Service.LAUNCHER, Service.OPERATOR)
     grants: dict[str, Grant] = {}
     for name in services:
         try:
@@ -192,7 +204,14 @@ def service_grants(keys: RigKeys, services: Iterable[str | Service] = tuple(Serv
         publishes, subscribes = table[service]
         # Whoever may publish a control key may publish its record copy (and nobody else).
         records = tuple(keys.record(key) for key in publishes if parse_key(key).kind in RECORDED_KINDS)
-        grants[service.value] = Grant(service.value, publishes + records, subscribes)
+        serves: tuple[str, ...] = ()
+        events: tuple[str, ...] = ()
+        if service not in tools:
+            serves, events = (keys.control(service.value),), (keys.event(service.value),)
+        queries = (keys.all_control(),) if service is Service.OPERATOR else ()
+        grants[service.value] = Grant(
+            service.value, publishes + records + events, subscribes, serves, queries
+        )
     return grants
 
 
@@ -222,7 +241,12 @@ def access_control_config(
     * egress ``declare_subscriber`` on ``hil/{rig}/**``, so a publisher learns of every subscriber that
       wants its key (a declaration carries no data).
 
-    Everything else (queries, queryables, deletes, other keys) falls to ``default_permission: deny``.
+    * for a service that ``serves`` its control key: ingress ``declare_queryable`` and ``reply`` there,
+      egress ``query`` (queries delivered to it) there;
+    * for the identity that ``queries`` (the operator): ingress ``query``, egress ``reply`` on those keys.
+
+    Everything else (other queries and queryables, deletes, other keys) falls to
+    ``default_permission: deny``: only the operator may send a live command.
 
     Parameters
     ----------
@@ -268,6 +292,16 @@ def access_control_config(
             _rule(f"{name}/egress/liveliness_token", "egress", ["liveliness_token"], [all_health]),
             _rule(f"{name}/egress/declare_subscriber", "egress", ["declare_subscriber"], [keys.everything()]),
         ]
+        if grant.serves:  # a service's queryable: declared by it, queries delivered to it, its replies out
+            user_rules += [
+                _rule(f"{name}/ingress/queryable", "ingress", ["declare_queryable", "reply"], grant.serves),
+                _rule(f"{name}/egress/query", "egress", ["query"], grant.serves),
+            ]
+        if grant.queries:  # the operator: its queries in, the replies delivered to it
+            user_rules += [
+                _rule(f"{name}/ingress/query", "ingress", ["query"], grant.queries),
+                _rule(f"{name}/egress/reply", "egress", ["reply", "declare_queryable"], grant.queries),
+            ]
         rules.extend(user_rules)
         subject: dict[str, object] = {"id": name, "usernames": [grant.user]}
         if require_certificate:

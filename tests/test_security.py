@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -152,7 +153,12 @@ def test_only_the_controller_may_put_drive_a_commands_and_only_the_disturbance_d
         assert readers == {"emulator", f"bridge-{axis.value.lower()}"}
     assert [u for u, g in grants.items() if KEYS.setpoint(Axis.A) in g.publishes] == ["trajectory"]
     assert grants["monitor"].subscribes == KEYS.monitored()
-    assert grants["monitor"].publishes == ()
+    assert grants["monitor"].publishes == (KEYS.event("monitor"),)  # its own command events only
+    # Live commands: only the operator may query; each service serves its own control key only.
+    assert [u for u, g in grants.items() if g.queries] == ["operator"]
+    assert grants["operator"].queries == (KEYS.all_control(),) and grants["operator"].publishes == ()
+    for user, grant in grants.items():
+        assert grant.serves == (() if user in ("launcher", "operator") else (KEYS.control(user),)), user
     # A control key's record copy (what the monitor records) has the same single writer as the key.
     for key in (KEYS.command(Axis.A), KEYS.command(Axis.B), KEYS.feedback(Axis.A), KEYS.setpoint(Axis.A)):
         owners = {u for u, g in grants.items() if key in g.publishes}
@@ -361,6 +367,40 @@ def test_legitimate_streams_reach_controller_and_monitor(rig: Rig) -> None:
     assert _refused(
         rig.client("trajectory"), KEYS.record(KEYS.command(Axis.A)), monitor_in[KEYS.all_records()], b"fake"
     )
+
+
+def _answer_queries(session: zenoh.Session, key: str) -> Any:
+    """A queryable on ``key`` answering every query with b"ok" (kept alive by the returned object)."""
+    return session.declare_queryable(key, lambda query: query.reply(key, b"ok"))
+
+
+def _replies(session: zenoh.Session, key: str, timeout_s: float = 1.0) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=timeout_s) if r.ok is not None]
+
+
+def test_only_the_operator_may_send_live_commands(rig: Rig) -> None:
+    trajectory = rig.client("trajectory")
+    queryable = _answer_queries(trajectory, KEYS.control("trajectory"))
+    operator = rig.client("operator")
+    deadline = time.monotonic() + DELIVER_TIMEOUT_S
+    while not _replies(operator, KEYS.control("trajectory")):  # the queryable's declaration propagates
+        assert time.monotonic() < deadline, "the operator's query never got the trajectory's reply"
+    for other in ("monitor", "launcher", "controller"):  # every other identity: no reply, nothing reaches it
+        assert _replies(rig.client(other), KEYS.control("trajectory")) == [], other
+    queryable.undeclare()
+
+
+def test_a_service_cannot_answer_for_another(rig: Rig) -> None:
+    controller = rig.client("controller")
+    spoofed = _answer_queries(controller, KEYS.control("trajectory"))  # refused at the router
+    own = _answer_queries(controller, KEYS.control("controller"))
+    operator = rig.client("operator")
+    deadline = time.monotonic() + DELIVER_TIMEOUT_S
+    while not _replies(operator, KEYS.control("controller")):
+        assert time.monotonic() < deadline
+    assert _replies(operator, KEYS.control("trajectory")) == []
+    spoofed.undeclare()
+    own.undeclare()
 
 
 def test_liveliness_tokens_only_on_the_own_health_key(rig: Rig) -> None:

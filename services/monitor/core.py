@@ -66,7 +66,8 @@ from protocols import (
     decode_any,
     parse_key,
 )
-from protocols.frames import FrameBatch, RecordColumns, RecordTable, decode_record_table
+from protocols.control import event_record
+from protocols.frames import CommandEvent, FrameBatch, RecordColumns, RecordTable, decode_record_table
 
 __all__ = [
     "TIMING_COUNTERS",
@@ -105,6 +106,7 @@ _CYCLE_MAX_JUMP = 1_000
 _MAX_INDEXED_SERIES = 256
 _MAX_HEALTH_SERIES = 64
 _MAX_SERVICES = 64
+_MAX_COMMANDS = 10_000  # live commands kept for summary.json (an operator sends a few)
 # Ring slots (samples) of the tracking-error join: a sample's set-point and feedback come in record batches
 # of different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
 # plus a batch age earlier; either half waits until the sample this many later takes its slot.
@@ -824,12 +826,15 @@ class MonitorCore:
             KeyKind.CYCLE: (CycleFrame, self._on_cycle),
             KeyKind.HEALTH: (HealthFrame, self._on_health),
             KeyKind.TIMING: (DriveTiming, self._on_timing),
+            KeyKind.EVENT: (CommandEvent, self._on_command_event),
         }
         self.latest_sample = 0
         self.last_feedback_seq: int | None = None
         self.health: dict[str, HealthFrame] = {}
         self.cycles: list[CycleFrame] = []
         self.cycle_axes: list[str] = []
+        self.commands: list[CommandEvent] = []  # live commands the services took (protocols.control)
+        self.commands_dropped = 0
         # Tracking-error join per axis prefix: set-point and measured position by sample index.
         self._joins: dict[str, _Join] = {}
         self._tracking: dict[str, SeriesGroup] = {}
@@ -989,6 +994,11 @@ class MonitorCore:
         if parsed.rig != self.config.rig:
             self.accounting.reject(
                 key, RejectReason.UNKNOWN_KEY, f"key {key!r} is not of rig {self.config.rig!r}"
+            )
+            return None
+        if parsed.kind not in self._handlers:  # e.g. a control key: queried, never published
+            self.accounting.reject(
+                key, RejectReason.UNKNOWN_KEY, f"nothing is recorded on {parsed.kind.value} keys"
             )
             return None
         frame_type, handler = self._handlers[parsed.kind]
@@ -1331,6 +1341,27 @@ class MonitorCore:
             level = "INFO" if frame.status in _OK_STATUSES else "WARN"
             self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level)
 
+    def _on_command_event(self, key: str, route: _Route, frame: CommandEvent) -> None:
+        if frame.service != route.parsed.service:
+            self.accounting.reject(
+                key,
+                RejectReason.SERVICE_MISMATCH,
+                f"command event of service {frame.service!r} on the key of {route.parsed.service!r}",
+            )
+            return
+        self.accounting.accept(key)
+        if len(self.commands) < _MAX_COMMANDS:
+            self.commands.append(frame)
+        else:
+            self.commands_dropped += 1
+        when = f"cycle {frame.effective_cycle}" if frame.effective_cycle >= 0 else "at once"
+        if frame.effective_sample >= 0:
+            when += f", sample {frame.effective_sample}"
+        self._event(
+            f"command {frame.service} {frame.command} {frame.args_json} from {frame.operator} ({when}): "
+            f"{frame.message}"
+        )
+
     def _self_report(self) -> None:
         acc = self.accounting
         self._monitor.append((self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total))
@@ -1391,6 +1422,7 @@ class MonitorCore:
             timing_service=self.config.timing_service,
             monitor_entry=monitor,
             cycle_axes=self.cycle_axes,
+            commands=[event_record(event) for event in self.commands],
             **extra,
         )
 
