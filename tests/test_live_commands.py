@@ -21,6 +21,7 @@ from protocols.frames import CycleFrame, KnotFrame, ProtocolError
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions
 from protocols.zenoh_bus import ZenohBus
+from services.experiments.scripted import operator_script, run_operator_experiment
 from services.launcher.inproc import load_setup, simulate
 from services.launcher.run_config import RunConfig, TimingMode, Transport
 from services.launcher.script import ScriptCommand, load_script
@@ -261,3 +262,25 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     assert commands[0] == ("trajectory", "rc") and summary["commands"][0]["effective_cycle"] == 2
     assert ("trajectory", "reset") in commands and ("controller", "quick-stop") in commands
     assert all(c["operator"] for c in summary["commands"])
+
+
+def test_the_operator_experiment_writes_its_replayable_script_results_and_plot(tmp_path: Path) -> None:
+    base = RunConfig(
+        out_dir=tmp_path, transport=Transport.INPROC, cycles=6, rc_start_cycle=1, ts_s=0.002, knot_span_s=0.1
+    )
+    experiment = run_operator_experiment(base, tmp_path)
+    # RC on at 1, off at 1 + round(0.6 * 5) = 4, on again at 6 with Kp = 0.5; 5 more cycles after that.
+    assert [(c["command"], c["effective_cycle"]) for c in experiment.commands] == [
+        ("rc", 1),
+        ("rc", 4),
+        ("rc", 6),
+        ("gain", 6),
+    ]
+    assert experiment.rc_active == [False, True, True, True, False, False, True, True, True, True, True]
+    errors = experiment.via_error_max_m
+    no_rc = errors[1]  # cycle 0 holds the start-up transient
+    assert errors[3] < 0.05 * no_rc and errors[5] > 0.5 * no_rc and errors[10] < 0.2 * errors[5]
+    script, result, figure = experiment.files
+    assert load_script(script) == operator_script(1, 6)  # the file replays as `rc-hil up --script`
+    assert json.loads(result.read_text())["commands"] == experiment.commands
+    assert figure.stat().st_size > 10_000 and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

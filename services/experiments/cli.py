@@ -19,6 +19,7 @@ from services.experiments.bandwidth import (
     setup_for,
 )
 from services.experiments.report import markdown_table, write_figures, write_table
+from services.experiments.scripted import run_operator_experiment
 from services.experiments.sweep import (
     DEFAULT_DEGREES,
     DEFAULT_GAINS,
@@ -116,6 +117,12 @@ def experiment(
     write_table(outcomes, out_dir, meta, omega_c)
     figures = write_figures(outcomes, out_dir, sweep.rc_start_cycle)
     typer.echo(markdown_table(outcomes, omega_c))
+    # The operator's experiment: RC on, off, on again with a lower Kp, at the gain study's p and T.
+    operator = run_operator_experiment(sweep.run_config(gain_degree, gain_knot_span, 1.0, out_dir), out_dir)
+    steps = ", ".join(f"{c['command']} {c['args']} at {c['effective_cycle']}" for c in operator.commands)
+    errors = " ".join(f"{e * 1e6:.0f}" for e in operator.via_error_max_m)
+    typer.echo(f"operator's script ({steps}): via error per cycle [um] {errors}")
+    figures = [*figures, operator.files[-1]]
     typer.echo(f"{total:,} samples in {wall_s:.1f} s; results and {len(figures)} figures in {out_dir}")
 
 
