@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -12,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import free_port
+from faults_harness import RunHarness, free_port
 from test_streamer_commands import exact_control_points
 
 from protocols.bus import Bus, Inbox
 from protocols.control import send_command
-from protocols.frames import CycleFrame, KnotFrame, ProtocolError
-from protocols.keys import Axis, RigKeys
+from protocols.frames import CycleFrame, DriveState, ErrorCode, KnotFrame, ProtocolError
+from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.node import NodeOptions
 from protocols.zenoh_bus import ZenohBus
 from services.experiments.scripted import operator_script, run_operator_experiment
@@ -29,6 +30,7 @@ from services.operator_cli import rig_status
 from services.rc_trajectory.viapoints import default_via_points
 
 WAIT_S = 60.0
+KEYS = RigKeys("bench")  # the fault harness's rig
 
 
 def write(path: Path, text: str) -> Path:
@@ -284,3 +286,48 @@ def test_the_operator_experiment_writes_its_replayable_script_results_and_plot(t
     assert load_script(script) == operator_script(1, 6)  # the file replays as `rc-hil up --script`
     assert json.loads(result.read_text())["commands"] == experiment.commands
     assert figure.stat().st_size > 10_000 and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_live_acknowledge_brings_a_faulted_drive_back_without_a_restart(tmp_path: Path) -> None:
+    """Drive B's command watchdog trips while the disturbance is stopped (SIGSTOP); once it runs again,
+    `disturbance acknowledge` clears the fault and the drive operates again, the same process throughout."""
+    with RunHarness(tmp_path / "run", lockstep_timeout_s=0.02) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH))
+        run.start_loop(observer)
+        running = observer.wait_feedback(
+            lambda r: r.seq > 1000 and r.state == DriveState.OPERATION_ENABLED, WAIT_S, "running", axis=Axis.B
+        )
+        pid = run.group.processes["disturbance"].pid
+        bus = client("bench", run.endpoint)
+        try:
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                fault = observer.wait_feedback(
+                    lambda r: r.seq > running.seq and r.state == DriveState.ERROR,
+                    WAIT_S,
+                    "watchdog",
+                    axis=Axis.B,
+                )
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            assert fault.error_code == ErrorCode.COMMAND_WATCHDOG
+            # The disturbance sees the latched fault in its feedback before it can acknowledge it.
+            deadline = time.monotonic() + WAIT_S
+            while not (reply := send_command(bus, KEYS, "disturbance", "acknowledge")).taken:
+                assert time.monotonic() < deadline, reply.message
+                time.sleep(0.05)
+            assert "fault acknowledge from sample" in reply.message
+            back = observer.wait_feedback(
+                lambda r: r.seq > fault.seq and r.state == DriveState.OPERATION_ENABLED,
+                WAIT_S,
+                "back",
+                axis=Axis.B,
+            )
+            assert back.error_code == 0
+            health = observer.wait_health(
+                "disturbance", lambda h: h.counters.get("fault_acknowledges_sent", 0) >= 1, WAIT_S, "ack"
+            )
+            assert health.pid == pid and health.status == "running"  # no restart
+        finally:
+            bus.close()

@@ -22,7 +22,7 @@ import ipaddress
 import os
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +30,7 @@ import zenoh
 
 from protocols.exposure import InsecureDriveError, allow_insecure_from_env, drive_exposure_warning
 from protocols.frames import HealthFrame, ProtocolError
+from protocols.security import ENV_CREDENTIALS, ENV_PASSWORD, ENV_USER
 from protocols.session import limit_malloc_arenas, resolve_settings, zenoh_config
 from protocols.zenoh_bus import DEFAULT_RUNTIME, RUNTIME_ENV, ZenohBus
 from services.launcher.errors import LaunchError
@@ -96,12 +97,18 @@ def _on_this_machine(endpoint: str) -> bool:
         return address[0] == "localhost"
 
 
-def open_probe(endpoints: Sequence[str], rig: str, timeout_s: float = PROBE_TIMEOUT_S) -> ZenohBus:
-    """A client bus on ``endpoints`` that opens within ``timeout_s`` or raises ``zenoh.ZError``.
+def open_probe(
+    endpoints: Sequence[str],
+    rig: str,
+    timeout_s: float = PROBE_TIMEOUT_S,
+    env: Mapping[str, str] | None = None,
+) -> ZenohBus:
+    """A client bus on ``endpoints`` that opens within ``timeout_s`` or raises ``zenoh.ZError``
+    (``env``: the environment its credentials come from, default this process's).
 
     Zenoh's own defaults wait 10 s for a handshake that a non-Zenoh listener never completes.
     """
-    config = zenoh_config(resolve_settings(list(endpoints), None, "client"))
+    config = zenoh_config(resolve_settings(list(endpoints), None, "client", env))
     timeout_ms = str(round(timeout_s * 1000))
     config.insert_json5("connect/timeout_ms", timeout_ms)
     config.insert_json5("transport/unicast/open_timeout", timeout_ms)
@@ -117,6 +124,28 @@ def open_launcher_bus(endpoints: Sequence[str], rig: str) -> ZenohBus:
     except zenoh.ZError as exc:
         raise LaunchError(
             f"no Zenoh router answered on {' '.join(endpoints)} within {PROBE_TIMEOUT_S} s ({exc})"
+        ) from None
+
+
+#: The operator's credentials file for ``rc-hil up --script`` in the secure deployment: only the
+#: ``operator`` identity may send live commands (the launcher's own identity may not).
+ENV_OPERATOR_CREDENTIALS = "RC_HIL_OPERATOR_CREDENTIALS"
+
+
+def open_operator_bus(endpoints: Sequence[str], rig: str) -> ZenohBus | None:
+    """A client bus with the operator's credentials when :data:`ENV_OPERATOR_CREDENTIALS` names them,
+    else ``None`` (the launcher's own bus sends the commands: an open rig)."""
+    path = os.environ.get(ENV_OPERATOR_CREDENTIALS, "").strip()
+    if not path:
+        return None
+    env = {**os.environ, ENV_CREDENTIALS: path}
+    env.pop(ENV_USER, None)
+    env.pop(ENV_PASSWORD, None)
+    try:
+        return open_probe(endpoints, rig, env=env)
+    except zenoh.ZError as exc:
+        raise LaunchError(
+            f"{ENV_OPERATOR_CREDENTIALS}: the operator's session did not open ({exc})"
         ) from None
 
 

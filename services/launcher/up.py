@@ -45,6 +45,7 @@ from services.launcher.preflight import (
     check_connect,
     check_drive_exposure,
     open_launcher_bus,
+    open_operator_bus,
     prepare_router_endpoint,
 )
 from services.launcher.processes import ProcessGroup
@@ -305,7 +306,10 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
             router = group.start("router", ["router", "--listen", config.router_listen])
             pids["router"] = router.pid
             wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
-        with open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus:
+        with (
+            open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus,
+            contextlib.ExitStack() as stack,
+        ):
             if config.no_emulator:
                 wait_for_drives(bus, config.drive_wait_s)
             # A running drive has no sample 0 to start everyone together: the trajectory starts only once
@@ -320,11 +324,14 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
                 pids["trajectory"] = _start(group, "trajectory", arguments["trajectory"])
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
             # Before the first sample: each scripted trajectory command lands exactly on its cycle.
-            later = send_scripted(bus, config.script(), ahead=True)
+            operator = open_operator_bus(list(config.connect) or [config.router_listen], config.rig)
+            commands = operator if operator is not None else bus
+            stack.callback(commands.close)
+            later = send_scripted(commands, config.script(), ahead=True)
             if not config.no_emulator:
                 pids["emulator"] = _start(group, "emulator", arguments["emulator"])
             try:
-                _follow_cycles(bus, group, config, show_progress, later)
+                _follow_cycles(bus, group, config, show_progress, later, commands)
             except KeyboardInterrupt:
                 interrupted = True
         # Producers first, the monitor last (it drains and writes summary.json), the router at the end.
@@ -367,10 +374,12 @@ def _follow_cycles(
     config: RunConfig,
     show_progress: bool,
     scripted: list[ScriptCommand] | None = None,
+    commands: Bus | None = None,
 ) -> None:
     """Show one progress step per cycle until the emulator is done (or the cycles are, without it);
-    send the ``scripted`` commands of cycle c when cycle c - 1 ends."""
+    send the ``scripted`` commands of cycle c when cycle c - 1 ends (through ``commands``)."""
     scripted = list(scripted or [])
+    commands = bus if commands is None else commands
     inbox = bus.inbox([bus.keys.cycle(Axis.A)])
     expected = config.total_cycles
     seen = 0
@@ -395,7 +404,7 @@ def _follow_cycles(
                 due = [c for c in scripted if c.cycle <= seen]
                 if due:
                     scripted = [c for c in scripted if c.cycle > seen]
-                    send_scripted(bus, due, ahead=False)
+                    send_scripted(commands, due, ahead=False)
             dead = group.dead()
             if "emulator" in dead:
                 if dead["emulator"] != 0:
