@@ -240,6 +240,41 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
         assert resumed.taken and "operation enabled again" in resumed.message
         assert wait_state(bus, keys, "OPERATION_ENABLED")
 
+        # New via-points from a file (the same n, inside the stroke), and the status snapshot for scripts.
+        via_file = write(
+            tmp_path / "via.csv", "\n".join(str(0.9 * v + 0.005) for v in default_via_points(20))
+        )
+        moved = ctl(endpoint, rig, "trajectory", "via-points", "--via-points", str(via_file), "--json")
+        assert moved.returncode == 0, moved.stdout + moved.stderr
+        moved_cycle = json.loads(moved.stdout)["effective_cycle"]
+        status = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "status",
+                "--once",
+                "--json",
+                "--rig",
+                rig,
+                "--connect",
+                endpoint,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=WAIT_S,
+        )
+        assert status.returncode == 0, status.stderr
+        snapshot = json.loads(status.stdout)
+        assert {"emulator", "controller", "disturbance", "trajectory", "monitor"} <= set(snapshot["services"])
+        assert (
+            snapshot["drives"]["A"]["state"] == "OPERATION_ENABLED"
+            and "via_error_max_m" in snapshot["last_cycle"]
+        )
+        wait_cycle(cycles, moved_cycle, seen)
+        live = json.loads(send_command(bus, keys, "trajectory", "config").data_json)["live"]
+        np.testing.assert_allclose(live["via_points_m"], [0.9 * v + 0.005 for v in default_via_points(20)])
+
         updates: list[KnotFrame] = []
         while (message := knots.recv(0.0)) is not None:
             updates.append(KnotFrame.decode(message.payload))
@@ -263,6 +298,11 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     commands = [(c["service"], c["command"]) for c in summary["commands"]]
     assert commands[0] == ("trajectory", "rc") and summary["commands"][0]["effective_cycle"] == 2
     assert ("trajectory", "reset") in commands and ("controller", "quick-stop") in commands
+    assert ("trajectory", "via-points") in commands
+    # Knot targets follow the new via-points from their cycle on, never within a cycle before it.
+    assert all(
+        k.target_m == pytest.approx(default_via_points(20)[k.knot]) for k in updates if k.cycle < moved_cycle
+    )
     assert all(c["operator"] for c in summary["commands"])
 
 
