@@ -300,9 +300,10 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     assert ("trajectory", "reset") in commands and ("controller", "quick-stop") in commands
     assert ("trajectory", "via-points") in commands
     # Knot targets follow the new via-points from their cycle on, never within a cycle before it.
-    assert all(
-        k.target_m == pytest.approx(default_via_points(20)[k.knot]) for k in updates if k.cycle < moved_cycle
-    )
+    old_via, new_via = default_via_points(20), [0.9 * v + 0.005 for v in default_via_points(20)]
+    assert all(k.target_m == pytest.approx(old_via[k.knot]) for k in updates if k.cycle < moved_cycle)
+    in_moved = [k for k in updates if k.cycle == moved_cycle]
+    assert in_moved and all(k.target_m == pytest.approx(new_via[k.knot]) for k in in_moved)
     assert all(c["operator"] for c in summary["commands"])
 
 
