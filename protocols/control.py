@@ -57,8 +57,6 @@ _log = logging.getLogger("rc_hil.control")
 
 #: How long a client waits for a service's reply by default.
 DEFAULT_REPLY_TIMEOUT_S = 3.0
-#: Poll period of the desk's thread (how long a query waits before the service sees it).
-_POLL_S = 0.02
 _MAX_FLOATS = 1024
 
 
@@ -247,24 +245,25 @@ class ControlDesk:
     def close(self) -> None:
         """Stop serving; commands still queued are refused (the service is stopping)."""
         self._done.set()
+        if self._queries is not None:
+            self._queries.close()  # ends the thread's wait
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         while self._pending:
             item = self._pending.popleft()
             self._reply(item.query, item.request, Outcome(False, f"{self.service} is stopping: not applied"))
-        if self._queries is not None:
-            self._queries.close()
 
     def _serve(self) -> None:
         queries = self._queries
         assert queries is not None
         while not self._done.is_set():
             try:
-                query = queries.recv(_POLL_S)
+                query = queries.recv(None)  # blocks without the GIL until a query comes or close() wakes it
             except Exception:  # the bus closed under us: the node is ending
                 return
-            if query is not None:
-                self._take(query)
+            if query is None:
+                return
+            self._take(query)
 
     def _take(self, query: Query) -> None:
         """Check one query; answer it now (refusal, desk command) or queue it for the loop."""

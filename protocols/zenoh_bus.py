@@ -114,7 +114,7 @@ _WILDCARD_FIFO_CAPACITY = 1 << 12
 _MULTI_NAP_S = 0.0005  # first nap between polls of a multi-key inbox ...
 _MULTI_NAP_MAX_S = 0.004  # ... doubling while nothing comes (an idle observer wakes 250, not 2000 times/s)
 _QUERY_FIFO_CAPACITY = 64  # queries waiting for a service (operator commands: a few at a time)
-_QUERY_NAP_S = 0.02  # poll period of a queryable: a command waits at most this long to be seen
+_QUERY_NAP_S = 0.02  # poll period of a timed queryable wait
 
 
 class _ZenohPublisher:
@@ -385,23 +385,44 @@ class _ZenohQuery:
 
 
 class _ZenohQueryInbox:
-    """Queries of one queryable key. Queries are rare (operator commands), so a wait polls the FIFO with
-    short naps: a timed wait needs no wake token, and a close needs nothing to end a blocked thread."""
+    """Queries of one queryable key, from a Zenoh ``FifoChannel``: a wait blocks in Rust without the GIL,
+    so the service's desk thread costs nothing until a query comes (a poll every 20 ms took the GIL 50
+    times a second in every real-time process). ``close`` ends a blocked wait with a session-local query
+    of the bus's wake token; a timed wait (not used on the hot path) polls."""
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, token: bytes) -> None:
+        self._session = session
         self._key = key
+        self._token = token
         self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(_QUERY_FIFO_CAPACITY))
         self._closed = False
 
+    def _take(self, query: zenoh.Query) -> _ZenohQuery | None:
+        raw = query.payload
+        if raw is not None and raw.to_bytes() == self._token:
+            query.drop()
+            return None
+        return _ZenohQuery(self._key, query)
+
     def recv(self, timeout_s: float | None) -> _ZenohQuery | None:
-        deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
+        if timeout_s is None:
+            while not self._closed:
+                try:
+                    query = self._queryable.recv()
+                except zenoh.ZError:
+                    return None  # undeclared, or its session closed
+                taken = self._take(query)
+                if taken is not None:
+                    return taken
+            return None
+        deadline = time.monotonic() + timeout_s
         while not self._closed:
             try:
                 query = self._queryable.try_recv()
             except zenoh.ZError:
-                return None  # undeclared meanwhile
-            if query is not None:
-                return _ZenohQuery(self._key, query)
+                return None
+            if query is not None and (taken := self._take(query)) is not None:
+                return taken
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
@@ -412,7 +433,11 @@ class _ZenohQueryInbox:
         if self._closed:
             return
         self._closed = True
-        with contextlib.suppress(zenoh.ZError):
+        with contextlib.suppress(zenoh.ZError):  # wake a blocked recv(): a query only this session sees
+            self._session.get(
+                self._key, payload=self._token, allowed_destination=zenoh.Locality.SESSION_LOCAL, timeout=0.5
+            )
+        with contextlib.suppress(zenoh.ZError, RuntimeError):
             self._queryable.undeclare()
 
 
@@ -525,7 +550,7 @@ class ZenohBus:
         self._check_open("queryable")
         if "*" in key:
             raise ValueError(f"key {key!r} must be concrete (no wildcards) to serve queries on")
-        inbox = _ZenohQueryInbox(self._session, key)
+        inbox = _ZenohQueryInbox(self._session, key, self._wake_token)
         with self._lock:
             self._queryables.append(inbox)
         return inbox
