@@ -231,16 +231,23 @@ class _Loop:
         """Answer feedback frames while ``running()``.
 
         Feedback and set-points come from two single-key inboxes, so the wait for feedback blocks inside
-        Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken before each answer.
+        Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken after each answer
+        (before it only when its own set-point is not there yet).
         """
         control = self.control
+        has_setpoint = self.core.has_setpoint
         while running():
             if control.pending:  # between two samples: a command never lands mid-step
                 control.apply_pending()
             while self.pending:
-                self.answer(self.pending.popleft())
-            message = self.inbox.recv(0.05)
+                feedback = self.pending.popleft()
+                if not has_setpoint(feedback.seq):
+                    self.take_setpoints()  # its set-point may be in the inbox still
+                self.answer(feedback)
+            # After the answer, off the feedback -> command path: the set-points run ahead (a batch of
+            # them, decoded and offered one by one, took its sample's answer ~0.1 ms later).
             self.take_setpoints()
+            message = self.inbox.recv(0.05)
             if message is None:
                 self.sync()  # idle: keep the health counters current
             else:
