@@ -212,8 +212,11 @@ class _Loop:
         self.publishers: dict[Axis, RecordingPublisher] = {
             axis: node.control_publisher(keys.feedback(axis)) for axis in AXES
         }
-        self._put_a = self.publishers[Axis.A].put_frame
-        self._put_b = self.publishers[Axis.B].put_frame
+        # Both feedback frames leave before either record batch is built (one in 50 samples builds one).
+        self._put_a = self.publishers[Axis.A].put_control
+        self._put_b = self.publishers[Axis.B].put_control
+        self._hold_a = self.publishers[Axis.A].hold
+        self._hold_b = self.publishers[Axis.B].hold
         # Real time: each sample's schedule (lateness, missed and late commands) for the recording.
         self.timing: dict[Axis, RecordingPublisher] = {
             axis: node.control_publisher(keys.timing(axis)) for axis in AXES
@@ -293,6 +296,8 @@ class _Loop:
         frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
         self._put_a(frame_a)
         self._put_b(frame_b)
+        self._hold_a(frame_a, checked=True)  # encoded above: within its fields' rules
+        self._hold_b(frame_b, checked=True)
         if self._lockstep:
             self.note_sent(frame_a.seq)
         self.node.counters.add("frames_out", 2)

@@ -208,6 +208,28 @@ def test_recording_publisher_sends_each_frame_once_and_a_batched_record() -> Non
         assert recorder.batches == 3 and recorder.key == key
 
 
+def test_put_control_then_hold_is_put_frame_with_the_record_work_later() -> None:
+    """The emulator's order: both drives' control frames first, then their records."""
+    key = KEYS.feedback(Axis.A)
+    frames = [DriveCommand(seq, 0x3F, seq, None) for seq in range(6)]
+    results = []
+    for split in (False, True):
+        with InprocBus() as bus:
+            control_in, record_in = bus.inbox([key]), bus.inbox([KEYS.record(key)])
+            recorder = _recorder(bus, key, frames_per_batch=3, max_age_s=60.0)
+            for frame in frames:
+                if split:
+                    batches = recorder.batches
+                    recorder.put_control(frame)
+                    assert recorder.batches == batches  # no record work in put_control
+                    recorder.hold(frame, checked=True)
+                else:
+                    recorder.put_frame(frame)
+            results.append((_drain(control_in), [decode_record(DriveCommand, p) for p in _drain(record_in)]))
+    assert results[0] == results[1]
+    assert results[1][1] == [frames[0:3], frames[3:6]]
+
+
 def test_recording_publisher_records_bytes_that_are_not_frames_in_their_place() -> None:
     key = KEYS.feedback(Axis.A)
     with InprocBus() as bus:
