@@ -58,6 +58,7 @@ _log = logging.getLogger("rc_hil.control")
 #: How long a client waits for a service's reply by default.
 DEFAULT_REPLY_TIMEOUT_S = 3.0
 _MAX_FLOATS = 1024
+_KEEP_TAKEN = 1000  # commands a desk remembers (the recording keeps them all)
 
 
 class ArgKind(StrEnum):
@@ -217,7 +218,7 @@ class ControlDesk:
         self._queries: QueryInbox | None = None
         self._thread: threading.Thread | None = None
         self._done = threading.Event()
-        self.taken: list[CommandEvent] = []
+        self.taken: collections.deque[CommandEvent] = collections.deque(maxlen=_KEEP_TAKEN)  # the newest
         self.refused = 0
         self.register(
             CommandSpec("config", "the service's effective configuration", self._config, on_loop=False)
