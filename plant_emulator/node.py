@@ -226,8 +226,10 @@ class _Loop:
         self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
         self.jitter = DurationHistogram()
         self.latency = DurationHistogram()
-        self._recent_jitter = DurationHistogram()  # since the last health figures (swapped, not cleared)
+        self._recent_jitter = DurationHistogram()  # since the last health figures (swapped with a spare)
         self._recent_latency = DurationHistogram()
+        self._spare_jitter = DurationHistogram()  # already empty: a swap allocates nothing
+        self._spare_latency = DurationHistogram()
         self._sent_seq = [-1] * _LATENCY_RING
         self._sent_ns = [0] * _LATENCY_RING
         self._mirror = TotalsMirror(node.counters)
@@ -350,9 +352,10 @@ class _Loop:
         totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
         self._mirror.update(totals)
         figures = self.node.figures
-        # A swap, not a clear: the loop thread may be adding to the old one right now (one value lost).
-        recent_jitter, self._recent_jitter = self._recent_jitter, DurationHistogram()
-        recent_latency, self._recent_latency = self._recent_latency, DurationHistogram()
+        # A swap with the empty spares, not a clear: the loop thread may be adding to the old one right
+        # now (one value lost at most); no allocation (a new histogram held the GIL ~0.15 ms).
+        recent_jitter, self._recent_jitter = self._recent_jitter, self._spare_jitter
+        recent_latency, self._recent_latency = self._recent_latency, self._spare_latency
         for prefix, histogram in (("jitter_recent", recent_jitter), ("latency_recent", recent_latency)):
             if histogram.count == 0:  # nothing in this window: no stale figure of an earlier one
                 figures.discard(*(f"{prefix}_{q}_us" for q in ("p50", "p99", "max")))
@@ -365,6 +368,9 @@ class _Loop:
             **recent_latency.summary_us("latency_recent"),
         }.items():
             figures.set(name, value)
+        recent_jitter.reset()  # the next windows' spares
+        recent_latency.reset()
+        self._spare_jitter, self._spare_latency = recent_jitter, recent_latency
         samples = counts["samples"]
         if self._first_wake_ns is not None and self.jitter.count > 1:
             mean_ns = (self._last_wake_ns - self._first_wake_ns) / (self.jitter.count - 1)

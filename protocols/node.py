@@ -350,6 +350,9 @@ class NodeContext:
     _health_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _health_publisher: Any = field(default=None, repr=False)
     _recorders: list[RecordingPublisher] = field(default_factory=list, repr=False)
+    health_hooks: list[Callable[[], None]] = field(default_factory=list, repr=False)
+    """Called by the health thread before each periodic frame: work that must stay off the loop thread
+    (percentiles of a latency histogram held the GIL ~0.2-0.6 ms, the next sample's answer with it)."""
     control: ControlDesk = field(init=False, repr=False)
     """The service's live commands (:mod:`protocols.control`); :func:`run_node` serves them."""
 
@@ -470,6 +473,11 @@ def _health_loop(
     while not done.wait(period_s):
         if watch is not None:
             watch.check()
+        for hook in node.health_hooks:
+            try:
+                hook()
+            except Exception:  # a figure gone wrong must not end the health frames
+                _log.exception("%s: health hook failed", node.service)
         node.publish_health()
 
 

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import ctypes
 from array import array
 
 import numpy as np
@@ -47,6 +48,7 @@ class DurationHistogram:
         # bins held the GIL ~1 ms every health period, a stall of the emulator's loop thread.
         self._bins = array("q", bytes(8 * (self._n_fine + n_coarse + 1)))
         self._last = len(self._bins) - 1
+        self._top = -1  # highest bin used: percentiles add up only the bins below it
         self._count = 0
         self._max_ns = 0
         self._sum_ns = 0
@@ -78,6 +80,20 @@ class DurationHistogram:
         self._sum_ns += value
         if value > self._max_ns:
             self._max_ns = value
+            if index > self._top:
+                self._top = index
+
+    def reset(self) -> None:
+        """Empty it again, in place: zeroes only the bins used (a new histogram allocates and zeroes
+        ~160 KB, ~0.15 ms with the GIL held, a stall of a loop thread waiting for it)."""
+        used = self._top + 1
+        if used > 0:
+            address, _ = self._bins.buffer_info()
+            ctypes.memset(address, 0, used * self._bins.itemsize)
+        self._top = -1
+        self._count = 0
+        self._max_ns = 0
+        self._sum_ns = 0
 
     def _upper_edge_ns(self, index: int) -> int:
         if index >= self._last:
@@ -96,7 +112,10 @@ class DurationHistogram:
                 raise ValueError(f"q: must be in (0, 1], got {q}")
         if self._count == 0:
             return [0.0] * len(qs)
-        cumulative = np.cumsum(np.frombuffer(self._bins, dtype=np.int64))
+        # Only the bins up to the largest value: ~500 for a 0.5 ms latency, not all ~20,000 (the whole
+        # cumulative sum took ~0.1 ms of the GIL per percentile call).
+        used = np.frombuffer(self._bins, dtype=np.int64, count=self._top + 1)
+        cumulative = np.cumsum(used)
         ranks = np.ceil(np.asarray(qs) * self._count)
         indices = np.searchsorted(cumulative, ranks)
         return [float(min(self._upper_edge_ns(int(i)), self._max_ns)) for i in indices]
@@ -129,11 +148,12 @@ class AnswerLatency:
     wall-clock instants and are skipped.
     """
 
-    __slots__ = ("_recent", "_whole")
+    __slots__ = ("_recent", "_spare", "_whole")
 
     def __init__(self) -> None:
         self._whole = DurationHistogram()
         self._recent = DurationHistogram()
+        self._spare = DurationHistogram()  # the next window's, already empty
 
     def note(self, stamp_ns: int, put_ns: int) -> None:
         """Add one answer: ``stamp_ns`` of the feedback answered, ``put_ns`` when its command was put."""
@@ -150,5 +170,9 @@ class AnswerLatency:
     def figures(self) -> dict[str, float]:
         """``answer_latency_{p50,p99,max}_us`` over the run and ``answer_latency_recent_*`` since the last
         call (empty while nothing was measured)."""
-        recent, self._recent = self._recent, DurationHistogram()  # a swap: the loop may add meanwhile
-        return {**self._whole.summary_us("answer_latency"), **recent.summary_us("answer_latency_recent")}
+        # A swap with the empty spare, no allocation: the loop may add meanwhile (one value lost at most).
+        recent, self._recent = self._recent, self._spare
+        figures = {**self._whole.summary_us("answer_latency"), **recent.summary_us("answer_latency_recent")}
+        recent.reset()
+        self._spare = recent
+        return figures

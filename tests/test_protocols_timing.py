@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -56,3 +58,24 @@ def test_answer_latency_counts_wall_clock_stamps_only() -> None:
         "answer_latency_p99_us",
         "answer_latency_max_us",
     }
+
+
+def test_reset_empties_in_place_and_answer_windows_reuse_their_histograms() -> None:
+    histogram = DurationHistogram()
+    bins = histogram._bins
+    for value in (10_000, 250_000, 3_000_000, 50_000_000):
+        histogram.add(value)
+    histogram.reset()
+    assert (histogram.count, histogram.max_ns, histogram.mean_ns) == (0, 0, 0.0)
+    assert histogram._bins is bins and not any(bins)  # zeroed in place, no new allocation
+    histogram.add(120_000)
+    assert histogram.summary_us("x") == {"x_p50_us": 120.0, "x_p99_us": 120.0, "x_max_us": 120.0}
+    latency = AnswerLatency()
+    now = time.time_ns()
+    latency.note(now, now + 200_000)
+    first = latency.figures()
+    assert first["answer_latency_recent_max_us"] == 200.0
+    latency.note(now, now + 300_000)
+    second = latency.figures()
+    assert second["answer_latency_recent_p50_us"] == 300.0 and second["answer_latency_max_us"] == 300.0
+    assert "answer_latency_recent_p50_us" not in latency.figures()  # an empty window has no figure

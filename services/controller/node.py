@@ -53,7 +53,6 @@ SERVICE = "controller"
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
-_FIGURES_EVERY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -137,7 +136,6 @@ class _Loop:
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
         self.latency = AnswerLatency()
-        self._next_figures = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
         self.control = node.control
@@ -204,16 +202,19 @@ class _Loop:
         self.node.counters.add("frames_out")
         self.sync()
 
+    def publish_figures(self) -> None:
+        """The answer latency's percentiles into the node's figures (from the health thread)."""
+        for name, value in self.latency.figures().items():
+            self.node.figures.set(name, value)
+
     def sync(self, force: bool = False) -> None:
         """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
         now = time.monotonic()
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
-        if force or now >= self._next_figures:
-            self._next_figures = now + _FIGURES_EVERY_S
-            for name, value in self.latency.figures().items():
-                self.node.figures.set(name, value)
+        if force:
+            self.publish_figures()
         grown = self._mirror.update(self.core.counters())
         if "setpoints_stale" in grown:
             self.node.counters.add("late_inputs", grown["setpoints_stale"])
@@ -279,6 +280,7 @@ def run(
         setpoints = node.bus.inbox([keys.setpoint(Axis.A)])
         out = node.control_publisher(keys.command(Axis.A))
         loop = _Loop(node, config, inbox, out, setpoints)
+        node.health_hooks.append(loop.publish_figures)  # percentiles off the answer path
         try:
             serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "A")
         finally:

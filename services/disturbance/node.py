@@ -40,7 +40,6 @@ SERVICE = "disturbance"
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1
-_FIGURES_EVERY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -95,7 +94,6 @@ class _Loop:
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
         self.latency = AnswerLatency()
-        self._next_figures = 0.0
         self.control = node.control
         stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
         for spec in drive_commands(self.core, "B", lambda: self.last_seq + 1, stopping):
@@ -133,16 +131,19 @@ class _Loop:
             self.node.counters.add("frames_out")
             self.sync()
 
+    def publish_figures(self) -> None:
+        """The answer latency's percentiles into the node's figures (from the health thread)."""
+        for name, value in self.latency.figures().items():
+            self.node.figures.set(name, value)
+
     def sync(self, force: bool = False) -> None:
         """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
         now = time.monotonic()
         if not force and now < self._next_sync:
             return
         self._next_sync = now + _SYNC_EVERY_S
-        if force or now >= self._next_figures:
-            self._next_figures = now + _FIGURES_EVERY_S
-            for name, value in self.latency.figures().items():
-                self.node.figures.set(name, value)
+        if force:
+            self.publish_figures()
         self._mirror.update(self.core.counters())
         if self.node.stop:
             status = HealthStatus.STOPPING
@@ -177,6 +178,7 @@ def run(
         inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
         out = node.control_publisher(node.keys.command(Axis.B))
         loop = _Loop(node, config, inbox, out)
+        node.health_hooks.append(loop.publish_figures)  # percentiles off the answer path
         try:
             serve_then_quick_stop(loop, node, config.shutdown_timeout_s, _log, "B")
         finally:
