@@ -34,6 +34,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -665,6 +666,10 @@ def run_node(
                     bus.close()
 
 
+#: The GIL switch interval of a process under SCHED_FIFO (the emulator's loop sets the same for itself).
+REALTIME_SWITCH_INTERVAL_S = 50e-6
+
+
 def apply_rt_priority(service: str, setting: RtPriority) -> int:
     """Put this process under SCHED_FIFO as ``setting`` asks for ``service``; the priority it got (0: normal).
 
@@ -677,6 +682,9 @@ def apply_rt_priority(service: str, setting: RtPriority) -> int:
         return 0
     if make_realtime(0, priority):  # refused where not permitted: no separate probe needed
         _log.info("%s: SCHED_FIFO priority %d", service, priority)
+        # A thread of ours holding the GIL (health frame, record flush, figures) when a feedback frame
+        # wakes the loop thread would keep it waiting up to the default 5 ms switch interval.
+        sys.setswitchinterval(min(sys.getswitchinterval(), REALTIME_SWITCH_INTERVAL_S))
         return priority
     if setting.auto:
         _log.warning("%s: --rt-priority auto: normal priority. %s", service, CAPABILITY_HINT)
