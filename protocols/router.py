@@ -2,6 +2,11 @@
 
 The local launcher starts it on ``tcp/127.0.0.1:7447``; in docker compose the ``eclipse/zenoh`` container
 takes this role at ``tcp/router:7447``.
+
+Across machines every host runs one router and the routers are linked (issue 21): one of them lists the
+other under ``connect`` (``rc-hil router --connect tcp/<other-host>:7447``, ``rc-hil up --router-connect``).
+A router keeps retrying a connect endpoint that does not answer (the other host may start later, or its
+link may drop and come back), so the order in which the hosts start does not matter.
 """
 
 from __future__ import annotations
@@ -9,17 +14,20 @@ from __future__ import annotations
 import json
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 from protocols.node import StopFlag, signals_set_stop
+from protocols.realtime import CAPABILITY_HINT, RealtimeRefusedError, RtPriority, make_realtime
 from protocols.session import apply_tx_queue_settings, limit_malloc_arenas, validate_endpoint
 
 __all__ = [
     "DEFAULT_ROUTER_LISTEN",
+    "ROUTER_RT_OFFSET",
     "RouterSettings",
+    "apply_router_priority",
     "listen_endpoints",
     "main",
     "open_router",
@@ -28,20 +36,33 @@ __all__ = [
 ]
 
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+ROUTER_RT_OFFSET = 2
+"""SCHED_FIFO offset of a router above the base (``--rt-priority``): where services are its clients (a
+split rig: one router per host, linked) every feedback and command passes it twice, so it runs as high as
+the services that answer a feedback (controller, disturbance: +2)."""
 
 
 @dataclass(frozen=True, slots=True)
 class RouterSettings:
-    """Endpoints the router listens on."""
+    """Endpoints the router listens on, and the other routers it links to."""
 
     listen: tuple[str, ...] = (DEFAULT_ROUTER_LISTEN,)
     config_file: Path | None = None
     """A Zenoh router config (e.g. the ``router.json5`` of ``rc-hil security init``); ``listen`` overrides
     its listen endpoints only when given explicitly (``from_cli``)."""
+    connect: tuple[str, ...] = ()
+    """Other routers to link to (router to router, one per host); with ``config_file`` these replace the
+    file's connect endpoints only when given."""
+    rt_priority: RtPriority = field(default_factory=RtPriority)
+    """SCHED_FIFO of the router process (base + :data:`ROUTER_RT_OFFSET`); off by default."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.listen, str):
-            raise ValueError(f"listen must be a sequence of endpoints, got the string {self.listen!r}")
+        for name in ("listen", "connect"):
+            if isinstance(getattr(self, name), str):
+                raise ValueError(
+                    f"{name} must be a sequence of endpoints, got the string {getattr(self, name)!r}"
+                )
+        object.__setattr__(self, "connect", tuple(validate_endpoint(e, "connect") for e in self.connect))
         if not self.listen and self.config_file is None:
             raise ValueError("listen must name at least one endpoint when no config file is given")
         object.__setattr__(self, "listen", tuple(validate_endpoint(e, "listen") for e in self.listen))
@@ -52,25 +73,37 @@ class RouterSettings:
             object.__setattr__(self, "config_file", path)
 
     @classmethod
-    def from_cli(cls, listen: Sequence[str] | None, config_file: str | Path | None = None) -> RouterSettings:
-        """Settings from ``--listen`` and ``--config`` (the default endpoint when neither is given)."""
+    def from_cli(
+        cls,
+        listen: Sequence[str] | None,
+        config_file: str | Path | None = None,
+        connect: Sequence[str] | None = None,
+    ) -> RouterSettings:
+        """Settings from ``--listen``, ``--config`` and ``--connect`` (the default endpoint when neither
+        ``--listen`` nor ``--config`` is given)."""
+        links = tuple(connect or ())
         if config_file is not None:
-            return cls(tuple(listen or ()), Path(config_file))
-        return cls(tuple(listen)) if listen else cls()
+            return cls(tuple(listen or ()), Path(config_file), links)
+        return cls(tuple(listen), connect=links) if listen else cls(connect=links)
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready view (for ``--check-config``)."""
         view: dict[str, object] = {"mode": "router", "listen": list(self.listen)}
+        if self.rt_priority.enabled:
+            view["rt_priority"] = self.rt_priority.cli_value()
+        if self.connect:
+            view["connect"] = list(self.connect)
         if self.config_file is not None:
             view["config_file"] = str(self.config_file)
         return view
 
 
 def router_config(settings: RouterSettings) -> zenoh.Config:
-    """Router-mode config: listen on ``settings.listen``, no outgoing connects, multicast off, gossip on.
+    """Router-mode config: listen on ``settings.listen``, link to ``settings.connect``, multicast off,
+    gossip on.
 
-    With ``settings.config_file`` the file is the base (its auth, ACL and TLS sections kept) and only the
-    mode, scouting and (if given) listen endpoints are set on top.
+    With ``settings.config_file`` the file is the base (its auth, ACL, TLS and link sections kept) and
+    only the mode, scouting and (if given) listen and connect endpoints are set on top.
     """
     if settings.config_file is not None:
         try:
@@ -83,6 +116,8 @@ def router_config(settings: RouterSettings) -> zenoh.Config:
     config.insert_json5("mode", '"router"')
     if settings.listen:
         config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    if settings.connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "true")
     apply_tx_queue_settings(config)  # the router forwards the record copies of client sessions
@@ -124,6 +159,23 @@ def run_router(
     return 0
 
 
+def apply_router_priority(setting: RtPriority) -> int:
+    """Put this router process under SCHED_FIFO as ``setting`` asks; the priority it got (0: normal).
+
+    ``auto`` falls back to normal priority with a warning; an explicit priority not permitted raises
+    :class:`~protocols.realtime.RealtimeRefusedError`.
+    """
+    if not setting.enabled:
+        return 0
+    priority = min(setting.base + ROUTER_RT_OFFSET, 99)
+    if make_realtime(0, priority):
+        return priority
+    if setting.auto:
+        print(f"rc-hil router: --rt-priority auto: normal priority. {CAPABILITY_HINT}", flush=True)
+        return 0
+    raise RealtimeRefusedError(f"router: --rt-priority {setting.base}: {CAPABILITY_HINT}")
+
+
 def main(settings: RouterSettings) -> int:
     """``rc-hil router``: run until SIGINT/SIGTERM, then close and return 0.
 
@@ -132,6 +184,7 @@ def main(settings: RouterSettings) -> int:
     """
     stop = StopFlag()
     config = router_config(settings)
+    apply_router_priority(settings.rt_priority)  # before Zenoh starts its threads, which inherit it
     with signals_set_stop(stop):
         session = _open(config)
         try:
