@@ -88,6 +88,34 @@ def up(
             help="Endpoint of the embedded router; auto: a free loopback port (for rigs side by side).",
         ),
     ] = "tcp/127.0.0.1:7447",
+    only: Annotated[
+        str | None,
+        typer.Option(
+            "--only",
+            help="Split rig, one launcher per host: 'emulator' on the drive host, "
+            "'monitor,disturbance,controller,trajectory' on the control host (comma-separated).",
+        ),
+    ] = None,
+    router_connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--router-connect",
+            help="Link the embedded router to another host's router (router to router; repeatable).",
+        ),
+    ] = None,
+    zenoh_mode: Annotated[
+        str | None,
+        typer.Option(
+            "--zenoh-mode",
+            help="peer|client for every service (default: peer on one host, client with --only).",
+        ),
+    ] = None,
+    peer_wait: Annotated[
+        float,
+        typer.Option(
+            "--peer-wait", help="--only emulator: longest wait (s) for the control side's services."
+        ),
+    ] = 60.0,
     allow_insecure: Annotated[
         bool,
         typer.Option(
@@ -129,7 +157,13 @@ def up(
             rt_priority=rt_priority,
             drive_wait_s=drive_wait,
             allow_insecure=allow_insecure,
+            only=tuple(name.strip() for name in (only or "").split(",") if name.strip()),
+            router_connect=tuple(router_connect or ()),
+            zenoh_mode=zenoh_mode,
+            peer_wait_s=peer_wait,
         )
+        if run_config.router_connect and run_config.connect:
+            raise ValueError("--router-connect links the embedded router; with --connect none is started")
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     if check_config:
@@ -138,10 +172,10 @@ def up(
     if transport is Transport.INPROC:
         if drive_control is not DriveControl.CURRENT:
             raise typer.BadParameter("--drive-control position-stream needs --transport zenoh")
-        if no_emulator or connect:
+        if no_emulator or connect or run_config.only or run_config.router_connect:
             raise typer.BadParameter(
                 "--transport inproc runs every step object in this process: "
-                "--no-emulator and --connect need --transport zenoh"
+                "--no-emulator, --connect, --only and --router-connect need --transport zenoh"
             )
         from services.launcher.inproc import run_inproc
 

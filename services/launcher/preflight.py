@@ -22,7 +22,7 @@ import ipaddress
 import os
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -192,11 +192,18 @@ def refusal(rig: str, endpoint: str, services: Sequence[LiveService]) -> str:
 DRIVE_ENDPOINTS = ("emulator", "bridge", "bridge-a", "bridge-b")
 
 
-def check_connect(endpoints: Sequence[str], rig: str, drive_endpoints_expected: bool = False) -> None:
+def check_connect(
+    endpoints: Sequence[str],
+    rig: str,
+    drive_endpoints_expected: bool = False,
+    started_here: Collection[str] | None = None,
+) -> None:
     """``--connect``: refuse when the router already has live services of ``rig``.
 
     With ``drive_endpoints_expected`` (``--no-emulator``) the drive side (:data:`DRIVE_ENDPOINTS`) is the
-    run's own drive, already running by design: only the services the run starts itself clash.
+    run's own drive, already running by design: only the services the run starts itself clash. A split
+    rig (``--only``) names the services it starts in ``started_here``: the other host's part of the rig
+    may already run, only these clash.
     """
     try:
         bus = open_probe(endpoints, rig)
@@ -208,6 +215,8 @@ def check_connect(endpoints: Sequence[str], rig: str, drive_endpoints_expected: 
         running = live_services(bus)
     if drive_endpoints_expected:
         running = [s for s in running if s.service not in DRIVE_ENDPOINTS]
+    if started_here is not None:
+        running = [s for s in running if s.service in started_here]
     if running:
         raise LaunchError(refusal(rig, endpoints[0], running))
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from protocols.realtime import RtPriority
+from protocols.session import validate_endpoint
 from services.rc_trajectory.bspline import BSplineFilter
 
 
@@ -33,6 +34,12 @@ class DriveControl(StrEnum):
     """rc-hil's cascade computes the demand current; the drive runs its current loop."""
     POSITION_STREAM = "position-stream"
     """The set-points go to the drive; its own position controller is the plant's controller."""
+
+
+#: Every service ``rc-hil up`` can start, in start order (the emulator last); ``--only`` names a subset.
+SERVICES = ("monitor", "disturbance", "controller", "trajectory", "emulator")
+#: The control side of a split rig: without these the drive side has nothing to answer its feedback.
+CONTROL_SIDE_REQUIRED = ("disturbance", "controller", "trajectory")
 
 
 class Viewer(StrEnum):
@@ -73,6 +80,18 @@ class RunConfig:
     rt_priority: RtPriority = field(default_factory=RtPriority)
     allow_insecure: bool = False
     """``--no-emulator`` over a non-loopback router without credentials: run anyway (logged loudly)."""
+    only: tuple[str, ...] = ()
+    """``--only``: the services this launcher starts (empty: all of :data:`SERVICES`). A split rig (issue
+    21) runs ``("emulator",)`` on the drive host and the others on the control host, each host with its
+    own router, the routers linked (``router_connect``)."""
+    router_connect: tuple[str, ...] = ()
+    """Other hosts' routers the embedded router links to (router to router)."""
+    zenoh_mode: str | None = None
+    """``--zenoh-mode`` of every service (``None``: the nodes' default, peer; ``client`` in a split rig, so
+    that every frame passes the host's router and its link, never a gossiped loopback address of the
+    other host)."""
+    peer_wait_s: float = 60.0
+    """Split rig, drive side: longest wait for the control side's services before the emulator starts."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
@@ -100,6 +119,68 @@ class RunConfig:
             raise ValueError(f"drive_wait_s must be a positive finite number, got {self.drive_wait_s}")
         if self.rc_start_cycle < 0:
             raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
+        self._check_split()
+
+    def _check_split(self) -> None:
+        only = tuple(dict.fromkeys(self.only))
+        unknown = [name for name in only if name not in SERVICES]
+        if unknown:
+            raise ValueError(f"only: {', '.join(unknown)} not among {', '.join(SERVICES)}")
+        object.__setattr__(self, "only", tuple(name for name in SERVICES if name in only))
+        if self.only and "emulator" in self.only and len(self.only) > 1 and set(self.only) != set(SERVICES):
+            raise ValueError(
+                "only: the drive side of a split rig runs the emulator alone (--only emulator), the control "
+                f"side the others (--only {','.join(SERVICES[:-1])}); got {','.join(self.only)}"
+            )
+        if self.only and "emulator" not in self.only:
+            missing = [name for name in CONTROL_SIDE_REQUIRED if name not in self.only]
+            if missing:
+                raise ValueError(
+                    f"only: the control side of a split rig needs {', '.join(missing)} as well "
+                    "(the drive side's emulator waits for all of them)"
+                )
+            if self.no_emulator:
+                raise ValueError(
+                    "only: --only without the emulator already means a drive on another host "
+                    "(rc-hil up --only emulator there); --no-emulator is for drive bridges"
+                )
+        if self.only == ("emulator",) and self.no_emulator:
+            raise ValueError("only: --only emulator and --no-emulator contradict each other")
+        object.__setattr__(
+            self, "router_connect", tuple(validate_endpoint(e, "router_connect") for e in self.router_connect)
+        )
+        if self.zenoh_mode is not None and self.zenoh_mode not in ("peer", "client"):
+            raise ValueError(f"zenoh_mode must be 'peer' or 'client', got {self.zenoh_mode!r}")
+        if not (math.isfinite(self.peer_wait_s) and self.peer_wait_s > 0):
+            raise ValueError(f"peer_wait_s must be a positive finite number, got {self.peer_wait_s}")
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The services this launcher starts, in start order (without the emulator for ``--no-emulator``)."""
+        started = self.only or SERVICES
+        return tuple(name for name in started if not (name == "emulator" and self.no_emulator))
+
+    @property
+    def split(self) -> bool:
+        """Whether the rig's services are split across launchers (hosts): ``--only`` names a part."""
+        return bool(self.only) and set(self.only) != set(SERVICES)
+
+    @property
+    def drive_side(self) -> bool:
+        """The drive host of a split rig: this launcher runs the emulator, the control side runs elsewhere."""
+        return self.split and "emulator" in self.only
+
+    @property
+    def control_side(self) -> bool:
+        """The control host of a split rig: the emulator runs on another host (``--only emulator`` there)."""
+        return self.split and "emulator" not in self.only
+
+    @property
+    def service_zenoh_mode(self) -> str | None:
+        """The ``--zenoh-mode`` the services get: as given, else client in a split rig, else their default."""
+        if self.zenoh_mode is not None:
+            return self.zenoh_mode
+        return "client" if self.split else None
 
     @property
     def samples_per_knot(self) -> int:

@@ -14,6 +14,11 @@ Order of events (``--transport zenoh``):
    trajectory only once the controller has drive A in operation (bounded the same way); the run ends
    once the cycles are done, or with an error when no cycle frame came for two cycles plus
    ``drive_wait_s`` (the drive stopped answering);
+   A split rig (issue 21: one router per host, linked router to router) runs these steps in two
+   launchers: ``--only emulator`` on the drive host waits (bounded, ``peer_wait_s``) until the control
+   host's monitor, disturbance, controller and trajectory hold their liveliness tokens, seen through the
+   linked routers, and then starts the emulator; ``--only monitor,disturbance,controller,trajectory`` on
+   the control host starts those and follows the cycles until its monitor has the last sample;
 4. shutdown in the reverse order of data flow: producers first, the monitor last so it records
    everything and writes ``summary.json``; then the router. Ctrl-C and SIGTERM take the same path; should
    the launcher die without it (SIGKILL, a crash), each child gets SIGTERM from the kernel
@@ -68,6 +73,8 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
     common = ["--rig", config.rig, "--rt-priority", config.rt_priority.cli_value()]
     for endpoint in connect:
         common += ["--connect", endpoint]
+    if config.service_zenoh_mode is not None:
+        common += ["--zenoh-mode", config.service_zenoh_mode]
     ts = repr(config.ts_s)
     config_file = ["--config", str(config.config_file)] if config.config_file is not None else []
     via_points = ["--via-points", str(config.via_points_file)] if config.via_points_file is not None else []
@@ -220,6 +227,33 @@ def wait_alive(bus: Bus, group: ProcessGroup, names: tuple[str, ...], timeout_s:
     raise LaunchError(f"services not alive after {timeout_s} s: {sorted(missing)}")
 
 
+def wait_for_control_side(bus: Bus, group: ProcessGroup, config: RunConfig) -> None:
+    """Split rig, drive side: wait until the control host's services are alive (through the router link).
+
+    The emulator starts last, as on one host, so its first feedback finds every subscriber; the wait is
+    bounded by ``config.peer_wait_s`` and its error names what is missing and the command to run there.
+    """
+    wanted = set(PEER_SERVICES)
+    deadline = time.monotonic() + config.peer_wait_s
+    missing = wanted
+    while time.monotonic() < deadline:
+        if "router" in group.dead():
+            raise LaunchError(
+                f"router exited while waiting for the control side:\n{group.processes['router'].tail()}"
+            )
+        missing = wanted - bus.alive_services()
+        if not missing:
+            return
+        time.sleep(0.1)  # poll interval of the liveliness query
+    links = " ".join(config.router_connect) or "(none)"
+    raise LaunchError(
+        f"--only emulator: no {', '.join(sorted(missing))} of rig {config.rig!r} alive within "
+        f"{config.peer_wait_s} s. Start the control side on the other host (rc-hil up --only "
+        f"{','.join(PEER_SERVICES)} --rig {config.rig} --router-connect <this host's router>, with the same "
+        f"run options) and check the router link (this router connects to: {links})."
+    )
+
+
 @dataclass
 class RunOutcome:
     """What ``rc-hil up`` reports back: where the files are and the exit codes."""
@@ -285,7 +319,12 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
         if warning is not None:
             print(f"rc-hil up: {warning}", file=sys.stderr)
     if config.connect:
-        check_connect(config.connect, config.rig, drive_endpoints_expected=config.no_emulator)
+        check_connect(
+            config.connect,
+            config.rig,
+            drive_endpoints_expected=config.no_emulator,
+            started_here=config.services if config.split else None,
+        )
     else:
         listen = prepare_router_endpoint(config.router_listen, config.rig)
         if config.router_listen == AUTO:
@@ -293,14 +332,19 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
         config = dataclasses.replace(config, router_listen=listen)
     out = config.out_dir
     write_run_config(config)
-    arguments = service_arguments(dataclasses.replace(config, rt_priority=resolve_rt_priority(config)))
+    rt_priority = resolve_rt_priority(config)
+    arguments = service_arguments(dataclasses.replace(config, rt_priority=rt_priority))
     interrupted = False
     pids: dict[str, int] = {}
     group = ProcessGroup(out / "logs")
     codes: dict[str, int] = {}
     try:
         if not config.connect:
-            router = group.start("router", ["router", "--listen", config.router_listen])
+            links = [arg for endpoint in config.router_connect for arg in ("--connect", endpoint)]
+            # Services that are its clients send every feedback and command through it: real time too.
+            if config.service_zenoh_mode == "client" and rt_priority.enabled:
+                links += ["--rt-priority", rt_priority.cli_value()]
+            router = group.start("router", ["router", "--listen", config.router_listen, *links])
             pids["router"] = router.pid
             wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
         with open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus:
@@ -309,7 +353,8 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
             # A running drive has no sample 0 to start everyone together: the trajectory starts only once
             # the controller has drive A in operation, from where it stands (else it would already be
             # far along when the drive is enabled, a step the loop cannot follow).
-            first = PEER_SERVICES[:-1] if config.no_emulator else PEER_SERVICES
+            peers = tuple(name for name in PEER_SERVICES if name in config.services)
+            first = tuple(name for name in peers if not (config.no_emulator and name == "trajectory"))
             for name in first:
                 pids[name] = _start(group, name, arguments[name])
             wait_alive(bus, group, first, ALIVE_TIMEOUT_S)
@@ -317,7 +362,9 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
                 wait_for_operation(bus, group, config.drive_wait_s)
                 pids["trajectory"] = _start(group, "trajectory", arguments["trajectory"])
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
-            if not config.no_emulator:
+            if config.drive_side:
+                wait_for_control_side(bus, group, config)
+            if "emulator" in config.services:
                 pids["emulator"] = _start(group, "emulator", arguments["emulator"])
             try:
                 _follow_cycles(bus, group, config, show_progress)
@@ -329,6 +376,7 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
         if (
             not interrupted
             and not config.no_emulator
+            and "monitor" in group.processes
             and group.wait("monitor", MONITOR_DRAIN_TIMEOUT_S) is None
         ):
             pass  # it did not reach --samples (frames lost or run cut short): SIGTERM makes it write anyway
@@ -348,8 +396,11 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
     seen = 0
     # --no-emulator: nothing ends by itself if the drive stops answering, so a stall is an error.
     stall_s = 2 * config.samples_per_cycle * config.ts_s + config.drive_wait_s
-    if config.no_emulator:
+    if config.no_emulator or config.control_side:
         stall_s += config.knot_delay * config.samples_per_knot * config.ts_s  # before the first cycle
+    if config.control_side:
+        stall_s += config.peer_wait_s  # the drive side starts its emulator once it sees this side alive
+    remote_drive = config.no_emulator or config.control_side
     last_progress = time.monotonic()
     with cycle_progress(show_progress) as progress:
         task = progress.add_task("cycles", total=expected, error="")
@@ -377,10 +428,18 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                 raise LaunchError(
                     f"{name} exited with status {code} mid-run:\n{group.processes[name].tail()}"
                 )
+            if config.control_side and dead.get("monitor") == 0:
+                return  # it saw the run's last sample
+            # A control side with a monitor waits for it: the emulator's last samples are still in flight
+            # when the last cycle frame comes.
+            if config.control_side and seen >= expected and "monitor" not in group.processes:
+                return
             if config.no_emulator and seen >= expected:
                 return
-            if config.no_emulator and time.monotonic() - last_progress > stall_s:
-                raise LaunchError(
-                    f"--no-emulator: no cycle frame for {stall_s:.1f} s after cycle {seen}: "
-                    "is the drive (bridge) still answering? See the bridge's health key."
+            if remote_drive and time.monotonic() - last_progress > stall_s:
+                where = (
+                    "is the drive side (rc-hil up --only emulator) running, and the router link up?"
+                    if config.control_side
+                    else "is the drive (bridge) still answering? See the bridge's health key."
                 )
+                raise LaunchError(f"no cycle frame for {stall_s:.1f} s after cycle {seen}: {where}")
