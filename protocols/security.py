@@ -135,9 +135,20 @@ class Grant:
     user: str
     publishes: tuple[str, ...] = ()
     subscribes: tuple[str, ...] = ()
+    speaks_for: tuple[str, ...] = ()
+    """Services whose health key and liveliness token this identity may also put and declare: the
+    services behind a router-to-router link (:mod:`protocols.security_link`)."""
+    zid: str | None = None
+    """Match the identity by Zenoh id instead of user name: a linked router that this router connects
+    to does not authenticate to it (user/password goes from the connecting side to the listening one)."""
 
     def __post_init__(self) -> None:
         _check_user(self.user, "user")
+        for name in self.speaks_for:
+            validate_name(name, "speaks_for")
+        object.__setattr__(self, "speaks_for", tuple(self.speaks_for))
+        if self.zid is not None and not re.fullmatch(r"[0-9a-f]{1,32}", self.zid):
+            raise ValueError(f"zid must be 1 to 32 lower-case hex digits, got {self.zid!r}")
         for name in ("publishes", "subscribes"):
             value = getattr(self, name)
             if isinstance(value, str) or not all(isinstance(k, str) and k for k in value):
@@ -248,16 +259,16 @@ def access_control_config(
     for name, grant in grants.items():
         if name != grant.user:
             raise ValueError(f"grants: key {name!r} differs from its grant's user {grant.user!r}")
-        own_health = keys.health(grant.user)
+        own_health = [keys.health(user) for user in (grant.user, *grant.speaks_for)]
         user_rules = [
-            _rule(f"{name}/ingress/put", "ingress", ["put"], [*grant.publishes, own_health]),
+            _rule(f"{name}/ingress/put", "ingress", ["put"], [*grant.publishes, *own_health]),
             _rule(
                 f"{name}/ingress/declare_subscriber",
                 "ingress",
                 ["declare_subscriber"],
                 [*grant.subscribes, all_health],
             ),
-            _rule(f"{name}/ingress/liveliness_token", "ingress", ["liveliness_token"], [own_health]),
+            _rule(f"{name}/ingress/liveliness_token", "ingress", ["liveliness_token"], own_health),
             _rule(
                 f"{name}/ingress/liveliness",
                 "ingress",
@@ -270,7 +281,9 @@ def access_control_config(
         ]
         rules.extend(user_rules)
         subject: dict[str, object] = {"id": name, "usernames": [grant.user]}
-        if require_certificate:
+        if grant.zid is not None:
+            subject = {"id": name, "zids": [grant.zid]}
+        elif require_certificate:
             subject["cert_common_names"] = [grant.user]
         subjects.append(subject)
         policies.append({"id": name, "rules": [r["id"] for r in user_rules], "subjects": [name]})

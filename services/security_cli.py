@@ -6,8 +6,9 @@ from typing import Annotated
 
 import typer
 
-from protocols import security
+from protocols import security, security_link
 from protocols.keys import RigKeys
+from protocols.session import validate_endpoint
 
 app = typer.Typer(
     help="Secure deployment: router authentication and access control (docs/security.md).",
@@ -55,3 +56,40 @@ def security_init(
     typer.echo(f"router dictionary: {files.dictionary}")
     for user, path in files.credentials.items():
         typer.echo(f"{user}: {security.ENV_CREDENTIALS}={path}")
+
+
+@app.command("split")
+def security_split(
+    out: Annotated[str, typer.Option("--out", help="Directory for drive/ and control/ (one per host).")],
+    drive_router: Annotated[
+        str,
+        typer.Option(
+            "--drive-router",
+            help="The drive host's router as the control host reaches it, e.g. tcp/192.168.1.10:7447.",
+        ),
+    ],
+    rig: Annotated[str, typer.Option("--rig", help="Rig name of the keys the ACLs cover.")] = "bench",
+    drive_listen: Annotated[
+        list[str] | None,
+        typer.Option("--drive-listen", help="Drive router endpoints (repeatable); default --drive-router."),
+    ] = None,
+    control_listen: Annotated[
+        list[str] | None,
+        typer.Option("--control-listen", help="Control router endpoints; default tcp/127.0.0.1:7447."),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files (new secrets).")] = False,
+) -> None:
+    """Two hosts, one router each, linked: authenticated link, access lists on both (docs/security.md)."""
+    try:
+        validate_endpoint(drive_router, "--drive-router")
+        files = security_link.write_split_security_files(
+            out,
+            RigKeys(rig),
+            drive_router,
+            drive_listen=drive_listen,
+            control_listen=control_listen or ("tcp/127.0.0.1:7447",),
+            overwrite=force,
+        )
+    except (ValueError, FileExistsError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo(security_link.describe(files))
