@@ -23,7 +23,10 @@ Rows (issue 17):
 3. lockstep over Zenoh (normal priority, as ``auto`` runs it) against the floor's lockstep rate (>= 0.8x,
    i.e. within 1.25x);
 4. lockstep in-process (``--transport inproc``) and the core numerics against scipy (no floor: ratios
-   to scipy in the same run).
+   to scipy in the same run);
+5. with ``--two-hosts`` (root, issue 21): the loop at Ts = 2 ms split across two network namespaces
+   (a router per host, linked) beside the same loop on one host with its services clients of one router
+   (``bench_two_hosts.py``): answer latency and missed slots, a report row (no target).
 """
 
 from __future__ import annotations
@@ -301,6 +304,33 @@ def _best_us(fn: Callable[[], object], number: int = 20_000) -> float:
     return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
 
 
+def two_hosts_rows(duration_s: float, settle_s: float) -> list[dict[str, Any]]:
+    """The network hop's cost (report rows): the same real-time loop on one host and across two."""
+    import bench_two_hosts  # needs the tests' namespace harness: only with --two-hosts
+
+    ts_s = bench_two_hosts.DEFAULT_TS_S
+    rows = []
+    for name, figure in (
+        ("one_host_clients", "one host, clients of one router"),
+        ("two_hosts", "two hosts (namespaces), a router each, linked"),
+    ):
+        load = settle(settle_s)
+        run = bench_two_hosts.run_named(name, ts_s, duration_s)
+        rows.append(
+            _row(
+                f"network hop, Ts = {ts_s * 1e3:.0f} ms: {figure}",
+                "(report)",
+                f"answer latency p50/p99/max {_fmt(run['answer_latency_p50_us'])} / "
+                f"{_fmt(run['answer_latency_p99_us'])} / {_fmt(run['answer_latency_max_us'])} us, "
+                f"missed slots {_fmt(run['missed_slots_percent'], 3)} %, late {run['late_commands']}, "
+                f"faults {run['faults']}",
+                None,
+                load_avg_1m=max(load, run["load_avg_1m"]),
+            )
+        )
+    return rows
+
+
 def print_table(rows: list[dict[str, Any]]) -> None:
     widths = [max(len(str(r[k])) for r in rows) for k in ("figure", "target")]
     head = f"{'figure':<{widths[0]}}  {'target':<{widths[1]}}  {'pass':<4}  {'load':>5}  measured"
@@ -332,6 +362,9 @@ def main() -> int:
     parser.add_argument("--settle", type=float, default=180.0, help="longest wait for a quiet box, s")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON file for the table")
     parser.add_argument("--markdown", type=Path, help="only print the table of this JSON file as Markdown")
+    parser.add_argument(
+        "--two-hosts", action="store_true", help="also the network-hop rows (root: network namespaces)"
+    )
     args = parser.parse_args()
     if args.markdown is not None:
         print(markdown_table(json.loads(args.markdown.read_text())))
@@ -344,6 +377,8 @@ def main() -> int:
     rows += lockstep_rows(20_000 if args.quick else 60_000, args.settle)
     rows.append(lockstep_inproc_row(20_000 if args.quick else 100_000, args.settle))
     rows += numerics_rows(3 if args.quick else 7, args.settle)
+    if args.two_hosts:
+        rows += two_hosts_rows(duration, args.settle)
     print_table(rows)
     report = {
         "generated": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

@@ -155,7 +155,8 @@ class TwoHosts:
             host.stop()
 
 
-def _create(run_dir: Path) -> TwoHosts:
+def create_two_hosts(run_dir: Path) -> TwoHosts:
+    """Make both namespaces and the veth pair between them (``OSError`` naming the failing step)."""
     tag = f"{os.getpid() % 100000}{secrets.token_hex(2)}"
     drive = Host(f"rchil-{tag}-drive", f"rd{tag}", DRIVE_IP, run_dir / "drive")
     control = Host(f"rchil-{tag}-ctrl", f"rc{tag}", CONTROL_IP, run_dir / "control")
@@ -178,7 +179,8 @@ def _create(run_dir: Path) -> TwoHosts:
     return TwoHosts(drive, control)
 
 
-def _destroy(hosts: TwoHosts) -> None:
+def remove_two_hosts(hosts: TwoHosts) -> None:
+    """Stop every process of both hosts (by pid) and delete both namespaces."""
     hosts.stop_all()
     for host in (hosts.drive, hosts.control):
         with contextlib.suppress(OSError):
@@ -196,13 +198,13 @@ def two_hosts_or_skip(run_dir: Path) -> Iterator[TwoHosts]:
     if os.geteuid() != 0:
         pytest.skip("two hosts need network namespaces: 'ip netns add' needs root (CAP_NET_ADMIN)")
     try:
-        hosts = _create(run_dir)
+        hosts = create_two_hosts(run_dir)
     except OSError as exc:
         pytest.skip(f"two hosts need network namespaces, which cannot be made here: {exc}")
     try:
         yield hosts
     finally:
-        _destroy(hosts)
+        remove_two_hosts(hosts)
 
 
 class ProbeLog:
