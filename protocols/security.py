@@ -147,8 +147,10 @@ class Grant:
         for name in self.speaks_for:
             validate_name(name, "speaks_for")
         object.__setattr__(self, "speaks_for", tuple(self.speaks_for))
-        if self.zid is not None and not re.fullmatch(r"[0-9a-f]{1,32}", self.zid):
-            raise ValueError(f"zid must be 1 to 32 lower-case hex digits, got {self.zid!r}")
+        if self.zid is not None and not re.fullmatch(r"[1-9a-f][0-9a-f]{0,31}", self.zid):
+            raise ValueError(
+                f"zid must be 1 to 32 lower-case hex digits, not starting with 0, got {self.zid!r}"
+            )
         for name in ("publishes", "subscribes"):
             value = getattr(self, name)
             if isinstance(value, str) or not all(isinstance(k, str) and k for k in value):

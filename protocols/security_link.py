@@ -171,7 +171,8 @@ def write_split_security_files(
     directory = Path(out_dir).resolve()
     drive = tuple(Service(s) for s in drive_services)
     control = tuple(Service(s) for s in control_services)
-    drive_zid = secrets.token_hex(16)
+    # Zenoh refuses an id with a leading 0 ("Leading 0s are not valid").
+    drive_zid = secrets.choice("123456789abcdef") + secrets.token_hex(16)[1:]
     link_password = secrets.token_urlsafe(32)
     # The drive router knows the control router by user name (it authenticates when it connects) ...
     to_control = link_grant(keys, CONTROL_LINK_USER, control)
