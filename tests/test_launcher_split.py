@@ -6,6 +6,7 @@ The processes themselves run in ``tests/test_two_hosts.py`` (two network namespa
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -124,3 +125,15 @@ def test_split_security_files_are_private_and_each_router_config_opens(tmp_path:
         zenoh.Config.from_file(str(path))  # zenoh accepts it
     with pytest.raises(FileExistsError):
         write_split_security_files(tmp_path, RigKeys("bench"), "tcp/10.0.0.1:7447")
+
+
+def test_a_real_drive_behind_an_unauthenticated_router_link_is_refused(tmp_path: Path) -> None:
+    """``--no-emulator --router-connect`` sends a real drive's commands over the link: no open door."""
+    argv = ["up", "--no-emulator", "--router-connect", "tcp/10.0.0.1:7447", "--out", str(tmp_path / "run")]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RC_HIL_")}
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "tcp/10.0.0.1:7447" in result.stderr and "--allow-insecure" in result.stderr
+    assert not (tmp_path / "run").exists()  # refused before anything started

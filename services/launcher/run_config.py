@@ -177,10 +177,11 @@ class RunConfig:
 
     @property
     def service_zenoh_mode(self) -> str | None:
-        """The ``--zenoh-mode`` the services get: as given, else client in a split rig, else their default."""
+        """The ``--zenoh-mode`` the services get: as given, else client in a split rig or when the router
+        links to another host's, else their default (peer)."""
         if self.zenoh_mode is not None:
             return self.zenoh_mode
-        return "client" if self.split else None
+        return "client" if self.split or self.router_connect else None
 
     @property
     def samples_per_knot(self) -> int:

@@ -315,7 +315,9 @@ def run_zenoh(config: RunConfig, show_progress: bool = True) -> RunOutcome:
 def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
     # Nothing starts (not even the run directory) until the rig and the router port are known free.
     if config.no_emulator:
-        warning = check_drive_exposure(list(config.connect) or [config.router_listen], config.allow_insecure)
+        # The drive's commands leave this host over the router link as they would over a remote router.
+        exposed = [*(config.connect or [config.router_listen]), *config.router_connect]
+        warning = check_drive_exposure(exposed, config.allow_insecure)
         if warning is not None:
             print(f"rc-hil up: {warning}", file=sys.stderr)
     if config.connect:
