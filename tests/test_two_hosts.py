@@ -70,7 +70,12 @@ def test_split_rig_in_lockstep_converges_and_the_far_monitor_records_every_frame
     assert summary["timing"]["samples"] == total
     # Every frame of the drive host, and every command going back to it, reached the far monitor.
     for key in ("drive/A/feedback", "drive/B/feedback", "drive/A/command", "drive/B/command"):
-        assert summary["streams"][f"hil/{rig}/{key}"] == {"received": total, "gaps": 0}, key
+        entry = dict(summary["streams"][f"hil/{rig}/{key}"])
+        # Lockstep re-publishes sample 0 every 0.1 s until both its commands came back (by design:
+        # peers subscribe after going alive); across the hop the first answer may take longer than that.
+        repeats = entry.pop("duplicates", 0)
+        assert entry == {"received": total, "gaps": 0}, (key, entry)
+        assert repeats == 0 if key.endswith("command") else repeats <= 10, (key, repeats)
     assert summary["rejected_frames"] == 0 and summary["stable"] is True
     errors = [c["via_error_max_m"] for c in summary["cycles"]]
     assert [c["index"] for c in summary["cycles"]] == [0, 1, 2]
