@@ -20,6 +20,7 @@ Like :mod:`protocols.security` this module is pure: it writes files, it does not
 from __future__ import annotations
 
 import secrets
+import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,13 +30,18 @@ from protocols.security import (
     CREDENTIALS_FILE_SUFFIX,
     DICTIONARY_FILE_NAME,
     ROUTER_CONFIG_FILE_NAME,
+    TLS_DIR_NAME,
+    ClientTls,
     Credentials,
     Grant,
+    RouterTls,
     Service,
+    TlsMaterial,
     _write_private,
     credentials_toml,
     dictionary_text,
     generate_credentials,
+    generate_tls_material,
     router_config,
     router_config_json5,
     service_grants,
@@ -98,6 +104,27 @@ class SplitFiles:
     """Host (``drive``, ``control``) -> service -> its credentials file."""
 
 
+def _host_tls(
+    material: TlsMaterial, directory: Path, users: Iterable[str]
+) -> tuple[RouterTls, dict[str, ClientTls]]:
+    """Copy the CA, the router's pair and ``users``' pairs into ``<directory>/tls``; their paths there."""
+    tls_dir = directory / TLS_DIR_NAME
+    tls_dir.mkdir(parents=True, exist_ok=True)
+
+    def copy(path: Path) -> str:
+        target = tls_dir / path.name
+        shutil.copy2(path, target)  # keeps the private keys' mode 0600
+        return str(target)
+
+    ca = copy(material.root_ca_certificate)
+    router = RouterTls(ca, copy(material.router_certificate), copy(material.router_private_key))
+    clients = {}
+    for user in users:
+        certificate, key = material.certificates[user]
+        clients[user] = ClientTls(ca, copy(certificate), copy(key))
+    return router, clients
+
+
 def _host_files(
     directory: Path,
     keys: RigKeys,
@@ -106,8 +133,14 @@ def _host_files(
     listen: Sequence[str],
     extra: Mapping[str, object],
     overwrite: bool,
+    tls: TlsMaterial | None = None,
+    link_certificate: str | None = None,
 ) -> tuple[Path, dict[str, Path]]:
-    """One host's router.json5, dictionary and service credentials; the config may hold a secret (0600)."""
+    """One host's router.json5, dictionary and service credentials; the config may hold a secret (0600).
+
+    With ``tls`` the host's ``tls/`` gets the CA, the router's pair, each service's pair and (for the
+    connecting router) the pair of ``link_certificate``, which the router presents on its link.
+    """
     grants = {**service_grants(keys, services), link.user: link}
     router = directory / ROUTER_CONFIG_FILE_NAME
     dictionary = directory / DICTIONARY_FILE_NAME
@@ -119,7 +152,18 @@ def _host_files(
         )
     directory.mkdir(parents=True, exist_ok=True)
     creds = generate_credentials(credentials)
-    config = router_config(keys, grants, str(dictionary), listen)
+    router_tls, client_tls = None, {}
+    if tls is not None:
+        own = [*credentials, *([link_certificate] if link_certificate else [])]
+        router_tls, client_tls = _host_tls(tls, directory, own)
+    config = router_config(keys, grants, str(dictionary), listen, router_tls)
+    if link_certificate is not None:
+        link_tls = client_tls[link_certificate]
+        extra = {
+            **extra,
+            "transport/link/tls/connect_certificate": link_tls.connect_certificate,
+            "transport/link/tls/connect_private_key": link_tls.connect_private_key,
+        }
     for path, value in extra.items():  # "a/b/c" -> nested keys
         node: dict[str, object] = config
         *parents, leaf = path.split("/")
@@ -131,7 +175,7 @@ def _host_files(
     _write_private(router, router_config_json5(config))
     _write_private(dictionary, dictionary_text(creds.values()))
     for user, path in credentials.items():
-        _write_private(path, credentials_toml(Credentials(user, creds[user].password)))
+        _write_private(path, credentials_toml(Credentials(user, creds[user].password, client_tls.get(user))))
     return router, credentials
 
 
@@ -140,10 +184,12 @@ def write_split_security_files(
     keys: RigKeys,
     drive_router: str,
     drive_listen: Sequence[str] | None = None,
-    control_listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
+    control_listen: Sequence[str] | None = None,
     drive_services: Sequence[str | Service] = DRIVE_SERVICES,
     control_services: Sequence[str | Service] = CONTROL_SERVICES,
     overwrite: bool = False,
+    tls: bool = False,
+    tls_hosts: Sequence[str] | None = None,
 ) -> SplitFiles:
     """Write ``<out>/drive/`` and ``<out>/control/``: each host's router config, dictionary, credentials.
 
@@ -158,51 +204,77 @@ def write_split_security_files(
     keys
         The rig's key builder.
     drive_router
-        The drive host's router as the control host reaches it (``tcp/<drive-host>:7447``): the
-        control router's connect endpoint and, unless ``drive_listen`` says otherwise, where the drive
-        router listens.
+        The drive host's router as the control host reaches it (``tcp/<drive-host>:7447``, with ``tls``
+        ``tls/<drive-host>:7447``): the control router's connect endpoint and, unless ``drive_listen``
+        says otherwise, where the drive router listens.
     drive_listen, control_listen
-        Listen endpoints of each router.
+        Listen endpoints of each router (default control: ``tcp/127.0.0.1:7447``, with TLS ``tls/...``).
     drive_services, control_services
         The identities of each host.
     overwrite
         Replace existing files (fresh secrets); otherwise an existing file is an error.
+    tls
+        Mutual TLS on every link, the router-to-router link included: one private CA signs both
+        routers' certificate (valid for ``tls_hosts``, default the drive router's host, ``localhost``
+        and ``127.0.0.1``), each service's, and ``router-control``'s, which the control router presents
+        to the drive router; the ACLs then also require the certificate's common name. A ``launcher``
+        identity exists on both hosts and so shares its certificate (not its password).
     """
     directory = Path(out_dir).resolve()
     drive = tuple(Service(s) for s in drive_services)
     control = tuple(Service(s) for s in control_services)
-    # Zenoh refuses an id with a leading 0 ("Leading 0s are not valid").
+    if control_listen is None:
+        control_listen = ("tls/127.0.0.1:7447",) if tls else ("tcp/127.0.0.1:7447",)
+    links = [drive_router, *(drive_listen or ()), *control_listen]
+    mismatched = [e for e in links if e.startswith("tls/") != tls]
+    if mismatched:
+        wanted = "tls/..." if tls else "plain (--tls for tls/...)"
+        raise ValueError(f"endpoints {mismatched}: {'with' if tls else 'without'} TLS each must be {wanted}")
+    material = None
+    if tls:
+        host = drive_router.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+        users = dict.fromkeys([*(s.value for s in drive), *(s.value for s in control), CONTROL_LINK_USER])
+        material = generate_tls_material(
+            directory / ".tls-all", users, tuple(tls_hosts or dict.fromkeys((host, "localhost", "127.0.0.1")))
+        )
     drive_zid = secrets.choice("123456789abcdef") + secrets.token_hex(16)[1:]
     link_password = secrets.token_urlsafe(32)
-    # The drive router knows the control router by user name (it authenticates when it connects) ...
-    to_control = link_grant(keys, CONTROL_LINK_USER, control)
-    drive_config, drive_credentials = _host_files(
-        directory / DRIVE_DIR,
-        keys,
-        drive,
-        to_control,
-        list(drive_listen or (drive_router,)),
-        {"id": drive_zid},
-        overwrite,
-    )
-    # ... and admits it with a password of its dictionary, added here (the link identity has no file).
-    with (directory / DRIVE_DIR / DICTIONARY_FILE_NAME).open("a", encoding="utf-8") as handle:
-        handle.write(f"{CONTROL_LINK_USER}:{link_password}\n")
-    # The control router knows the drive router by its fixed Zenoh id.
-    to_drive = link_grant(keys, DRIVE_LINK_USER, drive, zid=drive_zid)
-    control_config, control_credentials = _host_files(
-        directory / CONTROL_DIR,
-        keys,
-        control,
-        to_drive,
-        list(control_listen),
-        {
-            "connect/endpoints": [drive_router],
-            "transport/auth/usrpwd/user": CONTROL_LINK_USER,
-            "transport/auth/usrpwd/password": link_password,
-        },
-        overwrite,
-    )
+    try:
+        # The drive router knows the control router by user name (it authenticates when it connects) ...
+        to_control = link_grant(keys, CONTROL_LINK_USER, control)
+        drive_config, drive_credentials = _host_files(
+            directory / DRIVE_DIR,
+            keys,
+            drive,
+            to_control,
+            list(drive_listen or (drive_router,)),
+            {"id": drive_zid},
+            overwrite,
+            material,
+        )
+        # ... and admits it with a password of its dictionary, added here (the link identity has no file).
+        with (directory / DRIVE_DIR / DICTIONARY_FILE_NAME).open("a", encoding="utf-8") as handle:
+            handle.write(f"{CONTROL_LINK_USER}:{link_password}\n")
+        # The control router knows the drive router by its fixed Zenoh id.
+        to_drive = link_grant(keys, DRIVE_LINK_USER, drive, zid=drive_zid)
+        control_config, control_credentials = _host_files(
+            directory / CONTROL_DIR,
+            keys,
+            control,
+            to_drive,
+            list(control_listen),
+            {
+                "connect/endpoints": [drive_router],
+                "transport/auth/usrpwd/user": CONTROL_LINK_USER,
+                "transport/auth/usrpwd/password": link_password,
+            },
+            overwrite,
+            material,
+            CONTROL_LINK_USER if tls else None,
+        )
+    finally:
+        if material is not None:
+            shutil.rmtree(directory / ".tls-all")  # each host has its copies; the set is not kept twice
     return SplitFiles(
         drive_config,
         control_config,

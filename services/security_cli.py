@@ -75,7 +75,18 @@ def security_split(
     ] = None,
     control_listen: Annotated[
         list[str] | None,
-        typer.Option("--control-listen", help="Control router endpoints; default tcp/127.0.0.1:7447."),
+        typer.Option(
+            "--control-listen", help="Control router endpoints; default tcp/127.0.0.1:7447 (tls/ with --tls)."
+        ),
+    ] = None,
+    tls: Annotated[
+        bool, typer.Option("--tls", help="Mutual TLS on every link, router to router included.")
+    ] = False,
+    tls_host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--tls-host", help="Names the routers' certificate is valid for (repeatable, with --tls)."
+        ),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files (new secrets).")] = False,
 ) -> None:
@@ -87,8 +98,10 @@ def security_split(
             RigKeys(rig),
             drive_router,
             drive_listen=drive_listen,
-            control_listen=control_listen or ("tcp/127.0.0.1:7447",),
+            control_listen=control_listen,
             overwrite=force,
+            tls=tls,
+            tls_hosts=tls_host,
         )
     except (ValueError, FileExistsError) as exc:
         raise typer.BadParameter(str(exc)) from None

@@ -137,3 +137,23 @@ def test_a_real_drive_behind_an_unauthenticated_router_link_is_refused(tmp_path:
     assert result.returncode == 1, result.stdout + result.stderr
     assert "tcp/10.0.0.1:7447" in result.stderr and "--allow-insecure" in result.stderr
     assert not (tmp_path / "run").exists()  # refused before anything started
+
+
+def test_tls_split_every_link_tls_and_the_acls_also_require_the_certificate(tmp_path: Path) -> None:
+    files = write_split_security_files(tmp_path, RigKeys("bench"), "tls/10.0.0.1:7447", tls=True)
+    drive = json.loads(files.drive_router_config.read_text().split("\n", 2)[2])
+    control = json.loads(files.control_router_config.read_text().split("\n", 2)[2])
+    for config in (drive, control):
+        assert config["transport"]["link"]["protocols"] == ["tls"]
+        assert all(e.startswith("tls/") for e in config["listen"]["endpoints"])
+    link = control["transport"]["link"]["tls"]
+    assert Path(link["connect_certificate"]).name == f"{CONTROL_LINK_USER}.pem"
+    assert Path(link["connect_certificate"]).parent == tmp_path / "control" / "tls"
+    subjects = {s["id"]: s for s in drive["access_control"]["subjects"]}
+    assert subjects[CONTROL_LINK_USER]["cert_common_names"] == [CONTROL_LINK_USER]
+    assert not (tmp_path / "drive" / "tls" / f"{CONTROL_LINK_USER}-key.pem").exists()  # only where used
+    assert not (tmp_path / ".tls-all").exists()
+    for path in (files.drive_router_config, files.control_router_config):
+        zenoh.Config.from_file(str(path))
+    with pytest.raises(ValueError, match="tls"):
+        write_split_security_files(tmp_path / "plain", RigKeys("bench"), "tcp/10.0.0.1:7447", tls=True)

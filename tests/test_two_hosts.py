@@ -266,12 +266,17 @@ def session_in(
     return result.returncode
 
 
+@pytest.mark.parametrize("tls", [False, True], ids=["password", "mutual-tls"])
 def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_refused(
-    tmp_path: Path,
+    tmp_path: Path, tls: bool
 ) -> None:
     rig = "splitsec"
     secrets_dir = tmp_path / "secrets"
-    split = ["security", "split", "--out", str(secrets_dir), "--drive-router", DRIVE_ROUTER, "--rig", rig]
+    drive_router, local_router = DRIVE_ROUTER, LOCAL_ROUTER
+    if tls:  # every link TLS with a certificate of the split's CA, the routers' link too
+        drive_router, local_router = (e.replace("tcp/", "tls/", 1) for e in (DRIVE_ROUTER, LOCAL_ROUTER))
+    split = ["security", "split", "--out", str(secrets_dir), "--drive-router", drive_router, "--rig", rig]
+    split += ["--tls"] if tls else []
     made = subprocess.run(
         [sys.executable, "-m", "services.cli", *split],
         capture_output=True,
@@ -286,12 +291,12 @@ def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_r
 
     with two_hosts_or_skip(tmp_path) as hosts:
         mode = TimingMode.LOCKSTEP
-        drive_args = by_hand_arguments(rig, tmp_path / "drive-run", DRIVE_ROUTER, mode)
-        control_args = by_hand_arguments(rig, tmp_path / "control-run", LOCAL_ROUTER, mode)
+        drive_args = by_hand_arguments(rig, tmp_path / "drive-run", drive_router, mode)
+        control_args = by_hand_arguments(rig, tmp_path / "control-run", local_router, mode)
         hosts.drive.router("router", ["--config", str(secrets_dir / "drive" / "router.json5")])
         hosts.control.router("router", ["--config", str(secrets_dir / "control" / "router.json5")])
         probe = start_probe(
-            hosts.drive, "probe", tmp_path / "probe.jsonl", rig, DRIVE_ROUTER, identity("drive", "launcher")
+            hosts.drive, "probe", tmp_path / "probe.jsonl", rig, drive_router, identity("drive", "launcher")
         )
         probe.wait_for(lambda e: e["type"] == "ready", 30.0, "the probe on the drive host")
         for name in ("monitor", "disturbance", "controller", "trajectory"):
@@ -327,7 +332,7 @@ def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_r
 
         # Strangers are refused by either router: no credentials, or a wrong password.
         stranger = {"RC_HIL_ZENOH_USER": "monitor", "RC_HIL_ZENOH_PASSWORD": "not-the-password"}
-        for host, endpoint in ((hosts.drive, DRIVE_ROUTER), (hosts.control, LOCAL_ROUTER)):
+        for host, endpoint in ((hosts.drive, drive_router), (hosts.control, local_router)):
             assert session_in(host, endpoint, rig, {}) == 3, host.namespace
             assert session_in(host, endpoint, rig, stranger) == 3, host.namespace
         # The drive router does not let the control host's link put what none of its services may:
@@ -335,10 +340,10 @@ def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_r
         # the same from the controller's identity do (and are refused there, counted).
         command_a = f"hil/{rig}/drive/A/command"
         assert (
-            session_in(hosts.control, LOCAL_ROUTER, rig, identity("control", "monitor"), command_a, 50) == 0
+            session_in(hosts.control, local_router, rig, identity("control", "monitor"), command_a, 50) == 0
         )
         assert (
-            session_in(hosts.control, LOCAL_ROUTER, rig, identity("control", "controller"), command_a, 1) == 0
+            session_in(hosts.control, local_router, rig, identity("control", "controller"), command_a, 1) == 0
         )
         _, refused = probe.wait_for(
             lambda e: (
@@ -358,7 +363,7 @@ def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_r
         )
         assert later["counters"]["rejected_a"] == 1, later["counters"]
         # And the other way: the drive host's launcher identity may not command drive A either.
-        assert session_in(hosts.drive, DRIVE_ROUTER, rig, identity("drive", "launcher"), command_a, 50) == 0
+        assert session_in(hosts.drive, drive_router, rig, identity("drive", "launcher"), command_a, 50) == 0
         _, last = probe.wait_for(
             lambda e: (
                 e["type"] == "health"
