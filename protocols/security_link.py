@@ -69,6 +69,7 @@ CONTROL_SERVICES: tuple[Service, ...] = (
     Service.TRAJECTORY,
     Service.MONITOR,
     Service.LAUNCHER,
+    Service.OPERATOR,
 )
 DRIVE_DIR = "drive"
 CONTROL_DIR = "control"
@@ -89,9 +90,20 @@ def link_grant(keys: RigKeys, user: str, services: Iterable[str | Service], zid:
         Match the link by the far router's Zenoh id (the router this one connects to) instead of a user.
     """
     grants = service_grants(keys, services)
-    publishes = tuple(dict.fromkeys(k for g in grants.values() for k in g.publishes))
-    subscribes = tuple(dict.fromkeys(k for g in grants.values() for k in g.subscribes))
-    return Grant(user, publishes, subscribes, speaks_for=tuple(grants), zid=zid)
+
+    def union(field: str) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(k for g in grants.values() for k in getattr(g, field)))
+
+    # Live commands cross the link too: the far side's queryables (serves) and the operator's queries.
+    return Grant(
+        user,
+        union("publishes"),
+        union("subscribes"),
+        union("serves"),
+        union("queries"),
+        speaks_for=tuple(grants),
+        zid=zid,
+    )
 
 
 @dataclass(frozen=True, slots=True)

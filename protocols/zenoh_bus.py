@@ -113,6 +113,8 @@ _FIFO_CAPACITY = 1 << 14
 _WILDCARD_FIFO_CAPACITY = 1 << 12
 _MULTI_NAP_S = 0.0005  # first nap between polls of a multi-key inbox ...
 _MULTI_NAP_MAX_S = 0.004  # ... doubling while nothing comes (an idle observer wakes 250, not 2000 times/s)
+_QUERY_FIFO_CAPACITY = 64  # queries waiting for a service (operator commands: a few at a time)
+_QUERY_NAP_S = 0.02  # poll period of a timed queryable wait
 
 
 class _ZenohPublisher:
@@ -359,6 +361,86 @@ class _ZenohToken:
                 token.undeclare()
 
 
+class _ZenohQuery:
+    """A received query; :meth:`reply` answers on the queryable's key and finishes it."""
+
+    __slots__ = ("_key", "_query", "payload")
+
+    def __init__(self, key: str, query: zenoh.Query) -> None:
+        self._key = key
+        self._query = query
+        raw = query.payload
+        self.payload = b"" if raw is None else raw.to_bytes()
+
+    def reply(self, payload: bytes) -> None:
+        query, self._query = self._query, None
+        if query is None:
+            raise RuntimeError(f"query on {self._key!r} already answered")
+        try:
+            query.reply(self._key, bytes(payload))
+        except zenoh.ZError:
+            pass  # the querier gave up (timeout) or its session closed: nobody to answer
+        finally:
+            query.drop()  # finalises it: the querier's get() ends without waiting for its timeout
+
+
+class _ZenohQueryInbox:
+    """Queries of one queryable key, from a Zenoh ``FifoChannel``: a wait blocks in Rust without the GIL,
+    so the service's desk thread costs nothing until a query comes (a poll every 20 ms took the GIL 50
+    times a second in every real-time process). ``close`` ends a blocked wait with a session-local query
+    of the bus's wake token; a timed wait (not used on the hot path) polls."""
+
+    def __init__(self, session: zenoh.Session, key: str, token: bytes) -> None:
+        self._session = session
+        self._key = key
+        self._token = token
+        self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(_QUERY_FIFO_CAPACITY))
+        self._closed = False
+
+    def _take(self, query: zenoh.Query) -> _ZenohQuery | None:
+        raw = query.payload
+        if raw is not None and raw.to_bytes() == self._token:
+            query.drop()
+            return None
+        return _ZenohQuery(self._key, query)
+
+    def recv(self, timeout_s: float | None) -> _ZenohQuery | None:
+        if timeout_s is None:
+            while not self._closed:
+                try:
+                    query = self._queryable.recv()
+                except zenoh.ZError:
+                    return None  # undeclared, or its session closed
+                taken = self._take(query)
+                if taken is not None:
+                    return taken
+            return None
+        deadline = time.monotonic() + timeout_s
+        while not self._closed:
+            try:
+                query = self._queryable.try_recv()
+            except zenoh.ZError:
+                return None
+            if query is not None and (taken := self._take(query)) is not None:
+                return taken
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            time.sleep(min(remaining, _QUERY_NAP_S))
+        return None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):  # wake a blocked recv(): a query only this session sees
+            self._session.get(
+                self._key, payload=self._token, allowed_destination=zenoh.Locality.SESSION_LOCAL, timeout=0.5
+            )
+        with contextlib.suppress(zenoh.ZError, RuntimeError):
+            self._queryable.undeclare()
+
+
 class ZenohBus:
     """:class:`protocols.bus.Bus` over one ``zenoh.Session``.
 
@@ -384,6 +466,7 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._inboxes: list[_ZenohInbox] = []
         self._tokens: list[_ZenohToken] = []
+        self._queryables: list[_ZenohQueryInbox] = []
         self._wake_token = b"rc-hil-wake:" + os.urandom(16)  # never a frame: frames are msgpack arrays
         self._waker = _Waker(session, self._wake_token)
         self.closed = False
@@ -462,6 +545,26 @@ class ZenohBus:
                     names.add(service)
         return names
 
+    def queryable(self, key: str) -> _ZenohQueryInbox:
+        """Serve queries on concrete ``key`` (a Zenoh queryable)."""
+        self._check_open("queryable")
+        if "*" in key:
+            raise ValueError(f"key {key!r} must be concrete (no wildcards) to serve queries on")
+        inbox = _ZenohQueryInbox(self._session, key, self._wake_token)
+        with self._lock:
+            self._queryables.append(inbox)
+        return inbox
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """A Zenoh ``get`` on ``key`` with ``payload``: the replies within ``timeout_s`` (none: nobody
+        serves the key, or it did not answer in time). Error replies are left out."""
+        self._check_open("query")
+        replies: list[bytes] = []
+        for reply in self._session.get(key, payload=bytes(payload), timeout=timeout_s):
+            if reply.ok is not None:
+                replies.append(reply.ok.payload.to_bytes())
+        return replies
+
     def router_count(self) -> int:
         """Routers this session has a link to now (0 while the router is down or unreachable).
 
@@ -485,7 +588,10 @@ class ZenohBus:
             self.closed = True
             inboxes, self._inboxes = self._inboxes, []
             tokens, self._tokens = self._tokens, []
+            queryables, self._queryables = self._queryables, []
         try:
+            for queryable in queryables:
+                queryable.close()
             for token in tokens:
                 token.undeclare()
             for inbox in inboxes:

@@ -157,3 +157,12 @@ def test_tls_split_every_link_tls_and_the_acls_also_require_the_certificate(tmp_
         zenoh.Config.from_file(str(path))
     with pytest.raises(ValueError, match="tls"):
         write_split_security_files(tmp_path / "plain", RigKeys("bench"), "tcp/10.0.0.1:7447", tls=True)
+
+
+def test_live_commands_cross_the_link_the_operator_s_queries_and_the_far_side_s_queryables() -> None:
+    keys = RigKeys("bench")
+    to_control = link_grant(keys, CONTROL_LINK_USER, (Service.CONTROLLER, Service.OPERATOR))
+    assert to_control.queries == (keys.all_control(),)  # the operator sits on the control host
+    assert to_control.serves == (keys.control("controller"),)
+    to_drive = link_grant(keys, DRIVE_LINK_USER, (Service.EMULATOR,), "ab12")
+    assert to_drive.serves == (keys.control("emulator"),) and to_drive.queries == ()

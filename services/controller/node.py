@@ -41,6 +41,7 @@ from protocols.node import (
 )
 from protocols.timing import AnswerLatency
 from services.controller.core import ControllerConfig, ControllerError, PositionController
+from services.controller.operator import drive_commands
 from services.controller.position_stream import ControlLaw, make_controller
 from services.controller.shutdown import serve_then_quick_stop
 
@@ -139,6 +140,10 @@ class _Loop:
         self._next_figures = 0.0
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
+        self.control = node.control
+        stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
+        for spec in drive_commands(self.core, "A", lambda: self.last_seq + 1, stopping):
+            self.control.register(spec)
 
     def take(self, key: str, payload: bytes) -> None:
         """Decode one message: set-points go to the core, feedback to ``pending``."""
@@ -226,13 +231,23 @@ class _Loop:
         """Answer feedback frames while ``running()``.
 
         Feedback and set-points come from two single-key inboxes, so the wait for feedback blocks inside
-        Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken before each answer.
+        Zenoh (:mod:`protocols.zenoh_bus`); the set-points received meanwhile are taken after each answer
+        (before it only when its own set-point is not there yet).
         """
+        control = self.control
+        has_setpoint = self.core.has_setpoint
         while running():
+            if control.pending:  # between two samples: a command never lands mid-step
+                control.apply_pending()
             while self.pending:
-                self.answer(self.pending.popleft())
-            message = self.inbox.recv(0.05)
+                feedback = self.pending.popleft()
+                if not has_setpoint(feedback.seq):
+                    self.take_setpoints()  # its set-point may be in the inbox still
+                self.answer(feedback)
+            # After the answer, off the feedback -> command path: the set-points run ahead (a batch of
+            # them, decoded and offered one by one, took its sample's answer ~0.1 ms later).
             self.take_setpoints()
+            message = self.inbox.recv(0.05)
             if message is None:
                 self.sync()  # idle: keep the health counters current
             else:
@@ -257,6 +272,7 @@ def run(
         health_period_s=health_period_s,
         install_signals=install_signals,
         stop=stop,
+        describe=config.to_dict,
     ) as node:
         keys = node.keys
         inbox = node.bus.inbox([keys.feedback(Axis.A)])

@@ -43,6 +43,10 @@ def up(
     config: Annotated[
         Path | None, typer.Option("--config", help="TOML file for the bench and the controller.")
     ] = None,
+    script: Annotated[
+        Path | None,
+        typer.Option("--script", help="TOML file of live commands to apply at given cycles ([[command]])."),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Run directory (default runs/<timestamp>).")
     ] = None,
@@ -161,6 +165,7 @@ def up(
             router_connect=tuple(router_connect or ()),
             zenoh_mode=zenoh_mode,
             peer_wait_s=peer_wait,
+            script_file=script,
         )
         if run_config.router_connect and run_config.connect:
             raise ValueError("--router-connect links the embedded router; with --connect none is started")

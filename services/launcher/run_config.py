@@ -10,6 +10,7 @@ from typing import Any
 
 from protocols.realtime import RtPriority
 from protocols.session import validate_endpoint
+from services.launcher.script import ScriptCommand, load_script
 from services.rc_trajectory.bspline import BSplineFilter
 
 
@@ -92,6 +93,8 @@ class RunConfig:
     other host)."""
     peer_wait_s: float = 60.0
     """Split rig, drive side: longest wait for the control side's services before the emulator starts."""
+    script_file: Path | None = None
+    """Live commands to apply at given cycles (:mod:`services.launcher.script`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rt_priority", RtPriority.parse(self.rt_priority))
@@ -119,6 +122,9 @@ class RunConfig:
             raise ValueError(f"drive_wait_s must be a positive finite number, got {self.drive_wait_s}")
         if self.rc_start_cycle < 0:
             raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
+        if self.script_file is not None:
+            self.script()  # a bad script is refused before anything starts
+
         self._check_split()
 
     def _check_split(self) -> None:
@@ -146,6 +152,12 @@ class RunConfig:
                 )
         if self.only == ("emulator",) and self.no_emulator:
             raise ValueError("only: --only emulator and --no-emulator contradict each other")
+        if self.split and self.script_file is not None:
+            raise ValueError(
+                "only: --script is not supported on a split rig yet (its first commands must land before "
+                "the first sample, which the other host's launcher starts); send live commands with "
+                "rc-hil ctl"
+            )
         object.__setattr__(
             self, "router_connect", tuple(validate_endpoint(e, "router_connect") for e in self.router_connect)
         )
@@ -182,6 +194,10 @@ class RunConfig:
         if self.zenoh_mode is not None:
             return self.zenoh_mode
         return "client" if self.split or self.router_connect else None
+
+    def script(self) -> list[ScriptCommand]:
+        """The scripted commands (none without ``script_file``)."""
+        return [] if self.script_file is None else load_script(self.script_file)
 
     @property
     def samples_per_knot(self) -> int:

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocols.bus import Bus
+from protocols.control import send_command
 from protocols.frames import CycleFrame, DriveFeedback, DriveState, ProtocolError
 from protocols.keys import Axis
 from protocols.realtime import CAPABILITY_HINT, RtPriority, realtime_permitted
@@ -49,11 +50,13 @@ from services.launcher.preflight import (
     check_connect,
     check_drive_exposure,
     open_launcher_bus,
+    open_operator_bus,
     prepare_router_endpoint,
 )
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
+from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import finish_run
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
@@ -349,7 +352,10 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
             router = group.start("router", ["router", "--listen", config.router_listen, *links])
             pids["router"] = router.pid
             wait_for_port(config.router_listen, 20.0, lambda: router.returncode() is None)
-        with open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus:
+        with (
+            open_launcher_bus(list(config.connect) or [config.router_listen], config.rig) as bus,
+            contextlib.ExitStack() as stack,
+        ):
             if config.no_emulator:
                 wait_for_drives(bus, config.drive_wait_s)
             # A running drive has no sample 0 to start everyone together: the trajectory starts only once
@@ -366,10 +372,15 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
                 wait_alive(bus, group, ("trajectory",), ALIVE_TIMEOUT_S)
             if config.drive_side:
                 wait_for_control_side(bus, group, config)
+            # Before the first sample: each scripted trajectory command lands exactly on its cycle.
+            operator = open_operator_bus(list(config.connect) or [config.router_listen], config.rig)
+            commands = operator if operator is not None else bus
+            stack.callback(commands.close)
+            later = send_scripted(commands, config.script(), ahead=True)
             if "emulator" in config.services:
                 pids["emulator"] = _start(group, "emulator", arguments["emulator"])
             try:
-                _follow_cycles(bus, group, config, show_progress)
+                _follow_cycles(bus, group, config, show_progress, later, commands)
             except KeyboardInterrupt:
                 interrupted = True
         # Producers first, the monitor last (it drains and writes summary.json), the router at the end.
@@ -391,8 +402,34 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
     return RunOutcome(out_dir=out, exit_codes=codes, interrupted=interrupted)
 
 
-def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progress: bool) -> None:
-    """Show one progress step per cycle until the emulator is done (or the cycles are, without it)."""
+def send_scripted(bus: Bus, script: list[ScriptCommand], *, ahead: bool) -> list[ScriptCommand]:
+    """Send the scripted commands that go out now (``ahead``: those that carry their cycle, before the
+    run starts; else all given); returns the ones left for later. A refused one ends the run: the
+    experiment would not be the one the script describes."""
+    now = [c for c in script if not ahead or c.service in CYCLE_ARGUMENT_SERVICES]
+    for command in now:
+        try:
+            reply = send_command(bus, bus.keys, command.service, command.command, command.request_args())
+        except TimeoutError as exc:
+            raise LaunchError(f"--script, {command.describe()}: {exc}") from None
+        if not reply.taken:
+            raise LaunchError(f"--script, {command.describe()}: refused: {reply.message}")
+        print(f"rc-hil up: --script, {command.describe()}: {reply.message}", file=sys.stderr)
+    return [c for c in script if c not in now]
+
+
+def _follow_cycles(
+    bus: Bus,
+    group: ProcessGroup,
+    config: RunConfig,
+    show_progress: bool,
+    scripted: list[ScriptCommand] | None = None,
+    commands: Bus | None = None,
+) -> None:
+    """Show one progress step per cycle until the emulator is done (or the cycles are, without it);
+    send the ``scripted`` commands of cycle c when cycle c - 1 ends (through ``commands``)."""
+    scripted = list(scripted or [])
+    commands = bus if commands is None else commands
     inbox = bus.inbox([bus.keys.cycle(Axis.A)])
     expected = config.total_cycles
     seen = 0
@@ -417,6 +454,10 @@ def _follow_cycles(bus: Bus, group: ProcessGroup, config: RunConfig, show_progre
                     last_progress = time.monotonic()
                 seen = max(seen, frame.cycle + 1)
                 progress.update(task, completed=min(seen, expected), error=cycle_status(frame))
+                due = [c for c in scripted if c.cycle <= seen]
+                if due:
+                    scripted = [c for c in scripted if c.cycle > seen]
+                    send_scripted(commands, due, ahead=False)
             dead = group.dead()
             if "emulator" in dead:
                 if dead["emulator"] != 0:

@@ -3,9 +3,10 @@
 Per :class:`~protocols.frames.DriveFeedback` of axis A (sample k) the node converts the position to metres,
 calls :meth:`TrajectoryStreamer.step` and publishes what it returns: ``Setpoint(sample=k+1+L)`` on the
 set-point key (control stream), knot and cycle frames on theirs (monitor stream). With a lookahead L of
-at least ``RECORD_INPUT_MIN_LOOKAHEAD`` samples the feedback comes batched from drive A's record key and
-the set-points of a batch go out as one :class:`~protocols.frames.FrameBatch`: the service then wakes
-~100 times a second instead of once per sample.  A feedback frame in
+at least ``RECORD_INPUT_MIN_LOOKAHEAD`` samples and ``RECORD_INPUT_MIN_BATCHES`` record batches the
+feedback comes batched from drive A's record key and the set-points of a batch go out as one
+:class:`~protocols.frames.FrameBatch`: at 2 kHz the service then wakes ~40 times a second instead of
+once per sample. A feedback frame in
 the drive's ERROR state or with a non-zero error code tells the streamer the drive faulted (it pauses the
 RC update, keeping the learned control points) once the drive has operated; the health status turns
 ``unstable`` with the streamer. The drive back in operation (a restarted controller acknowledged the fault)
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from protocols.bus import Bus, Publisher, StreamClass
+from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
@@ -41,9 +42,10 @@ from protocols.frames import (
     Setpoint,
     decode_record,
 )
-from protocols.keys import Axis
+from protocols.keys import Axis, KeyKind
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
+from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.frequency_response import load_frequency_response
 from services.rc_trajectory.repetitive import stability_from_response
 from services.rc_trajectory.streamer import (
@@ -57,11 +59,13 @@ __all__ = ["TrajectoryNodeConfig", "default_lookahead_samples", "main", "run"]
 _log = logging.getLogger("rc_hil.trajectory")
 
 SERVICE = "trajectory"
-#: Default lead of the set-points over the measurements (s): covers a record batch (20 frames or 20 ms,
-#: sent by a 20 ms flusher) with room for a late delivery on a busy box.
+#: Default lead of the set-points over the measurements (s): covers a record batch of feedback (at most
+#: 25 ms, ``protocols.bus.RECORD_BATCHING``) with room for a late delivery on a busy box.
 DEFAULT_LOOKAHEAD_S = 0.1
-#: Smallest lookahead (samples) with which the node reads feedback from the record key.
+#: Smallest lookahead (samples) with which the node reads feedback from the record key ...
 RECORD_INPUT_MIN_LOOKAHEAD = 60
+#: ... and at least this many record batches of feedback (a batch waits for its last row, then travels).
+RECORD_INPUT_MIN_BATCHES = 3
 _COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
 
 
@@ -84,6 +88,8 @@ class TrajectoryNodeConfig:
         JSON file for save/restore of the learned control points (``None``: no persistence).
     resume_max_gap_periods
         Largest gap in feedback numbering (periods) bridged by a full resume.
+    stroke_m
+        Drive A's stroke (low, high) in metres: via-points sent live must lie inside it (``None``: no check).
     """
 
     node: NodeOptions = field(default_factory=NodeOptions)
@@ -94,12 +100,15 @@ class TrajectoryNodeConfig:
     frequency_response_file: Path | None = None
     state_file: Path | None = None
     resume_max_gap_periods: int = 10
+    stroke_m: tuple[float, float] | None = None
 
     @property
     def uses_record_input(self) -> bool:
         """Whether drive A's feedback is read from its record key (batched) rather than the key itself:
         when the set-points run far enough ahead (``lookahead_samples``) to cover a record batch's delay."""
-        return self.streamer.lookahead_samples >= RECORD_INPUT_MIN_LOOKAHEAD
+        batch = record_batch_rows(KeyKind.FEEDBACK, self.streamer.ts_s)
+        needed = max(RECORD_INPUT_MIN_LOOKAHEAD, RECORD_INPUT_MIN_BATCHES * batch)
+        return self.streamer.lookahead_samples >= needed
 
     def __post_init__(self) -> None:
         EncoderScale(self.metres_per_count)  # ValueError naming metres_per_count
@@ -121,6 +130,7 @@ class TrajectoryNodeConfig:
             else str(self.frequency_response_file),
             "state_file": None if self.state_file is None else str(self.state_file),
             "resume_max_gap_periods": self.resume_max_gap_periods,
+            "stroke_m": None if self.stroke_m is None else list(self.stroke_m),
             "feedback_input": "record" if self.uses_record_input else "direct",
             "streamer": streamer,
             "eq9_prediction": self._prediction(),
@@ -172,6 +182,12 @@ class _Loop:
         self.record_input = config.uses_record_input
         self.faulted = False
         self.operating = False
+        self.control = node.control
+        commands = trajectory_commands(
+            self.streamer, stroke_m=config.stroke_m, frequency_response_file=config.frequency_response_file
+        )
+        for spec in commands:
+            self.control.register(spec)
         report = self.streamer.stability
         if report is not None:
             self.node.figures.set("eq9_margin", report.margin)
@@ -183,23 +199,42 @@ class _Loop:
                 "stable" if report.stable else "NOT guaranteed stable",
             )
 
+    def live_state(self) -> dict[str, Any]:
+        """What the live commands changed (read from the desk's thread: a snapshot, maybe mid-sample)."""
+        streamer = self.streamer
+        start, stop = streamer.rc_schedule
+        return {
+            "gain": streamer.gain,
+            "rc_start_cycle": start,
+            "rc_stop_cycle": stop,
+            "next_boundary_cycle": streamer.next_boundary_cycle(),
+            "pending_changes": [{"cycle": c, "command": name} for c, name in streamer.pending_changes],
+            "via_points_m": streamer.via_points.tolist(),
+            "control_points_m": streamer.control_points.tolist(),
+            "ideal_control_points_m": streamer.ideal_control_points.tolist(),
+            "unstable_reason": streamer.unstable_reason,
+        }
+
     def resume(self, seq: int) -> None:
         """At the first feedback: resume the saved state, or take only its control points."""
         state, self.saved = self.saved, None
         if state is None:
             return
         gap = seq - int(state["next_seq"])
-        if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
-            try:
-                self.streamer.load_state_dict(state)
-            except ValueError as exc:  # e.g. saved with another lookahead: the control points still hold
-                _log.warning("cannot resume the saved timing (%s): taking its control points only", exc)
+        try:
+            if 0 <= gap <= self.config.resume_max_gap_periods * self.config.streamer.period_samples:
+                try:
+                    self.streamer.load_state_dict(state)
+                except ValueError as exc:  # e.g. saved with another lookahead: the control points still hold
+                    _log.warning("cannot resume the saved timing (%s): taking its control points only", exc)
+                    self.streamer.restore_control_points(state)
+                    return
+                _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
+            else:
                 self.streamer.restore_control_points(state)
-                return
-            _log.info("resumed the saved trajectory state at seq %d (gap %d samples)", seq, gap)
-        else:
-            self.streamer.restore_control_points(state)
-            _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
+                _log.info("took the saved control points only (feedback numbering restarted at %d)", seq)
+        except ValueError as exc:  # saved for other via-points (e.g. changed live): nothing of it applies
+            _log.warning("saved state not used (%s): starting from p*", exc)
 
     def answer(self, feedback: DriveFeedback) -> list[Setpoint]:
         """Step the streamer on one feedback; publish its knot/cycle frames, return its set-points."""
@@ -252,11 +287,14 @@ class _Loop:
         """Answer drive A's feedback: frame by frame from its key, or a record batch at a time (L > 0).
 
         The set-points one message yields go out as one FrameBatch: with the record input that is one
-        put per ~20 samples instead of one per sample.
+        put per record batch (up to 50 samples) instead of one per sample.
         """
         setpoint_out = self.publishers[Setpoint]
+        control = self.control
         while running():
             message = inbox.recv(0.05)
+            if control.pending:  # between two steps: a live change never lands mid-step
+                control.apply_pending()
             if message is None:
                 self.sync()
                 continue
@@ -293,6 +331,7 @@ def run(
         health_period_s=health_period_s,
         install_signals=install_signals,
         stop=stop,
+        describe=config.to_dict,
     ) as node:
         keys = node.keys
         feedback_key = keys.feedback(Axis.A)
@@ -303,6 +342,7 @@ def run(
             CycleFrame: node.bus.publisher(keys.cycle(Axis.A), StreamClass.MONITOR),
         }
         loop = _Loop(node, config, publishers)
+        node.control.describe = lambda: {**config.to_dict(), "live": loop.live_state()}
         try:
             loop.serve(lambda: not node.stop, inbox)
         finally:
