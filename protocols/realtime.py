@@ -47,6 +47,9 @@ REALTIME_OFFSETS = {
     "bridge": 3,
     "trajectory": 1,
     "monitor": 0,
+    # Where services are its clients (a rig split over two hosts, one router each, linked) every feedback
+    # and command passes the router twice: as high as the services that answer a feedback.
+    "router": 2,
 }
 
 CAPABILITY_HINT = (

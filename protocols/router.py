@@ -25,7 +25,6 @@ from protocols.session import apply_tx_queue_settings, limit_malloc_arenas, vali
 
 __all__ = [
     "DEFAULT_ROUTER_LISTEN",
-    "ROUTER_RT_OFFSET",
     "RouterSettings",
     "apply_router_priority",
     "listen_endpoints",
@@ -36,10 +35,6 @@ __all__ = [
 ]
 
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
-ROUTER_RT_OFFSET = 2
-"""SCHED_FIFO offset of a router above the base (``--rt-priority``): where services are its clients (a
-split rig: one router per host, linked) every feedback and command passes it twice, so it runs as high as
-the services that answer a feedback (controller, disturbance: +2)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,7 +49,8 @@ class RouterSettings:
     """Other routers to link to (router to router, one per host); with ``config_file`` these replace the
     file's connect endpoints only when given."""
     rt_priority: RtPriority = field(default_factory=RtPriority)
-    """SCHED_FIFO of the router process (base + :data:`ROUTER_RT_OFFSET`); off by default."""
+    """SCHED_FIFO of the router process (base + its :data:`~protocols.realtime.REALTIME_OFFSETS` entry);
+    off by default."""
 
     def __post_init__(self) -> None:
         for name in ("listen", "connect"):
@@ -167,7 +163,7 @@ def apply_router_priority(setting: RtPriority) -> int:
     """
     if not setting.enabled:
         return 0
-    priority = min(setting.base + ROUTER_RT_OFFSET, 99)
+    priority = setting.for_service("router")
     if make_realtime(0, priority):
         return priority
     if setting.auto:
