@@ -15,7 +15,8 @@ Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by defaul
 3. ``zenoh-floor``: the same, with a child that only takes every message of the monitored keys from the
    protocols inbox: the cost of receiving the stream in Python at all, which the monitor cannot go below.
 
-Per sample the stream holds feedback A and B, set-point A, commands A and B (5 frames); a knot frame every
+Per sample the stream holds feedback A and B, set-point A, commands A and B and the drives' timing rows (7
+frames); a knot frame every
 N = T/Ts samples (T = 0.25 s), a cycle frame every n = 20 knots, and 6 health frames every 0.5 s.
 """
 
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import rerun as rr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -45,15 +47,17 @@ from protocols import (
     DriveCommand,
     DriveFeedback,
     DriveState,
+    DriveTiming,
     HealthFrame,
     KnotFrame,
     RigKeys,
     Setpoint,
+    decode_any,
 )
 from protocols.bus import InprocBus, publisher_for
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
-from services.monitor.core import MonitorCore
+from services.monitor.core import MonitorConfig, MonitorCore
 from services.monitor.rerun_sink import RerunSink, default_blueprint
 
 KEYS = RigKeys("bench")
@@ -85,6 +89,8 @@ def synthetic_stream(
             (KEYS.setpoint(Axis.A), Setpoint(k + 1, position * 1e-6, 0.01, k // (n * knot_samples), True)),
             (KEYS.command(Axis.A), DriveCommand(k, operate, 810, None)),
             (KEYS.command(Axis.B), DriveCommand(k, operate, -95, None)),
+            (KEYS.timing(Axis.A), DriveTiming(k, 20_000 + int(noise[k]) * 1000, False, 0)),
+            (KEYS.timing(Axis.B), DriveTiming(k, 21_000, False, 0)),
         ]
         if k % knot_samples == 0:
             cycle, knot = divmod(k // knot_samples, n)
@@ -104,6 +110,14 @@ def synthetic_stream(
     return out
 
 
+def publish(publisher: Any, key: str, payload: bytes) -> None:
+    """``payload`` as its service publishes it: a drive's timing row is held for its record copy only."""
+    if key.endswith("/timing"):
+        publisher.hold(decode_any(payload))
+    else:
+        publisher.put(payload)
+
+
 def as_monitored(stream: list[list[tuple[str, bytes]]]) -> list[list[tuple[str, bytes]]]:
     """Per sample, the messages the monitor receives for it: record batches of the control keys (sent
     by ``publisher_for``'s recording publishers, 20 rows or 20 ms), the other keys' frames as they are."""
@@ -114,7 +128,7 @@ def as_monitored(stream: list[list[tuple[str, bytes]]]) -> list[list[tuple[str, 
         for frames in stream:
             for key, payload in frames:
                 publisher = publishers.get(key) or publishers.setdefault(key, publisher_for(bus, key))
-                publisher.put(payload)
+                publish(publisher, key, payload)
             out.append([(m.key, m.payload) for m in iter(lambda: inbox.recv(0), None)])
         for publisher in publishers.values():
             getattr(publisher, "flush", lambda: None)()
@@ -188,6 +202,53 @@ def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: P
     }
 
 
+def replay(stream: list[list[tuple[str, bytes]]], period_ns: int, handle) -> None:
+    """Hand every sample's frames to ``handle(key, payload, t_ns)`` at once, on a simulated clock
+    (``t_ns = k * Ts``): the monitor's time-bounded flushing sees the run's real timing, the wall clock
+    does not matter, so the chunking it produces is exact and the same on any box."""
+    for k, frames in enumerate(stream):
+        t_ns = k * period_ns
+        for key, payload in frames:
+            handle(key, payload, t_ns)
+
+
+def chunk_stats(path: Path) -> dict[str, float]:
+    """Chunks of the recording in ``path`` (read back with Rerun's own reader) and their rows.
+
+    Static chunks (series styles, the recording's name) are counted apart: they carry no time rows.
+    """
+    rows = [c.num_rows for c in rr.chunk.RrdReader(path).stream() if not c.is_static]
+    statics = sum(1 for c in rr.chunk.RrdReader(path).stream() if c.is_static)
+    array = np.asarray(rows or [0])
+    return {
+        "chunks": len(rows),
+        "static_chunks": statics,
+        "rows": int(array.sum()),
+        "rows_per_chunk_mean": float(array.mean()),
+        "rows_per_chunk_median": float(np.median(array)),
+        "chunks_under_100_rows": int(np.count_nonzero(array < 100)),
+        "file_mib": path.stat().st_size / 2**20,
+    }
+
+
+def bench_chunks(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
+    """The recording the monitor writes for the stream (no timing: a simulated clock, unpaced)."""
+    stream = as_monitored(stream)
+    core = MonitorCore(MonitorConfig(period_ns=period_ns))
+    path = out_dir / "chunks.rrd"
+    sink = RerunSink(path, recording_id="bench", period_ns=period_ns, blueprint=default_blueprint())
+
+    def handle(key: str, payload: bytes, t_ns: int) -> None:
+        blocks = core.step(key, payload, t_ns)
+        if blocks:
+            sink.write(blocks)
+
+    replay(stream, period_ns, handle)
+    sink.write(core.close())
+    sink.close()
+    return {**chunk_stats(path), "send_columns_calls": sink.blocks_written}
+
+
 def _peak_rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
@@ -242,7 +303,7 @@ def _publish_to(
                     publishers[key] = publisher_for(bus, key)
 
         def handle(key: str, payload: bytes) -> None:
-            publishers[key].put(payload)
+            publish(publishers[key], key, payload)
 
         cpu0 = process_cpu_s(child.pid)
         wall = paced(stream, period_ns, handle)
@@ -325,7 +386,7 @@ def main() -> int:
         return drain_only(args.drain_only)
     period_ns = round(args.ts * 1e9)
     samples = round(args.seconds / args.ts)
-    stream = synthetic_stream(samples, period_ns)
+    stream = synthetic_stream(samples, period_ns, knot_samples=max(1, round(0.25e9 / period_ns)))
     print(f"stream: {samples} samples at {1e9 / period_ns:.0f} Hz, {sum(len(f) for f in stream)} frames")
     with tempfile.TemporaryDirectory(prefix="bench_monitor_") as tmp:
         for name, (bench, what) in BENCHES.items():
@@ -343,6 +404,7 @@ def main() -> int:
 
 
 BENCHES = {
+    "chunks": (bench_chunks, "the recording's chunks and rows per chunk (simulated clock, not timed)"),
     "pacing": (bench_pacing, "the pacing loop alone (included in [core])"),
     "core": (bench_core, "MonitorCore + RerunSink (file + gRPC server) in this process"),
     "zenoh-floor": (bench_zenoh_floor, "receiving only: protocols inbox, no decode, no Rerun (own process)"),
