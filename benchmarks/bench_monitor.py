@@ -232,7 +232,8 @@ def chunk_stats(path: Path) -> dict[str, float]:
 
 
 def bench_chunks(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: Path) -> dict[str, float]:
-    """The recording the monitor writes for the stream (no timing: a simulated clock, unpaced)."""
+    """The recording the monitor writes for the stream (no timing: a simulated clock, unpaced): the
+    file's chunks read back, and the live stream's (one chunk per block the core emits)."""
     stream = as_monitored(stream)
     core = MonitorCore(MonitorConfig(period_ns=period_ns))
     path = out_dir / "chunks.rrd"
@@ -246,7 +247,11 @@ def bench_chunks(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir:
     replay(stream, period_ns, handle)
     sink.write(core.close())
     sink.close()
-    return {**chunk_stats(path), "send_columns_calls": sink.blocks_written}
+    return {
+        **chunk_stats(path),
+        "live_chunks": sink.blocks_written,
+        "live_rows_per_chunk_mean": sink.rows_written / max(1, sink.blocks_written),
+    }
 
 
 def _peak_rss_mb(pid: int) -> float:

@@ -89,10 +89,10 @@ def test_run_directory_has_summary_trace_recording_and_plots(tmp_path: Path) -> 
         for chunk in reader.stream():
             if not chunk.is_static:
                 rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
-    assert rows["axis_A/feedback/position_m"] == samples
-    assert rows["axis_B/command/demand_current_ma"] == samples
-    assert rows["axis_A/setpoint/position_m"] == samples + 1
-    assert rows["axis_A/knot/error_m"] == trace.knot_error_m.size
+    assert rows["axis_A/feedback/position_mm"] == samples
+    assert rows["axis_B/command/demand_current_a"] == samples
+    assert rows["axis_A/setpoint/position_mm"] == samples + 1
+    assert rows["axis_A/knot/error_um"] == trace.knot_error_m.size
 
 
 def test_recording_has_the_monitors_series(tmp_path: Path) -> None:

@@ -374,7 +374,7 @@ def run_loop(core: MonitorCore, samples: int, drop_feedback: set[int] = frozense
 
 
 def test_core_rows_per_entity_and_tracking_error() -> None:
-    core = MonitorCore(MonitorConfig(metres_per_count=1e-6))
+    core = MonitorCore(MonitorConfig(metres_per_count=1e-6, knots_per_cycle=20))
     n = 2_000
     dropped = {100, 101, 102, 1500}
     blocks = run_loop(core, n, drop_feedback=dropped)
@@ -396,12 +396,47 @@ def test_core_rows_per_entity_and_tracking_error() -> None:
     expected = np.array([k * 1e-5 - positions[k] * 1e-6 for k in expected_samples])
     np.testing.assert_allclose(error, expected, rtol=0, atol=1e-15)
     assert rows["axis_A/knot/error_m"][0].size == n // 50
-    assert rows["axis_A/knot_error/k03"][0].size == 2
-    assert rows["axis_A/control_points/p03"][1].tolist() == [0.01, 0.01]
+    # One vector row per RC update: every control point's change from p* (0 before its first update).
+    samples, changes = rows["axis_A/control_points/change_m"]
+    assert changes.shape == (n // 50, 20)
+    expected_changes = np.zeros((n // 50, 20))
+    for row in range(n // 50):
+        expected_changes[row, : min(row, 19) + 1] = 0.01
+    np.testing.assert_allclose(changes, expected_changes, rtol=0, atol=1e-15)
     stats = core.accounting.streams[KEYS.feedback(Axis.A)]
     assert (stats.received, stats.gaps, stats.gap_events) == (n - 4, 4, 2)
     assert core.batcher.pending_rows == 0
     assert core.batcher.rows_in == core.batcher.rows_out
+
+
+def test_control_points_are_changes_from_p_star_and_rc_switches_are_markers() -> None:
+    core = MonitorCore()  # n unknown: the vector widens as higher control points are updated
+    frames = [
+        KnotFrame(0, 0, 100, 0.05, 0.049, 1e-3, 2, 0.020, 0.021, True),  # p*_2 = 0.020
+        KnotFrame(0, 1, 200, 0.06, 0.059, 1e-3, 4, 0.030, 0.0305, True),  # p*_4 = 0.030
+        KnotFrame(0, 2, 300, 0.07, 0.070, 0.0, 2, 0.021, 0.0225, True),  # p^r_2 moved on: 0.0025 from p*
+    ]
+    blocks = [b for frame in frames for b in core.step(KEYS.knot(Axis.A), frame.encode(), 0)]
+    setpoints = [Setpoint(k, 0.0, 0.0, 0, k in (3, 4, 7)) for k in range(10)]
+    core.step(KEYS.record(KEYS.setpoint(Axis.A)), RecordColumns.from_frames(setpoints).encode(), 0)
+    blocks += core.close()
+    changes = [b for b in blocks if b.entity == "axis_A/control_points/change_m"]
+    assert [b.values.shape for b in changes] == [(1, 3), (2, 5)]
+    np.testing.assert_allclose(changes[0].values, [[0, 0, 0.001]], atol=1e-15)
+    np.testing.assert_allclose(changes[1].values, [[0, 0, 0.001, 0, 0.0005], [0, 0, 0.0025, 0, 0.0005]])
+    # RC on at 3 and 7, off at 5 and 8 (the first flag, off, is no switch), from the record batch at
+    # once and frame by frame alike.
+    single = MonitorCore()
+    for frame in setpoints:
+        single.step(KEYS.setpoint(Axis.A), frame.encode(), 0)
+    for emitted in (blocks, single.close()):
+        markers = {
+            b.entity: (b.sample.tolist(), b.values.tolist()) for b in emitted if "/markers/" in b.entity
+        }
+        assert markers == {
+            "axis_A/markers/rc_on": ([3, 7], [0.0, 0.0]),
+            "axis_A/markers/rc_off": ([5, 8], [0.0, 0.0]),
+        }
 
 
 def test_core_time_flush_reaches_slow_series_within_the_interval() -> None:
@@ -474,14 +509,20 @@ def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_valu
     slow.append((2, 3.0))
     assert [b.entity for b in batcher.drain()] == ["slow"], "drain (the end of a run) takes everything"
 
+    # Counters become their increase per second between frames (0.5 s apart here); a counter that went
+    # down (the service restarted) gives no rate for that frame.
     core = MonitorCore()
-    for samples in (10, 10, 20):
-        frame = health("emulator", {"samples": samples, "overruns": 0}, {"jitter_max_us": 5.0})
+    for i, samples in enumerate((10, 10, 20, 5)):
+        counters = {"samples": samples, "overruns": 0}
+        frame = HealthFrame(
+            "emulator", 4242, 1 + i * 500_000_000, "running", counters, {"jitter_max_us": 5.0}
+        )
         core.step(KEYS.health("emulator"), frame.encode(), 0)
     series = _entities(core.close())
-    assert series["timing/emulator/samples"][1] == [10.0, 20.0]
-    assert series["timing/emulator/overruns"][1] == [0.0]
+    assert series["timing/emulator/samples_per_s"][1] == [0.0, 20.0]
+    assert series["timing/emulator/overruns_per_s"][1] == [0.0]
     assert series["timing/emulator/jitter_max_us"][1] == [5.0]
+    assert "timing/emulator/samples" not in series
 
 
 # --------------------------------------------------------------------------------------------- summary

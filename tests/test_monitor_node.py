@@ -131,10 +131,10 @@ def test_node_records_everything_and_writes_the_summary(tmp_path: Path) -> None:
         assert trace["knot_cycle"].tolist() == [k // 400 for k in range(0, 2000, 20)]
         assert trace["knot_error_m"].shape == (100,)
     rows = rows_in(tmp_path / "recording.rrd")
-    assert rows["axis_A/feedback/position_m"] == 1998
-    assert rows["axis_A/setpoint/position_m"] == 2000
-    assert rows["axis_A/knot/error_m"] == 100
-    assert rows["axis_A/cycle/via_error_max_m"] == 5
+    assert rows["axis_A/feedback/position_mm"] == 1998
+    assert rows["axis_A/setpoint/position_mm"] == 2000
+    assert rows["axis_A/knot/error_um"] == 100
+    assert rows["axis_A/cycle/via_error_max_um"] == 5
 
 
 def test_restarted_node_continues_the_same_recording_in_a_new_file(tmp_path: Path) -> None:
@@ -144,7 +144,7 @@ def test_restarted_node_continues_the_same_recording_in_a_new_file(tmp_path: Pat
     assert second["recordings"] == ["recording.rrd", "recording-2.rrd"]
     entries = [rr.chunk.RrdReader(tmp_path / name).recordings()[0] for name in second["recordings"]]
     assert {(e.application_id, e.recording_id) for e in entries} == {("rc-hil", first["recording_id"])}
-    assert rows_in(tmp_path / "recording-2.rrd")["axis_A/feedback/position_m"] == 500
+    assert rows_in(tmp_path / "recording-2.rrd")["axis_A/feedback/position_mm"] == 500
 
 
 def test_node_moves_the_live_stream_off_a_busy_port(tmp_path: Path) -> None:
@@ -155,7 +155,7 @@ def test_node_moves_the_live_stream_off_a_busy_port(tmp_path: Path) -> None:
         summary = run_inproc(tmp_path, range(300), grpc_port=port)
     assert summary["live_stream"].startswith("rerun+http://127.0.0.1:")
     assert summary["live_stream"] != f"rerun+http://127.0.0.1:{port}/proxy"
-    assert rows_in(tmp_path / "recording.rrd")["axis_A/setpoint/position_m"] == 300
+    assert rows_in(tmp_path / "recording.rrd")["axis_A/setpoint/position_mm"] == 300
 
 
 def test_node_config_is_validated(tmp_path: Path) -> None:
@@ -271,8 +271,8 @@ def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Pat
     assert streams[KEYS.command(Axis.A)] == {"received": 3000, "gaps": 0}
     assert summary["stop_reason"] == "samples"
     rows = rows_in(tmp_path / "run" / "recording.rrd")
-    assert rows["axis_A/feedback/position_m"] == 2997
-    assert rows["axis_B/command/demand_current_ma"] == 3000
+    assert rows["axis_A/feedback/position_mm"] == 2997
+    assert rows["axis_B/command/demand_current_a"] == 3000
 
 
 def _start_monitor(out_dir: Path, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
@@ -323,7 +323,7 @@ def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_reco
         first.kill()
         first.wait(timeout=10)
         rows = rows_in(run_dir / "recording.rrd")
-        assert rows["axis_A/feedback/position_m"] == 2000
+        assert rows["axis_A/feedback/position_mm"] == 2000
         second = _start_monitor(run_dir, endpoint, log)
         _wait_alive(bus, second, log)
         publish(range(2000, 3000))
@@ -341,5 +341,5 @@ def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_reco
         warnings.filterwarnings("ignore", message=".*no footer.*")  # the killed monitor's file
         (first_entry,) = rr.chunk.RrdReader(run_dir / "recording.rrd").recordings()
     assert summary["recording_id"] == first_entry.recording_id
-    assert rows_in(run_dir / "recording-2.rrd")["axis_A/feedback/position_m"] == 1000
+    assert rows_in(run_dir / "recording-2.rrd")["axis_A/feedback/position_mm"] == 1000
     assert summary["streams"][KEYS.feedback(Axis.A)] == {"received": 1000, "gaps": 0}

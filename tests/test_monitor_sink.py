@@ -37,6 +37,7 @@ from services.monitor.rerun_sink import (
     next_recording_path,
     port_is_free,
     recording_paths,
+    series_style,
 )
 
 KEYS = RigKeys("bench")
@@ -89,9 +90,10 @@ def read_rows(path: Path) -> tuple[Counter[str], set[str]]:
 
 
 def expected_rows(blocks: list[ColumnBlock]) -> Counter[str]:
+    """Rows per entity path of the recording (the core's path in its display unit)."""
     rows: Counter[str] = Counter()
     for block in blocks:
-        rows[block.entity] += block.rows
+        rows[series_style(block.entity).path] += block.rows
     return rows
 
 
@@ -115,21 +117,24 @@ def test_rrd_holds_every_entity_and_row(tmp_path: Path, free_port: int) -> None:
     rows, timelines = read_rows(path)
     assert rows == expected_rows(blocks)
     for entity in (
-        "axis_A/setpoint/position_m",
-        "axis_A/feedback/position_m",
-        "axis_B/feedback/current_ma",
-        "axis_A/command/demand_current_ma",
+        "axis_A/setpoint/position_mm",
+        "axis_A/feedback/position_mm",
+        "axis_B/feedback/current_a",
+        "axis_A/command/demand_current_a",
     ):
         assert rows[entity] == 4000
-    assert rows["axis_A/tracking_error_m"] == 3999
-    assert rows["axis_A/knot/error_m"] == 40
-    assert sum(v for e, v in rows.items() if e.startswith("axis_A/knot_error/")) == 40
-    assert sum(v for e, v in rows.items() if e.startswith("axis_A/control_points/")) == 40
-    assert rows["axis_A/cycle/via_error_max_m"] == 2
+    assert rows["axis_A/tracking_error_um"] == 3999
+    assert rows["axis_A/knot/error_um"] == 40
+    assert rows["axis_A/control_points/change_um"] == 40
+    assert rows["axis_A/cycle/via_error_max_um"] == 2
     assert rows["axis_A/drive/state"] == 1
-    assert rows["timing/emulator/samples"] == 4
+    assert rows["rates/emulator/samples_per_s"] == 1  # 1000 samples a health frame: one constant rate
     assert rows["events"] >= 1
     assert {"sample", "time", "cycle"} <= timelines
+    # The live stream had blocks of 200 rows; the closed file is compacted: 4000 rows, one chunk.
+    assert sink.compacted
+    chunks = [c for c in rr.chunk.RrdReader(path).stream() if c.entity_path == "/axis_A/feedback/position_mm"]
+    assert [c.num_rows for c in chunks if not c.is_static] == [4000]
     reader = rr.chunk.RrdReader(path)
     (entry,) = reader.recordings()
     assert (entry.application_id, entry.recording_id) == (APPLICATION_ID, "run-1")
@@ -163,7 +168,7 @@ def test_file_is_readable_while_the_sink_is_open(tmp_path: Path) -> None:
         sink.flush(blocking=True)
         rows, _ = read_rows(path)
         assert rows == expected_rows(sent)
-        assert rows["axis_A/feedback/position_m"] == 800  # four full blocks of 200; 100 rows still pending
+        assert rows["axis_A/feedback/position_mm"] == 800  # four full blocks of 200; 100 rows still pending
     finally:
         sink.close()
 

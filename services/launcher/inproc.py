@@ -456,6 +456,9 @@ def recording_blocks(result: InprocResult) -> list[ColumnBlock]:
         for i in at:
             state, error = int(words[i, 0]), int(words[i, 3])
             events.append((int(i), *_drive_event(axis, state, error, int(i))))
+        error = words[:, 3]
+        onset = np.nonzero((error != 0) & (np.concatenate([[0], error[:-1]]) == 0))[0]
+        blocks += _blocks(f"{p}/markers/fault", k[onset], np.zeros(len(onset)))
     a = "axis_A"
     trace = result.trace
     setpoints = np.arange(len(rec.setpoint_position), dtype=np.int64)
@@ -464,6 +467,9 @@ def recording_blocks(result: InprocResult) -> list[ColumnBlock]:
     rc = np.frombuffer(rec.setpoint_rc, dtype=np.int8).astype(np.int64)
     at = _changes(rc)
     blocks += _blocks(f"{a}/setpoint/rc_active", setpoints[at], rc[at], _as_int(rec.setpoint_cycle)[at])
+    on, off = at[rc[at] == 1], at[(rc[at] == 0) & (at > 0)]
+    blocks += _blocks(f"{a}/markers/rc_on", setpoints[on], np.zeros(len(on)))
+    blocks += _blocks(f"{a}/markers/rc_off", setpoints[off], np.zeros(len(off)))
     blocks += _blocks(f"{a}/tracking_error_m", k, trace.setpoint_m - trace.position_m)
     if result.knots:
         ks = np.array([f.sample for f in result.knots], dtype=np.int64)
@@ -471,16 +477,25 @@ def recording_blocks(result: InprocResult) -> list[ColumnBlock]:
         for name in ("error_m", "target_m", "measured_m"):
             values = np.array([getattr(f, name) for f in result.knots])
             blocks += _blocks(f"{a}/knot/{name}", ks, values, kc)
-        knot_index = np.array([f.knot for f in result.knots])
-        errors = np.array([f.error_m for f in result.knots])
-        for i in np.unique(knot_index):
-            sel = knot_index == i
-            blocks += _blocks(f"{a}/knot_error/k{int(i):02d}", ks[sel], errors[sel], kc[sel])
-        updated = np.array([f.updated_index for f in result.knots])
-        after = np.array([f.control_point_after_m for f in result.knots])
-        for i in np.unique(updated[updated >= 0]):
-            sel = updated == i
-            blocks += _blocks(f"{a}/control_points/p{int(i):02d}", ks[sel], after[sel], kc[sel])
+        # As the monitor: per RC update a vector of every control point's change from p* (its value
+        # before its first update).
+        rows, p_star, change = [], {}, np.zeros(result.setup.streamer.n)
+        for i, frame in enumerate(result.knots):
+            j = frame.updated_index
+            if j >= 0:
+                change[j] = frame.control_point_after_m - p_star.setdefault(j, frame.control_point_before_m)
+                rows.append((i, change.copy()))
+        if rows:
+            at = np.array([i for i, _ in rows])
+            blocks.append(
+                ColumnBlock(
+                    f"{a}/control_points/change_m",
+                    BlockKind.SCALARS,
+                    ks[at],
+                    np.array([c for _, c in rows]),
+                    kc[at],
+                )
+            )
     if result.cycles:
         cs = np.array(result.cycle_samples, dtype=np.int64)
         cc = np.array([f.cycle for f in result.cycles], dtype=np.int64)

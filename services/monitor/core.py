@@ -162,7 +162,9 @@ class ColumnBlock:
     sample
         ``(rows,)`` int64 sample index k of every row.
     values
-        ``(rows,)`` float64 for scalars; ``(rows,)`` object array of ``str`` for text.
+        ``(rows,)`` float64 for scalars, ``(rows, width)`` for a vector series (one entity whose rows
+        hold ``width`` scalars, each a series of its own: the control points); ``(rows,)`` object array
+        of ``str`` for text.
     cycle
         ``(rows,)`` int64 trajectory cycle of every row, or ``None`` for series without a cycle timeline.
     levels
@@ -418,12 +420,25 @@ class SeriesGroup:
     """Row buffer of entities that share one time index; full buffers go to the batcher's ready list.
 
     Rows of a scalar group are ``(sample, [cycle,] value_0, value_1, ...)``, one value per entity; rows of
-    a text group are ``(sample, text, level)``. A scalar group also takes rows a block at a time
-    (:meth:`extend`: an ``(n, width)`` float64 array of such rows, from a record batch's columns); rows
-    keep their order either way and a block is cut at ``block_rows`` rows as it is row by row.
+    a text group are ``(sample, text, level)``. A *vector* group has one entity and every value of a row
+    goes to it (``(rows, width)`` values: one series per column). A scalar group also takes rows a block
+    at a time (:meth:`extend`: an ``(n, width)`` float64 array of such rows, from a record batch's
+    columns); rows keep their order either way and a block is cut at ``block_rows`` rows as it is row by
+    row.
     """
 
-    __slots__ = ("_batcher", "_chunk_rows", "chunks", "cycle", "entities", "kind", "limit", "rows", "slow")
+    __slots__ = (
+        "_batcher",
+        "_chunk_rows",
+        "chunks",
+        "cycle",
+        "entities",
+        "kind",
+        "limit",
+        "rows",
+        "slow",
+        "vector",
+    )
 
     def __init__(
         self,
@@ -432,12 +447,14 @@ class SeriesGroup:
         cycle: bool,
         kind: BlockKind,
         slow: bool = False,
+        vector: bool = False,
     ) -> None:
         self._batcher = batcher
         self.entities = entities
         self.cycle = cycle
         self.kind = kind
         self.slow = slow
+        self.vector = vector
         self.rows: list[tuple[Any, ...]] = []
         self.chunks: list[np.ndarray] = []  # held before ``rows``, in order
         self._chunk_rows = 0
@@ -493,6 +510,9 @@ class SeriesGroup:
         if self.cycle:
             cycle = table[:, 1].astype(np.int64)
             first = 2
+        if self.vector:
+            values = np.ascontiguousarray(table[:, first:])
+            return [ColumnBlock(self.entities[0], BlockKind.SCALARS, sample, values, cycle)]
         return [
             ColumnBlock(entity, BlockKind.SCALARS, sample, np.ascontiguousarray(table[:, first + i]), cycle)
             for i, entity in enumerate(self.entities)
@@ -507,7 +527,7 @@ def _stack(*columns: Any) -> np.ndarray:
     return out
 
 
-#: A slow group is flushed by time every this many flush intervals (2 s at the default 0.5 s).
+#: A slow group is flushed by time every this many flush intervals (3 s at the default 0.75 s).
 SLOW_FLUSHES = 4
 
 
@@ -517,17 +537,17 @@ class ColumnBatcher:
     Parameters
     ----------
     block_rows
-        A group becomes blocks as soon as it holds this many rows (default 200, the block size that keeps
-        ``rr.send_columns`` cheap per row); :meth:`poll` hands them out.
+        A group becomes blocks as soon as it holds this many rows (default 2,048); :meth:`poll` hands
+        them out.
     flush_interval_ns
         :meth:`poll` also emits every non-empty group when this long has passed since its last time
-        flush (default 0.5 s), so no row waits longer than that before it reaches the sink; a *slow*
+        flush (default 0.75 s), so no row waits longer than that before it reaches the sink; a *slow*
         group (a few rows a second, e.g. health counters) only every :data:`SLOW_FLUSHES` of those.
         Rerun's cost is per ``send_columns`` call: ~120 health series flushed at 2 Hz with a row or
         two each were most of the monitor's Rerun work.
     """
 
-    def __init__(self, block_rows: int = 200, flush_interval_ns: int = 500_000_000) -> None:
+    def __init__(self, block_rows: int = 2048, flush_interval_ns: int = 750_000_000) -> None:
         if isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
             raise ValueError(f"block_rows must be an integer >= 1, got {block_rows!r}")
         if (
@@ -552,10 +572,12 @@ class ColumnBatcher:
         cycle: bool = False,
         kind: BlockKind = BlockKind.SCALARS,
         slow: bool = False,
+        vector: bool = False,
     ) -> SeriesGroup:
         """Declare (once) a group of entities sharing a time index; returns it (the same one again).
 
         ``slow``: flushed by time only every :data:`SLOW_FLUSHES` intervals (still at once when full).
+        ``vector``: one entity whose rows are vectors (see :class:`SeriesGroup`).
         """
         existing = self._groups.get(name)
         entities = tuple(entities)
@@ -565,9 +587,9 @@ class ColumnBatcher:
             return existing
         if not entities:
             raise ValueError(f"group {name!r}: entities must not be empty")
-        if kind is BlockKind.TEXT and len(entities) != 1:
-            raise ValueError(f"group {name!r}: a text group has exactly one entity, got {len(entities)}")
-        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind, slow)
+        if (kind is BlockKind.TEXT or vector) and len(entities) != 1:
+            raise ValueError(f"group {name!r}: a text or vector group has one entity, got {len(entities)}")
+        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind, slow, vector)
         return group
 
     def append(self, name: str, row: tuple[Any, ...]) -> None:
@@ -628,9 +650,10 @@ class MonitorConfig:
     metres_per_count
         Encoder scale of the drive feedback (1 µm per count on the paper's bench, §4).
     block_rows, flush_interval_ns
-        See :class:`ColumnBatcher`. 1,000 rows (0.5 s of a 2 kHz series, the same as the time flush):
-        ``send_columns`` has a fixed cost per call, and against 200 rows the monitor core took 12.9
-        instead of 16.8 % of a core (``benchmarks/bench_monitor.py --only core``).
+        See :class:`ColumnBatcher`. Every block is one Rerun chunk of the live stream, and the viewer's
+        cost (and ``send_columns``'s) is per chunk: 0.75 s of rows (1,500 at 2 kHz) in one block keeps a
+        live view well within a second of the loop; 2,048 rows only bounds a burst. The file gets
+        larger chunks still (:class:`~services.monitor.rerun_sink.RerunSink` merges blocks for it).
     max_jump
         See :class:`FrameAccounting`.
     timing_service
@@ -648,8 +671,8 @@ class MonitorConfig:
     rig: str = "bench"
     period_ns: int = 500_000
     metres_per_count: float = 1e-6
-    block_rows: int = 1000
-    flush_interval_ns: int = 500_000_000
+    block_rows: int = 2048
+    flush_interval_ns: int = 750_000_000
     max_jump: int = _DEFAULT_MAX_JUMP
     timing_service: str = "emulator"
     knots_per_cycle: int | None = None
@@ -694,7 +717,9 @@ class _Route:
         "handler",
         "kind",
         "last",
+        "p_star",
         "parsed",
+        "point_change",
         "prefix",
         "recent",
         "recent_table",
@@ -725,6 +750,8 @@ class _Route:
         self.prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
         self.groups: dict[str, SeriesGroup] = {}
         self.last: Any = None  # last change-only value (drive words, control word, rc_active)
+        self.p_star: dict[int, float] = {}  # knots: each control point before its first update seen
+        self.point_change: list[float] = []  # knots: p^r_j - p*_j of every control point j so far
         self.source: str | None = None  # a record key's control key
 
 
@@ -778,7 +805,7 @@ class _Join:
 
 _EVENTS = "events"
 # Health counter names that become an entity path part as they are (others are not plotted).
-_ENTITY_PART = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_ENTITY_PART = re.compile(r"[A-Za-z0-9_.-]{1,70}")
 _SELF_REPORT_NS = 1_000_000_000
 _OK_STATUSES = frozenset({HealthStatus.STARTING, HealthStatus.RUNNING, HealthStatus.STOPPING})
 
@@ -800,13 +827,18 @@ class MonitorCore:
     - ``axis_X/tracking_error_m``: set-point of sample k minus the measured position of sample k.
     - ``axis_X/drive/{state, status_word, warn_word, error_code}``, ``axis_X/command/control_word``,
       ``axis_X/setpoint/rc_active``: a row only when the value changes.
-    - ``axis_X/knot/{error_m, target_m, measured_m}`` (one row per knot), ``axis_X/knot_error/kNN`` (the
-      interpolation error q̃_i = q*_i − q_i of via-point NN over cycles, paper Fig. 5),
-      ``axis_X/control_points/pNN`` (control point p^r_NN after each RC update, eq. 8).
+    - ``axis_X/knot/{error_m, target_m, measured_m}`` (one row per knot: the interpolation error
+      q̃_i = q*_i − q_i at the via-point instants, paper Fig. 8, and the via-point q*_i with the position
+      measured there, Fig. 6), ``axis_X/control_points/change_m`` (one row per RC update, a vector:
+      p^r_j − p*_j of every control point j, eq. 8; p*_j is the value before its first update seen).
+    - ``axis_X/markers/{rc_on, rc_off, fault}``: a row at 0 where the set-points' RC flag switched on or
+      off and where a drive reported an error code (the fault's onset).
     - ``axis_X/timing/lateness_us`` (the drive's wake-up lateness, every sample), ``axis_X/timing/{missed,
       late}`` (only samples whose command slot was missed or that brought late commands).
     - ``axis_X/cycle/{via_error_max_m, via_error_rms_m, intersample_error_max_m, rc_active, stable}``.
-    - ``timing/{service}/{counter or figure}`` from health frames, ``monitor/{received, gaps, rejected}``.
+    - ``timing/{service}/{counter}_per_s`` (a counter's increase per second between two health frames of
+      the service), ``timing/{service}/{figure}`` (figures as reported), ``monitor/{received, gaps,
+      rejected}_per_s`` (the monitor's own counts, per second).
     - ``events``: text log of drive state changes, health status changes and instability reasons.
     """
 
@@ -849,8 +881,9 @@ class MonitorCore:
         self._next_self_report_ns: int | None = None
         self._events = self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
         self._monitor = self.batcher.group(
-            "monitor", ("monitor/received", "monitor/gaps", "monitor/rejected")
+            "monitor", ("monitor/received_per_s", "monitor/gaps_per_s", "monitor/rejected_per_s")
         )
+        self._last_report: tuple[int, int, int, int] | None = None
 
     # ----------------------------------------------------------------------------------------- input
     def step(self, key: str, payload: bytes, t_ns: int) -> list[ColumnBlock]:
@@ -971,12 +1004,11 @@ class MonitorCore:
         due = self._next_self_report_ns
         if due is None or t_ns >= due:
             self._next_self_report_ns = t_ns + _SELF_REPORT_NS
-            self._self_report()
+            self._self_report(t_ns)
         return self.batcher.poll(t_ns)
 
     def close(self) -> list[ColumnBlock]:
         """Every row still held, as blocks (call once at the end of the run)."""
-        self._self_report()
         return self.batcher.drain()
 
     # ----------------------------------------------------------------------------------------- routing
@@ -1060,17 +1092,41 @@ class MonitorCore:
     def _event(self, text: str, level: str = "INFO") -> None:
         self._events.append((self.latest_sample, text, level))
 
-    def _indexed(self, route: _Route, family: str, index: int) -> SeriesGroup | None:
-        """The per-index group ``{prefix}/{family}/{letter}NN`` (None beyond the cap)."""
-        if index >= _MAX_INDEXED_SERIES:
-            return None
-        name = f"{family}{index}"
+    def _control_point(self, route: _Route, sample: int, cycle: int, index: int, frame: KnotFrame) -> None:
+        """A row of ``{prefix}/control_points/change_m``: p^r_j − p*_j of every control point j.
+
+        One vector entity, not a series per point: its width is n (``knots_per_cycle``) or, when n is
+        not known, the highest index seen so far plus one (a wider row starts a new group, after the
+        rows held at the old width).
+        """
+        changes = route.point_change
+        width = max(self.config.knots_per_cycle or 0, index + 1)
+        group = route.groups.get("control_points")
+        if width > len(changes) or group is None:
+            if group is not None and group.held:
+                self.batcher._emit(group)
+            changes.extend([0.0] * (width - len(changes)))
+            entity = f"{route.prefix}/control_points/change_m"
+            group = self.batcher.group(f"{entity}/{width}", (entity,), cycle=True, vector=True)
+            route.groups["control_points"] = group
+        p_star = route.p_star.setdefault(index, frame.control_point_before_m)
+        changes[index] = frame.control_point_after_m - p_star
+        group.append((sample, cycle, *changes))
+
+    def _rc_switch(self, route: _Route, sample: int, active: bool, previous: bool | None) -> None:
+        """Markers where the RC flag of the set-points switched (not for a first flag that is off)."""
+        if active:
+            self._marker(route, "rc_on", sample)
+        elif previous is not None:
+            self._marker(route, "rc_off", sample)
+
+    def _marker(self, route: _Route, name: str, sample: int) -> None:
+        """A row at 0 of ``{prefix}/markers/{name}``: an event to mark on the time axis."""
         group = route.groups.get(name)
         if group is None:
-            letter = "k" if family == "knot_error" else "p"
-            entity = f"{route.prefix}/{family}/{letter}{index:02d}"
-            group = route.groups[name] = self.batcher.group(entity, (entity,), cycle=True)
-        return group
+            entity = f"{route.prefix}/markers/{name}"
+            group = route.groups[name] = self.batcher.group(entity, (entity,))
+        group.append((sample, 0.0))
 
     def _joined(self, prefix: str, sample: int, reference: float, measured: float) -> None:
         """Sample ``sample``'s set-point and measured position are both known: its tracking error."""
@@ -1123,6 +1179,8 @@ class MonitorCore:
             groups["drive"].append((seq, *drive))
             if previous is None or previous[0] != frame.state or previous[3] != frame.error_code:
                 self._drive_event(route, seq, frame.state, frame.error_code)
+                if frame.error_code and (previous is None or not previous[3]):
+                    self._marker(route, "fault", seq)
         prefix = route.prefix
         pair = self._joins[prefix].one(_Join.POSITION, seq, position_m)
         if pair is not None:
@@ -1171,6 +1229,7 @@ class MonitorCore:
         groups = route.groups
         groups["main"].append((sample, frame.position_m, frame.velocity_m_s))
         if frame.rc_active is not route.last:
+            self._rc_switch(route, sample, frame.rc_active, route.last)
             route.last = frame.rc_active
             groups["rc_active"].append((sample, frame.cycle, float(frame.rc_active)))
         prefix = route.prefix
@@ -1208,6 +1267,9 @@ class MonitorCore:
                 if sample > self.latest_sample:  # as frame by frame: the event is stamped at its row
                     self.latest_sample = sample
                 self._drive_event(route, sample, int(drive[i, 0]), int(drive[i, 3]))
+                error_before = (previous[3] if previous is not None else 0) if i == 0 else drive[i - 1, 3]
+                if drive[i, 3] and not error_before:
+                    self._marker(route, "fault", sample)
         last = int(seq[-1])
         self.last_feedback_seq = last
         if last > self.latest_sample:
@@ -1258,6 +1320,9 @@ class MonitorCore:
         np.not_equal(active[1:], active[:-1], out=changed[1:])
         if changed.any():
             groups["rc_active"].extend(_stack(sample[changed], columns["cycle"][changed], active[changed]))
+            for i in np.flatnonzero(changed).tolist():
+                previous = route.last if i == 0 else bool(active[i - 1])
+                self._rc_switch(route, int(sample[i]), bool(active[i]), previous)
             route.last = bool(active[-1])
         self._join_rows(route.prefix, _Join.SETPOINT, sample, position_m)
         return True
@@ -1273,13 +1338,9 @@ class MonitorCore:
             cycles.append(cycle)
             knots.append(frame.knot)
             errors.append(frame.error_m)
-        group = self._indexed(route, "knot_error", frame.knot)
-        if group is not None:
-            group.append((sample, cycle, frame.error_m))
-        if frame.updated_index >= 0:
-            group = self._indexed(route, "control_points", frame.updated_index)
-            if group is not None:
-                group.append((sample, cycle, frame.control_point_after_m))
+        index = frame.updated_index
+        if 0 <= index < _MAX_INDEXED_SERIES:
+            self._control_point(route, sample, cycle, index, frame)
 
     def _on_cycle(self, key: str, route: _Route, frame: CycleFrame) -> None:
         if self.accounting.accept(key, frame.cycle, _CYCLE_MAX_JUMP) is not None:
@@ -1314,9 +1375,20 @@ class MonitorCore:
             return
         self.accounting.accept(key)
         self.health[frame.service] = frame
+        # Counters are totals since the service started: plotted as their increase per second since the
+        # service's previous frame (a total of 60,000 beside a fault count of 1 shows neither), figures
+        # as they are. A counter that went down (the service restarted) gives no rate for that frame.
+        values: list[tuple[str, float]] = []
+        if previous is not None and frame.timestamp_ns > previous.timestamp_ns:
+            per_s = 1e9 / (frame.timestamp_ns - previous.timestamp_ns)
+            for name, value in frame.counters.items():
+                before = previous.counters.get(name)
+                if before is not None and value >= before and _ENTITY_PART.fullmatch(name):
+                    values.append((f"{name}_per_s", (value - before) * per_s))
+        values.extend(frame.figures.items())
         groups = route.groups
         last = route.values
-        for name, value in (*frame.counters.items(), *frame.figures.items()):
+        for name, value in values:
             if last.get(name) == value:
                 continue  # a row only where the value changed: most counters stay put
             group = groups.get(name)
@@ -1331,9 +1403,18 @@ class MonitorCore:
             level = "INFO" if frame.status in _OK_STATUSES else "WARN"
             self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level)
 
-    def _self_report(self) -> None:
+    def _self_report(self, t_ns: int) -> None:
+        """The monitor's own counts as rates: frames accepted, gaps and refusals per second since the
+        last report."""
         acc = self.accounting
-        self._monitor.append((self.latest_sample, acc.received_total, acc.gaps_total, acc.rejected_total))
+        now = (t_ns, acc.received_total, acc.gaps_total, acc.rejected_total)
+        last, self._last_report = self._last_report, now
+        if last is None or now[0] <= last[0]:
+            return
+        per_s = 1e9 / (now[0] - last[0])
+        self._monitor.append(
+            (self.latest_sample, *((new - old) * per_s for new, old in zip(now[1:], last[1:], strict=True)))
+        )
 
     # ----------------------------------------------------------------------------------------- trace
     def trace_arrays(self) -> dict[str, np.ndarray]:

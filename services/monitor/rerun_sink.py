@@ -11,12 +11,15 @@ application and recording id, so a viewer opening all files sees one recording.
 
 from __future__ import annotations
 
+import colorsys
+import os
 import re
 import socket
 import subprocess
 import sys
 import warnings
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import rerun as rr
@@ -26,13 +29,19 @@ from services.monitor.core import BlockKind, ColumnBlock
 
 __all__ = [
     "APPLICATION_ID",
+    "COMPACT_MAX_BYTES",
+    "FILE_CHUNK_BYTES",
+    "FILE_CHUNK_ROWS",
     "RerunSink",
+    "SeriesStyle",
+    "compact_recording",
     "default_blueprint",
     "existing_recording_id",
     "free_port",
     "next_recording_path",
     "port_is_free",
     "recording_paths",
+    "series_style",
     "serve_web_viewer",
     "spawn_viewer",
 ]
@@ -103,8 +112,138 @@ def free_port(bind_ip: str = "127.0.0.1") -> int:
         return int(probe.getsockname()[1])
 
 
+# ------------------------------------------------------------------------------------------ display
+@dataclass(frozen=True)
+class SeriesStyle:
+    """How one of the core's entities is shown: where, in which unit, under which name and colour.
+
+    Attributes
+    ----------
+    path
+        Entity path in the recording (the core's path with the display unit in its last part).
+    factor
+        The core's SI value times ``factor`` is the value shown (metres to mm: 1e3).
+    names
+        Series name in the legend (one per column of a vector entity).
+    colors
+        RGB colour per name, or ``None`` for Rerun's own.
+    points
+        Markers (``SeriesPoints``) instead of a line.
+    marker
+        Marker shape of a points series.
+    """
+
+    path: str
+    factor: float = 1.0
+    names: tuple[str, ...] = ()
+    colors: tuple[tuple[int, int, int], ...] | None = None
+    points: bool = False
+    marker: str = "circle"
+
+
+# Colours: axis A blues, axis B oranges; a set-point darker than what was measured, a demand lighter.
+_BLUE, _LIGHT_BLUE, _NAVY = (31, 119, 180), (120, 180, 230), (20, 40, 90)
+_ORANGE, _LIGHT_ORANGE = (230, 85, 13), (253, 174, 107)
+_GREY, _GREEN, _RED, _PURPLE = (90, 90, 90), (44, 160, 44), (214, 39, 40), (148, 103, 189)
+_AXIS_COLORS = {"A": (_BLUE, _LIGHT_BLUE, _NAVY), "B": (_ORANGE, _LIGHT_ORANGE, (120, 50, 10))}
+
+# The core's series of one axis (path after ``axis_X/``): shown path, factor, name ({X}: the axis), colour
+# slot (0 measured, 1 demand, 2 set-point) or an explicit colour, and whether it is drawn as points.
+_AXIS_SERIES: dict[str, tuple[str, float, str, int | tuple[int, int, int] | None, str | None]] = {
+    "setpoint/position_m": ("setpoint/position_mm", 1e3, "{X} set-point q* [mm]", 2, None),
+    "setpoint/velocity_m_s": ("setpoint/velocity_mm_s", 1e3, "{X} set-point velocity [mm/s]", 2, None),
+    "setpoint/rc_active": ("setpoint/rc_active", 1.0, "{X} RC active (0/1)", _GREEN, None),
+    "feedback/position_m": ("feedback/position_mm", 1e3, "{X} measured q [mm]", 0, None),
+    "feedback/current_ma": ("feedback/current_a", 1e-3, "{X} measured current [A]", 0, None),
+    "feedback/demand_current_ma": ("feedback/demand_current_a", 1e-3, "{X} drive demand [A]", 1, None),
+    "command/demand_current_ma": ("command/demand_current_a", 1e-3, "{X} commanded current [A]", 1, None),
+    "command/demand_position_m": ("command/demand_position_mm", 1e3, "{X} commanded position [mm]", 1, None),
+    "command/control_word": ("command/control_word", 1.0, "{X} control word", 1, None),
+    "tracking_error_m": ("tracking_error_um", 1e6, "{X} tracking error q* − q [µm]", _RED, None),
+    "drive/state": ("drive/state", 1.0, "{X} drive state (DriveState)", 0, None),
+    "drive/status_word": ("drive/status_word", 1.0, "{X} status word", 1, None),
+    "drive/warn_word": ("drive/warn_word", 1.0, "{X} warn word", _PURPLE, None),
+    "drive/error_code": ("drive/error_code", 1.0, "{X} error code", _RED, None),
+    "timing/lateness_us": ("timing/lateness_us", 1.0, "{X} wake-up lateness [µs]", 0, None),
+    "timing/missed": ("timing/missed", 1.0, "{X} missed command slot (0/1)", _RED, "cross"),
+    "timing/late": ("timing/late", 1.0, "{X} late commands [count]", _PURPLE, "diamond"),
+    "knot/error_m": ("knot/error_um", 1e6, "{X} via-point error q̃ᵢ = q*ᵢ − qᵢ [µm]", _RED, None),
+    "knot/target_m": ("knot/target_mm", 1e3, "{X} via-point q*ᵢ [mm]", _GREY, "circle"),
+    "knot/measured_m": ("knot/measured_mm", 1e3, "{X} q at the via-point instant [mm]", 0, "cross"),
+    "cycle/via_error_max_m": ("cycle/via_error_max_um", 1e6, "{X} max |q̃ᵢ| per period [µm]", _RED, None),
+    "cycle/via_error_rms_m": ("cycle/via_error_rms_um", 1e6, "{X} rms q̃ᵢ per period [µm]", 0, None),
+    "cycle/intersample_error_max_m": (
+        "cycle/intersample_error_max_um",
+        1e6,
+        "{X} max inter-sample error per period [µm]",
+        _PURPLE,
+        None,
+    ),
+    "cycle/rc_active": ("cycle/rc_active", 1.0, "{X} RC active per period (0/1)", _GREEN, None),
+    "cycle/stable": ("cycle/stable", 1.0, "{X} stable per period (0/1)", _GREY, None),
+    "markers/rc_on": ("markers/rc_on", 1.0, "{X} RC on", _GREEN, "up"),
+    "markers/rc_off": ("markers/rc_off", 1.0, "{X} RC off", _GREY, "down"),
+    "markers/fault": ("markers/fault", 1.0, "{X} drive fault", _RED, "cross"),
+}
+_CONTROL_POINTS = "control_points/change_m"
+
+
+def _palette(count: int) -> tuple[tuple[int, int, int], ...]:
+    """``count`` colours around the hue circle (control points j = 0..n-1)."""
+    out = []
+    for j in range(count):
+        r, g, b = colorsys.hsv_to_rgb(j / max(count, 1), 0.75, 0.85)
+        out.append((round(r * 255), round(g * 255), round(b * 255)))
+    return tuple(out)
+
+
+def series_style(entity: str, width: int = 1) -> SeriesStyle:
+    """The :class:`SeriesStyle` of the core's entity ``entity`` (``width``: columns of a vector entity).
+
+    Lengths in metres are shown in mm (positions) or µm (errors), currents in A; counters are shown as
+    the rates the core made of them, per service under ``rates/``; what is not listed keeps its path.
+    """
+    head, _, rest = entity.partition("/")
+    if head.startswith("axis_") and rest:
+        axis = head.removeprefix("axis_")
+        if rest == _CONTROL_POINTS:
+            names = tuple(f"{axis} p{j} − p*{j} [µm]" for j in range(width))
+            return SeriesStyle(f"{head}/control_points/change_um", 1e6, names, _palette(width))
+        known = _AXIS_SERIES.get(rest)
+        if known is not None:
+            path, factor, name, color, marker = known
+            if isinstance(color, int):
+                color = _AXIS_COLORS.get(axis, _AXIS_COLORS["A"])[color]
+            return SeriesStyle(
+                f"{head}/{path}",
+                factor,
+                (name.format(X=axis),),
+                None if color is None else (color,),
+                points=marker is not None,
+                marker=marker or "circle",
+            )
+    if head == "timing" and rest.endswith("_per_s"):
+        service, _, counter = rest.removesuffix("_per_s").partition("/")
+        return SeriesStyle(f"rates/{service}/{counter}_per_s", 1.0, (f"{service} {counter} [1/s]",))
+    if head == "timing":
+        service, _, figure = rest.partition("/")
+        unit = " [µs]" if figure.endswith("_us") else ""
+        return SeriesStyle(entity, 1.0, (f"{service} {figure.removesuffix('_us')}{unit}",))
+    if head == "monitor":
+        return SeriesStyle(entity, 1.0, (f"monitor {rest.removesuffix('_per_s')} [frames/s]",))
+    return SeriesStyle(entity, 1.0, (entity.rsplit("/", 1)[-1],))
+
+
 def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
-    """The layout the viewer opens on: reference vs actual position, errors, control points.
+    """The layout the viewer opens on, each panel titled with its unit (Rerun 0.46 plots have no axis
+    titles: the time axis is the ``time`` timeline in s, the value axis's unit is in the panel's name
+    and in every series name).
+
+    Top: reference and actual position with the via-points marked (paper Fig. 6) beside the tracking
+    error; then the error at the via-points over the run (Fig. 8) beside the control points' change
+    from p*; RC on/off and drive faults are markers at 0 on both error panels. Below, tabs: errors per
+    period, currents of A and B, drive words, the drive's schedule, counters per second, service
+    figures, the monitor's own rates and the event log.
 
     Parameters
     ----------
@@ -115,58 +254,123 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
     """
     a = f"axis_{axis}"
     b = f"axis_{other_axis}"
+    markers = [f"+ /{a}/markers/**", f"+ /{b}/markers/fault"]
     position = rrb.TimeSeriesView(
-        name="Position: reference vs actual",
+        name=f"Fig. 6 · position {axis} [mm]: set-point q*, measured q, via-points q*ᵢ",
         origin="/",
-        contents=[f"+ /{a}/setpoint/position_m", f"+ /{a}/feedback/position_m"],
-    )
-    tracking = rrb.TimeSeriesView(name="Tracking error", origin=f"/{a}/tracking_error_m")
-    knot_error = rrb.TimeSeriesView(name="Via-point error per knot", origin=f"/{a}/knot_error")
-    control_points = rrb.TimeSeriesView(name="Control points", origin=f"/{a}/control_points")
-    cycle = rrb.TimeSeriesView(
-        name="Cycle errors",
-        origin=f"/{a}/cycle",
         contents=[
-            "+ $origin/via_error_max_m",
-            "+ $origin/via_error_rms_m",
-            "+ $origin/intersample_error_max_m",
+            f"+ /{a}/setpoint/position_mm",
+            f"+ /{a}/feedback/position_mm",
+            f"+ /{a}/knot/target_mm",
+            f"+ /{a}/knot/measured_mm",
+        ],
+    )
+    tracking = rrb.TimeSeriesView(
+        name=f"Tracking error {axis} q* − q [µm]",
+        origin="/",
+        contents=[f"+ /{a}/tracking_error_um", *markers],
+    )
+    via_error = rrb.TimeSeriesView(
+        name=f"Fig. 8 · via-point error q̃ᵢ {axis} [µm], one point per via-point (t = iT)",
+        origin="/",
+        contents=[f"+ /{a}/knot/error_um", *markers],
+    )
+    control_points = rrb.TimeSeriesView(
+        name=f"Control points {axis}: change p − p* [µm] (hover a line for j)",
+        origin="/",
+        contents=[f"+ /{a}/control_points/change_um"],
+        plot_legend=rrb.PlotLegend(visible=False),
+    )
+    cycle = rrb.TimeSeriesView(
+        name=f"Errors per period {axis} [µm]",
+        origin="/",
+        contents=[
+            f"+ /{a}/cycle/via_error_max_um",
+            f"+ /{a}/cycle/via_error_rms_um",
+            f"+ /{a}/cycle/intersample_error_max_um",
         ],
     )
     currents = rrb.TimeSeriesView(
-        name="Currents A/B",
+        name=f"Currents {axis} and {other_axis} [A]",
         origin="/",
         contents=[
-            f"+ /{a}/feedback/current_ma",
-            f"+ /{a}/command/demand_current_ma",
-            f"+ /{b}/feedback/current_ma",
-            f"+ /{b}/command/demand_current_ma",
+            f"+ /{a}/feedback/current_a",
+            f"+ /{a}/command/demand_current_a",
+            f"+ /{b}/feedback/current_a",
+            f"+ /{b}/command/demand_current_a",
         ],
     )
     drive = rrb.TimeSeriesView(
-        name="Drive state", origin="/", contents=[f"+ /{a}/drive/**", f"+ /{b}/drive/**"]
+        name="Drive state and error code", origin="/", contents=[f"+ /{a}/drive/**", f"+ /{b}/drive/**"]
     )
-    timing = rrb.TimeSeriesView(name="Timing counters", origin="/timing")
-    stalls = rrb.TimeSeriesView(
-        name="Drive schedule: lateness, missed / late commands",
+    schedule = rrb.TimeSeriesView(
+        name="Drive schedule: wake-up lateness [µs], missed / late commands",
         origin="/",
         contents=[f"+ /{a}/timing/**", f"+ /{b}/timing/**"],
     )
-    monitor = rrb.TimeSeriesView(name="Monitor", origin="/monitor")
+    rates = rrb.TimeSeriesView(name="Service counters per second [1/s]", origin="/rates")
+    figures = rrb.TimeSeriesView(name="Service figures: latency, jitter [µs]", origin="/timing")
+    monitor = rrb.TimeSeriesView(name="Monitor: frames, gaps, refusals per second", origin="/monitor")
     events = rrb.TextLogView(name="Events", origin="/events")
     return rrb.Blueprint(
         rrb.Vertical(
-            position,
-            rrb.Horizontal(tracking, knot_error),
-            rrb.Horizontal(control_points, cycle),
-            rrb.Tabs(currents, drive, stalls, timing, monitor, events),
-            row_shares=[3, 2, 2, 2],
+            rrb.Horizontal(position, tracking, column_shares=[3, 2]),
+            rrb.Horizontal(via_error, control_points, column_shares=[3, 2]),
+            rrb.Tabs(cycle, currents, drive, schedule, rates, figures, monitor, events),
+            row_shares=[3, 3, 2],
         ),
         collapse_panels=True,
     )
 
 
+#: Largest chunk of the finished file: rows, and bytes (the viewer loads a few hundred such chunks in
+#: seconds, against ~16,000 of ~20 rows before issue 18).
+FILE_CHUNK_ROWS = 8192
+FILE_CHUNK_BYTES = 4 * 2**20
+#: A file above this size is left as written at close (compacting costs ~1 s per 30 MiB on this box):
+#: ``rerun rrd optimize`` does the same offline.
+COMPACT_MAX_BYTES = 256 * 2**20
+
+
+def compact_recording(
+    path: Path,
+    blueprint: rrb.Blueprint | None = None,
+    max_rows: int = FILE_CHUNK_ROWS,
+    max_bytes: int = FILE_CHUNK_BYTES,
+) -> bool:
+    """Rewrite the recording ``path`` with its chunks merged up to ``max_rows`` / ``max_bytes``.
+
+    The chunks are read back with Rerun's reader, compacted by its chunk store
+    (``OptimizationProfile``) and written, with ``blueprint`` as the default layout, to a new file that
+    then replaces ``path`` (a reader never sees half a file). Returns ``False``, leaving ``path`` as it
+    was, for a file without exactly one recording.
+    """
+    reader = rr.chunk.RrdReader(path)
+    entries = reader.recordings()
+    if len(entries) != 1:
+        return False
+    (entry,) = entries
+    profile = rr.chunk.OptimizationProfile(max_rows=max_rows, max_bytes=max_bytes, extra_passes=2)
+    store = reader.stream(store=entry).collect(optimize=profile)
+    tmp = path.with_name(path.name + ".compacting")
+    stream = rr.RecordingStream(entry.application_id, recording_id=entry.recording_id)
+    stream.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
+    stream.send_chunks(store)
+    stream.flush(timeout_sec=30.0)
+    stream.disconnect()
+    os.replace(tmp, path)
+    return True
+
+
 class RerunSink:
     """Writes column blocks to a ``.rrd`` file and serves them live over gRPC.
+
+    Each block is one chunk, sent at once to both sinks (``rr.send_columns`` chunks go to the sinks as
+    they are; Rerun's chunk batcher, ``RERUN_FLUSH_*``, only merges ``rr.log`` rows): the monitor's core
+    made it ~0.75 s of rows of one entity, so the live view trails the loop by under a second and the
+    file on disk by as much. At :meth:`close` the file is compacted (:func:`compact_recording`) into
+    chunks of thousands of rows, so a finished recording loads in seconds; a monitor killed before that
+    leaves the file as streamed, complete up to its last block.
 
     Parameters
     ----------
@@ -186,6 +390,8 @@ class RerunSink:
         Default layout sent with the recording (``None``: none).
     recording_name
         Name shown in the viewer.
+    compact
+        Compact the file at :meth:`close` (when it is at most :data:`COMPACT_MAX_BYTES`).
     """
 
     def __init__(
@@ -199,6 +405,7 @@ class RerunSink:
         server_memory_limit: str = "256MiB",
         blueprint: rrb.Blueprint | None = None,
         recording_name: str | None = None,
+        compact: bool = True,
     ) -> None:
         if isinstance(period_ns, bool) or not isinstance(period_ns, int) or period_ns <= 0:
             raise ValueError(f"period_ns must be an integer > 0, got {period_ns!r}")
@@ -211,6 +418,8 @@ class RerunSink:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._period_s = period_ns * 1e-9
+        self._blueprint = blueprint
+        self._compact = compact
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         sinks: list[rr.FileSink | rr.GrpcServerSink] = [rr.FileSink(str(self.path))]
         self.url: str | None = None
@@ -222,9 +431,10 @@ class RerunSink:
         self._rec.set_sinks(*sinks, default_blueprint=blueprint)
         if recording_name:
             self._rec.send_recording_name(recording_name)
-        self._styled: set[str] = set()
+        self._styles: dict[str, tuple[SeriesStyle, int]] = {}
         self.rows_written = 0
         self.blocks_written = 0
+        self.compacted = False
         self._closed = False
 
     @property
@@ -233,15 +443,14 @@ class RerunSink:
         return self._rec
 
     def write(self, blocks: Iterable[ColumnBlock]) -> int:
-        """Send every block with ``rr.send_columns``; returns the number of rows sent."""
+        """Send every block with ``rr.send_columns``, in its display unit; returns the rows sent."""
         rows = 0
         rec = self._rec
         for block in blocks:
             n = block.rows
             if n == 0:
                 continue
-            if block.entity not in self._styled:
-                self._style(block)
+            style = self._style(block)
             indexes = [
                 rr.TimeColumn("sample", sequence=block.sample),
                 rr.TimeColumn("time", duration=block.sample * self._period_s),
@@ -251,30 +460,46 @@ class RerunSink:
             if block.kind is BlockKind.TEXT:
                 columns = rr.TextLog.columns(text=block.values.tolist(), level=block.levels.tolist())
             else:
-                columns = rr.Scalars.columns(scalars=block.values)
-            rec.send_columns(block.entity, indexes=indexes, columns=columns)
+                values = block.values if style.factor == 1.0 else block.values * style.factor
+                columns = rr.Scalars.columns(scalars=values)
+            rec.send_columns(style.path, indexes=indexes, columns=columns)
             rows += n
             self.blocks_written += 1
         self.rows_written += rows
         return rows
 
-    def _style(self, block: ColumnBlock) -> None:
-        self._styled.add(block.entity)
+    def _style(self, block: ColumnBlock) -> SeriesStyle:
+        """The block's display style; on first sight (or a wider vector), its names and colours, sent
+        once as static ``SeriesLines`` / ``SeriesPoints``."""
+        width = 1 if block.values.ndim == 1 else int(block.values.shape[1])
+        known = self._styles.get(block.entity)
+        if known is not None and known[1] >= width:
+            return known[0]
+        style = series_style(block.entity, width)
+        self._styles[block.entity] = (style, width)
         if block.kind is BlockKind.SCALARS:
-            name = block.entity.rsplit("/", 1)[-1]
-            self._rec.log(block.entity, rr.SeriesLines(names=name), static=True)
+            if style.points:
+                archetype: rr.SeriesPoints | rr.SeriesLines = rr.SeriesPoints(
+                    names=list(style.names), colors=style.colors, markers=style.marker, marker_sizes=4.0
+                )
+            else:
+                archetype = rr.SeriesLines(names=list(style.names), colors=style.colors)
+            self._rec.log(style.path, archetype, static=True)
+        return style
 
     def flush(self, blocking: bool = False) -> None:
         """Push everything sent so far to the file (``blocking``: wait until it is written)."""
         self._rec.flush(timeout_sec=5.0 if blocking else 0.0)
 
     def close(self) -> None:
-        """Flush and close the file (it gets its footer) and stop the gRPC server."""
+        """Flush and close the file (it gets its footer), stop the gRPC server, compact the file."""
         if self._closed:
             return
         self._closed = True
         self._rec.flush(timeout_sec=10.0)
         self._rec.disconnect()
+        if self._compact and self.path.stat().st_size <= COMPACT_MAX_BYTES:
+            self.compacted = compact_recording(self.path, self._blueprint)
 
     def __enter__(self) -> RerunSink:
         return self
