@@ -80,7 +80,7 @@ services:
   monitor:
     <<: *rc-hil
     command: ["monitor", "--rt-priority", "auto", "--out", "/runs/compose", "--viewer", "web",
-              "--web-port", "9090",
+              "--web-port", "9090", "--web-host", "0.0.0.0",
               "--grpc-port", "9876", "--ts", "0.0005"]
     ports:
       - "${RC_HIL_PUBLISH_ADDRESS:-127.0.0.1}:9090:9090"

@@ -58,6 +58,12 @@ def up(
     web_port: Annotated[
         int, typer.Option("--web-port", help="Port of the web viewer (--viewer web).")
     ] = 9090,
+    web_host: Annotated[
+        str,
+        typer.Option(
+            "--web-host", help="Interface of the web viewer and the live stream (loopback; 0.0.0.0: all)."
+        ),
+    ] = "127.0.0.1",
     no_emulator: Annotated[
         bool, typer.Option("--no-emulator", help="Leave the drive keys to a real drive endpoint (bridge).")
     ] = False,
@@ -122,6 +128,7 @@ def up(
             viewer=viewer,
             grpc_port=grpc_port,
             web_port=web_port,
+            web_host=web_host,
             no_emulator=no_emulator,
             rig=rig,
             n_via_points=n_via_points,

@@ -65,6 +65,7 @@ class RunConfig:
     viewer: Viewer = Viewer.NONE
     grpc_port: int = 9876
     web_port: int = 9090
+    web_host: str = "127.0.0.1"
     no_emulator: bool = False
     rig: str = "bench"
     n_via_points: int = 20

@@ -50,6 +50,7 @@ from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
 from services.launcher.summary import finish_run
+from services.monitor.core import LIVE_NAME
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
 PEER_SERVICES = ("monitor", "disturbance", "controller", "trajectory")
@@ -88,6 +89,8 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             str(config.grpc_port),
             "--web-port",
             str(config.web_port),
+            "--web-host",
+            config.web_host,
             *monitor_samples,
             "--ts",
             ts,
@@ -136,6 +139,23 @@ def write_run_config(config: RunConfig) -> Path:
     path = config.out_dir / RUN_CONFIG_FILE
     path.write_text(json.dumps(config.as_dict(), indent=2, sort_keys=True))
     return path
+
+
+def print_live_view(out_dir: Path) -> None:
+    """Where to watch the run, on the terminal: the web viewer's page (``--viewer web``) or the live
+    stream, and the command that opens the recording (the monitor's ``live.json``, written before it
+    went alive)."""
+    try:
+        live = json.loads((out_dir / LIVE_NAME).read_text())
+    except (OSError, ValueError):
+        return
+    rerun = Path(sys.executable).with_name("rerun")
+    command = str(rerun) if rerun.exists() else "rerun"
+    if live.get("web_viewer"):
+        print(f"rc-hil up: live view     {live['web_viewer']}", file=sys.stderr)
+    elif live.get("live_stream"):
+        print(f"rc-hil up: live stream   {command} {live['live_stream']}", file=sys.stderr)
+    print(f"rc-hil up: recording     {command} {live['recording']}", file=sys.stderr)
 
 
 def wait_for_port(endpoint: str, timeout_s: float, alive: Callable[[], bool]) -> None:
@@ -313,6 +333,7 @@ def _run_zenoh(config: RunConfig, show_progress: bool) -> RunOutcome:
             for name in first:
                 pids[name] = _start(group, name, arguments[name])
             wait_alive(bus, group, first, ALIVE_TIMEOUT_S)
+            print_live_view(out)
             if config.no_emulator:
                 wait_for_operation(bus, group, config.drive_wait_s)
                 pids["trajectory"] = _start(group, "trajectory", arguments["trajectory"])

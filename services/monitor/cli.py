@@ -52,6 +52,12 @@ def monitor(
     web_port: Annotated[
         int, typer.Option("--web-port", help="Port of the web viewer (--viewer web).")
     ] = 9090,
+    web_host: Annotated[
+        str,
+        typer.Option(
+            "--web-host", help="Interface of the web page and the live stream (loopback; 0.0.0.0: all)."
+        ),
+    ] = "127.0.0.1",
     samples: Annotated[
         int | None, typer.Option("--samples", help="Stop after feedback of sample N-1 arrived.")
     ] = None,
@@ -100,6 +106,7 @@ def monitor(
             viewer=viewer,
             grpc_port=grpc_port or None,
             web_port=web_port,
+            web_host=web_host,
             samples=samples,
             run_config=_run_config(run_config),
             recording_id=recording_id,

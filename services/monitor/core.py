@@ -69,6 +69,7 @@ from protocols import (
 from protocols.frames import FrameBatch, RecordColumns, RecordTable, decode_record_table
 
 __all__ = [
+    "LIVE_NAME",
     "TIMING_COUNTERS",
     "TIMING_FIGURES",
     "BlockKind",
@@ -88,6 +89,10 @@ __all__ = [
 # total counter (``late_commands``) wins; otherwise the per-drive counters (``late_a`` + ``late_b``) add up.
 TIMING_COUNTERS = {"samples": "samples", "late_commands": "late", "missed_commands": "missed"}
 TIMING_FIGURES = {"p50": "latency_p50_us", "p99": "latency_p99_us", "max": "latency_max_us"}
+
+#: The monitor's note in the run directory of where to watch the run (``live_stream``, ``web_viewer``,
+#: ``recording``), written by its node before it goes alive; ``rc-hil up`` prints it.
+LIVE_NAME = "live.json"
 
 # Keys that fail to parse are counted one by one up to this many, then under one overflow name, so a
 # fuzzer spraying random keys cannot grow the monitor's memory without bound.

@@ -7,6 +7,10 @@ file on disk trails the stream by at most the core's flush interval (0.5 s) plus
 SIGINT/SIGTERM, on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes
 ``summary.json``.
 
+Once its live stream (and the web viewer's page, ``--viewer web``) is up and before it goes alive, the
+monitor writes their addresses and the recording's path to ``live.json`` in the run directory, where
+``rc-hil up`` reads them to print them.
+
 A monitor restarted into a run directory that already holds ``recording.rrd`` writes ``recording-2.rrd``
 (then ``-3`` ...) with the recording id of the first file: the same recording, continued.
 """
@@ -39,7 +43,7 @@ from protocols.node import (
     run_node,
 )
 from protocols.zenoh_bus import ZenohBus
-from services.monitor.core import MonitorConfig, MonitorCore
+from services.monitor.core import LIVE_NAME, MonitorConfig, MonitorCore
 from services.monitor.rerun_sink import (
     RerunSink,
     default_blueprint,
@@ -66,7 +70,6 @@ _DRAIN_S = 1.0
 # batches older than 20 ms every 20 ms, protocols.node.RECORD_FLUSH_PERIOD_S).
 _QUIET_S = 0.1
 _NAP_S = 0.002
-_GRPC_BIND = "127.0.0.1"
 _COUNTER_UPDATE_NS = 250_000_000
 _SWITCH_INTERVAL_S = 0.0005
 
@@ -94,9 +97,12 @@ class MonitorNodeConfig:
     viewer
         :class:`ViewerMode`.
     grpc_port
-        Port of the live gRPC stream the monitor hosts on 127.0.0.1 (``None``: file only).
+        Port of the live gRPC stream the monitor hosts on ``web_host`` (``None``: file only; a busy port:
+        a free one, named in ``live.json``).
     web_port
-        Port of the web viewer (``viewer == web``).
+        Port of the web viewer (``viewer == web``; a busy port: a free one).
+    web_host
+        Interface of the web page and of the gRPC stream it reads (loopback; ``0.0.0.0``: every one).
     samples
         Stop once feedback of sample ``samples - 1`` arrived (``None``: run until stopped).
     run_config
@@ -114,6 +120,7 @@ class MonitorNodeConfig:
     viewer: ViewerMode = ViewerMode.NONE
     grpc_port: int | None = 9876
     web_port: int = 9090
+    web_host: str = "127.0.0.1"
     samples: int | None = None
     run_config: dict[str, Any] = field(default_factory=dict)
     recording_id: str | None = None
@@ -126,6 +133,8 @@ class MonitorNodeConfig:
             raise ValueError(f"monitor.rig {self.monitor.rig!r} differs from rig {self.node.rig!r}")
         if self.grpc_port is not None and not 0 < self.grpc_port < 65536:
             raise ValueError(f"grpc_port must be in 1..65535, got {self.grpc_port!r}")
+        if not self.web_host:
+            raise ValueError("web_host must not be empty (0.0.0.0 for every interface)")
         if not 0 < self.web_port < 65536:
             raise ValueError(f"web_port must be in 1..65535, got {self.web_port!r}")
         if self.viewer is not ViewerMode.NONE and self.grpc_port is None:
@@ -141,6 +150,7 @@ class MonitorNodeConfig:
             "viewer": self.viewer.value,
             "grpc_port": self.grpc_port,
             "web_port": self.web_port,
+            "web_host": self.web_host,
             "samples": self.samples,
             "recording_id": self.recording_id,
             "server_memory_limit": self.server_memory_limit,
@@ -203,11 +213,14 @@ def run(
     if bus is None:
         bus = ZenohBus.open(config.node.session_settings(), config.node.rig)
     viewer: subprocess.Popen[bytes] | None = None
+    web: subprocess.Popen[bytes] | None = None
     started_ns = time.monotonic_ns()
+    host = config.web_host
     grpc_port = config.grpc_port
-    if grpc_port is not None and not port_is_free(_GRPC_BIND, grpc_port):
-        grpc_port = free_port(_GRPC_BIND)
+    if grpc_port is not None and not port_is_free(host, grpc_port):
+        grpc_port = free_port(host)
         _log.warning("gRPC port %d is in use; serving the live stream on %d", config.grpc_port, grpc_port)
+    (out_dir / LIVE_NAME).unlink(missing_ok=True)
     try:
         inbox = bus.inbox(list(config.node.keys.monitored()))
         sink = RerunSink(
@@ -215,12 +228,27 @@ def run(
             recording_id=recording_id,
             period_ns=config.monitor.period_ns,
             grpc_port=grpc_port,
-            bind_ip=_GRPC_BIND,
+            bind_ip=host,
             server_memory_limit=config.server_memory_limit,
             blueprint=default_blueprint(),
             recording_name=f"rc-hil {config.node.rig} {out_dir.name}",
         )
         try:
+            # The page is served once the stream it shows is up (a page opened earlier would show "Data
+            # source failed" and not retry), and its address is in live.json before the monitor goes
+            # alive, so the launcher that waits for that can print it.
+            page = None
+            if sink.url is not None and config.viewer is ViewerMode.WEB:
+                web_port = config.web_port
+                if not port_is_free(host, web_port):
+                    web_port = free_port(host)
+                    _log.warning(
+                        "web port %d is in use; serving the web viewer on %d", config.web_port, web_port
+                    )
+                web, page = serve_web_viewer(sink.url, web_port, host)
+            _write_json_atomically(
+                out_dir / LIVE_NAME, {"live_stream": sink.url, "web_viewer": page, "recording": str(path)}
+            )
             with run_node(
                 SERVICE,
                 config.node,
@@ -233,10 +261,10 @@ def run(
                 mirror = _CounterMirror(node)
                 if sink.url is not None:
                     _log.info("live stream at %s", sink.url)
+                    if page is not None:
+                        _log.info("web viewer at %s", page)
                     if config.viewer is ViewerMode.SPAWN:
                         viewer = spawn_viewer(sink.url)
-                    elif config.viewer is ViewerMode.WEB:
-                        _log.info("web viewer at %s", serve_web_viewer(sink.url, config.web_port))
                 _log.info("recording to %s (recording id %s)", path, recording_id)
                 if owned:
                     gc.freeze()  # as protocols.node does for the other nodes: no ~24 ms full collections
@@ -255,6 +283,9 @@ def run(
         finally:
             sink.close()
             inbox.close()
+            if web is not None:
+                web.terminate()
+                web.wait(timeout=10)
     finally:
         if owned:
             bus.close()
@@ -267,7 +298,7 @@ def run(
         recordings=[p.name for p in recording_paths(out_dir)],
         monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
         stop_reason=stop_reason,
-        live_stream=None if grpc_port is None else f"rerun+http://{_GRPC_BIND}:{grpc_port}/proxy",
+        live_stream=sink.url,
         trace=TRACE_NAME,
         trace_truncated=core.trace_truncated,
     )

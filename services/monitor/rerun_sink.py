@@ -12,15 +12,20 @@ application and recording id, so a viewer opening all files sees one recording.
 from __future__ import annotations
 
 import colorsys
+import contextlib
+import ctypes
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
+import time
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -39,6 +44,7 @@ __all__ = [
     "existing_recording_id",
     "free_port",
     "next_recording_path",
+    "page_host",
     "port_is_free",
     "recording_paths",
     "series_style",
@@ -427,7 +433,7 @@ class RerunSink:
             sinks.append(
                 rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit)
             )
-            self.url = f"rerun+http://{bind_ip}:{grpc_port}/proxy"
+            self.url = f"rerun+http://{page_host(bind_ip)}:{grpc_port}/proxy"
         self._rec.set_sinks(*sinks, default_blueprint=blueprint)
         if recording_name:
             self._rec.send_recording_name(recording_name)
@@ -521,9 +527,59 @@ def spawn_viewer(url: str) -> subprocess.Popen[bytes]:
     )
 
 
-def serve_web_viewer(url: str, web_port: int, open_browser: bool = False) -> str:
-    """Serve the Rerun web viewer on ``web_port`` connected to ``url``; returns the page address."""
+def page_host(bind_host: str) -> str:
+    """The host name to put in an address for a server bound to ``bind_host`` (a wildcard: loopback)."""
+    return "127.0.0.1" if bind_host in ("0.0.0.0", "::", "") else bind_host
+
+
+def _die_with_parent() -> None:
+    """In the forked child: SIGTERM when the monitor goes, however it goes (``PR_SET_PDEATHSIG``)."""
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: the monitor stops it on its way out
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
+
+
+def serve_web_viewer(
+    url: str, web_port: int, host: str = "127.0.0.1", timeout_s: float = 20.0
+) -> tuple[subprocess.Popen[bytes], str]:
+    """Serve the Rerun web viewer on ``host:web_port``, connected to the gRPC stream ``url``.
+
+    ``rr.serve_web_viewer`` listens on every interface; the Rerun CLI's ``--serve-web --bind`` serves
+    the same page on the one asked for (with a URL to view it hosts no gRPC server of its own). Runs as
+    a child process that gets SIGTERM when the monitor ends; returns it, once the page answers, and the
+    page's address.
+
+    Raises
+    ------
+    ValueError
+        For a port outside 1..65535 or one already taken on ``host``.
+    RuntimeError
+        If the page does not answer within ``timeout_s``.
+    """
     if not 0 < web_port < 65536:
         raise ValueError(f"web_port must be in 1..65535, got {web_port!r}")
-    rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=url)
-    return f"http://127.0.0.1:{web_port}/?url={url}"
+    if not port_is_free(host, web_port):
+        raise ValueError(f"web_port {web_port} on {host} is already in use")
+    argv = [
+        sys.executable,
+        "-m",
+        "rerun_cli",
+        "--serve-web",
+        "--bind",
+        host,
+        "--web-viewer-port",
+        str(web_port),
+    ]
+    process = subprocess.Popen(
+        [*argv, url],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        preexec_fn=_die_with_parent,
+    )
+    deadline = time.monotonic() + timeout_s
+    while port_is_free(host, web_port):
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            process.wait()
+            raise RuntimeError(f"the Rerun web viewer did not come up on {host}:{web_port}")
+        time.sleep(0.05)
+    return process, f"http://{page_host(host)}:{web_port}/?url={quote(url, safe='')}"
