@@ -91,6 +91,10 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
         timeout=170,
     )
     assert result.returncode == 0, result.stdout + result.stderr
+    # The terminal says how to open the recording (no live stream was asked for: --grpc-port 0).
+    (line,) = [line for line in result.stderr.splitlines() if line.startswith("rc-hil up: recording")]
+    assert line.split()[-2:] == [str(Path(sys.executable).with_name("rerun")), str(out / "recording.rrd")]
+    assert "live stream" not in result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) >= SUMMARY_KEYS
     total = cycles * n * samples_per_knot + knot_delay * samples_per_knot

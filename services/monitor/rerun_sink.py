@@ -29,6 +29,7 @@ from urllib.parse import quote
 
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun_cli
 
 from services.monitor.core import BlockKind, ColumnBlock
 
@@ -151,6 +152,7 @@ class SeriesStyle:
 _BLUE, _LIGHT_BLUE, _NAVY = (31, 119, 180), (120, 180, 230), (20, 40, 90)
 _ORANGE, _LIGHT_ORANGE = (230, 85, 13), (253, 174, 107)
 _GREY, _GREEN, _RED, _PURPLE = (90, 90, 90), (44, 160, 44), (214, 39, 40), (148, 103, 189)
+_TEAL, _BLACK = (0, 150, 150), (0, 0, 0)
 _AXIS_COLORS = {"A": (_BLUE, _LIGHT_BLUE, _NAVY), "B": (_ORANGE, _LIGHT_ORANGE, (120, 50, 10))}
 
 # The core's series of one axis (path after ``axis_X/``): shown path, factor, name ({X}: the axis), colour
@@ -175,7 +177,7 @@ _AXIS_SERIES: dict[str, tuple[str, float, str, int | tuple[int, int, int] | None
     "timing/late": ("timing/late", 1.0, "{X} late commands [count]", _PURPLE, "diamond"),
     "knot/error_m": ("knot/error_um", 1e6, "{X} via-point error q̃ᵢ = q*ᵢ − qᵢ [µm]", _RED, None),
     "knot/target_m": ("knot/target_mm", 1e3, "{X} via-point q*ᵢ [mm]", _GREY, "circle"),
-    "knot/measured_m": ("knot/measured_mm", 1e3, "{X} q at the via-point instant [mm]", 0, "cross"),
+    "knot/measured_m": ("knot/measured_mm", 1e3, "{X} q at the via-point instant [mm]", _TEAL, "cross"),
     "cycle/via_error_max_m": ("cycle/via_error_max_um", 1e6, "{X} max |q̃ᵢ| per period [µm]", _RED, None),
     "cycle/via_error_rms_m": ("cycle/via_error_rms_um", 1e6, "{X} rms q̃ᵢ per period [µm]", 0, None),
     "cycle/intersample_error_max_m": (
@@ -189,7 +191,7 @@ _AXIS_SERIES: dict[str, tuple[str, float, str, int | tuple[int, int, int] | None
     "cycle/stable": ("cycle/stable", 1.0, "{X} stable per period (0/1)", _GREY, None),
     "markers/rc_on": ("markers/rc_on", 1.0, "{X} RC on", _GREEN, "up"),
     "markers/rc_off": ("markers/rc_off", 1.0, "{X} RC off", _GREY, "down"),
-    "markers/fault": ("markers/fault", 1.0, "{X} drive fault", _RED, "cross"),
+    "markers/fault": ("markers/fault", 1.0, "{X} drive fault", _BLACK, "cross"),
 }
 _CONTROL_POINTS = "control_points/change_m"
 
@@ -236,7 +238,7 @@ def series_style(entity: str, width: int = 1) -> SeriesStyle:
         unit = " [µs]" if figure.endswith("_us") else ""
         return SeriesStyle(entity, 1.0, (f"{service} {figure.removesuffix('_us')}{unit}",))
     if head == "monitor":
-        return SeriesStyle(entity, 1.0, (f"monitor {rest.removesuffix('_per_s')} [frames/s]",))
+        return SeriesStyle(entity, 1.0, (f"monitor {rest.removesuffix('_per_s')} frames [1/s]",))
     return SeriesStyle(entity, 1.0, (entity.rsplit("/", 1)[-1],))
 
 
@@ -307,7 +309,9 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
         ],
     )
     drive = rrb.TimeSeriesView(
-        name="Drive state and error code", origin="/", contents=[f"+ /{a}/drive/**", f"+ /{b}/drive/**"]
+        name="Drive words: state, status, warn, error code [enum / bits]",
+        origin="/",
+        contents=[f"+ /{a}/drive/**", f"+ /{b}/drive/**"],
     )
     schedule = rrb.TimeSeriesView(
         name="Drive schedule: wake-up lateness [µs], missed / late commands",
@@ -316,7 +320,7 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
     )
     rates = rrb.TimeSeriesView(name="Service counters per second [1/s]", origin="/rates")
     figures = rrb.TimeSeriesView(name="Service figures: latency, jitter [µs]", origin="/timing")
-    monitor = rrb.TimeSeriesView(name="Monitor: frames, gaps, refusals per second", origin="/monitor")
+    monitor = rrb.TimeSeriesView(name="Monitor: frames, gaps, refusals [1/s]", origin="/monitor")
     events = rrb.TextLogView(name="Events", origin="/events")
     return rrb.Blueprint(
         rrb.Vertical(
@@ -559,16 +563,9 @@ def serve_web_viewer(
         raise ValueError(f"web_port must be in 1..65535, got {web_port!r}")
     if not port_is_free(host, web_port):
         raise ValueError(f"web_port {web_port} on {host} is already in use")
-    argv = [
-        sys.executable,
-        "-m",
-        "rerun_cli",
-        "--serve-web",
-        "--bind",
-        host,
-        "--web-viewer-port",
-        str(web_port),
-    ]
+    # The binary itself, not ``python -m rerun_cli``: that wrapper would leave it running when stopped.
+    binary = Path(rerun_cli.__file__).with_name("rerun")
+    argv = [str(binary), "--serve-web", "--bind", host, "--web-viewer-port", str(web_port)]
     process = subprocess.Popen(
         [*argv, url],
         stdout=subprocess.DEVNULL,
