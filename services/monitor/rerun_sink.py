@@ -148,12 +148,12 @@ class SeriesStyle:
     marker: str = "circle"
 
 
-# Colours: axis A blues, axis B oranges; a set-point darker than what was measured, a demand lighter.
-_BLUE, _LIGHT_BLUE, _NAVY = (31, 119, 180), (120, 180, 230), (20, 40, 90)
+# Colours: axis A blue, axis B orange; a set-point near black, a demand lighter than what was measured.
+_BLUE, _LIGHT_BLUE = (31, 119, 180), (120, 180, 230)
 _ORANGE, _LIGHT_ORANGE = (230, 85, 13), (253, 174, 107)
 _GREY, _GREEN, _RED, _PURPLE = (90, 90, 90), (44, 160, 44), (214, 39, 40), (148, 103, 189)
 _TEAL, _BLACK = (0, 150, 150), (0, 0, 0)
-_AXIS_COLORS = {"A": (_BLUE, _LIGHT_BLUE, _NAVY), "B": (_ORANGE, _LIGHT_ORANGE, (120, 50, 10))}
+_AXIS_COLORS = {"A": (_BLUE, _LIGHT_BLUE, (40, 40, 40)), "B": (_ORANGE, _LIGHT_ORANGE, (120, 50, 10))}
 
 # The core's series of one axis (path after ``axis_X/``): shown path, factor, name ({X}: the axis), colour
 # slot (0 measured, 1 demand, 2 set-point) or an explicit colour, and whether it is drawn as points.
@@ -176,7 +176,7 @@ _AXIS_SERIES: dict[str, tuple[str, float, str, int | tuple[int, int, int] | None
     "timing/missed": ("timing/missed", 1.0, "{X} missed command slot (0/1)", _RED, "cross"),
     "timing/late": ("timing/late", 1.0, "{X} late commands [count]", _PURPLE, "diamond"),
     "knot/error_m": ("knot/error_um", 1e6, "{X} via-point error q̃ᵢ = q*ᵢ − qᵢ [µm]", _RED, None),
-    "knot/target_m": ("knot/target_mm", 1e3, "{X} via-point q*ᵢ [mm]", _GREY, "circle"),
+    "knot/target_m": ("knot/target_mm", 1e3, "{X} via-point q*ᵢ [mm]", _GREEN, "circle"),
     "knot/measured_m": ("knot/measured_mm", 1e3, "{X} q at the via-point instant [mm]", _TEAL, "cross"),
     "cycle/via_error_max_m": ("cycle/via_error_max_um", 1e6, "{X} max |q̃ᵢ| per period [µm]", _RED, None),
     "cycle/via_error_rms_m": ("cycle/via_error_rms_um", 1e6, "{X} rms q̃ᵢ per period [µm]", 0, None),
@@ -329,7 +329,10 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
             rrb.Tabs(cycle, currents, drive, schedule, rates, figures, monitor, events),
             row_shares=[3, 3, 2],
         ),
-        collapse_panels=True,
+        # On the ``time`` timeline (s), not the viewer's own ``log_time``; side panels folded away.
+        rrb.TimePanel(state="collapsed", timeline="time"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 
