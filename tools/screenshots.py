@@ -142,10 +142,28 @@ class Page:
         call("Emulation.setDeviceMetricsOverride", metrics, self._session)
         call("Page.navigate", {"url": url}, self._session)
 
-    def capture(self, png: Path) -> None:
+    def picture(self) -> bytes:
         data = self._browser.call("Page.captureScreenshot", {"format": "png"}, self._session)["data"]
-        png.write_bytes(base64.b64decode(data))
+        return base64.b64decode(data)
+
+    def capture(self, png: Path, image: bytes | None = None) -> None:
+        png.write_bytes(image if image is not None else self.picture())
         print(f"wrote {png} ({png.stat().st_size // 1024} KiB) of {self.url}")
+
+    def capture_settled(self, png: Path, min_s: float, max_s: float, every_s: float = 5.0) -> float:
+        """Picture the page once two pictures ``every_s`` apart are the same (a recording that has
+        finished loading and drawing), after ``min_s`` and at most ``max_s``; returns the seconds taken."""
+        started = time.monotonic()
+        time.sleep(min_s)
+        last = self.picture()
+        while time.monotonic() - started < max_s:
+            time.sleep(every_s)
+            image = self.picture()
+            if image == last and len(image) > 100_000:  # same, and not the empty panels of a page loading
+                break
+            last = image
+        self.capture(png, last)
+        return time.monotonic() - started
 
     def close(self) -> None:
         self._browser.close()
@@ -221,8 +239,8 @@ def main() -> int:
             url = f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{grpc_port}%2Fproxy"
             page = Page(args.chromium, url, size)
             try:
-                time.sleep(args.wait)
-                page.capture(args.out / "viewer_recording.png")
+                taken = page.capture_settled(args.out / "viewer_recording.png", args.wait, 180.0)
+                print(f"the recording's page settled {taken:.0f} s after it was opened")
             finally:
                 page.close()
         finally:

@@ -242,7 +242,7 @@ def series_style(entity: str, width: int = 1) -> SeriesStyle:
     return SeriesStyle(entity, 1.0, (entity.rsplit("/", 1)[-1],))
 
 
-def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
+def default_blueprint(axis: str = "A", other_axis: str = "B", window_s: float = 10.0) -> rrb.Blueprint:
     """The layout the viewer opens on, each panel titled with its unit (Rerun 0.46 plots have no axis
     titles: the time axis is the ``time`` timeline in s, the value axis's unit is in the panel's name
     and in every series name).
@@ -259,8 +259,17 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
         The position-controlled axis (set-points, knots, cycles).
     other_axis
         The load axis, shown with ``axis`` in the currents view.
+    window_s
+        The per-sample panels (positions, tracking error, currents, the drive's schedule) show the last
+        ``window_s`` of the ``time`` timeline before the time cursor: a viewer draws those points only, so
+        a live view keeps up; the via-point, control-point and per-period panels show the whole run.
     """
     a = f"axis_{axis}"
+    recent = rrb.VisibleTimeRange(
+        "time",
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
     b = f"axis_{other_axis}"
     markers = [f"+ /{a}/markers/**", f"+ /{b}/markers/fault"]
     position = rrb.TimeSeriesView(
@@ -272,11 +281,13 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
             f"+ /{a}/knot/target_mm",
             f"+ /{a}/knot/measured_mm",
         ],
+        time_ranges=recent,
     )
     tracking = rrb.TimeSeriesView(
         name=f"Tracking error {axis} q* − q [µm]",
         origin="/",
         contents=[f"+ /{a}/tracking_error_um", *markers],
+        time_ranges=recent,
     )
     via_error = rrb.TimeSeriesView(
         name=f"Fig. 8 · via-point error q̃ᵢ {axis} [µm], one point per via-point (t = iT)",
@@ -307,6 +318,7 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
             f"+ /{b}/feedback/current_a",
             f"+ /{b}/command/demand_current_a",
         ],
+        time_ranges=recent,
     )
     drive = rrb.TimeSeriesView(
         name="Drive words: state, status, warn, error code [enum / bits]",
@@ -317,6 +329,7 @@ def default_blueprint(axis: str = "A", other_axis: str = "B") -> rrb.Blueprint:
         name="Drive schedule: wake-up lateness [µs], missed / late commands",
         origin="/",
         contents=[f"+ /{a}/timing/**", f"+ /{b}/timing/**"],
+        time_ranges=recent,
     )
     rates = rrb.TimeSeriesView(name="Service counters per second [1/s]", origin="/rates")
     figures = rrb.TimeSeriesView(name="Service figures: latency, jitter [µs]", origin="/timing")
