@@ -12,7 +12,11 @@ Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by defaul
    on its key, and batched on its record key, which is what the monitor subscribes to). CPU = the monitor
    process's utime + stime (``/proc/<pid>/stat``) over the
    publishing time; the frame counts come from its ``summary.json``.
-3. ``zenoh-floor``: the same, with a child that only takes every message of the monitored keys from the
+3. ``chunks`` (untimed, may run on a busy box): the same stream through ``MonitorCore`` into ``RerunSink``
+   on a simulated clock (``t = k * Ts``, unpaced): the file's chunks and rows per chunk, read back with
+   Rerun's reader, and the live stream's (one chunk per block the core emits). ``core`` and ``zenoh``
+   also report the chunks of the file they wrote.
+4. ``zenoh-floor``: the same, with a child that only takes every message of the monitored keys from the
    protocols inbox: the cost of receiving the stream in Python at all, which the monitor cannot go below.
 
 Per sample the stream holds feedback A and B, set-point A, commands A and B and the drives' timing rows (7
@@ -187,8 +191,12 @@ def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: P
     cpu0 = time.process_time()
     wall = paced(stream, period_ns, handle)
     sink.write(core.close())
+    sink.flush(blocking=True)
+    cpu = time.process_time() - cpu0  # the run's CPU; the compaction at close is reported apart
+    closed = time.monotonic()
     sink.close()
-    cpu = time.process_time() - cpu0
+    close_s = time.monotonic() - closed
+    chunks = chunk_stats(out_dir / "recording.rrd")
     return {
         "wall_s": wall,
         "cpu_s": cpu,
@@ -199,6 +207,9 @@ def bench_core(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: P
         "send_columns_calls_per_s": sink.blocks_written / wall,
         "gaps": core.accounting.gaps_total,
         "rejected": core.accounting.rejected_total,
+        "close_and_compact_s": close_s,
+        "file_chunks": chunks["chunks"],
+        "file_rows_per_chunk_mean": chunks["rows_per_chunk_mean"],
     }
 
 
@@ -377,6 +388,11 @@ def bench_zenoh(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: 
         "gaps": sum(s["gaps"] for s in streams.values()),
         "rejected": summary["rejected_frames"],
         "peak_rss_mib": rss,
+        **{
+            f"file_{k}": v
+            for k, v in chunk_stats(run_dir / "recording.rrd").items()
+            if k.startswith(("chunks", "rows_per"))
+        },
     }
 
 

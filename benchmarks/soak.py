@@ -217,7 +217,7 @@ def soak(
     except Exception as exc:  # a recording that cannot be read is the finding, not a crash of the script
         rows = Counter()
         problems.append(f"recording unreadable: {exc}")
-    feedback_rows = rows.get("axis_A/feedback/position_m", 0)
+    feedback_rows = rows.get("axis_A/feedback/position_mm", 0)
     if timing.get("samples") and feedback_rows < timing["samples"]:
         problems.append(f"recording has {feedback_rows} feedback rows for {timing['samples']} samples")
     figures = memory.figures(wall_s)

@@ -225,7 +225,7 @@ def test_monitor_dies_its_recording_is_readable_and_a_restart_continues_the_same
             lambda o: max(r.seq for r in o.feedback[Axis.A] if r.arrival_ns < killed_ns - 1_000_000_000)
         )
         rows = rrd_rows(first)
-        position = rows["axis_A/feedback/position_m"]
+        position = rows["axis_A/feedback/position_mm"]
         assert position >= flushed_seq, (position, flushed_seq, sorted(rows))
         first_ids = recording_ids(first)
         assert len(first_ids) == 1
@@ -243,7 +243,7 @@ def test_monitor_dies_its_recording_is_readable_and_a_restart_continues_the_same
         run.stop(["monitor"], timeout_s=30.0)
         second = run.out_dir / "recording-2.rrd"
         assert recording_ids(second) == first_ids  # the same recording, continued in a second file
-        assert rrd_rows(second)["axis_A/feedback/position_m"] >= 1000
+        assert rrd_rows(second)["axis_A/feedback/position_mm"] >= 1000
         summary = json.loads((run.out_dir / "summary.json").read_text())
         assert summary["recording_id"] == next(iter(first_ids))
         assert summary["recordings"] == ["recording.rrd", "recording-2.rrd"]

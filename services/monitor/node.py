@@ -3,7 +3,8 @@
 One inbox over :meth:`~protocols.keys.RigKeys.monitored` (the control streams' batched record keys, knot,
 cycle and health) feeds :class:`~services.monitor.core.MonitorCore`; the blocks it
 returns go to :class:`~services.monitor.rerun_sink.RerunSink`, flushed (non-blocking) every 0.25 s, so the
-file on disk trails the stream by at most the core's flush interval (0.5 s) plus that. The node stops on
+live stream and the file on disk trail the loop by at most the core's flush interval (0.75 s) plus that;
+the file is compacted into large chunks when the sink closes. The node stops on
 SIGINT/SIGTERM, on its stop flag, or once feedback of sample ``samples - 1`` arrived, and then writes
 ``summary.json``.
 

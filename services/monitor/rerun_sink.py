@@ -4,6 +4,9 @@
 The monitor hosts the live stream (``rr.GrpcServerSink``) instead of pushing to a viewer, so an absent or
 slow viewer never stalls the file. Every block is indexed on two timelines: ``sample`` (sequence, the
 sample index k) and ``time`` (duration, k·Ts); knot, control-point and cycle series also on ``cycle``.
+Each is written in the unit an engineer reads (:func:`series_style`: mm, µm, A, rates per second) under
+its name and colour, into the panels of :func:`default_blueprint`; the closed file is compacted into
+large chunks (:func:`compact_recording`). :func:`serve_web_viewer` serves the web page on one interface.
 
 A restarted monitor continues the same run in a new file (``recording-2.rrd``, ...) with the same
 application and recording id, so a viewer opening all files sees one recording.
