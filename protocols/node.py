@@ -55,7 +55,6 @@ from protocols.realtime import (
     CAPABILITY_HINT,
     RealtimeRefusedError,
     RtPriority,
-    make_background,
     make_realtime,
 )
 from protocols.session import (
@@ -678,7 +677,6 @@ def apply_rt_priority(service: str, setting: RtPriority) -> int:
     """
     priority = setting.for_service(service)
     if priority == 0:
-        make_background(service)  # the normal policy: off the critical path, give way to those on it
         return 0
     if make_realtime(0, priority):  # refused where not permitted: no separate probe needed
         _log.info("%s: SCHED_FIFO priority %d", service, priority)
@@ -688,7 +686,6 @@ def apply_rt_priority(service: str, setting: RtPriority) -> int:
         return priority
     if setting.auto:
         _log.warning("%s: --rt-priority auto: normal priority. %s", service, CAPABILITY_HINT)
-        make_background(service)
         return 0
     raise RealtimeRefusedError(f"{service}: --rt-priority {setting.base}: {CAPABILITY_HINT}")
 

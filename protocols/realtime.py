@@ -24,12 +24,10 @@ from dataclasses import dataclass
 
 __all__ = [
     "AUTO_BASE_PRIORITY",
-    "BACKGROUND_NICENESS",
     "CAPABILITY_HINT",
     "REALTIME_OFFSETS",
     "RealtimeRefusedError",
     "RtPriority",
-    "make_background",
     "make_realtime",
     "realtime_permitted",
 ]
@@ -56,29 +54,6 @@ CAPABILITY_HINT = (
     "SCHED_FIFO is not permitted here: run as root, grant CAP_SYS_NICE (docker compose: cap_add: "
     "[SYS_NICE]; a binary: setcap cap_sys_nice+ep), or raise RLIMIT_RTPRIO (ulimit -r)"
 )
-
-
-#: Niceness of the services off the loop's critical path when they run under the normal policy (lockstep,
-#: ``--rt-priority off``): the monitor records, the trajectory runs its set-points 0.1 s ahead. On two
-#: cores the controller and disturbance answer a feedback pair at once; a woken answerer then takes the
-#: core from a nice background process at once instead of sharing it. ``RC_HIL_BACKGROUND_NICE=0`` turns
-#: it off (for a benchmark's side-by-side run).
-BACKGROUND_NICENESS = {"monitor": 10, "trajectory": 5}
-ENV_BACKGROUND_NICE = "RC_HIL_BACKGROUND_NICE"
-
-
-def make_background(service: str, env: dict[str, str] | None = None) -> int:
-    """Lower this process's priority (``os.nice``) as :data:`BACKGROUND_NICENESS` says for ``service``;
-    the increment applied (0: none). Lowering is always permitted; it is not undone."""
-    environ = os.environ if env is None else env
-    if environ.get(ENV_BACKGROUND_NICE, "").strip() == "0":
-        return 0
-    increment = BACKGROUND_NICENESS.get(service.split("-", 1)[0], 0)
-    if increment:
-        with contextlib.suppress(OSError):
-            os.nice(increment)
-            return increment
-    return 0
 
 
 class RealtimeRefusedError(RuntimeError):

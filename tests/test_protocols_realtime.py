@@ -110,27 +110,3 @@ def test_launcher_runs_lockstep_at_normal_priority_under_auto_and_tells_the_chil
     for name, argv in arguments.items():
         i = argv.index("--rt-priority")
         assert argv[i + 1] == "20", name
-
-
-@pytest.mark.parametrize(
-    ("service", "env", "expected"),
-    [
-        ("monitor", {}, 10),
-        ("trajectory", {}, 5),
-        ("controller", {}, 0),
-        ("monitor", {"RC_HIL_BACKGROUND_NICE": "0"}, 0),
-    ],
-)
-def test_background_services_give_way_under_the_normal_policy(
-    service: str, env: dict[str, str], expected: int
-) -> None:
-    # In a child: a niceness cannot be raised back, so the test process must keep its own.
-    code = (
-        "import os; from protocols.realtime import make_background; "
-        f"before = os.nice(0); applied = make_background({service!r}); print(applied, os.nice(0) - before)"
-    )
-    environ = {k: v for k, v in os.environ.items() if k != "RC_HIL_BACKGROUND_NICE"} | env
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, check=True
-    )
-    assert out.stdout.split() == [str(expected), str(expected)]
