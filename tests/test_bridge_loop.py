@@ -173,17 +173,12 @@ def test_up_without_emulator_converges_through_two_linudp_bridges(
     bench.write_text(BENCH_TOML)
     ports = {"A": free_port(socket.SOCK_DGRAM), "B": free_port(socket.SOCK_DGRAM)}
     connect = ["--connect", router]
-    # Real time as a bench deploys it: every process of the drive path under SCHED_FIFO where permitted
-    # (rc-hil up's services are by default); at normal priority a loaded box stalled the bridges' cycles
-    # for up to 0.5 s and spoiled the convergence now and then.
-    realtime = ["--rt-priority", "auto"]
-    processes.start("router", rc_hil("router", "--listen", router, *realtime))
+    processes.start("router", rc_hil("router", "--listen", router))
     processes.start(
         "emulator",
         rc_hil(
             "emulator",
             *connect,
-            *realtime,
             "--config",
             str(bench),
             "--command-mode",
@@ -221,7 +216,6 @@ def test_up_without_emulator_converges_through_two_linudp_bridges(
                 str(WATCHDOG_SAMPLES),
                 "--lost-after-samples",
                 str(WATCHDOG_SAMPLES),
-                *realtime,
             ),
         )
     out = tmp_path / "run"
