@@ -275,6 +275,14 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
         live = json.loads(send_command(bus, keys, "trajectory", "config").data_json)["live"]
         np.testing.assert_allclose(live["via_points_m"], [0.9 * v + 0.005 for v in default_via_points(20)])
 
+        # RC off once it has learned the new via-points for two cycles: the correction goes, the error
+        # returns towards the no-RC level from the boundary on.
+        wait_cycle(cycles, moved_cycle + 2, seen)
+        off = send_command(bus, keys, "trajectory", "rc", {"on": False})
+        assert off.taken, off.message
+        off_cycle = off.effective_cycle
+        wait_cycle(cycles, off_cycle + 1, seen)
+
         updates: list[KnotFrame] = []
         while (message := knots.recv(0.0)) is not None:
             updates.append(KnotFrame.decode(message.payload))
@@ -294,7 +302,9 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     assert any(abs(k.control_point_before_m - ideal[k.updated_index]) > 1e-6 for k in before_reset)
     summary = json.loads((out / "summary.json").read_text())
     active = [c["rc_active"] for c in summary["cycles"]]
-    assert active[:2] == [False, False] and all(active[2:])
+    assert active[:2] == [False, False] and all(active[2:off_cycle]) and not any(active[off_cycle:])
+    error = {c["index"]: c["via_error_max_m"] for c in summary["cycles"]}
+    assert error[off_cycle + 1] > 3 * error[off_cycle - 1], (off_cycle, error)  # the learned part is gone
     commands = [(c["service"], c["command"]) for c in summary["commands"]]
     assert commands[0] == ("trajectory", "rc") and summary["commands"][0]["effective_cycle"] == 2
     assert ("trajectory", "reset") in commands and ("controller", "quick-stop") in commands
