@@ -34,9 +34,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_loop  # noqa: E402
-from netns_harness import DRIVE_ROUTER, LOCAL_ROUTER, create_two_hosts, remove_two_hosts  # noqa: E402
+from netns_harness import create_two_hosts, remove_two_hosts, start_split_rig  # noqa: E402
 
-CONTROL_SIDE = "monitor,disturbance,controller,trajectory"
 DEFAULT_TS_S = 0.002
 DEFAULT_KNOT_SPAN_S = 0.1
 ONE_HOST_OPTIONS = {"one_host_peers": (), "one_host_clients": ("--zenoh-mode", "client")}
@@ -56,29 +55,10 @@ def run_two_hosts(ts_s: float, duration_s: float, knot_span_s: float, timeout_s:
         started = time.monotonic()
         try:
             drive_out, control_out = run_dir / "drive-run", run_dir / "control-run"
-            hosts.drive.rc_hil(
-                "up",
-                [
-                    "up",
-                    "--only",
-                    "emulator",
-                    "--router-listen",
-                    DRIVE_ROUTER,
-                    *_common(ts_s, duration_s, knot_span_s, "hop", drive_out),
-                ],
-            )
-            hosts.control.rc_hil(
-                "up",
-                [
-                    "up",
-                    "--only",
-                    CONTROL_SIDE,
-                    "--router-listen",
-                    LOCAL_ROUTER,
-                    "--router-connect",
-                    DRIVE_ROUTER,
-                    *_common(ts_s, duration_s, knot_span_s, "hop", control_out),
-                ],
+            start_split_rig(
+                hosts,
+                _common(ts_s, duration_s, knot_span_s, "hop", drive_out),
+                _common(ts_s, duration_s, knot_span_s, "hop", control_out),
             )
             codes = {}
             for name, host in (("control", hosts.control), ("drive", hosts.drive)):

@@ -36,7 +36,14 @@ from enum import StrEnum
 from typing import Any
 
 from protocols.bus import Bus, Publisher, Query, QueryInbox, StreamClass
-from protocols.frames import CommandEvent, ControlReply, ControlRequest, ProtocolError
+from protocols.frames import (
+    MAX_DOCUMENT_LEN,
+    MAX_TEXT_LEN,
+    CommandEvent,
+    ControlReply,
+    ControlRequest,
+    ProtocolError,
+)
 from protocols.keys import RigKeys
 
 __all__ = [
@@ -48,6 +55,7 @@ __all__ = [
     "ControlDesk",
     "Outcome",
     "check_args",
+    "command_event",
     "default_operator",
     "event_record",
     "send_command",
@@ -324,15 +332,7 @@ class ControlDesk:
         self._reply(item.query, item.request, outcome)
 
     def _record(self, item: _Pending, outcome: Outcome) -> None:
-        event = CommandEvent(
-            self.service,
-            item.request.command,
-            json.dumps(item.args, sort_keys=True),
-            item.request.operator,
-            outcome.effective_cycle,
-            outcome.effective_sample,
-            outcome.message[:1024],
-        )
+        event = command_event(self.service, item.request.command, item.args, item.request.operator, outcome)
         self.taken.append(event)
         _log.info(
             "%s: took %s %s from %s: %s",
@@ -354,10 +354,10 @@ class ControlDesk:
             self.service,
             request.command,
             outcome.taken,
-            outcome.message[:1024],
+            outcome.message[:MAX_TEXT_LEN],
             max(-1, outcome.effective_cycle),
             max(-1, outcome.effective_sample),
-            data if len(data) <= 32768 else json.dumps({"truncated": True}),
+            data if len(data) <= MAX_DOCUMENT_LEN else json.dumps({"truncated": True}),
         )
         try:
             query.reply(reply.encode())
@@ -384,6 +384,21 @@ class ControlDesk:
             for spec in self._specs.values()
         }
         return Outcome(True, f"{len(data)} commands", data=data)
+
+
+def command_event(
+    service: str, command: str, args: Mapping[str, Any], operator: str, outcome: Outcome
+) -> CommandEvent:
+    """The :class:`~protocols.frames.CommandEvent` of a command ``service`` took (its checked ``args``)."""
+    return CommandEvent(
+        service,
+        command,
+        json.dumps(dict(args), sort_keys=True),
+        operator,
+        outcome.effective_cycle,
+        outcome.effective_sample,
+        outcome.message[:MAX_TEXT_LEN],
+    )
 
 
 def event_record(event: CommandEvent) -> dict[str, Any]:

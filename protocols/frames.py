@@ -57,7 +57,9 @@ from msgspec.structs import astuple
 
 __all__ = [
     "MAX_BATCH_FRAMES",
+    "MAX_DOCUMENT_LEN",
     "MAX_FRAME_BYTES",
+    "MAX_TEXT_LEN",
     "SCHEMA_VERSION",
     "CommandEvent",
     "ControlReply",
@@ -100,9 +102,13 @@ MAX_BATCH_FRAMES = 256
 sends a batch well before this)."""
 
 _MAX_STR_LEN = 1024
+MAX_TEXT_LEN = _MAX_STR_LEN
+"""Longest text field of a frame (a message, a name)."""
 _MAX_MAP_LEN = 256
 _MAX_KEY_LEN = 128
 _MAX_DOCUMENT_LEN = 32768  # a JSON document in a control frame (a service's configuration)
+MAX_DOCUMENT_LEN = _MAX_DOCUMENT_LEN
+"""Longest JSON document field of a control frame."""
 _MAX_COLUMNS = 32
 
 U16_MAX = 0xFFFF

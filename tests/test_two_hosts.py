@@ -17,7 +17,15 @@ import time
 from pathlib import Path
 
 import pytest
-from netns_harness import DRIVE_ROUTER, LOCAL_ROUTER, Host, TwoHosts, start_probe, two_hosts_or_skip
+from netns_harness import (
+    DRIVE_ROUTER,
+    LOCAL_ROUTER,
+    Host,
+    TwoHosts,
+    start_probe,
+    start_split_rig,
+    two_hosts_or_skip,
+)
 
 from protocols.frames import DriveState, ErrorCode
 from protocols.security import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
@@ -25,8 +33,6 @@ from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, write_run_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
-
-CONTROL_SIDE = "monitor,disturbance,controller,trajectory"
 
 
 def up_options(rig: str, out: Path) -> list[str]:
@@ -41,23 +47,8 @@ def test_split_rig_in_lockstep_converges_and_the_far_monitor_records_every_frame
     with two_hosts_or_skip(tmp_path) as hosts:
         # The recipe: on the drive host the emulator and a router listening on the link ...
         drive_out, control_out = tmp_path / "drive-run", tmp_path / "control-run"
-        hosts.drive.rc_hil(
-            "up", ["up", "--only", "emulator", "--router-listen", DRIVE_ROUTER, *up_options(rig, drive_out)]
-        )
         # ... on the control host the rest, its own router on loopback linked to the drive host's.
-        hosts.control.rc_hil(
-            "up",
-            [
-                "up",
-                "--only",
-                CONTROL_SIDE,
-                "--router-listen",
-                LOCAL_ROUTER,
-                "--router-connect",
-                DRIVE_ROUTER,
-                *up_options(rig, control_out),
-            ],
-        )
+        start_split_rig(hosts, up_options(rig, drive_out), up_options(rig, control_out))
         codes = {
             name: wait_exit(hosts, host, name, 150.0) for host, name in (("control", "up"), ("drive", "up"))
         }

@@ -10,6 +10,7 @@ more slowly. The script is written beside the results (``operator_script.toml``)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,19 +86,14 @@ def run_operator_experiment(base: RunConfig, out_dir: Path) -> OperatorExperimen
     script = load_script(script_path)  # exactly what `rc-hil up --script` would read
     last = max(c.cycle for c in script)
     total = last + max(3, base.cycles - base.rc_start_cycle)
-    config = RunConfig(
+    # The base's loop (degree, T, Ts, gain, r, bench, via-points), run in process for the script's length.
+    config = dataclasses.replace(
+        base,
         out_dir=out_dir,
         transport=Transport.INPROC,
         cycles=total,
-        degree=base.degree,
-        knot_span_s=base.knot_span_s,
-        ts_s=base.ts_s,
-        gain=base.gain,
+        duration_s=None,
         rc_start_cycle=total + 1,  # RC only by the script
-        fir_half_length=base.fir_half_length,
-        via_points_file=base.via_points_file,
-        config_file=base.config_file,
-        n_via_points=base.n_via_points,
         script_file=script_path,
     )
     result = simulate(load_setup(config), config.total_samples, script=script)

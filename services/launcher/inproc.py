@@ -42,7 +42,7 @@ import numpy as np
 from plant_emulator.config import EmulatorConfig, load_config
 from plant_emulator.emulator import PlantEmulator
 from plant_emulator.node import config_with_period
-from protocols.control import CommandRefusedError, check_args, event_record
+from protocols.control import CommandRefusedError, check_args, command_event, event_record
 from protocols.frames import (
     CommandEvent,
     CycleFrame,
@@ -453,17 +453,7 @@ class _ScriptRunner:
             outcome = spec.handler(args)
         except CommandRefusedError as exc:
             raise ValueError(f"--script, {command.describe()}: refused: {exc}") from None
-        self.events.append(
-            CommandEvent(
-                command.service,
-                command.command,
-                json.dumps(args, sort_keys=True),
-                "script",
-                outcome.effective_cycle,
-                outcome.effective_sample,
-                outcome.message,
-            )
-        )
+        self.events.append(command_event(command.service, command.command, args, "script", outcome))
 
 
 # ------------------------------------------------------------------------------------------ recording

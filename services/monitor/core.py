@@ -1376,13 +1376,21 @@ class MonitorCore:
         if not frame.stable:
             self._event(f"axis {route.axis} cycle {frame.cycle} unstable: {frame.reason}", "WARN")
 
+    def _from_its_service(
+        self, key: str, route: _Route, frame: HealthFrame | CommandEvent, what: str
+    ) -> bool:
+        """Whether ``frame`` names the service of the key it came on; a refusal is counted if not."""
+        if frame.service == route.parsed.service:
+            return True
+        self.accounting.reject(
+            key,
+            RejectReason.SERVICE_MISMATCH,
+            f"{what} of service {frame.service!r} on the key of {route.parsed.service!r}",
+        )
+        return False
+
     def _on_health(self, key: str, route: _Route, frame: HealthFrame) -> None:
-        if frame.service != route.parsed.service:
-            self.accounting.reject(
-                key,
-                RejectReason.SERVICE_MISMATCH,
-                f"health frame of service {frame.service!r} on the key of {route.parsed.service!r}",
-            )
+        if not self._from_its_service(key, route, frame, "health frame"):
             return
         previous = self.health.get(frame.service)
         if previous is None and len(self.health) >= _MAX_SERVICES:
@@ -1419,12 +1427,7 @@ class MonitorCore:
             self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level)
 
     def _on_command_event(self, key: str, route: _Route, frame: CommandEvent) -> None:
-        if frame.service != route.parsed.service:
-            self.accounting.reject(
-                key,
-                RejectReason.SERVICE_MISMATCH,
-                f"command event of service {frame.service!r} on the key of {route.parsed.service!r}",
-            )
+        if not self._from_its_service(key, route, frame, "command event"):
             return
         self.accounting.accept(key)
         if len(self.commands) < _MAX_COMMANDS:

@@ -19,9 +19,9 @@ from protocols.node import (
     ZenohModeOption,
     print_config,
 )
-from services.rc_trajectory.node import TrajectoryNodeConfig, default_lookahead_samples, main, stroke_check
+from services.rc_trajectory.node import TrajectoryNodeConfig, default_lookahead_samples, main
 from services.rc_trajectory.streamer import StreamerConfig
-from services.rc_trajectory.viapoints import default_via_points, load_via_points
+from services.rc_trajectory.viapoints import default_via_points, load_via_points, stroke_check
 
 
 def trajectory(

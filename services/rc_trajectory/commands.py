@@ -11,23 +11,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from protocols.control import Arg, ArgKind, CommandRefusedError, CommandSpec, Outcome
 from services.rc_trajectory.frequency_response import load_frequency_response
 from services.rc_trajectory.repetitive import stability_from_response
 from services.rc_trajectory.streamer import TrajectoryStreamer
+from services.rc_trajectory.viapoints import stroke_check
 
 __all__ = ["trajectory_commands"]
-
-
-def _inside(via: tuple[float, ...], stroke_m: tuple[float, float]) -> None:
-    low, high = stroke_m
-    values = np.asarray(via)
-    if np.any(values < low) or np.any(values > high):
-        raise CommandRefusedError(
-            f"via_points_m: every via-point must lie inside the stroke [{low}, {high}] m"
-        )
 
 
 def trajectory_commands(
@@ -66,7 +56,10 @@ def trajectory_commands(
     def via_points(args: dict[str, Any]) -> Outcome:
         via = tuple(args["via_points_m"])
         if stroke_m is not None:
-            _inside(via, stroke_m)
+            try:
+                stroke_check(via, stroke_m)
+            except ValueError as exc:
+                raise CommandRefusedError(str(exc)) from None
         return scheduled("via_points", via, f"{len(via)} new via-points", args)
 
     boundary = "at the next period boundary (or at cycle=C)"

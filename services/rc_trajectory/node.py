@@ -22,14 +22,11 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
@@ -357,11 +354,3 @@ def main(config: TrajectoryNodeConfig) -> int:
     """Entry point of ``rc-hil trajectory``."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run(config)
-
-
-def stroke_check(via_points_m: tuple[float, ...], stroke_m: tuple[float, float]) -> None:
-    """Raise ``ValueError`` if a via-point lies outside the stroke."""
-    low, high = stroke_m
-    via = np.asarray(via_points_m)
-    if not (math.isfinite(low) and math.isfinite(high)) or np.any(via < low) or np.any(via > high):
-        raise ValueError(f"via_points_m must lie inside the stroke [{low}, {high}] m")

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
+
+import numpy as np
 
 from services.rc_trajectory.streamer import default_via_points as default_via_points
 from services.rc_trajectory.streamer import via_points_tuple
 
-__all__ = ["default_via_points", "load_via_points"]
+__all__ = ["default_via_points", "load_via_points", "stroke_check"]
 
 
 def load_via_points(path: str | Path) -> tuple[float, ...]:
@@ -41,3 +44,11 @@ def load_via_points(path: str | Path) -> tuple[float, ...]:
                     f"via_points file {path}, line {number + 1}: {cell!r} is not a number"
                 ) from None
     return via_points_tuple(values)
+
+
+def stroke_check(via_points_m: tuple[float, ...], stroke_m: tuple[float, float]) -> None:
+    """Raise ``ValueError`` if a via-point lies outside the stroke."""
+    low, high = stroke_m
+    via = np.asarray(via_points_m)
+    if not (math.isfinite(low) and math.isfinite(high)) or np.any(via < low) or np.any(via > high):
+        raise ValueError(f"via_points_m must lie inside the stroke [{low}, {high}] m")
