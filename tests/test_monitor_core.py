@@ -27,15 +27,9 @@ from protocols import (
     RigKeys,
     Setpoint,
 )
-from services.monitor.core import (
-    BlockKind,
-    ColumnBatcher,
-    ColumnBlock,
-    FrameAccounting,
-    MonitorConfig,
-    MonitorCore,
-    RejectReason,
-)
+from services.monitor.accounting import FrameAccounting, RejectReason
+from services.monitor.columns import BlockKind, ColumnBatcher, ColumnBlock
+from services.monitor.core import MonitorConfig, MonitorCore
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
@@ -495,7 +489,7 @@ def test_the_drive_schedule_is_recorded_every_sample_with_missed_and_late_slots_
 
 
 def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_value_changed() -> None:
-    from services.monitor.core import SLOW_FLUSHES
+    from services.monitor.columns import SLOW_FLUSHES
 
     batcher = ColumnBatcher(block_rows=1000, flush_interval_ns=100)
     fast = batcher.group("fast", ("fast",))

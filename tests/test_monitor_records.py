@@ -28,7 +28,8 @@ from protocols import (
 )
 from protocols.bus import InprocBus, RecordingPublisher, StreamClass
 from protocols.frames import FrameBatch, decode_record_table
-from services.monitor.core import ColumnBlock, MonitorConfig, MonitorCore
+from services.monitor.columns import ColumnBlock
+from services.monitor.core import MonitorConfig, MonitorCore
 
 KEYS = RigKeys("bench")
 CONTROL = {

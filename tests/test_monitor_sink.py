@@ -28,7 +28,8 @@ from protocols import (
     RigKeys,
 )
 from protocols import Setpoint as SetpointFrame
-from services.monitor.core import BlockKind, ColumnBlock, MonitorConfig, MonitorCore
+from services.monitor.columns import BlockKind, ColumnBlock
+from services.monitor.core import MonitorConfig, MonitorCore
 from services.monitor.rerun_sink import (
     APPLICATION_ID,
     RerunSink,

@@ -12,7 +12,7 @@ encoding, no bus, no clock), so a run depends only on its configuration and is r
 4. :class:`~services.disturbance.core.DisturbanceService` answers feedback B k with ``DriveCommand(seq=k)``.
 
 A drive fault while operating ends the RC update, as the trajectory node does. The run directory gets the
-files a Zenoh run leaves: ``summary.json`` (the monitor's schema, :func:`services.monitor.core.build_summary`;
+files a Zenoh run leaves: ``summary.json`` (the schema of :func:`services.monitor.summary.build_summary`;
 ``services`` hold this process's pid and each step object's counters; no transport, so the latency is
 ``null`` and late/missed commands count what the emulator saw), ``trace.npz``
 (:class:`~services.launcher.summary.RunTrace`), ``recording.rrd`` (the monitor's entity paths and
@@ -64,8 +64,10 @@ from services.launcher.run_config import RunConfig
 from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import SUMMARY_FILE, TRACE_FILE, RunTrace, finish_run
 from services.launcher.up import RunOutcome
-from services.monitor.core import BlockKind, ColumnBlock, FrameAccounting, build_summary
+from services.monitor.accounting import FrameAccounting
+from services.monitor.columns import BlockKind, ColumnBlock
 from services.monitor.rerun_sink import RerunSink, default_blueprint
+from services.monitor.summary import build_summary
 from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer
 from services.rc_trajectory.viapoints import default_via_points, load_via_points

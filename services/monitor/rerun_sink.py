@@ -1,4 +1,4 @@
-"""Rerun side of the monitor: writes :class:`~services.monitor.core.ColumnBlock` objects with
+"""Rerun side of the monitor: writes :class:`~services.monitor.columns.ColumnBlock` objects with
 ``rr.send_columns`` to a ``.rrd`` file and, at the same time, to a gRPC server the monitor hosts.
 
 The monitor hosts the live stream (``rr.GrpcServerSink``) instead of pushing to a viewer, so an absent or
@@ -34,7 +34,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
 
-from services.monitor.core import BlockKind, ColumnBlock
+from services.monitor.columns import BlockKind, ColumnBlock
 
 __all__ = [
     "APPLICATION_ID",
