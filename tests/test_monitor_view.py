@@ -35,7 +35,8 @@ from protocols import (
 )
 from protocols.bus import InprocBus, InprocNetwork, publisher_for
 from protocols.node import StopFlag
-from services.monitor.core import LIVE_NAME, MonitorConfig, MonitorCore
+from services.monitor.core import MonitorConfig, MonitorCore
+from services.monitor.layout import LIVE_NAME
 from services.monitor.node import MonitorNodeConfig, ViewerMode, run
 from services.monitor.rerun_sink import RerunSink, default_blueprint, free_port
 

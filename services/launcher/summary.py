@@ -22,9 +22,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from services.launcher.run_config import RunConfig
+from services.monitor.layout import SUMMARY_FILE, TRACE_FILE
 
-SUMMARY_FILE = "summary.json"
-TRACE_FILE = "trace.npz"
 POSITION_PLOT = "position.png"
 KNOT_ERROR_PLOT = "interpolation_error.png"
 

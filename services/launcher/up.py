@@ -58,7 +58,7 @@ from services.launcher.progress import cycle_progress, cycle_status
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode
 from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import finish_run
-from services.monitor.core import LIVE_NAME
+from services.monitor.layout import LIVE_NAME
 
 #: Services started before the emulator, in start order; stopped in the reverse order.
 PEER_SERVICES = ("monitor", "disturbance", "controller", "trajectory")

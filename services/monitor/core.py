@@ -28,10 +28,8 @@ from protocols import (
     CycleFrame,
     DriveCommand,
     DriveFeedback,
-    DriveState,
     DriveTiming,
     EncoderScale,
-    ErrorCode,
     Frame,
     HealthFrame,
     HealthStatus,
@@ -53,15 +51,12 @@ from services.monitor.accounting import (
     StreamStats,
 )
 from services.monitor.columns import BlockKind, ColumnBatcher, ColumnBlock, SeriesGroup, stack_columns
+from services.monitor.layout import CONTROL_POINTS, EVENTS, axis_prefix, drive_event, unstable_cycle_event
 from services.monitor.routing import JOIN_WINDOW, RECENT_FRAMES, Join, Route, declare_groups
 from services.monitor.summary import build_summary
 
-__all__ = ["LIVE_NAME", "MonitorConfig", "MonitorCore"]
+__all__ = ["MonitorConfig", "MonitorCore"]
 
-
-#: The monitor's note in the run directory of where to watch the run (``live_stream``, ``web_viewer``,
-#: ``recording``), written by its node before it goes alive; ``rc-hil up`` prints it.
-LIVE_NAME = "live.json"
 
 # Per-index series (knot errors, control points) and health series are created on first sight; these caps
 # keep a stream of valid but absurd frames from creating an unbounded number of entities.
@@ -141,7 +136,6 @@ class MonitorConfig:
         }
 
 
-_EVENTS = "events"
 # Health counter names that become an entity path part as they are (others are not plotted).
 _ENTITY_PART = re.compile(r"[A-Za-z0-9_.-]{1,70}")
 _SELF_REPORT_NS = 1_000_000_000
@@ -213,14 +207,14 @@ class MonitorCore:
             KeyKind.TIMING: self._timing_rows,
         }
         axis = self.config.trace_axis
-        self._trace_prefix = None if axis is None else f"axis_{Axis(axis).value}"
+        self._trace_prefix = None if axis is None else axis_prefix(Axis(axis).value)
         self._trace_sample = array("q")
         self._trace_setpoint = array("d")
         self._trace_position = array("d")
         self._trace_knot = (array("q"), array("q"), array("d"))
         self.trace_truncated = False
         self._next_self_report_ns: int | None = None
-        self._events = self.batcher.group(_EVENTS, (_EVENTS,), kind=BlockKind.TEXT)
+        self._events = self.batcher.group(EVENTS, (EVENTS,), kind=BlockKind.TEXT)
         self._monitor = self.batcher.group(
             "monitor", ("monitor/received_per_s", "monitor/gaps_per_s", "monitor/rejected_per_s")
         )
@@ -418,7 +412,7 @@ class MonitorCore:
             if group is not None and group.held:
                 self.batcher._emit(group)
             changes.extend([0.0] * (width - len(changes)))
-            entity = f"{route.prefix}/control_points/change_m"
+            entity = f"{route.prefix}/{CONTROL_POINTS}"
             group = self.batcher.group(f"{entity}/{width}", (entity,), cycle=True, vector=True)
             route.groups["control_points"] = group
         p_star = route.p_star.setdefault(index, frame.control_point_before_m)
@@ -499,20 +493,7 @@ class MonitorCore:
             self._joined(prefix, seq, *pair)
 
     def _drive_event(self, route: Route, seq: int, state_value: int, error_code: int) -> None:
-        try:
-            state = DriveState(state_value).name
-        except ValueError:
-            state = str(state_value)
-        text = f"drive {route.axis}: {state} at sample {seq}"
-        level = "INFO"
-        if error_code:
-            try:
-                error = ErrorCode(error_code).name
-            except ValueError:
-                error = f"0x{error_code:04x}"
-            text += f", error {error}"
-            level = "WARN"
-        self._event(text, level)
+        self._event(*drive_event(str(route.axis), state_value, error_code, seq))
 
     def _on_command(self, key: str, route: Route, frame: DriveCommand) -> None:
         seq = frame.seq
@@ -675,7 +656,7 @@ class MonitorCore:
             )
         )
         if not frame.stable:
-            self._event(f"axis {route.axis} cycle {frame.cycle} unstable: {frame.reason}", "WARN")
+            self._event(unstable_cycle_event(str(route.axis), frame.cycle, frame.reason), "WARN")
 
     def _from_its_service(self, key: str, route: Route, frame: HealthFrame | CommandEvent, what: str) -> bool:
         """Whether ``frame`` names the service of the key it came on; a refusal is counted if not."""

@@ -44,7 +44,8 @@ from protocols.node import (
     run_node,
 )
 from protocols.zenoh_bus import ZenohBus
-from services.monitor.core import LIVE_NAME, MonitorConfig, MonitorCore
+from services.monitor.core import MonitorConfig, MonitorCore
+from services.monitor.layout import LIVE_NAME, SUMMARY_FILE, TRACE_FILE, recording_name
 from services.monitor.rerun_sink import (
     RerunSink,
     default_blueprint,
@@ -60,8 +61,6 @@ from services.monitor.rerun_sink import (
 __all__ = ["SERVICE", "MonitorNodeConfig", "ViewerMode", "main", "run"]
 
 SERVICE = "monitor"
-SUMMARY_NAME = "summary.json"
-TRACE_NAME = "trace.npz"
 _log = logging.getLogger("rc_hil.monitor")
 _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
 # After a stop request, frames already queued are still taken for at most this long (a monitor that fell
@@ -232,7 +231,7 @@ def run(
             bind_ip=host,
             server_memory_limit=config.server_memory_limit,
             blueprint=default_blueprint(),
-            recording_name=f"rc-hil {config.node.rig} {out_dir.name}",
+            recording_name=recording_name(config.node.rig, out_dir.name),
         )
         try:
             # The page is served once the stream it shows is up (a page opened earlier would show "Data
@@ -291,7 +290,7 @@ def run(
     finally:
         if owned:
             bus.close()
-    _write_trace(out_dir / TRACE_NAME, core.trace_arrays())
+    _write_trace(out_dir / TRACE_FILE, core.trace_arrays())
     summary = core.summary(
         {**config.run_config, "monitor": config.to_dict()},
         monitor_pid=os.getpid(),
@@ -301,11 +300,11 @@ def run(
         monitor_wall_s=(time.monotonic_ns() - started_ns) * 1e-9,
         stop_reason=stop_reason,
         live_stream=sink.url,
-        trace=TRACE_NAME,
+        trace=TRACE_FILE,
         trace_truncated=core.trace_truncated,
     )
-    _write_json_atomically(out_dir / SUMMARY_NAME, summary)
-    _log.info("summary written to %s", out_dir / SUMMARY_NAME)
+    _write_json_atomically(out_dir / SUMMARY_FILE, summary)
+    _log.info("summary written to %s", out_dir / SUMMARY_FILE)
     if viewer is not None:
         code = viewer.poll()
         if code is None:

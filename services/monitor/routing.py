@@ -13,6 +13,15 @@ from protocols import Frame, KeyKind, ParsedKey
 from protocols.frames import RecordTable
 from services.monitor.accounting import StreamStats
 from services.monitor.columns import ColumnBatcher, SeriesGroup
+from services.monitor.layout import (
+    CYCLE_SERIES,
+    DRIVE_WORDS,
+    FEEDBACK_SERIES,
+    KNOT_SERIES,
+    SETPOINT_SERIES,
+    TRACKING_ERROR,
+    axis_prefix,
+)
 
 __all__ = ["JOIN_WINDOW", "RECENT_FRAMES", "Join", "Route", "declare_groups"]
 
@@ -64,7 +73,9 @@ class Route:
         self.axis = parsed.axis
         self.frame_type = frame_type
         self.handler = handler
-        self.prefix = f"axis_{parsed.axis.value}" if parsed.axis is not None else f"timing/{parsed.service}"
+        self.prefix = (
+            axis_prefix(parsed.axis.value) if parsed.axis is not None else f"timing/{parsed.service}"
+        )
         self.groups: dict[str, SeriesGroup] = {}
         self.last: Any = None  # last change-only value (drive words, control word, rc_active)
         self.p_star: dict[int, float] = {}  # knots: each control point before its first update seen
@@ -130,38 +141,22 @@ def declare_groups(route: Route, batcher: ColumnBatcher) -> SeriesGroup | None:
     group = batcher.group
     tracking = None
     if route.kind is KeyKind.FEEDBACK:
-        route.groups["main"] = group(
-            f"{p}/feedback",
-            (f"{p}/feedback/position_m", f"{p}/feedback/current_ma", f"{p}/feedback/demand_current_ma"),
-        )
-        route.groups["drive"] = group(
-            f"{p}/drive",
-            (
-                f"{p}/drive/state",
-                f"{p}/drive/status_word",
-                f"{p}/drive/warn_word",
-                f"{p}/drive/error_code",
-            ),
-        )
+        route.groups["main"] = group(f"{p}/feedback", tuple(f"{p}/feedback/{f}" for f in FEEDBACK_SERIES))
+        route.groups["drive"] = group(f"{p}/drive", tuple(f"{p}/drive/{f}" for f in DRIVE_WORDS))
     elif route.kind is KeyKind.COMMAND:
         route.groups["main"] = group(f"{p}/command", (f"{p}/command/demand_current_ma",))
         route.groups["control_word"] = group(f"{p}/control_word", (f"{p}/command/control_word",))
         route.groups["position"] = group(f"{p}/demand_position", (f"{p}/command/demand_position_m",))
     elif route.kind is KeyKind.SETPOINT:
-        route.groups["main"] = group(
-            f"{p}/setpoint", (f"{p}/setpoint/position_m", f"{p}/setpoint/velocity_m_s")
-        )
+        route.groups["main"] = group(f"{p}/setpoint", tuple(f"{p}/setpoint/{f}" for f in SETPOINT_SERIES))
         route.groups["rc_active"] = group(f"{p}/rc_active", (f"{p}/setpoint/rc_active",), cycle=True)
-        tracking = group(f"{p}/tracking", (f"{p}/tracking_error_m",))
+        tracking = group(f"{p}/tracking", (f"{p}/{TRACKING_ERROR}",))
     elif route.kind is KeyKind.TIMING:
         route.groups["main"] = group(f"{p}/timing", (f"{p}/timing/lateness_us",))
         # Only the samples whose slot was missed or that brought late commands: the events.
         route.groups["slots"] = group(f"{p}/timing_slots", (f"{p}/timing/missed", f"{p}/timing/late"))
     elif route.kind is KeyKind.KNOT:
-        route.groups["main"] = group(
-            f"{p}/knot", (f"{p}/knot/error_m", f"{p}/knot/target_m", f"{p}/knot/measured_m"), cycle=True
-        )
+        route.groups["main"] = group(f"{p}/knot", tuple(f"{p}/knot/{f}" for f in KNOT_SERIES), cycle=True)
     elif route.kind is KeyKind.CYCLE:
-        fields_ = ("via_error_max_m", "via_error_rms_m", "intersample_error_max_m", "rc_active", "stable")
-        route.groups["main"] = group(f"{p}/cycle", tuple(f"{p}/cycle/{f}" for f in fields_), cycle=True)
+        route.groups["main"] = group(f"{p}/cycle", tuple(f"{p}/cycle/{f}" for f in CYCLE_SERIES), cycle=True)
     return tracking

@@ -32,7 +32,6 @@ from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
-    DriveState,
     HealthStatus,
     KnotFrame,
     ProtocolError,
@@ -43,6 +42,7 @@ from protocols.keys import Axis, KeyKind
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.commands import trajectory_commands
+from services.rc_trajectory.fault_gate import DriveFaultGate, GateChange
 from services.rc_trajectory.frequency_response import load_frequency_response
 from services.rc_trajectory.repetitive import stability_from_response
 from services.rc_trajectory.streamer import (
@@ -177,8 +177,7 @@ class _Loop:
             self.saved = json.loads(config.state_file.read_text())
         self.mirror = TotalsMirror(node.counters)
         self.record_input = config.uses_record_input
-        self.faulted = False
-        self.operating = False
+        self.fault_gate = DriveFaultGate(self.streamer)
         self.control = node.control
         commands = trajectory_commands(
             self.streamer, stroke_m=config.stroke_m, frequency_response_file=config.frequency_response_file
@@ -237,19 +236,11 @@ class _Loop:
         """Step the streamer on one feedback; publish its knot/cycle frames, return its set-points."""
         if self.saved is not None:
             self.resume(feedback.seq)
-        if feedback.state == DriveState.OPERATION_ENABLED and feedback.error_code == 0:
-            self.operating = True
-            if self.faulted:
-                self.faulted = False
-                self.streamer.report_recovered()
-                _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
-        # A fault latched before the drive first operated (start-up) is the controller's business; one
-        # while operating ends the RC update.
-        fault = feedback.state == DriveState.ERROR or feedback.error_code != 0
-        if self.operating and fault and not self.faulted:
-            self.faulted = True
+        change = self.fault_gate.observe(feedback.state, feedback.error_code, feedback.seq)
+        if change is GateChange.FAULT:
             self.node.counters.add("drive_faults")
-            self.streamer.report_fault(f"error code 0x{feedback.error_code:04x} at seq {feedback.seq}")
+        elif change is GateChange.RECOVERED:
+            _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
         frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
         setpoints: list[Setpoint] = []
         for frame in frames:
