@@ -331,13 +331,14 @@ def test_sigterm_ends_the_emulator_with_status_0_within_2_s(router_endpoint: str
 
 
 def test_recent_timing_figures_cover_only_the_last_health_period() -> None:
-    from plant_emulator.node import EXTRA_COUNTERS, SERVICE, _Loop
+    from plant_emulator.loop import DriveLoop
+    from plant_emulator.node import EXTRA_COUNTERS, SERVICE
     from protocols.node import Counters, NodeOptions, run_node
 
     bus = InprocBus(network=InprocNetwork())
     counters = Counters(*EXTRA_COUNTERS)
     with run_node(SERVICE, NodeOptions(), bus=bus, counters=counters, install_signals=False) as node:
-        loop = _Loop(EmulatorNodeConfig(), node)
+        loop = DriveLoop(EmulatorNodeConfig(), node)
         try:
             for k, lateness_ns in enumerate((5_000,) * 99 + (900_000,)):
                 loop.note_wake(1_000_000 + lateness_ns, 1_000_000, k)

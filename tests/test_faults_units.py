@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
+from plant_emulator.loop import DriveLoop as EmulatorLoop
 from plant_emulator.node import EmulatorNodeConfig, RunMode
-from plant_emulator.node import _Loop as EmulatorLoop
 from protocols.bus import InprocBus, InprocNetwork, StreamClass
 from protocols.frames import (
     CycleFrame,

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from plant_emulator.config import EmulatorConfig, load_config
-from plant_emulator.node import config_with_period
+from plant_emulator.settings import config_with_period
 from services.controller.core import ControllerConfig
 from services.controller.settings import controller_config, disturbance_config, read_document
 from services.disturbance.core import DisturbanceConfig

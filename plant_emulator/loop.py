@@ -1,0 +1,230 @@
+"""The emulator node's Zenoh loop body, shared by the real-time and the lockstep pacing.
+
+Receives ``DriveCommand`` frames from ``hil/{rig}/drive/{axis}/command``, steps the
+:class:`~plant_emulator.emulator.PlantEmulator`, publishes ``DriveFeedback`` on
+``hil/{rig}/drive/{axis}/feedback`` (docs/architecture.md, "Sample timing") and keeps the timing figures
+of the health frames.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+from protocols.bus import Inbox, RecordingPublisher
+from protocols.frames import (
+    U16_MAX,
+    U32_MAX,
+    DriveCommand,
+    DriveFeedback,
+    DriveState,
+    DriveTiming,
+    HealthStatus,
+    ProtocolError,
+)
+from protocols.keys import Axis
+from protocols.node import NodeContext, TotalsMirror
+from protocols.timing import DurationHistogram
+
+from .emulator import AXES, PlantEmulator
+from .settings import CORE_COUNTERS, EmulatorNodeConfig, RunMode, demand_laws
+
+__all__ = ["DriveLoop"]
+
+_ERROR = int(DriveState.ERROR)
+_LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
+
+
+class DriveLoop:
+    """The node body: receives commands, steps the emulator, publishes feedback, keeps the figures.
+
+    What the real-time and the lockstep loop share (:mod:`~plant_emulator.realtime_loop`,
+    :mod:`~plant_emulator.lockstep_loop` pace the samples).
+    """
+
+    def __init__(self, config: EmulatorNodeConfig, node: NodeContext) -> None:
+        self.config = config
+        self.node = node
+        self.emulator = PlantEmulator(config.emulator, demand_laws(config.emulator, config.command_mode))
+        keys = node.keys
+        # One single-key inbox per drive: waiting for one drive's command then blocks inside Zenoh.
+        self.inboxes: dict[Axis, Inbox] = {axis: node.bus.inbox([keys.command(axis)]) for axis in AXES}
+        self.publishers: dict[Axis, RecordingPublisher] = {
+            axis: node.control_publisher(keys.feedback(axis)) for axis in AXES
+        }
+        # Both feedback frames leave before either record batch is built (one in 50 samples builds one).
+        self._put_a = self.publishers[Axis.A].put_control
+        self._put_b = self.publishers[Axis.B].put_control
+        self._hold_a = self.publishers[Axis.A].hold
+        self._hold_b = self.publishers[Axis.B].hold
+        # Real time: each sample's schedule (lateness, missed and late commands) for the recording.
+        self.timing: dict[Axis, RecordingPublisher] = {
+            axis: node.control_publisher(keys.timing(axis)) for axis in AXES
+        }
+        self.axis_of_key = {keys.command(axis): axis for axis in AXES}
+        self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
+        self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
+        self.jitter = DurationHistogram()
+        self.latency = DurationHistogram()
+        self._recent_jitter = DurationHistogram()  # since the last health figures (swapped with a spare)
+        self._recent_latency = DurationHistogram()
+        self._spare_jitter = DurationHistogram()  # already empty: a swap allocates nothing
+        self._spare_latency = DurationHistogram()
+        self._sent_seq = [-1] * _LATENCY_RING
+        self._sent_ns = [0] * _LATENCY_RING
+        self._mirror = TotalsMirror(node.counters)
+        self._first_wake_ns: int | None = None
+        self._last_wake_ns = 0
+        self._started_ns = time.monotonic_ns()
+        self._faulted = False
+        self.worst_lateness_sample = -1
+        self._lockstep = config.mode is RunMode.LOCKSTEP  # the one mode that measures latency here
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def take(self, payload: bytes, key: str, now_ns: int | None) -> tuple[Axis, DriveCommand] | None:
+        """Decode one received command; a frame that fails to decode counts as rejected (and missing).
+
+        ``now_ns`` is its arrival time when it was waited for (lockstep: the latency figures), ``None``
+        when it was latched at a cycle boundary (real time: its arrival time is not known there).
+        """
+        self.node.counters.add("frames_in")
+        axis = self.axis_of_key.get(key)
+        if axis is None:
+            return None
+        try:
+            command = DriveCommand.decode(payload)
+        except ProtocolError:
+            self.rejected[axis] += 1
+            self.node.counters.add("rejected_frames")
+            return None
+        slot = command.seq % _LATENCY_RING
+        if now_ns is not None and self._sent_seq[slot] == command.seq:
+            latency_ns = now_ns - self._sent_ns[slot]
+            self.latency.add(latency_ns)
+            self._recent_latency.add(latency_ns)
+            # Only the first answer to a sample is its latency: a repeat (a re-answered duplicate
+            # feedback, or a replayed old command) arriving later would count its age as latency.
+            self._sent_seq[slot] = -1
+        self.pending[axis].append(command)
+        return axis, command
+
+    def wait_for_command(self, axis: Axis, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
+        """Wait up to ``timeout_s`` for one command of ``axis`` and take it; ``None`` if none or invalid."""
+        message = self.inboxes[axis].recv(timeout_s)
+        if message is None:
+            return None
+        return self.take(message.payload, message.key, time.monotonic_ns())
+
+    def poll_all(self, timed: bool = True) -> None:
+        """Take every command already received, of both drives, without waiting (``timed``: stamp each
+        with the time it was taken, for the lockstep latency)."""
+        for inbox in self.inboxes.values():
+            for message in inbox.drain():
+                self.take(message.payload, message.key, time.monotonic_ns() if timed else None)
+
+    def close(self) -> None:
+        for inbox in self.inboxes.values():
+            inbox.close()
+
+    # -- one sample -------------------------------------------------------------------------------------
+    def step_and_publish(self, t_ns: int) -> Mapping[Axis, DriveFeedback]:
+        """Step the emulator with everything received, publish both feedback frames (A then B)."""
+        pending, rejected = self.pending, self.rejected
+        feedback = self.emulator.step(pending, t_ns, rejected)
+        for commands in pending.values():  # step is done with them: reuse the lists, no new objects
+            commands.clear()
+        for axis in AXES:
+            rejected[axis] = 0
+        frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
+        self._put_a(frame_a)
+        self._put_b(frame_b)
+        self._hold_a(frame_a, checked=True)  # encoded above: within its fields' rules
+        self._hold_b(frame_b, checked=True)
+        if self._lockstep:
+            self.note_sent(frame_a.seq)
+        self.node.counters.add("frames_out", 2)
+        faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
+        if faulted != self._faulted:
+            self._faulted = faulted
+            self.node.set_status(HealthStatus.FAULTED if faulted else HealthStatus.RUNNING)
+        return feedback
+
+    def note_sent(self, seq: int) -> None:
+        """Lockstep: feedback ``seq`` left now (its command's arrival then gives the latency)."""
+        slot = seq % _LATENCY_RING
+        self._sent_seq[slot] = seq
+        self._sent_ns[slot] = time.monotonic_ns()
+
+    def republish(self, feedback: Mapping[Axis, DriveFeedback]) -> None:
+        for axis in AXES:
+            self.publishers[axis].put_frame(feedback[axis])
+        self.node.counters.add("frames_out", len(AXES))
+
+    def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> int:
+        """Account the wake-up of sample ``k``; its lateness in ns."""
+        lateness = wake_ns - deadline_ns
+        if self.worst_lateness_sample < 0 or lateness > self.jitter.max_ns:
+            self.worst_lateness_sample = k  # the sample of the histogram's maximum (jitter_max_us)
+        self.jitter.add(lateness)
+        self._recent_jitter.add(lateness)
+        if lateness > self.config.emulator.period_ns:
+            self.node.counters.add("overruns")
+        if self._first_wake_ns is None:
+            self._first_wake_ns = wake_ns
+        self._last_wake_ns = wake_ns
+        return lateness
+
+    def record_timing(self, k: int, lateness_ns: int) -> None:
+        """Hold sample ``k``'s schedule for the recording (per drive: missed slot, late commands)."""
+        lateness = min(max(lateness_ns, 0), U32_MAX)
+        emulator = self.emulator
+        missed, late = emulator.cycle_missed, emulator.cycle_late
+        for axis, recorder in self.timing.items():
+            # Within the fields' rules by construction (clamped above, bools): the fast column build.
+            recorder.hold(DriveTiming(k, lateness, missed[axis], min(late[axis], U16_MAX)), checked=True)
+
+    def publish_figures(self) -> None:
+        """Move the core's counters and the timing figures into the node's health."""
+        counts = self.emulator.counters
+        totals = {name: counts[name] for name in CORE_COUNTERS}
+        totals["samples"] = counts["samples"]
+        totals["late_inputs"] = counts["late_a"] + counts["late_b"]
+        totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
+        self._mirror.update(totals)
+        figures = self.node.figures
+        # A swap with the empty spares, not a clear: the loop thread may be adding to the old one right
+        # now (one value lost at most); no allocation (a new histogram held the GIL ~0.15 ms).
+        recent_jitter, self._recent_jitter = self._recent_jitter, self._spare_jitter
+        recent_latency, self._recent_latency = self._recent_latency, self._spare_latency
+        for prefix, histogram in (("jitter_recent", recent_jitter), ("latency_recent", recent_latency)):
+            if histogram.count == 0:  # nothing in this window: no stale figure of an earlier one
+                figures.discard(*(f"{prefix}_{q}_us" for q in ("p50", "p99", "max")))
+        if self.worst_lateness_sample >= 0:
+            figures.set("jitter_max_sample", self.worst_lateness_sample)
+        for name, value in {
+            **self.jitter.summary_us("jitter"),
+            **self.latency.summary_us("latency"),
+            **recent_jitter.summary_us("jitter_recent"),
+            **recent_latency.summary_us("latency_recent"),
+        }.items():
+            figures.set(name, value)
+        recent_jitter.reset()  # the next windows' spares
+        recent_latency.reset()
+        self._spare_jitter, self._spare_latency = recent_jitter, recent_latency
+        samples = counts["samples"]
+        if self._first_wake_ns is not None and self.jitter.count > 1:
+            mean_ns = (self._last_wake_ns - self._first_wake_ns) / (self.jitter.count - 1)
+            figures.set("period_mean_us", mean_ns / 1e3)
+        elapsed_s = (time.monotonic_ns() - self._started_ns) / 1e9
+        if elapsed_s > 0:
+            figures.set("samples_per_s", samples / elapsed_s)
+
+    def summary(self) -> dict[str, Any]:
+        """Counters and figures at the end of the run (printed as JSON by the CLI)."""
+        self.publish_figures()
+        return {"counters": self.node.counters.snapshot(), "figures": self.node.figures.snapshot()}
+
+    # -- pacing -----------------------------------------------------------------------------------------
+    def _done(self, k: int) -> bool:
+        return bool(self.node.stop) or (self.config.samples is not None and k >= self.config.samples)

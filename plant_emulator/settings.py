@@ -1,0 +1,143 @@
+"""Settings of ``rc-hil emulator``: the node's configuration, its pacing and command modes, its counters."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from protocols.keys import Axis
+from protocols.node import NodeOptions
+
+from .config import ConfigError, EmulatorConfig
+from .drive import DemandLaw
+from .emulator import AXES
+from .linudp_face import PositionStreamDemand
+
+__all__ = [
+    "CORE_COUNTERS",
+    "EXTRA_COUNTERS",
+    "SERVICE",
+    "CommandMode",
+    "EmulatorNodeConfig",
+    "RunMode",
+    "config_with_period",
+    "demand_laws",
+]
+
+SERVICE = "emulator"
+
+CORE_COUNTERS = tuple(
+    f"{name}_{axis.value.lower()}"
+    for name in ("missed", "late", "stale", "rejected", "faults")
+    for axis in AXES
+)
+EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *CORE_COUNTERS)
+"""Counters beyond :data:`protocols.node.STANDARD_COUNTERS` in the emulator's health frames."""
+
+
+class RunMode(StrEnum):
+    """How the emulator paces the samples."""
+
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
+
+class CommandMode(StrEnum):
+    """What drive A does with a command (issue 9's two ways to close the loop)."""
+
+    CURRENT = "current"
+    POSITION_STREAM = "position-stream"
+
+
+def demand_laws(config: EmulatorConfig, mode: CommandMode) -> dict[Axis, DemandLaw]:
+    """The drives' command-mode laws: position-stream puts the drive's position loop on axis A."""
+    if CommandMode(mode) is CommandMode.POSITION_STREAM:
+        return {Axis.A: PositionStreamDemand.for_bench(config, Axis.A)}
+    return {}
+
+
+@dataclass(frozen=True)
+class EmulatorNodeConfig:
+    """Everything ``rc-hil emulator`` runs with.
+
+    Parameters
+    ----------
+    emulator
+        Bench, drive and timing configuration (``period_ns`` is Ts).
+    node
+        Rig and Zenoh session options shared by every node.
+    mode
+        Real-time or lockstep pacing.
+    samples
+        Number of feedback samples to publish, ``None`` to run until stopped.
+    startup_timeout_s
+        Lockstep: longest wait for the first commands (sample 0) before running on regardless.
+    health_period_s
+        Period of the health frames.
+    command_mode
+        ``current`` or ``position-stream`` (drive A's internal position controller).
+    linudp_ports
+        Axes served over LinUDP V2 instead of Zenoh, with their UDP port (real time only).
+    linudp_host
+        Address the LinUDP face binds.
+    """
+
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+    node: NodeOptions = field(default_factory=NodeOptions)
+    mode: RunMode = RunMode.REALTIME
+    samples: int | None = None
+    startup_timeout_s: float = 30.0
+    health_period_s: float = 0.5
+    command_mode: CommandMode = CommandMode.CURRENT
+    linudp_ports: Mapping[Axis, int] = field(default_factory=dict)
+    linudp_host: str = "127.0.0.1"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mode", RunMode(self.mode))
+        try:
+            object.__setattr__(self, "command_mode", CommandMode(self.command_mode))
+        except ValueError:
+            raise ConfigError(
+                f"command_mode: must be 'current' or 'position-stream', got {self.command_mode!r}"
+            ) from None
+        ports = {Axis(axis): port for axis, port in self.linudp_ports.items()}
+        object.__setattr__(self, "linudp_ports", ports)
+        for axis, port in ports.items():
+            if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+                raise ConfigError(f"linudp_port_{axis.value.lower()}: not a UDP port: {port!r}")
+        if ports and self.mode is RunMode.LOCKSTEP:
+            raise ConfigError("linudp_ports: the LinUDP face runs in real time only (no lockstep)")
+        if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
+            raise ConfigError(f"samples: must be >= 1 (or None to run forever), got {self.samples!r}")
+        if not self.startup_timeout_s > 0:
+            raise ConfigError(f"startup_timeout_s: must be > 0, got {self.startup_timeout_s!r}")
+        if not self.health_period_s > 0:
+            raise ConfigError(f"health_period_s: must be > 0, got {self.health_period_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Effective configuration, JSON-ready (``--check-config``)."""
+        return {
+            "service": SERVICE,
+            "mode": self.mode.value,
+            "samples": self.samples,
+            "startup_timeout_s": self.startup_timeout_s,
+            "health_period_s": self.health_period_s,
+            "command_mode": self.command_mode.value,
+            "linudp_ports": {axis.value: port for axis, port in self.linudp_ports.items()},
+            "linudp_host": self.linudp_host,
+            "emulator": self.emulator.to_dict(),
+            "node": self.node.to_dict(),
+        }
+
+
+def config_with_period(config: EmulatorConfig, period_s: float | None) -> EmulatorConfig:
+    """``config`` with Ts replaced by ``period_s`` seconds (a whole number of nanoseconds), if given."""
+    if period_s is None:
+        return config
+    period_ns = round(period_s * 1e9)
+    if not (period_s > 0 and abs(period_ns - period_s * 1e9) < 1e-3):
+        raise ConfigError(f"ts: must be a positive whole number of nanoseconds in seconds, got {period_s!r}")
+    return dataclasses.replace(config, period_ns=period_ns)
