@@ -21,12 +21,12 @@ from protocols.node import (
 )
 
 from .config import ConfigError, EmulatorConfig, load_config
-from .node import EmulatorNodeConfig, RunMode, config_with_period, main
+from .node import EmulatorNodeConfig, TimingMode, config_with_period, main
 
 
 def build_config(
     *,
-    mode: str = RunMode.REALTIME.value,
+    mode: str = TimingMode.REALTIME.value,
     ts_s: float | None = None,
     config_file: Path | None = None,
     samples: int | None = None,
@@ -44,7 +44,7 @@ def build_config(
     ``linudp_port_a``/``_b`` serve that drive over LinUDP V2 instead of Zenoh (real time only).
     """
     try:
-        run_mode = RunMode(mode)
+        run_mode = TimingMode(mode)
     except ValueError:
         raise ConfigError(f"mode: must be 'realtime' or 'lockstep', got {mode!r}") from None
     emulator = load_config(config_file) if config_file is not None else EmulatorConfig()

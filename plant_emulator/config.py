@@ -34,12 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from protocols.errors import ConfigError
+
 SERVICE_TABLES = frozenset({"controller", "disturbance"})
 """Top-level tables of the shared run file read by the controller and disturbance services, not the bench."""
-
-
-class ConfigError(ValueError):
-    """An emulator configuration value or key is invalid; the message names the parameter."""
 
 
 def _require(condition: bool, name: str, message: str) -> None:

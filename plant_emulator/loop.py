@@ -28,7 +28,7 @@ from protocols.node import NodeContext, TotalsMirror
 from protocols.timing import DurationHistogram
 
 from .emulator import AXES, PlantEmulator
-from .settings import CORE_COUNTERS, EmulatorNodeConfig, RunMode, demand_laws
+from .settings import CORE_COUNTERS, EmulatorNodeConfig, TimingMode, demand_laws
 
 __all__ = ["DriveLoop"]
 
@@ -79,7 +79,7 @@ class DriveLoop:
         self._started_ns = time.monotonic_ns()
         self._faulted = False
         self.worst_lateness_sample = -1
-        self._lockstep = config.mode is RunMode.LOCKSTEP  # the one mode that measures latency here
+        self._lockstep = config.mode is TimingMode.LOCKSTEP  # the one mode that measures latency here
 
     # -- inputs ---------------------------------------------------------------------------------------
     def take(self, payload: bytes, key: str, now_ns: int | None) -> tuple[Axis, DriveCommand] | None:

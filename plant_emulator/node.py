@@ -33,18 +33,18 @@ from .lockstep_loop import LockstepLoop
 from .realtime_loop import RealtimeLoop
 from .settings import EXTRA_COUNTERS as EXTRA_COUNTERS
 from .settings import SERVICE as SERVICE
-from .settings import CommandMode as CommandMode
+from .settings import DriveControl as DriveControl
 from .settings import EmulatorNodeConfig as EmulatorNodeConfig
-from .settings import RunMode as RunMode
+from .settings import TimingMode as TimingMode
 from .settings import config_with_period as config_with_period
 from .settings import demand_laws as demand_laws
 
 __all__ = [
     "EXTRA_COUNTERS",
     "SERVICE",
-    "CommandMode",
+    "DriveControl",
     "EmulatorNodeConfig",
-    "RunMode",
+    "TimingMode",
     "config_with_period",
     "demand_laws",
     "main",
@@ -64,7 +64,7 @@ def run(config: EmulatorNodeConfig, node: NodeContext) -> dict[str, Any]:
     if config.linudp_ports:
         return run_linudp(config, node)
     loop: RealtimeLoop | LockstepLoop
-    loop = LockstepLoop(config, node) if config.mode is RunMode.LOCKSTEP else RealtimeLoop(config, node)
+    loop = LockstepLoop(config, node) if config.mode is TimingMode.LOCKSTEP else RealtimeLoop(config, node)
     done = threading.Event()
 
     def refresh_figures() -> None:

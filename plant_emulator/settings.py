@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
-from protocols.keys import Axis
+from protocols.keys import Axis, ServiceName
+from protocols.modes import DriveControl, TimingMode
 from protocols.node import NodeOptions
 
 from .config import ConfigError, EmulatorConfig
@@ -20,14 +20,14 @@ __all__ = [
     "CORE_COUNTERS",
     "EXTRA_COUNTERS",
     "SERVICE",
-    "CommandMode",
+    "DriveControl",
     "EmulatorNodeConfig",
-    "RunMode",
+    "TimingMode",
     "config_with_period",
     "demand_laws",
 ]
 
-SERVICE = "emulator"
+SERVICE = ServiceName.EMULATOR
 
 CORE_COUNTERS = tuple(
     f"{name}_{axis.value.lower()}"
@@ -38,23 +38,9 @@ EXTRA_COUNTERS = ("samples", "overruns", "lockstep_timeouts", *CORE_COUNTERS)
 """Counters beyond :data:`protocols.node.STANDARD_COUNTERS` in the emulator's health frames."""
 
 
-class RunMode(StrEnum):
-    """How the emulator paces the samples."""
-
-    REALTIME = "realtime"
-    LOCKSTEP = "lockstep"
-
-
-class CommandMode(StrEnum):
-    """What drive A does with a command (issue 9's two ways to close the loop)."""
-
-    CURRENT = "current"
-    POSITION_STREAM = "position-stream"
-
-
-def demand_laws(config: EmulatorConfig, mode: CommandMode) -> dict[Axis, DemandLaw]:
+def demand_laws(config: EmulatorConfig, mode: DriveControl) -> dict[Axis, DemandLaw]:
     """The drives' command-mode laws: position-stream puts the drive's position loop on axis A."""
-    if CommandMode(mode) is CommandMode.POSITION_STREAM:
+    if DriveControl(mode) is DriveControl.POSITION_STREAM:
         return {Axis.A: PositionStreamDemand.for_bench(config, Axis.A)}
     return {}
 
@@ -87,18 +73,18 @@ class EmulatorNodeConfig:
 
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
     node: NodeOptions = field(default_factory=NodeOptions)
-    mode: RunMode = RunMode.REALTIME
+    mode: TimingMode = TimingMode.REALTIME
     samples: int | None = None
     startup_timeout_s: float = 30.0
     health_period_s: float = 0.5
-    command_mode: CommandMode = CommandMode.CURRENT
+    command_mode: DriveControl = DriveControl.CURRENT
     linudp_ports: Mapping[Axis, int] = field(default_factory=dict)
     linudp_host: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "mode", RunMode(self.mode))
+        object.__setattr__(self, "mode", TimingMode(self.mode))
         try:
-            object.__setattr__(self, "command_mode", CommandMode(self.command_mode))
+            object.__setattr__(self, "command_mode", DriveControl(self.command_mode))
         except ValueError:
             raise ConfigError(
                 f"command_mode: must be 'current' or 'position-stream', got {self.command_mode!r}"
@@ -108,7 +94,7 @@ class EmulatorNodeConfig:
         for axis, port in ports.items():
             if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
                 raise ConfigError(f"linudp_port_{axis.value.lower()}: not a UDP port: {port!r}")
-        if ports and self.mode is RunMode.LOCKSTEP:
+        if ports and self.mode is TimingMode.LOCKSTEP:
             raise ConfigError("linudp_ports: the LinUDP face runs in real time only (no lockstep)")
         if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
             raise ConfigError(f"samples: must be >= 1 (or None to run forever), got {self.samples!r}")

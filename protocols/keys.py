@@ -18,6 +18,7 @@ __all__ = [
     "KeyKind",
     "ParsedKey",
     "RigKeys",
+    "ServiceName",
     "parse_key",
     "validate_name",
 ]
@@ -52,6 +53,23 @@ class KeyKind(StrEnum):
     TIMING = "timing"
     CONTROL = "control"
     EVENT = "event"
+
+
+class ServiceName(StrEnum):
+    """The rig's services and identities; the value is the ``{name}`` of ``hil/{rig}/service/{name}/...``.
+
+    Also the Zenoh user names of the secure deployment's access list (docs/security.md).
+    """
+
+    EMULATOR = "emulator"
+    BRIDGE_A = "bridge-a"
+    BRIDGE_B = "bridge-b"
+    CONTROLLER = "controller"
+    DISTURBANCE = "disturbance"
+    TRAJECTORY = "trajectory"
+    MONITOR = "monitor"
+    LAUNCHER = "launcher"
+    OPERATOR = "operator"
 
 
 # The chunk between rig and axis for each per-axis kind.

@@ -9,7 +9,7 @@ import pytest
 
 from protocols import ControlWord, DriveCommand, DriveState, ErrorCode, StatusWord
 from services.bridge.core import LINK_LOST_ERROR_CODE, SAFE_CONTROL_WORD, BridgeConfig, BridgeCore
-from services.bridge.endpoint import CommandMode, DriveReading
+from services.bridge.endpoint import DriveControl, DriveReading
 
 RUN = int(
     ControlWord.SWITCH_ON
@@ -60,7 +60,7 @@ def test_commands_for_unsent_feedback_and_duplicates_are_rejected() -> None:
 
 
 def test_position_stream_mode_forwards_position() -> None:
-    core = BridgeCore(BridgeConfig(mode=CommandMode.POSITION_STREAM))
+    core = BridgeCore(BridgeConfig(mode=DriveControl.POSITION_STREAM))
     core.on_reading(reading(), 0)
     core.on_command(DriveCommand(seq=0, control_word=RUN, demand_current_ma=0, demand_position_counts=-77))
     assert core.demand().demand_position_counts == -77

@@ -35,7 +35,7 @@ from protocols.node import NodeOptions, StopFlag
 from protocols.router import RouterSettings, open_router
 from protocols.zenoh_bus import ZenohBus
 from services.bridge.core import BridgeConfig
-from services.bridge.endpoint import CommandMode, LinUdpEndpointConfig, LinUdpLinkConfig
+from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
 from services.bridge.linudp import (
     FEEDBACK_RESPONSE,
     LinMotControlWord,
@@ -165,7 +165,7 @@ def free_tcp_port() -> int:
 
 @dataclass
 class Rig:
-    mode: CommandMode
+    mode: DriveControl
     router: str
     face: LinUdpFace
     emulator_stop: threading.Event
@@ -175,12 +175,12 @@ class Rig:
 
 @pytest.fixture
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    mode: CommandMode = request.param
+    mode: DriveControl = request.param
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = open_router(RouterSettings((endpoint,)))
     # Drive watchdog 0.2 s: this shared 2-core box stalls threads for tens of ms now and then.
     config = EmulatorConfig(period_ns=round(PERIOD_S * 1e9), drive_a=DriveConfig(watchdog_samples=100))
-    laws = {Axis.A: PositionStreamDemand(period_s=PERIOD_S)} if mode is CommandMode.POSITION_STREAM else None
+    laws = {Axis.A: PositionStreamDemand(period_s=PERIOD_S)} if mode is DriveControl.POSITION_STREAM else None
     emulator = PlantEmulator(config, laws)
     face = LinUdpFace(LinUdpFaceConfig(ports={Axis.A: 0}))
     face.open()
@@ -223,7 +223,7 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     assert not any(thread.is_alive() for thread in threads)
 
 
-def close_the_loop(rig: Rig, mode: CommandMode) -> tuple[list[int], ZenohBus]:
+def close_the_loop(rig: Rig, mode: DriveControl) -> tuple[list[int], ZenohBus]:
     """A minimal controller on Zenoh: enable the drive, then drive axis A to TARGET_COUNTS."""
     bus = ZenohBus.open(NodeOptions(connect=(rig.router,)).session_settings(env={}))
     keys = bus.keys
@@ -251,7 +251,7 @@ def close_the_loop(rig: Rig, mode: CommandMode) -> tuple[list[int], ZenohBus]:
         enabled = fb.state == DriveState.OPERATION_ENABLED
         velocity = 0 if previous is None else fb.position_counts - previous
         previous = fb.position_counts
-        if mode is CommandMode.CURRENT:
+        if mode is DriveControl.CURRENT:
             current = round(kp_ma * (TARGET_COUNTS - fb.position_counts) - kd_ma * velocity) if enabled else 0
             current = min(max(current, -8000), 8000)  # the drive's peak current
             command = DriveCommand(seq=fb.seq, control_word=word, demand_current_ma=current)
@@ -282,7 +282,7 @@ def wait_health(bus: ZenohBus, predicate, timeout_s: float = 5.0) -> HealthFrame
         inbox.close()
 
 
-@pytest.mark.parametrize("rig", [CommandMode.CURRENT, CommandMode.POSITION_STREAM], indirect=True)
+@pytest.mark.parametrize("rig", [DriveControl.CURRENT, DriveControl.POSITION_STREAM], indirect=True)
 def test_closed_loop_through_bridge_then_drive_stops_answering(rig: Rig) -> None:
     positions, bus = close_the_loop(rig, rig.mode)
     try:

@@ -14,7 +14,7 @@ from protocols import Axis, ControlWord, DriveFeedback, DriveState, HealthFrame,
 from protocols.bus import InprocBus, InprocNetwork
 from protocols.node import StopFlag
 from services.bridge.endpoint import (
-    CommandMode,
+    DriveControl,
     DriveDemand,
     LinUdpEndpoint,
     LinUdpEndpointConfig,
@@ -215,7 +215,7 @@ def echoing_drive(request: Request, addr: tuple[str, int], sock: socket.socket) 
     sock.sendto(feedback_reply(request, ENABLED, 0x0800 | count, position=12_345, current=250), addr)
 
 
-def endpoint(port: int, mode: CommandMode) -> LinUdpEndpoint:
+def endpoint(port: int, mode: DriveControl) -> LinUdpEndpoint:
     link = LinUdpLinkConfig(
         "127.0.0.1", drive_port=port, master_host="127.0.0.1", master_port=0, timeout_s=0.5
     )
@@ -232,7 +232,7 @@ RUN = int(
 
 def test_current_mode_count_changes_only_for_new_demands(drives) -> None:
     drive = drives(echoing_drive)
-    ep = endpoint(drive.port, CommandMode.CURRENT)
+    ep = endpoint(drive.port, DriveControl.CURRENT)
     ep.open()
     try:
         first = ep.exchange(DriveDemand(RUN, demand_current_ma=100))  # drive not yet known enabled
@@ -258,7 +258,7 @@ def test_current_mode_count_changes_only_for_new_demands(drives) -> None:
 
 def test_position_stream_mode_sends_position_in_tenth_microns(drives) -> None:
     drive = drives(echoing_drive)
-    ep = endpoint(drive.port, CommandMode.POSITION_STREAM)
+    ep = endpoint(drive.port, DriveControl.POSITION_STREAM)
     ep.open()
     try:
         ep.exchange(DriveDemand(RUN, demand_position_counts=0))
@@ -273,7 +273,7 @@ def test_position_stream_mode_sends_position_in_tenth_microns(drives) -> None:
 
 def test_demands_beyond_the_linudp_range_are_saturated_not_sent_wrapped(drives) -> None:
     drive = drives(echoing_drive)
-    ep = endpoint(drive.port, CommandMode.CURRENT)
+    ep = endpoint(drive.port, DriveControl.CURRENT)
     ep.open()
     try:
         ep.exchange(DriveDemand(RUN))

@@ -18,7 +18,7 @@ import pytest
 
 from plant_emulator.cli import build_config
 from plant_emulator.config import ConfigError, EmulatorConfig, TimingConfig
-from plant_emulator.node import EmulatorNodeConfig, RunMode, main
+from plant_emulator.node import EmulatorNodeConfig, TimingMode, main
 from protocols.bus import Bus, Inbox, InprocBus, InprocNetwork, StreamClass
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, ErrorCode, HealthFrame, decode_any
 from protocols.keys import Axis, RigKeys
@@ -116,7 +116,7 @@ def test_lockstep_in_process_runs_the_closed_loop_and_counts_timeouts_without_ha
     # the 99 silent samples take ~5 s.
     timing = TimingConfig(lockstep_timeout_s=0.05)
     config = EmulatorNodeConfig(
-        emulator=EmulatorConfig(timing=timing), mode=RunMode.LOCKSTEP, samples=400, health_period_s=0.05
+        emulator=EmulatorConfig(timing=timing), mode=TimingMode.LOCKSTEP, samples=400, health_period_s=0.05
     )
     stop = StopFlag()
     peer = BenchPeer(silent_after=300)

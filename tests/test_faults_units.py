@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from plant_emulator.loop import DriveLoop as EmulatorLoop
-from plant_emulator.node import EmulatorNodeConfig, RunMode
+from plant_emulator.node import EmulatorNodeConfig, TimingMode
 from protocols.bus import InprocBus, InprocNetwork, StreamClass
 from protocols.frames import (
     CycleFrame,
@@ -216,7 +216,7 @@ def test_a_lockstep_controller_behind_the_set_points_answers_old_feedback_withou
 
 
 def test_only_the_first_command_of_a_sample_counts_for_the_latency() -> None:
-    config = EmulatorNodeConfig(mode=RunMode.LOCKSTEP)
+    config = EmulatorNodeConfig(mode=TimingMode.LOCKSTEP)
     with run_node("emulator", NodeOptions(), bus=InprocBus(), install_signals=False) as node:
         loop = EmulatorLoop(config, node)
         for k in range(3):

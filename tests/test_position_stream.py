@@ -19,7 +19,7 @@ import pytest
 from plant_emulator.config import EmulatorConfig
 from plant_emulator.emulator import PlantEmulator
 from plant_emulator.linudp_face import PositionStreamDemand
-from plant_emulator.node import CommandMode, EmulatorNodeConfig, demand_laws
+from plant_emulator.node import EmulatorNodeConfig, demand_laws
 from protocols import Axis, CycleFrame, DriveCommand, DriveFeedback, DriveState, Setpoint
 from services.controller.core import ControllerConfig, PositionController
 from services.controller.position_stream import ControlLaw, PositionStreamController, make_controller
@@ -73,8 +73,8 @@ def test_make_controller_and_emulator_laws_by_mode() -> None:
     assert type(make_controller(ControlLaw.POSITION_STREAM)) is PositionStreamController
     assert type(make_controller(ControlLaw.CASCADE)) is PositionController
     bench = EmulatorConfig()
-    assert demand_laws(bench, CommandMode.CURRENT) == {}
-    laws = demand_laws(bench, CommandMode.POSITION_STREAM)
+    assert demand_laws(bench, DriveControl.CURRENT) == {}
+    laws = demand_laws(bench, DriveControl.POSITION_STREAM)
     assert set(laws) == {Axis.A} and isinstance(laws[Axis.A], PositionStreamDemand)
     with pytest.raises(ValueError, match="command_mode"):
         EmulatorNodeConfig(command_mode="torque")
@@ -84,7 +84,7 @@ def closed_loop(
     cycles: int, knot_span_s: float, rc_start: int
 ) -> tuple[list[CycleFrame], list[DriveCommand]]:
     bench = EmulatorConfig()
-    emulator = PlantEmulator(bench, demand_laws(bench, CommandMode.POSITION_STREAM))
+    emulator = PlantEmulator(bench, demand_laws(bench, DriveControl.POSITION_STREAM))
     controller = PositionStreamController(ControllerConfig())
     disturbance = DisturbanceService(DisturbanceConfig())
     via = default_via_points(20)

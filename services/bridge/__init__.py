@@ -4,7 +4,7 @@
 protocols frames, ``endpoint`` the field-bus seam (:class:`DriveEndpoint`) and its LinUDP implementation.
 """
 
-from services.bridge.endpoint import CommandMode as CommandMode
+from services.bridge.endpoint import DriveControl as DriveControl
 from services.bridge.endpoint import DriveDemand as DriveDemand
 from services.bridge.endpoint import DriveEndpoint as DriveEndpoint
 from services.bridge.endpoint import DriveReading as DriveReading

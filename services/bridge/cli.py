@@ -26,7 +26,7 @@ from protocols.node import (
     print_config,
 )
 from services.bridge.core import BridgeConfig
-from services.bridge.endpoint import CommandMode, LinUdpEndpointConfig, LinUdpLinkConfig
+from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
 from services.bridge.linudp import CURRENT_COMMAND_ID, DRIVE_PORT, MASTER_PORT
 from services.bridge.node import BridgeNodeConfig, main
 
@@ -101,7 +101,7 @@ def linudp(
     ``--allow-insecure`` says otherwise: whoever reaches the router could command the drive.
     """
     try:
-        mode = CommandMode(command_mode)
+        mode = DriveControl(command_mode)
         link = LinUdpLinkConfig(
             drive_host=drive_address,
             drive_port=drive_port,

@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from protocols import ControlWord, DriveCommand, DriveFeedback, DriveState, ErrorCode, StatusWord
-from services.bridge.endpoint import CommandMode, DriveDemand, DriveReading
+from services.bridge.endpoint import DriveControl, DriveDemand, DriveReading
 
 LINK_LOST_ERROR_CODE = int(ErrorCode.DRIVE_LINK_LOST)
 """Error code the bridge reports after the drive stopped answering (not a LinMot or emulator code)."""
@@ -46,7 +46,7 @@ class BridgeConfig:
 
     Parameters
     ----------
-    mode : CommandMode
+    mode : DriveControl
         Current mode forwards ``demand_current_ma``; position-stream mode forwards
         ``demand_position_counts`` (a command without one holds the last set-point).
     command_timeout_samples : int
@@ -55,12 +55,12 @@ class BridgeConfig:
         Consecutive unanswered cycles before the drive counts as lost.
     """
 
-    mode: CommandMode = CommandMode.CURRENT
+    mode: DriveControl = DriveControl.CURRENT
     command_timeout_samples: int = 20
     lost_after_samples: int = 10
 
     def __post_init__(self) -> None:
-        CommandMode(self.mode)
+        DriveControl(self.mode)
         for name in ("command_timeout_samples", "lost_after_samples"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -135,7 +135,7 @@ class BridgeCore:
             return DriveDemand(SAFE_CONTROL_WORD | ack, 0, None, new=False)
         new = held.seq != self._sent_seq
         self._sent_seq = held.seq
-        position = held.demand_position_counts if self.config.mode is CommandMode.POSITION_STREAM else None
+        position = held.demand_position_counts if self.config.mode is DriveControl.POSITION_STREAM else None
         return DriveDemand(held.control_word, held.demand_current_ma, position, new=new)
 
     def on_reading(self, reading: DriveReading | None, t_ns: int) -> DriveFeedback | None:

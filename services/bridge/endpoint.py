@@ -18,10 +18,10 @@ import socket
 import time
 from collections import deque
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Protocol
 
 from protocols import EncoderScale, StatusWord
+from protocols.modes import DriveControl
 from services.bridge.linudp import (
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
@@ -50,15 +50,6 @@ _RECV_BYTES = 2048
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 _MAPPED_CONTROL_BITS = sum(int(frame_bit) for frame_bit, _ in CONTROL_WORD_BITS)
-
-
-class CommandMode(StrEnum):
-    """How the loop is closed through the drive (issue 9)."""
-
-    CURRENT = "current"
-    """rc-hil's position controller computes the demand current; the drive runs its current loop."""
-    POSITION_STREAM = "position-stream"
-    """The drive's own position controller follows streamed position set-points."""
 
 
 @dataclass(frozen=True)
@@ -313,7 +304,7 @@ class LinUdpEndpointConfig:
     ----------
     link : LinUdpLinkConfig
         Addresses, ports and the per-cycle timeout.
-    mode : CommandMode
+    mode : DriveControl
         Current mode sends the demand current each cycle; position-stream mode streams the demand
         position (``DriveDemand.demand_position_counts``) to the drive's own position controller.
     metres_per_count : float
@@ -327,13 +318,13 @@ class LinUdpEndpointConfig:
     """
 
     link: LinUdpLinkConfig
-    mode: CommandMode = CommandMode.CURRENT
+    mode: DriveControl = DriveControl.CURRENT
     metres_per_count: float = 1e-6
     current_command_id: tuple[int, int] = CURRENT_COMMAND_ID
     demand_current_channel: int | None = None
 
     def __post_init__(self) -> None:
-        CommandMode(self.mode)
+        DriveControl(self.mode)
         EncoderScale(self.metres_per_count)
         ch = self.demand_current_channel
         if ch is not None and not 1 <= ch <= MONITORING_CHANNELS:
@@ -380,7 +371,7 @@ class LinUdpEndpoint:
     def _motion(self, demand: DriveDemand) -> MotionCommand | None:
         if not self._enabled:
             return None
-        if self.config.mode is CommandMode.CURRENT:
+        if self.config.mode is DriveControl.CURRENT:
             if demand.new or self._last_motion is None:
                 self._count = next_count(self._count)
                 current_ma = min(max(demand.demand_current_ma, _I16_MIN), _I16_MAX)
@@ -433,7 +424,7 @@ class LinUdpEndpoint:
         assert r.actual_position_0p1um is not None and r.current_ma is not None
         if self.config.demand_current_channel is not None:
             demand_ma = r.monitoring[self.config.demand_current_channel - 1]
-        elif self.config.mode is CommandMode.CURRENT:
+        elif self.config.mode is DriveControl.CURRENT:
             demand_ma = self._commanded_current_ma if self._enabled else 0
         else:
             demand_ma = r.current_ma

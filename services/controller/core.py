@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+from protocols.errors import ConfigError
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, Setpoint
 from services.controller.drive_sequencer import DriveSequencer
 
@@ -43,8 +44,9 @@ __all__ = [
 ]
 
 
-class ControllerError(ValueError):
-    """An invalid controller or disturbance parameter; the message names the parameter."""
+#: An invalid controller or disturbance parameter: the one configuration error of every layer, under the
+#: name the controller and disturbance code raise it by.
+ControllerError = ConfigError
 
 
 def _require(condition: bool, name: str, message: str) -> None:

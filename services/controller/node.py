@@ -29,7 +29,7 @@ from protocols.frames import (
     Setpoint,
     decode_frames,
 )
-from protocols.keys import Axis
+from protocols.keys import Axis, ServiceName
 from protocols.node import (
     STANDARD_COUNTERS,
     Counters,
@@ -49,7 +49,7 @@ __all__ = ["ControllerNodeConfig", "main", "run"]
 
 _log = logging.getLogger("rc_hil.controller")
 
-SERVICE = "controller"
+SERVICE = ServiceName.CONTROLLER
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1

@@ -16,7 +16,7 @@ from typing import Any
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, HealthStatus, ProtocolError
-from protocols.keys import Axis
+from protocols.keys import Axis, ServiceName
 from protocols.node import (
     STANDARD_COUNTERS,
     Counters,
@@ -36,7 +36,7 @@ __all__ = ["DisturbanceNodeConfig", "main", "run"]
 
 _log = logging.getLogger("rc_hil.disturbance")
 
-SERVICE = "disturbance"
+SERVICE = ServiceName.DISTURBANCE
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
 _SYNC_EVERY_S = 0.1

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from services.launcher.run_config import DriveControl, RunConfig, TimingMode, Transport, Viewer
+from services.launcher.run_config import DriveControl, RunConfig, TimingMode, Transport, ViewerMode
 from services.launcher.up import LaunchError, run_zenoh
 from services.rc_trajectory.viapoints import load_via_points
 
@@ -54,8 +54,8 @@ def up(
         list[str] | None, typer.Option("--connect", help="Use this Zenoh router instead of the embedded one.")
     ] = None,
     viewer: Annotated[
-        Viewer, typer.Option("--viewer", help="Live Rerun view: none, spawn or web.")
-    ] = Viewer.NONE,
+        ViewerMode, typer.Option("--viewer", help="Live Rerun view: none, spawn or web.")
+    ] = ViewerMode.NONE,
     grpc_port: Annotated[
         int, typer.Option("--grpc-port", help="Port of the live Rerun stream the monitor hosts (0: none).")
     ] = 9876,

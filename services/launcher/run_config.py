@@ -8,17 +8,13 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from protocols.keys import ServiceName
+from protocols.modes import DriveControl, TimingMode
 from protocols.realtime import RtPriority
 from protocols.session import validate_endpoint
 from services.launcher.script import ScriptCommand, load_script
+from services.monitor.viewing import ViewerMode
 from services.rc_trajectory.bspline import BSplineFilter
-
-
-class TimingMode(StrEnum):
-    """How the emulator paces the loop."""
-
-    REALTIME = "realtime"
-    LOCKSTEP = "lockstep"
 
 
 class Transport(StrEnum):
@@ -28,27 +24,16 @@ class Transport(StrEnum):
     INPROC = "inproc"
 
 
-class DriveControl(StrEnum):
-    """How the loop closes through drive A (issue 9)."""
-
-    CURRENT = "current"
-    """rc-hil's cascade computes the demand current; the drive runs its current loop."""
-    POSITION_STREAM = "position-stream"
-    """The set-points go to the drive; its own position controller is the plant's controller."""
-
-
 #: Every service ``rc-hil up`` can start, in start order (the emulator last); ``--only`` names a subset.
-SERVICES = ("monitor", "disturbance", "controller", "trajectory", "emulator")
+SERVICES = (
+    ServiceName.MONITOR,
+    ServiceName.DISTURBANCE,
+    ServiceName.CONTROLLER,
+    ServiceName.TRAJECTORY,
+    ServiceName.EMULATOR,
+)
 #: The control side of a split rig: without these the drive side has nothing to answer its feedback.
-CONTROL_SIDE_REQUIRED = ("disturbance", "controller", "trajectory")
-
-
-class Viewer(StrEnum):
-    """What the monitor does for a live view besides writing the recording."""
-
-    NONE = "none"
-    SPAWN = "spawn"
-    WEB = "web"
+CONTROL_SIDE_REQUIRED = (ServiceName.DISTURBANCE, ServiceName.CONTROLLER, ServiceName.TRAJECTORY)
 
 
 @dataclass(frozen=True)
@@ -70,7 +55,7 @@ class RunConfig:
     config_file: Path | None = None
     connect: tuple[str, ...] = ()
     router_listen: str = "tcp/127.0.0.1:7447"
-    viewer: Viewer = Viewer.NONE
+    viewer: ViewerMode = ViewerMode.NONE
     grpc_port: int = 9876
     web_port: int = 9090
     web_host: str = "127.0.0.1"

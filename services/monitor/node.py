@@ -27,13 +27,13 @@ import sys
 import time
 import uuid
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from protocols.bus import Bus
+from protocols.keys import ServiceName
 from protocols.node import (
     STANDARD_COUNTERS,
     Counters,
@@ -57,10 +57,11 @@ from services.monitor.rerun_sink import (
     serve_web_viewer,
     spawn_viewer,
 )
+from services.monitor.viewing import ViewerMode
 
 __all__ = ["SERVICE", "MonitorNodeConfig", "ViewerMode", "main", "run"]
 
-SERVICE = "monitor"
+SERVICE = ServiceName.MONITOR
 _log = logging.getLogger("rc_hil.monitor")
 _OWN_COUNTERS = ("gaps", "rows_written", "blocks_written")
 # After a stop request, frames already queued are still taken for at most this long (a monitor that fell
@@ -72,14 +73,6 @@ _QUIET_S = 0.1
 _NAP_S = 0.002
 _COUNTER_UPDATE_NS = 250_000_000
 _SWITCH_INTERVAL_S = 0.0005
-
-
-class ViewerMode(StrEnum):
-    """Live view besides the file: none, a native viewer process, or the web viewer for a browser."""
-
-    NONE = "none"
-    SPAWN = "spawn"
-    WEB = "web"
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from protocols.frames import (
     Setpoint,
     decode_record,
 )
-from protocols.keys import Axis, KeyKind
+from protocols.keys import Axis, KeyKind, ServiceName
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.commands import trajectory_commands
@@ -55,7 +55,7 @@ __all__ = ["TrajectoryNodeConfig", "default_lookahead_samples", "main", "run"]
 
 _log = logging.getLogger("rc_hil.trajectory")
 
-SERVICE = "trajectory"
+SERVICE = ServiceName.TRAJECTORY
 #: Default lead of the set-points over the measurements (s): covers a record batch of feedback (at most
 #: 25 ms, ``protocols.bus.RECORD_BATCHING``) with room for a late delivery on a busy box.
 DEFAULT_LOOKAHEAD_S = 0.1
