@@ -26,7 +26,8 @@ import threading
 from typing import Any
 
 from protocols.bus import Bus
-from protocols.node import Counters, NodeContext, StopFlag, run_node
+from protocols.node import Counters, NodeContext, StopFlag
+from protocols.node_shell import open_node
 
 from .linudp_loop import run_linudp
 from .lockstep_loop import LockstepLoop
@@ -112,14 +113,8 @@ def main(
         Process exit status (0).
     """
     counters = Counters(*EXTRA_COUNTERS)
-    with run_node(
-        SERVICE,
-        config.node,
-        bus=bus,
-        counters=counters,
-        health_period_s=config.health_period_s,
-        stop=stop,
-        describe=config.to_dict,
+    with open_node(
+        SERVICE, config, counters=counters, bus=bus, stop=stop, health_period_s=config.health_period_s
     ) as node:
         summary = run(config, node)
     if print_summary:

@@ -29,8 +29,8 @@ from protocols.node import (
     NodeOptions,
     StopFlag,
     TotalsMirror,
-    run_node,
 )
+from protocols.node_shell import LOG_FORMAT, node_main, open_node
 from services.bridge.core import BridgeConfig, BridgeCore
 from services.bridge.endpoint import DriveEndpoint, LinUdpEndpoint, LinUdpEndpointConfig
 
@@ -175,15 +175,14 @@ def run(
     period_ns = round(config.period_s * 1e9)
     endpoint.open()
     try:
-        with run_node(
+        with open_node(
             config.service,
-            config.node,
-            bus=bus,
+            config,
             counters=counters,
-            health_period_s=health_period_s,
-            install_signals=install_signals,
+            bus=bus,
             stop=stop,
-            describe=config.to_dict,
+            install_signals=install_signals,
+            health_period_s=health_period_s,
         ) as node:
             inbox = node.bus.inbox([node.keys.command(config.axis)])
             feedback_out = node.control_publisher(node.keys.feedback(config.axis))
@@ -239,5 +238,4 @@ def run(
 
 def main(config: BridgeNodeConfig) -> int:
     """Entry point of ``rc-hil bridge linudp``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run(config)
+    return node_main(run, config, log_format=LOG_FORMAT)

@@ -24,8 +24,8 @@ from protocols.node import (
     NodeOptions,
     StopFlag,
     TotalsMirror,
-    run_node,
 )
+from protocols.node_shell import LOG_FORMAT_EPOCH, node_main, open_node
 from protocols.timing import AnswerLatency
 from services.controller.core import ControllerError
 from services.controller.operator import drive_commands
@@ -165,15 +165,14 @@ def run(
 ) -> int:
     """Run the disturbance node until ``stop`` (or SIGINT/SIGTERM), then quick-stop drive B; exit code."""
     counters = Counters(*[n for n in _CORE_COUNTERS if n not in STANDARD_COUNTERS], *_OWN_COUNTERS)
-    with run_node(
+    with open_node(
         SERVICE,
-        config.node,
-        bus=bus,
+        config,
         counters=counters,
-        health_period_s=health_period_s,
-        install_signals=install_signals,
+        bus=bus,
         stop=stop,
-        describe=config.to_dict,
+        install_signals=install_signals,
+        health_period_s=health_period_s,
     ) as node:
         inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
         out = node.control_publisher(node.keys.command(Axis.B))
@@ -189,7 +188,4 @@ def run(
 
 def main(config: DisturbanceNodeConfig) -> int:
     """Entry point of ``rc-hil disturbance``."""
-    logging.basicConfig(level=logging.INFO, format="%(created).3f %(name)s %(levelname)s %(message)s")
-    code = run(config)
-    _log.info("session closed, exit code %d", code)
-    return code
+    return node_main(run, config, log_format=LOG_FORMAT_EPOCH, log=_log)

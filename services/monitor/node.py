@@ -41,8 +41,8 @@ from protocols.node import (
     NodeOptions,
     StopFlag,
     TotalsMirror,
-    run_node,
 )
+from protocols.node_shell import LOG_FORMAT, node_main, open_node
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorConfig, MonitorCore
 from services.monitor.layout import LIVE_NAME, SUMMARY_FILE, TRACE_FILE, recording_name
@@ -242,15 +242,14 @@ def run(
             _write_json_atomically(
                 out_dir / LIVE_NAME, {"live_stream": sink.url, "web_viewer": page, "recording": str(path)}
             )
-            with run_node(
+            with open_node(
                 SERVICE,
-                config.node,
-                bus=bus,
+                config,
                 counters=counters,
-                health_period_s=health_period_s,
-                install_signals=install_signals,
+                bus=bus,
                 stop=stop,
-                describe=config.to_dict,
+                install_signals=install_signals,
+                health_period_s=health_period_s,
             ) as node:
                 mirror = _CounterMirror(node)
                 if sink.url is not None:
@@ -364,5 +363,4 @@ def _loop(
 
 def main(config: MonitorNodeConfig) -> int:
     """Entry point of ``rc-hil monitor``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run(config)
+    return node_main(run, config, log_format=LOG_FORMAT)

@@ -39,7 +39,8 @@ from protocols.frames import (
     decode_record,
 )
 from protocols.keys import Axis, KeyKind, ServiceName
-from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror, run_node
+from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror
+from protocols.node_shell import LOG_FORMAT, node_main, open_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.fault_gate import DriveFaultGate, GateChange
@@ -311,15 +312,14 @@ def run(
     health_period_s: float = 0.5,
 ) -> int:
     """Run the trajectory node until ``stop`` (or SIGINT/SIGTERM); exit code."""
-    with run_node(
+    with open_node(
         SERVICE,
-        config.node,
-        bus=bus,
+        config,
         counters=Counters(*_COUNTERS),
-        health_period_s=health_period_s,
-        install_signals=install_signals,
+        bus=bus,
         stop=stop,
-        describe=config.to_dict,
+        install_signals=install_signals,
+        health_period_s=health_period_s,
     ) as node:
         keys = node.keys
         feedback_key = keys.feedback(Axis.A)
@@ -343,5 +343,4 @@ def run(
 
 def main(config: TrajectoryNodeConfig) -> int:
     """Entry point of ``rc-hil trajectory``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run(config)
+    return node_main(run, config, log_format=LOG_FORMAT)
