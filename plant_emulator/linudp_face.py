@@ -21,7 +21,7 @@ end to end here: emulator (LinUDP) <- bridge -> Zenoh keys <- controller.
 * :func:`run_realtime` steps a :class:`~plant_emulator.emulator.PlantEmulator` on an absolute schedule
   with this face serving some axes (other axes' commands come from ``native_commands``).
 
-Byte layouts and their sources: :mod:`services.bridge.linudp`.
+Byte layouts and their sources: :mod:`protocols.linudp`.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from protocols import Axis, DriveCommand, DriveFeedback, DriveState, EncoderScale, StatusWord
-from services.bridge.linudp import (
+from protocols.linudp import (
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
     NO_OPERATION_ID,
@@ -46,15 +46,12 @@ from services.bridge.linudp import (
     LinUdpError,
     MotionCommand,
     ParameterChannel,
+    PositionScale,
     Request,
     Response,
     ResponseBlock,
-)
-from services.bridge.mapping import (
-    PositionScale,
     control_word_from_linudp,
     state_var_to_linudp,
-    status_word_to_linudp,
 )
 
 from .config import EmulatorConfig
@@ -249,7 +246,7 @@ class AxisFace:
             else actual
         )
         values = {
-            "status_word": status_word_to_linudp(fb.status_word),
+            "status_word": fb.status_word,
             "state_var": state_var_to_linudp(fb.state, sub_state),
             "actual_position_0p1um": actual,
             "demand_position_0p1um": demand,

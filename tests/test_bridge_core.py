@@ -110,8 +110,8 @@ def test_config_validation() -> None:
 
 def test_bridge_cores_and_the_face_do_not_import_zenoh() -> None:
     code = (
-        "import sys, services.bridge.core, services.bridge.endpoint, services.bridge.linudp, "
-        "services.bridge.mapping, plant_emulator.linudp_face; print('zenoh' in sys.modules)"
+        "import sys, services.bridge.core, services.bridge.endpoint, protocols.linudp, "
+        "plant_emulator.linudp_face; print('zenoh' in sys.modules)"
     )
     result = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60

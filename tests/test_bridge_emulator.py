@@ -22,6 +22,7 @@ from plant_emulator.linudp_face import (
 )
 from protocols import (
     Axis,
+    ControlWord,
     DriveCommand,
     DriveFeedback,
     DriveState,
@@ -31,30 +32,28 @@ from protocols import (
     StatusWord,
 )
 from protocols.bus import StreamClass
-from protocols.node import NodeOptions, StopFlag
-from protocols.router import RouterSettings, open_router
-from protocols.zenoh_bus import ZenohBus
-from services.bridge.core import BridgeConfig
-from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
-from services.bridge.linudp import (
+from protocols.linudp import (
     FEEDBACK_RESPONSE,
-    LinMotControlWord,
-    LinMotMainState,
+    PositionScale,
     Request,
     Response,
     current_command,
     position_stream,
 )
-from services.bridge.mapping import PositionScale
+from protocols.node import NodeOptions, StopFlag
+from protocols.router import RouterSettings, open_router
+from protocols.zenoh_bus import ZenohBus
+from services.bridge.core import BridgeConfig
+from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
 from services.bridge.node import BridgeNodeConfig, run
 from services.controller.drive_sequencer import DriveSequencer
 
 RUN_LINMOT = int(
-    LinMotControlWord.SWITCH_ON
-    | LinMotControlWord.VOLTAGE_ENABLE
-    | LinMotControlWord.QUICK_STOP_N
-    | LinMotControlWord.ENABLE_OPERATION
-    | LinMotControlWord.ABORT_N
+    ControlWord.SWITCH_ON
+    | ControlWord.VOLTAGE_ENABLE
+    | ControlWord.QUICK_STOP_N
+    | ControlWord.ENABLE_OPERATION
+    | ControlWord.ABORT_N
 )
 
 
@@ -98,7 +97,7 @@ def test_face_reply_carries_the_feedback() -> None:
     request = Request(FEEDBACK_RESPONSE, RUN_LINMOT, position_stream(3, 20_000))
     reply, command = face.handle(request.encode(), enabled_feedback())
     response = Response.decode(reply, expect=request)
-    assert response.main_state is LinMotMainState.OPERATION_ENABLED and response.echoed_count == 3
+    assert response.main_state is DriveState.OPERATION_ENABLED and response.echoed_count == 3
     assert response.actual_position_0p1um == -2500  # -250 counts x 1 um
     assert response.demand_position_0p1um == 20_000
     assert response.current_ma == 2**15 - 1

@@ -12,6 +12,7 @@ import pytest
 
 from protocols import Axis, ControlWord, DriveFeedback, DriveState, HealthFrame, HealthStatus, StatusWord
 from protocols.bus import InprocBus, InprocNetwork
+from protocols.linudp import CURRENT_COMMAND_ID, FEEDBACK_RESPONSE, POSITION_STREAM_ID, Request, Response
 from protocols.node import StopFlag
 from services.bridge.endpoint import (
     DriveControl,
@@ -20,14 +21,6 @@ from services.bridge.endpoint import (
     LinUdpEndpointConfig,
     LinUdpLink,
     LinUdpLinkConfig,
-)
-from services.bridge.linudp import (
-    CURRENT_COMMAND_ID,
-    FEEDBACK_RESPONSE,
-    POSITION_STREAM_ID,
-    LinMotStatusWord,
-    Request,
-    Response,
 )
 from services.bridge.node import BridgeNodeConfig, run
 
@@ -104,9 +97,7 @@ def link_to(port: int, timeout_s: float = 0.5) -> LinUdpLink:
     )
 
 
-ENABLED = int(
-    LinMotStatusWord.OPERATION_ENABLED | LinMotStatusWord.SWITCH_ON_ACTIVE | LinMotStatusWord.VOLTAGE_ENABLE
-)
+ENABLED = int(StatusWord.OPERATION_ENABLED | StatusWord.SWITCH_ON_ACTIVE | StatusWord.VOLTAGE_ENABLED)
 
 
 def test_round_trip_and_timing_figures(drives) -> None:

@@ -15,6 +15,7 @@ from protocols.exposure import (
     drive_exposure_warning,
 )
 from protocols.keys import DEFAULT_RIG
+from protocols.linudp import CURRENT_COMMAND_ID, DRIVE_PORT, MASTER_PORT
 from protocols.node import (
     CheckConfigOption,
     ConnectOption,
@@ -27,7 +28,6 @@ from protocols.node import (
 )
 from services.bridge.core import BridgeConfig
 from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
-from services.bridge.linudp import CURRENT_COMMAND_ID, DRIVE_PORT, MASTER_PORT
 from services.bridge.node import BridgeNodeConfig, main
 
 app = typer.Typer(

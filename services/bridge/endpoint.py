@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from protocols import EncoderScale, StatusWord
-from protocols.modes import DriveControl
-from services.bridge.linudp import (
+from protocols.linudp import (
+    CONTROL_WORD_MASK,
     CURRENT_COMMAND_ID,
     DRIVE_PORT,
     FEEDBACK_RESPONSE,
@@ -30,26 +30,21 @@ from services.bridge.linudp import (
     MONITORING_CHANNELS,
     LinUdpError,
     MotionCommand,
+    PositionScale,
     Request,
     Response,
     current_command,
     next_count,
     position_stream,
-)
-from services.bridge.mapping import (
-    CONTROL_WORD_BITS,
-    PositionScale,
-    control_word_to_linudp,
     state_from_linudp,
-    status_word_from_linudp,
 )
+from protocols.modes import DriveControl
 
 log = logging.getLogger(__name__)
 
 _RECV_BYTES = 2048
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
-_MAPPED_CONTROL_BITS = sum(int(frame_bit) for frame_bit, _ in CONTROL_WORD_BITS)
 
 
 @dataclass(frozen=True)
@@ -311,7 +306,7 @@ class LinUdpEndpointConfig:
         Encoder count size of ``DriveFeedback.position_counts`` (1e-6 on the paper's bench).
     current_command_id : tuple of int
         ``(master_id, sub_id)`` of the current-command motion command (see the assumption in
-        :mod:`services.bridge.linudp`).
+        :mod:`protocols.linudp`).
     demand_current_channel : int, optional
         Monitoring channel (1..4) the drive is configured to report its demand current on (mA). Without
         it the reading's demand current is the commanded one (current mode) or the actual one.
@@ -395,12 +390,12 @@ class LinUdpEndpoint:
     def exchange(self, demand: DriveDemand) -> DriveReading | None:
         """One LinUDP cycle: send the demand, return the mapped reply or ``None`` on timeout."""
         motion = self._motion(demand)
-        control_word = demand.control_word & _MAPPED_CONTROL_BITS
+        control_word = demand.control_word & CONTROL_WORD_MASK
         if control_word != demand.control_word:
             self._extra["unmapped"] += 1  # bits with no LinMot meaning are dropped, never sent
         request = Request(
             response_mask=FEEDBACK_RESPONSE,
-            control_word=control_word_to_linudp(control_word),
+            control_word=control_word,
             motion_command=motion,
         )
         response = self.link.exchange(request)
@@ -429,7 +424,7 @@ class LinUdpEndpoint:
         else:
             demand_ma = r.current_ma
         return DriveReading(
-            status_word=status_word_from_linudp(r.status_word),
+            status_word=r.status_word,
             state=int(state_from_linudp(r.state_var)),
             warn_word=int(r.warn_word or 0),
             error_code=int(r.error_code or 0),

@@ -1,7 +1,9 @@
 """LinUDP V2 codec against byte layouts written out by hand from LinMot's manuals.
 
 Each expected datagram below is spelled out field by field (little-endian) from the layouts quoted in
-``services/bridge/linudp.py``; none is produced by the code under test.
+``protocols/linudp.py``; none is produced by the code under test. The last part checks that the
+frames' control word, status word and drive states sit on LinMot's bit and state numbers, and the
+0.1 um <-> encoder-count scale.
 """
 
 from __future__ import annotations
@@ -14,22 +16,27 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.bridge.linudp import (
+from protocols import ControlWord, DriveState, EncoderScale, StatusWord
+from protocols.linudp import (
     FEEDBACK_RESPONSE,
     POSITION_STREAM_ID,
-    LinMotMainState,
     LinUdpError,
     McHeader,
     MotionCommand,
     ParameterChannel,
+    PositionScale,
     Request,
     RequestBlock,
     Response,
     ResponseBlock,
+    control_word_from_linudp,
+    control_word_to_linudp,
     current_command,
     next_count,
     no_operation,
     position_stream,
+    state_from_linudp,
+    state_var_to_linudp,
 )
 
 ALL_RESPONSE = ResponseBlock((1 << 9) - 1)
@@ -157,10 +164,10 @@ def test_response_with_every_block_is_padded_to_64_bytes() -> None:
 
 def test_state_var_main_state_and_count_echo() -> None:
     response = _full_response()
-    assert response.main_state is LinMotMainState.OPERATION_ENABLED
+    assert response.main_state is DriveState.OPERATION_ENABLED
     assert response.echoed_count == 5
     error = Response(RequestBlock(0x1), ResponseBlock.STATE_VAR, state_var=0x0412)
-    assert error.main_state is LinMotMainState.ERROR
+    assert error.main_state is DriveState.ERROR
     assert error.echoed_count is None
 
 
@@ -276,3 +283,87 @@ def test_response_round_trip(mask: int, position: int, current: int, monitoring:
     response = Response(request_mask, m, **kwargs)
     assert Response.decode(response.encode()) == response
     assert Response.decode(response.encode(pad=False)) == response
+
+
+# --- LinMot words and states <-> protocols frames --------------------------------------------------
+
+# LinMot control/status word bit numbers and main-state numbers as listed in the module docstring of
+# protocols.linudp (LinMot's names; the frames' names differ only in spelling).
+LINMOT_CONTROL_BIT = {
+    "SWITCH_ON": 0, "VOLTAGE_ENABLE": 1, "QUICK_STOP_N": 2, "ENABLE_OPERATION": 3, "ABORT_N": 4,
+    "FREEZE_N": 5, "GO_TO_POSITION": 6, "ERROR_ACKNOWLEDGE": 7, "JOG_MOVE_POSITIVE": 8,
+    "JOG_MOVE_NEGATIVE": 9, "SPECIAL_MODE": 10, "HOME": 11, "CLEARANCE_CHECK": 12,
+    "GO_TO_INITIAL_POSITION": 13, "PHASE_SEARCH": 15,
+}  # fmt: skip
+LINMOT_STATUS_BIT = {
+    "OPERATION_ENABLED": 0, "SWITCH_ON_ACTIVE": 1, "ENABLE_OPERATION": 2, "ERROR": 3, "VOLTAGE_ENABLED": 4,
+    "QUICK_STOP_N": 5, "SWITCH_ON_LOCKED": 6, "WARNING": 7, "EVENT_HANDLER_ACTIVE": 8,
+    "SPECIAL_MOTION_ACTIVE": 9, "IN_TARGET_POSITION": 10, "HOMED": 11, "FATAL_ERROR": 12, "MOTION_ACTIVE": 13,
+    "RANGE_INDICATOR_1": 14, "RANGE_INDICATOR_2": 15,
+}  # fmt: skip
+LINMOT_MAIN_STATE = {
+    "NOT_READY": 0, "SWITCH_ON_DISABLED": 1, "READY_TO_SWITCH_ON": 2, "SETUP_ERROR": 3, "ERROR": 4,
+    "HW_TESTS": 5, "READY_TO_OPERATE": 6, "OPERATION_ENABLED": 8, "HOMING": 9, "CLEARANCE_CHECK": 10,
+    "GOING_TO_INITIAL_POSITION": 11, "ABORTING": 12, "FREEZING": 13, "QUICK_STOP": 14,
+    "GOING_TO_POSITION": 15, "JOG_POSITIVE": 16, "JOG_NEGATIVE": 17, "LINEARIZING": 18, "PHASE_SEARCH": 19,
+    "SPECIAL_MODE": 20, "BRAKE_DELAY": 21,
+}  # fmt: skip
+LINMOT_BRAKE_RELEASE_DELAY = 7
+LINMOT_LINEARIZING_BIT = 14
+
+
+def test_every_protocols_control_bit_is_its_linmot_bit() -> None:
+    assert {m.name for m in ControlWord} == set(LINMOT_CONTROL_BIT)
+    for member in ControlWord:
+        assert int(member) == 1 << LINMOT_CONTROL_BIT[member.name]
+        assert control_word_to_linudp(int(member)) == 1 << LINMOT_CONTROL_BIT[member.name]
+
+
+def test_every_protocols_status_bit_is_its_linmot_bit() -> None:
+    # All 16 LinMot status bits have a member, so a status word passes through unchanged.
+    assert {m.name for m in StatusWord} == set(LINMOT_STATUS_BIT)
+    for member in StatusWord:
+        assert int(member) == 1 << LINMOT_STATUS_BIT[member.name]
+
+
+def test_every_drive_state_is_its_linmot_main_state() -> None:
+    assert {m.name for m in DriveState} == set(LINMOT_MAIN_STATE)
+    for member in DriveState:
+        assert int(member) == LINMOT_MAIN_STATE[member.name]
+
+
+@given(st.integers(0, 0xFFFF))
+def test_control_word_round_trip_or_clear_error(word: int) -> None:
+    try:
+        mapped = control_word_from_linudp(word)
+    except LinUdpError as exc:
+        assert word & (1 << LINMOT_LINEARIZING_BIT) and "no counterpart" in str(exc)
+        return
+    assert control_word_to_linudp(mapped) == word
+
+
+def test_control_word_with_unnamed_bits_is_refused_both_ways() -> None:
+    with pytest.raises(LinUdpError, match="LinUDP control word 0x4001 has bits 0x4000 with no counterpart"):
+        control_word_from_linudp(0x4001)
+    with pytest.raises(LinUdpError, match="control word 0x10000 has bits 0x10000 with no counterpart"):
+        control_word_to_linudp(1 << 16)
+
+
+def test_states() -> None:
+    assert state_from_linudp(0x0812) is DriveState.OPERATION_ENABLED
+    assert state_from_linudp(0x0400) is DriveState.ERROR
+    assert state_from_linudp(LINMOT_BRAKE_RELEASE_DELAY << 8) is DriveState.READY_TO_OPERATE
+    with pytest.raises(LinUdpError, match="unknown main state 99"):
+        state_from_linudp(99 << 8)
+    assert state_var_to_linudp(DriveState.QUICK_STOP, 0x0F) == 0x0E0F
+
+
+def test_position_scale_closed_form() -> None:
+    micron = PositionScale(EncoderScale(1e-6))  # 1 count = 10 LinUDP units
+    assert micron.counts_to_linudp(-1234) == -12_340
+    assert micron.counts_from_linudp(12_346) == 1235
+    assert micron.counts_from_linudp(12_345) == 1234  # half to even
+    fine = PositionScale(EncoderScale(5e-8))  # 0.05 um: 2 counts per LinUDP unit
+    assert fine.counts_from_linudp(7) == 14
+    with pytest.raises(LinUdpError, match="outside the LinUDP i32 range"):
+        micron.counts_to_linudp(2**31 // 10 + 1)

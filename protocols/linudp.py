@@ -42,11 +42,21 @@ bit names, state-var layout, streaming command IDs, 0.1 um and mA units).
       reply:    word 1 = parameter status (bits 15-8) | reserved | command count response (bits 3-0);
                 words 2-4 arguments
 
+* Control word bits 0-15 [OD, and LinMot control-word names]: switch on, voltage enable, /quick
+  stop, enable operation, /abort, /freeze, go to position, error acknowledge, jog move +, jog move -,
+  special mode, home, clearance check, go to initial position, linearizing, phase search. These are
+  the bits of :class:`protocols.frames.ControlWord`, which has every one but bit 14 (linearizing):
+  a word with bit 14 has no counterpart and :func:`control_word_from_linudp` refuses it.
 * Status word bits 0-15 [OD, and LinMot status-word names]: operation enabled, switch on active,
   enable operation, error, voltage enable, /quick stop, switch on locked, warning, event handler
   active, special motion active, in target position, homed, fatal error, motion active, range
-  indicator 1, range indicator 2.
-* State var [OD]: main state in the high byte, sub state in the low byte; in main state 8
+  indicator 1, range indicator 2: bit for bit :class:`protocols.frames.StatusWord`.
+* State var [OD]: main state in the high byte, sub state in the low byte. Main states 0-21: not
+  ready to switch on, switch on disabled, ready to switch on, setup error, error, HW tests, ready to
+  operate, brake release delay, operation enabled, homing, clearance check, going to initial
+  position, aborting, freezing, quick stop, going to position, jogging +, jogging -, linearizing,
+  phase search, special mode, brake delay: the numbering of :class:`protocols.frames.DriveState`,
+  which has every one but 7 (brake release delay, read as ready to operate); in main state 8
   (operation enabled) sub-state bits 3-0 echo the motion-command count, bit 4 event handler,
   bit 5 motion active, bit 6 in target position, bit 7 homed.
 * Streaming command [OD]: master ID 0x03, sub ID 0x2 "P stream with slave generated time stamp and
@@ -65,9 +75,13 @@ Assumptions (not verified from a public source; override where a real drive disa
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import IntFlag
+
+from protocols.frames import ControlWord, DriveState
+from protocols.units import EncoderScale
 
 DRIVE_PORT = 49360
 """UDP port the drive listens on [M 4.3]."""
@@ -139,75 +153,6 @@ FEEDBACK_RESPONSE = (
     | ResponseBlock.MONITORING_CHANNEL
 )
 """What the bridge asks for every cycle: everything but the parameter channel."""
-
-
-class LinMotControlWord(IntFlag):
-    """LinMot control word bits (bits 1-5: see the module's assumptions)."""
-
-    SWITCH_ON = 1 << 0
-    VOLTAGE_ENABLE = 1 << 1
-    QUICK_STOP_N = 1 << 2  # active low: 0 requests a quick stop
-    ENABLE_OPERATION = 1 << 3
-    ABORT_N = 1 << 4  # active low
-    FREEZE_N = 1 << 5  # active low
-    GO_TO_POSITION = 1 << 6
-    ERROR_ACKNOWLEDGE = 1 << 7  # acts on the rising edge
-    JOG_MOVE_PLUS = 1 << 8
-    JOG_MOVE_MINUS = 1 << 9
-    SPECIAL_MODE = 1 << 10
-    HOME = 1 << 11
-    CLEARANCE_CHECK = 1 << 12
-    GO_TO_INITIAL_POSITION = 1 << 13
-    LINEARIZING = 1 << 14
-    PHASE_SEARCH = 1 << 15
-
-
-class LinMotStatusWord(IntFlag):
-    """LinMot status word bits [OD]."""
-
-    OPERATION_ENABLED = 1 << 0
-    SWITCH_ON_ACTIVE = 1 << 1
-    ENABLE_OPERATION = 1 << 2
-    ERROR = 1 << 3
-    VOLTAGE_ENABLE = 1 << 4
-    QUICK_STOP_N = 1 << 5
-    SWITCH_ON_LOCKED = 1 << 6
-    WARNING = 1 << 7
-    EVENT_HANDLER_ACTIVE = 1 << 8
-    SPECIAL_MOTION_ACTIVE = 1 << 9
-    IN_TARGET_POSITION = 1 << 10
-    HOMED = 1 << 11
-    FATAL_ERROR = 1 << 12
-    MOTION_ACTIVE = 1 << 13
-    RANGE_INDICATOR_1 = 1 << 14
-    RANGE_INDICATOR_2 = 1 << 15
-
-
-class LinMotMainState(IntEnum):
-    """Main state in the high byte of the state var [OD]."""
-
-    NOT_READY_TO_SWITCH_ON = 0
-    SWITCH_ON_DISABLED = 1
-    READY_TO_SWITCH_ON = 2
-    SETUP_ERROR = 3
-    ERROR = 4
-    HW_TESTS = 5
-    READY_TO_OPERATE = 6
-    BRAKE_RELEASE_DELAY = 7
-    OPERATION_ENABLED = 8
-    HOMING = 9
-    CLEARANCE_CHECK = 10
-    GOING_TO_INITIAL_POSITION = 11
-    ABORTING = 12
-    FREEZING = 13
-    QUICK_STOP = 14
-    GOING_TO_POSITION = 15
-    JOGGING_PLUS = 16
-    JOGGING_MINUS = 17
-    LINEARIZING = 18
-    PHASE_SEARCH = 19
-    SPECIAL_MODE = 20
-    BRAKE_DELAY = 21
 
 
 def _check_uint(name: str, value: int, bits: int) -> int:
@@ -508,17 +453,17 @@ class Response:
     _FORMATS = ("<H", "<H", "<i", "<i", "<h", "<H", "<H")
 
     @property
-    def main_state(self) -> LinMotMainState | int | None:
-        """Main state (high byte of the state var), as a :class:`LinMotMainState` when known."""
+    def main_state(self) -> DriveState | int | None:
+        """Main state (high byte of the state var), as a :class:`DriveState` when it has a member."""
         if self.state_var is None:
             return None
         raw = self.state_var >> 8
-        return LinMotMainState(raw) if raw in LinMotMainState._value2member_map_ else raw
+        return DriveState(raw) if raw in DriveState._value2member_map_ else raw
 
     @property
     def echoed_count(self) -> int | None:
         """The motion-command count echoed in sub-state bits 3-0 (only meaningful in operation enabled)."""
-        if self.state_var is None or (self.state_var >> 8) != LinMotMainState.OPERATION_ENABLED:
+        if self.state_var is None or (self.state_var >> 8) != DriveState.OPERATION_ENABLED:
             return None
         return self.state_var & 0xF
 
@@ -587,3 +532,89 @@ class Response:
         return cls(
             request_mask=RequestBlock(request_mask), response_mask=ResponseBlock(response_mask), **values
         )
+
+
+# --- LinUDP process data <-> protocols frames ------------------------------------------------------
+# The frames' words and states are LinMot's own (bit for bit, see the module docstring), so the only
+# translation left is what one side lacks: control-word bit 14, main state 7, and position units.
+
+LINUDP_POSITION_M = 1e-7
+"""One LinUDP position unit: 0.1 um [M 4.4.2]."""
+
+CONTROL_WORD_MASK = int(sum(ControlWord))
+"""The control-word bits :class:`ControlWord` names: all of LinMot's but bit 14 (linearizing)."""
+
+BRAKE_RELEASE_DELAY = 7
+"""LinMot main state with no :class:`DriveState` member, read as :attr:`DriveState.READY_TO_OPERATE`."""
+
+
+def control_word_from_linudp(control_word: int) -> ControlWord:
+    """A LinMot control word as a :class:`ControlWord` (the emulator's LinUDP face).
+
+    Raises
+    ------
+    LinUdpError
+        A bit :class:`ControlWord` does not name (bit 14, linearizing, or above bit 15).
+    """
+    return _known_control_bits(control_word, "LinUDP control word")
+
+
+def control_word_to_linudp(control_word: int) -> int:
+    """A :class:`ControlWord` as a LinMot control word; raises :class:`LinUdpError` on unnamed bits."""
+    return int(_known_control_bits(control_word, "control word"))
+
+
+def _known_control_bits(control_word: int, what: str) -> ControlWord:
+    if control_word & ~CONTROL_WORD_MASK:
+        unknown = control_word & ~CONTROL_WORD_MASK
+        raise LinUdpError(f"{what} 0x{control_word:04x} has bits 0x{unknown:04x} with no counterpart")
+    return ControlWord(control_word)
+
+
+def state_from_linudp(state_var: int) -> DriveState:
+    """Main state (high byte of the LinMot state var) as a :class:`DriveState`."""
+    main = state_var >> 8
+    if main == BRAKE_RELEASE_DELAY:
+        return DriveState.READY_TO_OPERATE
+    try:
+        return DriveState(main)
+    except ValueError:
+        raise LinUdpError(f"state var 0x{state_var:04x}: unknown main state {main}") from None
+
+
+def state_var_to_linudp(state: int, sub_state: int = 0) -> int:
+    """A :class:`DriveState` and a sub state (0..255) as a LinMot state var."""
+    if not 0 <= sub_state <= 0xFF:
+        raise LinUdpError(f"sub_state={sub_state} is outside 0..255")
+    return (int(DriveState(state)) << 8) | sub_state
+
+
+class PositionScale:
+    """Encoder counts <-> LinUDP 0.1 um units, through the axis's :class:`protocols.EncoderScale`.
+
+    Parameters
+    ----------
+    encoder : EncoderScale
+        Metres per count of the axis (``1e-6`` on the paper's bench, §4).
+
+    Notes
+    -----
+    .. math:: c = \\operatorname{round}(10^{-7} u / s), \\qquad u = \\operatorname{round}(c s / 10^{-7})
+
+    with :math:`u` the LinUDP value and :math:`s` metres per count.
+    """
+
+    def __init__(self, encoder: EncoderScale) -> None:
+        self.encoder = encoder
+        self._units_per_count = encoder.metres_per_count / LINUDP_POSITION_M
+
+    def counts_from_linudp(self, position_0p1um: int) -> int:
+        """LinUDP position -> nearest encoder count."""
+        return round(position_0p1um / self._units_per_count)
+
+    def counts_to_linudp(self, position_counts: int) -> int:
+        """Encoder counts -> LinUDP position (i32), raising if out of range."""
+        units = round(position_counts * self._units_per_count)
+        if not -(2**31) <= units < 2**31 or not math.isfinite(units):
+            raise LinUdpError(f"position_counts={position_counts} is outside the LinUDP i32 range")
+        return units
