@@ -28,7 +28,7 @@ from protocols.keys import Axis, RigKeys
 from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.sequencer import DriveSequencer
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = RigKeys("bench")

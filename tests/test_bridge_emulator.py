@@ -46,7 +46,7 @@ from protocols.zenoh_bus import ZenohBus
 from services.bridge.core import BridgeConfig
 from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
 from services.bridge.node import BridgeNodeConfig, run
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.sequencer import DriveSequencer
 
 RUN_LINMOT = int(
     ControlWord.SWITCH_ON

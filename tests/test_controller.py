@@ -15,17 +15,17 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
+from protocols.errors import ConfigError
 from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState, Setpoint
 from services.controller.core import (
     CascadeLaw,
     ControllerConfig,
-    ControllerError,
     PositionController,
     SetpointSelector,
     SetpointStatus,
-    VelocityEstimator,
 )
-from services.controller.drive_sequencer import BASE_WORD, DriveSequencer
+from services.drive.sequencer import BASE_WORD, DriveSequencer
+from services.drive.velocity import VelocityEstimator
 
 TS_NS = 500_000
 TS = TS_NS * 1e-9
@@ -104,7 +104,7 @@ def test_defaults_follow_the_paper() -> None:
     ],
 )
 def test_bad_parameters_are_named(field: str, value: object) -> None:
-    with pytest.raises(ControllerError, match=field):
+    with pytest.raises(ConfigError, match=field):
         ControllerConfig(**{field: value})
 
 
@@ -318,11 +318,14 @@ def test_current_limit_holds_on_a_large_step() -> None:
 
 
 def test_core_modules_do_not_import_zenoh() -> None:
+    # The frequency-response measurement is an experiment now: its package loads the launcher, so
+    # tests/test_layers.py checks that its own module imports no zenoh.
     code = (
         "import sys\n"
-        "import services.controller.core, services.controller.drive_sequencer\n"
-        "import services.controller.frequency_response, services.controller.settings\n"
-        "import services.disturbance.core\n"
+        "import services.controller.core, services.controller.settings\n"
+        "import services.disturbance.core, services.disturbance.settings\n"
+        "import services.drive.errors, services.drive.sequencer, services.drive.settings\n"
+        "import services.drive.velocity\n"
         "assert 'zenoh' not in sys.modules, 'zenoh imported by a core module'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -1,4 +1,7 @@
-"""Controller / disturbance configuration: bench facts first, then the TOML tables, then the command line."""
+"""Controller / disturbance configuration: bench facts first, then the TOML tables, then the command line.
+
+The shared reading (document, bench) is :mod:`services.drive.settings`; each service builds its own table.
+"""
 
 from __future__ import annotations
 
@@ -6,15 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from plant_emulator.config import ConfigError, EmulatorConfig
-from services.controller.core import ControllerError
-from services.controller.settings import (
-    bench_from_document,
-    controller_config,
-    disturbance_config,
-    read_document,
-)
+from plant_emulator.config import EmulatorConfig
+from protocols.errors import ConfigError
+from services.controller.settings import controller_config
 from services.disturbance.core import ConstantForce, PeriodicForce, SpringDamper
+from services.disturbance.settings import disturbance_config
+from services.drive.settings import bench_from_document, read_document
 
 TOML = """
 period_ns = 250000
@@ -88,7 +88,7 @@ def test_periodic_load_locks_to_the_trajectory_period() -> None:
 )
 def test_bad_tables_name_the_key(document: dict, name: str) -> None:
     bench = EmulatorConfig()
-    with pytest.raises(ControllerError, match=name):
+    with pytest.raises(ConfigError, match=name):
         controller_config(bench, document)
         disturbance_config(bench, document)
 
@@ -96,9 +96,9 @@ def test_bad_tables_name_the_key(document: dict, name: str) -> None:
 def test_bad_bench_table_and_missing_file_are_clear(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"axis\.moving_mass_kg"):
         bench_from_document({"axis": {"moving_mass_kg": -1.0}})
-    with pytest.raises(ControllerError, match="config file"):
+    with pytest.raises(ConfigError, match="config file"):
         read_document(tmp_path / "absent.toml")
     broken = tmp_path / "broken.toml"
     broken.write_text("[controller\n")
-    with pytest.raises(ControllerError, match="invalid TOML"):
+    with pytest.raises(ConfigError, match="invalid TOML"):
         read_document(broken)

@@ -18,7 +18,8 @@ from plant_emulator.emulator import PlantEmulator
 from protocols.frames import ControlWord, DriveState, ErrorCode, Setpoint
 from protocols.keys import Axis
 from services.controller.core import ControllerConfig, PositionController
-from services.controller.frequency_response import (
+from services.disturbance.core import DisturbanceService
+from services.experiments.frequency_response import (
     EmulatedBenchLoop,
     FrequencyResponse,
     cutoff_frequency,
@@ -26,7 +27,6 @@ from services.controller.frequency_response import (
     measure_frequency_response,
     single_bin_response,
 )
-from services.disturbance.core import DisturbanceService
 from services.rc_trajectory.frequency_response import load_frequency_response
 
 TS_NS = 500_000

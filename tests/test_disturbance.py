@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from protocols.errors import ConfigError
 from protocols.frames import ControlWord, DriveFeedback, DriveState
-from services.controller.core import ControllerError
 from services.disturbance.core import (
     ConstantForce,
     DisturbanceConfig,
@@ -97,7 +97,7 @@ def test_periodic_force_is_locked_to_the_trajectory_period() -> None:
     assert load.force_n(0, 0.0, 0.0) == pytest.approx(1.0)
     assert load.force_n(load.period_samples // 4, 0.0, 0.0) == pytest.approx(9.0)
     assert forces.max() <= 9.0 and forces.min() >= -7.0
-    with pytest.raises(ControllerError, match="knot_span_s"):
+    with pytest.raises(ConfigError, match="knot_span_s"):
         PeriodicForce.for_trajectory(
             via_points=20, knot_span_s=0.00025 * 3.5, period_ns=TS_NS, amplitude_n=1.0
         )
@@ -131,14 +131,14 @@ def test_no_current_unless_enabled_and_quick_stop_on_shutdown() -> None:
     ],
 )
 def test_bad_config_is_named(kwargs: dict, name: str) -> None:
-    with pytest.raises(ControllerError, match=name):
+    with pytest.raises(ConfigError, match=name):
         DisturbanceConfig(**kwargs)
 
 
 def test_bad_load_parameters_are_named() -> None:
-    with pytest.raises(ControllerError, match="stiffness_n_per_m"):
+    with pytest.raises(ConfigError, match="stiffness_n_per_m"):
         SpringDamper(stiffness_n_per_m=-1.0)
-    with pytest.raises(ControllerError, match="period_samples"):
+    with pytest.raises(ConfigError, match="period_samples"):
         PeriodicForce(period_samples=1)
-    with pytest.raises(ControllerError, match="value_n"):
+    with pytest.raises(ConfigError, match="value_n"):
         ConstantForce(value_n=math.nan)

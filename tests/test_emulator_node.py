@@ -26,7 +26,7 @@ from protocols.node import StopFlag
 from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.sequencer import DriveSequencer
 
 KEYS = RigKeys("bench")
 ROOT = Path(__file__).resolve().parents[1]

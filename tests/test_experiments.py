@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.controller.frequency_response import FrequencyResponse, harmonic_convergence
 from services.experiments.bandwidth import measure_bandwidth, setup_for
+from services.experiments.frequency_response import FrequencyResponse, harmonic_convergence
 from services.experiments.report import markdown_table, write_figures, write_table
 from services.experiments.sweep import RunOutcome, SweepConfig, make_spec, run_sweep
 from services.rc_trajectory.frequency_response import load_frequency_response

@@ -2,10 +2,7 @@
 
 from services.controller.core import CascadeLaw as CascadeLaw
 from services.controller.core import ControllerConfig as ControllerConfig
-from services.controller.core import ControllerError as ControllerError
 from services.controller.core import PositionController as PositionController
 from services.controller.core import SetpointChoice as SetpointChoice
 from services.controller.core import SetpointSelector as SetpointSelector
 from services.controller.core import SetpointStatus as SetpointStatus
-from services.controller.core import VelocityEstimator as VelocityEstimator
-from services.controller.drive_sequencer import DriveSequencer as DriveSequencer

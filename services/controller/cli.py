@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from plant_emulator.config import ConfigError
+from protocols.errors import ConfigError
 from protocols.keys import DEFAULT_RIG
 from protocols.node import (
     CheckConfigOption,
@@ -19,9 +19,9 @@ from protocols.node import (
     ZenohModeOption,
     print_config,
 )
-from services.controller.core import ControllerError
 from services.controller.node import ControllerNodeConfig, main
-from services.controller.settings import bench_from_document, controller_config, period_ns_of, read_document
+from services.controller.settings import controller_config
+from services.drive.settings import bench_from_document, period_ns_of, read_document
 
 
 def controller(
@@ -84,7 +84,7 @@ def controller(
     """Position controller of motor A (P position / PI velocity cascade, integral off by default)."""
     try:
         if mode not in ("realtime", "lockstep"):
-            raise ControllerError(f"mode: expected realtime or lockstep, got {mode!r}")
+            raise ConfigError(f"mode: expected realtime or lockstep, got {mode!r}")
         if lockstep:
             mode = "lockstep"
         document = read_document(config_file)
@@ -108,7 +108,7 @@ def controller(
             acknowledge_fault=acknowledge_fault,
             law=law,
         )
-    except (ControllerError, ConfigError, ValueError) as exc:
+    except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None
     if check_config:
         print_config(config.to_dict())

@@ -28,86 +28,19 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
-from protocols.errors import ConfigError
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, Setpoint
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.errors import require, require_finite
+from services.drive.sequencer import DriveSequencer
+from services.drive.velocity import VelocityEstimator
 
 __all__ = [
     "CascadeLaw",
     "ControllerConfig",
-    "ControllerError",
     "PositionController",
     "SetpointChoice",
     "SetpointSelector",
     "SetpointStatus",
-    "VelocityEstimator",
 ]
-
-
-#: An invalid controller or disturbance parameter: the one configuration error of every layer, under the
-#: name the controller and disturbance code raise it by.
-ControllerError = ConfigError
-
-
-def _require(condition: bool, name: str, message: str) -> None:
-    if not condition:
-        raise ControllerError(f"{name}: {message}")
-
-
-def _finite(value: float, name: str) -> None:
-    _require(isinstance(value, int | float) and not isinstance(value, bool), name, "must be a number")
-    _require(math.isfinite(value), name, f"must be finite, got {value!r}")
-
-
-class VelocityEstimator:
-    """Velocity from encoder counts: backward difference followed by an exact first-order low-pass.
-
-    .. math::
-
-        \\hat v_k = \\hat v_{k-1} + (1 - e^{-\\omega_f T_s})
-            \\Big(\\frac{s\\,(n_k - n_{k-1})}{T_s} - \\hat v_{k-1}\\Big)
-
-    with :math:`n_k` the counts and :math:`s` metres per count. The filter is the zero-order-hold
-    discretisation of :math:`\\omega_f/(s + \\omega_f)`.
-
-    Parameters
-    ----------
-    period_s
-        Sample period Ts.
-    metres_per_count
-        Encoder scale.
-    cutoff_rad_s
-        Filter corner :math:`\\omega_f`; ``math.inf`` gives the raw difference.
-    """
-
-    def __init__(self, period_s: float, metres_per_count: float, cutoff_rad_s: float) -> None:
-        _require(period_s > 0.0, "period_s", "must be > 0")
-        _require(metres_per_count > 0.0, "metres_per_count", "must be > 0")
-        _require(cutoff_rad_s > 0.0, "velocity_filter_cutoff_rad_s", "must be > 0")
-        self._m_per_count_per_s = metres_per_count / period_s
-        self._alpha = 1.0 if math.isinf(cutoff_rad_s) else -math.expm1(-cutoff_rad_s * period_s)
-        self._last_counts: int | None = None
-        self._last_seq: int | None = None
-        self.velocity_m_s = 0.0
-
-    def update(self, position_counts: int, seq: int | None = None) -> float:
-        """Take the counts of sample k and return :math:`\\hat v_k` in m/s (0 at the first sample).
-
-        With ``seq`` (the feedback's sample number) the difference is divided by the samples that really
-        elapsed, so a lost or skipped feedback does not show as a velocity spike, and a repeated sample
-        (same ``seq``) leaves the estimate unchanged.
-        """
-        elapsed = 1
-        if seq is not None and self._last_seq is not None:
-            elapsed = seq - self._last_seq
-            if elapsed <= 0:
-                return self.velocity_m_s
-        if self._last_counts is not None:
-            raw = (position_counts - self._last_counts) * self._m_per_count_per_s / elapsed
-            self.velocity_m_s += self._alpha * (raw - self.velocity_m_s)
-        self._last_counts = position_counts
-        self._last_seq = seq
-        return self.velocity_m_s
 
 
 @dataclass(frozen=True)
@@ -118,12 +51,12 @@ class ControllerConfig:
     1 kHz current loop) with the default spring-damper load on motor B (k = 500 N/m, c = 100 N·s/m), so
     that the controlled plant set-point → position has a -3 dB bandwidth of about 63 rad/s as in the paper
     (§4) *and* the paper's stability picture holds: RC converges at T = 0.25 and 0.1 s and diverges at
-    T = 0.05 s. See :mod:`services.controller.frequency_response`, ``tests/test_controller_tuning.py`` and
+    T = 0.05 s. See :mod:`services.experiments.frequency_response`, ``tests/test_controller_tuning.py`` and
     ``tests/test_experiments.py``.
 
     Why this tuning. RC acts on the via-point sequence, whose highest harmonic is π/T (62.8 rad/s at
     T = 0.05 s); there the error of a harmonic is multiplied per cycle by about |1 - K_p Re G(jπ/T)|
-    (:func:`services.controller.frequency_response.harmonic_convergence`), so the paper's T = 0.05 s
+    (:func:`services.experiments.frequency_response.harmonic_convergence`), so the paper's T = 0.05 s
     divergence needs a phase lag beyond 90° at ω_c ≈ 63 rad/s. A well damped, nearly first-order loop
     (the earlier Kq = 86 1/s, Kv = 10 A·s/m on 1 kg: -57° at 63 rad/s) makes T = 0.05 s converge.
     Here the velocity loop is the slow one: :math:`K_v` = 5 A·s/m gives :math:`K_f K_v` = 85 N·s/m of
@@ -176,7 +109,7 @@ class ControllerConfig:
     setpoint_timeout_samples: int = 200
 
     def __post_init__(self) -> None:
-        _require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
+        require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
         for name in (
             "metres_per_count",
             "position_gain_1_s",
@@ -184,26 +117,26 @@ class ControllerConfig:
             "integral_time_s",
             "velocity_feedforward",
         ):
-            _finite(getattr(self, name), name)
-        _require(self.metres_per_count > 0.0, "metres_per_count", "must be > 0")
-        _require(self.position_gain_1_s >= 0.0, "position_gain_1_s", "must be >= 0")
-        _require(self.velocity_gain_a_s_per_m > 0.0, "velocity_gain_a_s_per_m", "must be > 0")
-        _require(self.integral_time_s > 0.0, "integral_time_s", "must be > 0")
-        _require(type(self.integral_enabled) is bool, "integral_enabled", "must be a bool")
-        _require(0.0 <= self.velocity_feedforward <= 1.0, "velocity_feedforward", "must be in [0, 1]")
-        _require(
+            require_finite(getattr(self, name), name)
+        require(self.metres_per_count > 0.0, "metres_per_count", "must be > 0")
+        require(self.position_gain_1_s >= 0.0, "position_gain_1_s", "must be >= 0")
+        require(self.velocity_gain_a_s_per_m > 0.0, "velocity_gain_a_s_per_m", "must be > 0")
+        require(self.integral_time_s > 0.0, "integral_time_s", "must be > 0")
+        require(type(self.integral_enabled) is bool, "integral_enabled", "must be a bool")
+        require(0.0 <= self.velocity_feedforward <= 1.0, "velocity_feedforward", "must be in [0, 1]")
+        require(
             isinstance(self.velocity_filter_cutoff_rad_s, int | float)
             and not math.isnan(self.velocity_filter_cutoff_rad_s)
             and self.velocity_filter_cutoff_rad_s > 0.0,
             "velocity_filter_cutoff_rad_s",
             "must be > 0 (inf: no filter)",
         )
-        _require(
+        require(
             type(self.current_limit_ma) is int and self.current_limit_ma > 0,
             "current_limit_ma",
             "must be an integer > 0",
         )
-        _require(
+        require(
             type(self.setpoint_timeout_samples) is int and self.setpoint_timeout_samples >= 1,
             "setpoint_timeout_samples",
             "must be an integer >= 1",
@@ -321,8 +254,8 @@ class SetpointSelector:
     """
 
     def __init__(self, timeout_samples: int, depth: int = 1024) -> None:
-        _require(type(timeout_samples) is int and timeout_samples >= 1, "timeout_samples", "must be >= 1")
-        _require(type(depth) is int and depth >= 1, "depth", "must be >= 1")
+        require(type(timeout_samples) is int and timeout_samples >= 1, "timeout_samples", "must be >= 1")
+        require(type(depth) is int and depth >= 1, "depth", "must be >= 1")
         self._timeout = timeout_samples
         self._by_sample: dict[int, Setpoint] = {}
         self._served = -1  # the last sample select() was called for

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
+from protocols.errors import ConfigError
 from protocols.frames import (
-    DriveCommand,
     DriveFeedback,
     DriveState,
     HealthStatus,
@@ -40,10 +40,11 @@ from protocols.node import (
 )
 from protocols.node_shell import LOG_FORMAT_EPOCH, node_main, open_node
 from protocols.timing import AnswerLatency
-from services.controller.core import ControllerConfig, ControllerError, PositionController
-from services.controller.operator import drive_commands
+from services.controller.core import ControllerConfig, PositionController
 from services.controller.position_stream import ControlLaw, make_controller
-from services.controller.shutdown import serve_then_quick_stop
+from services.drive.commands import drive_commands
+from services.drive.feedback import FEEDBACK_COUNTERS, FeedbackGate
+from services.drive.shutdown import serve_then_quick_stop
 
 __all__ = ["ControllerNodeConfig", "main", "run"]
 
@@ -51,7 +52,7 @@ _log = logging.getLogger("rc_hil.controller")
 
 SERVICE = ServiceName.CONTROLLER
 _CORE_COUNTERS = tuple(PositionController().counters())
-_OWN_COUNTERS = ("lockstep_timeouts", "feedback_out_of_order", "feedback_duplicates")
+_OWN_COUNTERS = ("lockstep_timeouts", *FEEDBACK_COUNTERS)
 _SYNC_EVERY_S = 0.1
 
 
@@ -90,11 +91,11 @@ class ControllerNodeConfig:
         try:
             object.__setattr__(self, "law", ControlLaw(self.law))
         except ValueError:
-            raise ControllerError(f"law: expected cascade or position-stream, got {self.law!r}") from None
+            raise ConfigError(f"law: expected cascade or position-stream, got {self.law!r}") from None
         if not self.lockstep_timeout_s > 0.0:
-            raise ControllerError(f"lockstep_timeout_s: must be > 0, got {self.lockstep_timeout_s!r}")
+            raise ConfigError(f"lockstep_timeout_s: must be > 0, got {self.lockstep_timeout_s!r}")
         if not self.shutdown_timeout_s >= 0.0:
-            raise ControllerError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
+            raise ConfigError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Effective configuration, JSON-ready (``--check-config``)."""
@@ -130,8 +131,7 @@ class _Loop:
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
         self.pending: deque[DriveFeedback] = deque()
-        self.last_seq = -1
-        self.last_command: DriveCommand | None = None
+        self.feedback = FeedbackGate(node.counters, out)
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
@@ -140,7 +140,7 @@ class _Loop:
         self._feedback_key = node.keys.feedback(Axis.A)
         self.control = node.control
         stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
-        for spec in drive_commands(self.core, "A", lambda: self.last_seq + 1, stopping):
+        for spec in drive_commands(self.core, "A", lambda: self.feedback.last_seq + 1, stopping):
             self.control.register(spec)
 
     def take(self, key: str, payload: bytes) -> None:
@@ -184,20 +184,11 @@ class _Loop:
     def answer(self, feedback: DriveFeedback) -> None:
         """Step the core on one feedback frame and publish its command."""
         self.last_feedback_s = time.monotonic()
-        if feedback.seq == self.last_seq and self.last_command is not None:
-            # A re-published sample (the emulator repeats sample 0 until its peers answer): answer it
-            # again without stepping the core twice.
-            self.node.counters.add("feedback_duplicates")
-            self.out.put_frame(self.last_command)
+        if self.feedback.settled(feedback):
             return
-        if feedback.seq < self.last_seq:
-            self.node.counters.add("feedback_out_of_order")
-            return
-        self.last_seq = feedback.seq
         if self.config.lockstep and not self.core.sequencer.quick_stop_requested:
             self.wait_for_setpoint(feedback.seq)
-        self.last_command = self.core.step(feedback)
-        self.out.put_frame(self.last_command)
+        self.feedback.answer(self.core.step(feedback))
         self.latency.note(feedback.timestamp_ns, time.time_ns())
         self.node.counters.add("frames_out")
         self.sync()

@@ -8,7 +8,7 @@ position controller (LinMot streaming position commands, issue 9), so per feedba
 
 with :math:`q^r_k` the RC-trajectory set-point of sample k and :math:`s` metres per count; the demand
 current of the command is 0 (the drive computes its own). The drive's state machine is sequenced exactly
-as in current mode (:class:`~services.controller.drive_sequencer.DriveSequencer`), set-points are paired
+as in current mode (:class:`~services.drive.sequencer.DriveSequencer`), set-points are paired
 with feedback by :class:`~services.controller.core.SetpointSelector`, a lost trajectory quick-stops.
 """
 

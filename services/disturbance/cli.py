@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 
-from plant_emulator.config import ConfigError
 from protocols.keys import DEFAULT_RIG
 from protocols.node import (
     CheckConfigOption,
@@ -19,9 +18,9 @@ from protocols.node import (
     ZenohModeOption,
     print_config,
 )
-from services.controller.core import ControllerError
-from services.controller.settings import bench_from_document, disturbance_config, period_ns_of, read_document
 from services.disturbance.node import DisturbanceNodeConfig, main
+from services.disturbance.settings import disturbance_config
+from services.drive.settings import bench_from_document, period_ns_of, read_document
 
 
 def disturbance(
@@ -94,7 +93,7 @@ def disturbance(
             ),
             acknowledge_fault=acknowledge_fault,
         )
-    except (ControllerError, ConfigError, ValueError) as exc:
+    except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None
     if check_config:
         print_config(config.to_dict())

@@ -24,8 +24,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from protocols.frames import DriveCommand, DriveFeedback, DriveState
-from services.controller.core import ControllerError, VelocityEstimator
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.errors import require, require_finite
+from services.drive.sequencer import DriveSequencer
+from services.drive.velocity import VelocityEstimator
 
 __all__ = [
     "ConstantForce",
@@ -37,16 +38,6 @@ __all__ = [
 ]
 
 _ERROR = int(DriveState.ERROR)  # read once: an enum member costs ~130 ns a read on Python 3.11
-
-
-def _require(condition: bool, name: str, message: str) -> None:
-    if not condition:
-        raise ControllerError(f"{name}: {message}")
-
-
-def _finite(value: object, name: str) -> None:
-    _require(isinstance(value, int | float) and not isinstance(value, bool), name, "must be a number")
-    _require(math.isfinite(value), name, f"must be finite, got {value!r}")  # type: ignore[arg-type]
 
 
 @runtime_checkable
@@ -78,9 +69,9 @@ class SpringDamper:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _finite(getattr(self, f.name), f"spring_damper.{f.name}")
-        _require(self.stiffness_n_per_m >= 0.0, "spring_damper.stiffness_n_per_m", "must be >= 0")
-        _require(self.damping_n_s_per_m >= 0.0, "spring_damper.damping_n_s_per_m", "must be >= 0")
+            require_finite(getattr(self, f.name), f"spring_damper.{f.name}")
+        require(self.stiffness_n_per_m >= 0.0, "spring_damper.stiffness_n_per_m", "must be >= 0")
+        require(self.damping_n_s_per_m >= 0.0, "spring_damper.damping_n_s_per_m", "must be >= 0")
 
     def force_n(self, sample: int, position_m: float, velocity_m_s: float) -> float:
         """:math:`-k (q - q_0) - c\\,\\dot q`."""
@@ -103,7 +94,7 @@ class ConstantForce:
     value_n: float = 0.0
 
     def __post_init__(self) -> None:
-        _finite(self.value_n, "constant_force.value_n")
+        require_finite(self.value_n, "constant_force.value_n")
 
     def force_n(self, sample: int, position_m: float, velocity_m_s: float) -> float:
         """:math:`F_0`."""
@@ -137,8 +128,8 @@ class PeriodicForce:
 
     def __post_init__(self) -> None:
         for name in ("amplitude_n", "phase_rad", "offset_n"):
-            _finite(getattr(self, name), f"periodic_force.{name}")
-        _require(
+            require_finite(getattr(self, name), f"periodic_force.{name}")
+        require(
             type(self.period_samples) is int and self.period_samples >= 2,
             "periodic_force.period_samples",
             "must be an integer >= 2",
@@ -158,14 +149,14 @@ class PeriodicForce:
 
         Raises
         ------
-        ControllerError
+        ConfigError
             If the knot span is not an integer number of samples (paper §2: N = T/Ts is an integer).
         """
-        _require(type(via_points) is int and via_points >= 1, "via_points", "must be an integer >= 1")
-        _finite(knot_span_s, "knot_span_s")
-        _require(type(period_ns) is int and period_ns > 0, "period_ns", "must be an integer > 0")
+        require(type(via_points) is int and via_points >= 1, "via_points", "must be an integer >= 1")
+        require_finite(knot_span_s, "knot_span_s")
+        require(type(period_ns) is int and period_ns > 0, "period_ns", "must be an integer > 0")
         samples_per_knot = knot_span_s * 1e9 / period_ns
-        _require(
+        require(
             samples_per_knot >= 1 and abs(samples_per_knot - round(samples_per_knot)) < 1e-6,
             "knot_span_s",
             f"must be an integer multiple of the sample period ({period_ns} ns)",
@@ -211,24 +202,24 @@ class DisturbanceConfig:
     load: LoadModel = field(default_factory=SpringDamper)
 
     def __post_init__(self) -> None:
-        _require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
-        _finite(self.metres_per_count, "metres_per_count")
-        _require(self.metres_per_count > 0.0, "metres_per_count", "must be > 0")
-        _finite(self.force_constant_n_per_a, "force_constant_n_per_a")
-        _require(self.force_constant_n_per_a > 0.0, "force_constant_n_per_a", "must be > 0")
-        _require(
+        require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
+        require_finite(self.metres_per_count, "metres_per_count")
+        require(self.metres_per_count > 0.0, "metres_per_count", "must be > 0")
+        require_finite(self.force_constant_n_per_a, "force_constant_n_per_a")
+        require(self.force_constant_n_per_a > 0.0, "force_constant_n_per_a", "must be > 0")
+        require(
             type(self.current_limit_ma) is int and self.current_limit_ma > 0,
             "current_limit_ma",
             "must be an integer > 0",
         )
-        _require(
+        require(
             isinstance(self.velocity_filter_cutoff_rad_s, int | float)
             and not math.isnan(self.velocity_filter_cutoff_rad_s)
             and self.velocity_filter_cutoff_rad_s > 0.0,
             "velocity_filter_cutoff_rad_s",
             "must be > 0 (inf: no filter)",
         )
-        _require(isinstance(self.load, LoadModel), "load", "must provide force_n(sample, position_m, ...)")
+        require(isinstance(self.load, LoadModel), "load", "must provide force_n(sample, position_m, ...)")
 
     @property
     def period_s(self) -> float:
@@ -248,7 +239,7 @@ class DisturbanceService:
     """Step object of the disturbance service: drive B's feedback k in, ``DriveCommand(seq=k)`` out.
 
     Per sample: position from counts, velocity by a filtered backward difference
-    (:class:`services.controller.core.VelocityEstimator`), force from the load model, current
+    (:class:`services.drive.velocity.VelocityEstimator`), force from the load model, current
     :math:`i = \\operatorname{sat}(F/K_f)`; the drive's state machine is walked with
     :class:`DriveSequencer` exactly as the position controller does for drive A.
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
-from protocols.frames import DriveCommand, DriveFeedback, DriveState, HealthStatus, ProtocolError
+from protocols.errors import ConfigError
+from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
 from protocols.keys import Axis, ServiceName
 from protocols.node import (
     STANDARD_COUNTERS,
@@ -27,10 +28,10 @@ from protocols.node import (
 )
 from protocols.node_shell import LOG_FORMAT_EPOCH, node_main, open_node
 from protocols.timing import AnswerLatency
-from services.controller.core import ControllerError
-from services.controller.operator import drive_commands
-from services.controller.shutdown import serve_then_quick_stop
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
+from services.drive.commands import drive_commands
+from services.drive.feedback import FEEDBACK_COUNTERS, FeedbackGate
+from services.drive.shutdown import serve_then_quick_stop
 
 __all__ = ["DisturbanceNodeConfig", "main", "run"]
 
@@ -38,7 +39,7 @@ _log = logging.getLogger("rc_hil.disturbance")
 
 SERVICE = ServiceName.DISTURBANCE
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
-_OWN_COUNTERS = ("feedback_out_of_order", "feedback_duplicates")
+_OWN_COUNTERS = FEEDBACK_COUNTERS
 _SYNC_EVERY_S = 0.1
 
 
@@ -65,7 +66,7 @@ class DisturbanceNodeConfig:
 
     def __post_init__(self) -> None:
         if not self.shutdown_timeout_s >= 0.0:
-            raise ControllerError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
+            raise ConfigError(f"shutdown_timeout_s: must be >= 0, got {self.shutdown_timeout_s!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Effective configuration, JSON-ready (``--check-config``)."""
@@ -88,15 +89,14 @@ class _Loop:
         self.core = DisturbanceService(config.disturbance)
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
-        self.last_seq = -1
-        self.last_command: DriveCommand | None = None
+        self.feedback = FeedbackGate(node.counters, out)
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
         self._next_sync = 0.0
         self.latency = AnswerLatency()
         self.control = node.control
         stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
-        for spec in drive_commands(self.core, "B", lambda: self.last_seq + 1, stopping):
+        for spec in drive_commands(self.core, "B", lambda: self.feedback.last_seq + 1, stopping):
             self.control.register(spec)
 
     def serve(self, running: Callable[[], bool]) -> None:
@@ -116,17 +116,9 @@ class _Loop:
                 continue
             self.node.counters.add("frames_in")
             self.last_feedback_s = time.monotonic()
-            if feedback.seq == self.last_seq and self.last_command is not None:
-                # A re-published sample: answer it again without stepping the core twice.
-                self.node.counters.add("feedback_duplicates")
-                self.out.put_frame(self.last_command)
+            if self.feedback.settled(feedback):
                 continue
-            if feedback.seq < self.last_seq:
-                self.node.counters.add("feedback_out_of_order")
-                continue
-            self.last_seq = feedback.seq
-            self.last_command = self.core.step(feedback)
-            self.out.put_frame(self.last_command)
+            self.feedback.answer(self.core.step(feedback))
             self.latency.note(feedback.timestamp_ns, time.time_ns())
             self.node.counters.add("frames_out")
             self.sync()

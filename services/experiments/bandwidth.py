@@ -1,6 +1,6 @@
 """``rc-hil bandwidth``: the controlled plant's frequency response G(e^{jωTs}) measured through the loop.
 
-Stepped sines (:func:`services.controller.frequency_response.measure_frequency_response`) through the
+Stepped sines (:func:`services.experiments.frequency_response.measure_frequency_response`) through the
 in-process loop of the run's bench, controller and load (:class:`EmulatedBenchLoop`: the same step objects
 and sample timing as ``rc-hil up``), set-point of sample k in, measured position of sample k out. The
 result is written in the file format the trajectory service loads for its eq. (9) prediction
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.controller.frequency_response import FrequencyResponse, default_omegas, measure_emulated_bench
+from services.experiments.frequency_response import FrequencyResponse, default_omegas, measure_emulated_bench
 from services.launcher.inproc import InprocSetup, load_setup
 from services.launcher.run_config import RunConfig, Transport
 

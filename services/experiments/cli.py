@@ -10,7 +10,6 @@ from typing import Annotated
 
 import typer
 
-from services.controller.frequency_response import FrequencyResponse, default_omegas
 from services.experiments.bandwidth import (
     DEFAULT_COUNT,
     DEFAULT_HIGH_RAD_S,
@@ -18,6 +17,7 @@ from services.experiments.bandwidth import (
     measure_bandwidth,
     setup_for,
 )
+from services.experiments.frequency_response import FrequencyResponse, default_omegas
 from services.experiments.report import markdown_table, write_figures, write_table
 from services.experiments.scripted import run_operator_experiment
 from services.experiments.sweep import (

@@ -7,7 +7,7 @@ trajectory periods, RC switched on at ``rc_start_cycle``, and reduces it to one 
 - the eq. (9) prediction :math:`|K_p G_{wc} - 1| < 1` over :math:`\\omega \\le \\omega_0 = 2\\pi/T` from the
   measured frequency response of the controlled plant
   (:func:`services.rc_trajectory.repetitive.stability_from_response`), and the per-harmonic RC factor
-  :math:`\\max_k \\lambda_k` (:func:`services.controller.frequency_response.harmonic_convergence`);
+  :math:`\\max_k \\lambda_k` (:func:`services.experiments.frequency_response.harmonic_convergence`);
 - the max via-point error :math:`\\max_i |\\tilde q_i|` of the last cycle before RC, of the cycle after
   15 RC updates (cycle ``rc_start_cycle + 15``), their ratio, and how many RC cycles it took to fall 100×;
 - the max inter-sample error :math:`\\max_t |q^*(t) - q(t)|` over the last ``tail_cycles`` cycles;
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from protocols.lifetime import bind_to_parent
-from services.controller.frequency_response import FrequencyResponse, harmonic_convergence
+from services.experiments.frequency_response import FrequencyResponse, harmonic_convergence
 from services.launcher.inproc import InprocSetup, load_setup, simulate
 from services.launcher.run_config import RunConfig, Transport
 from services.rc_trajectory.repetitive import stability_from_response

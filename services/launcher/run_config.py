@@ -234,3 +234,12 @@ class RunConfig:
         out["samples_per_knot"] = self.samples_per_knot
         out["total_samples"] = self.total_samples
         return out
+
+
+@dataclass
+class RunOutcome:
+    """What ``rc-hil up`` reports back: where the files are and the exit codes."""
+
+    out_dir: Path
+    exit_codes: dict[str, int]
+    interrupted: bool

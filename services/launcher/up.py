@@ -36,7 +36,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 from protocols.bus import Bus
@@ -55,7 +54,7 @@ from services.launcher.preflight import (
 )
 from services.launcher.processes import ProcessGroup
 from services.launcher.progress import cycle_progress, cycle_status
-from services.launcher.run_config import DriveControl, RunConfig, TimingMode
+from services.launcher.run_config import DriveControl, RunConfig, RunOutcome, TimingMode
 from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand
 from services.launcher.summary import finish_run
 from services.monitor.layout import LIVE_NAME
@@ -275,15 +274,6 @@ def wait_for_control_side(bus: Bus, group: ProcessGroup, config: RunConfig) -> N
         f"{','.join(PEER_SERVICES)} --rig {config.rig} --router-connect <this host's router>, with the same "
         f"run options) and check the router link (this router connects to: {links})."
     )
-
-
-@dataclass
-class RunOutcome:
-    """What ``rc-hil up`` reports back: where the files are and the exit codes."""
-
-    out_dir: Path
-    exit_codes: dict[str, int]
-    interrupted: bool
 
 
 def resolve_rt_priority(config: RunConfig) -> RtPriority:

@@ -42,9 +42,8 @@ from services.launcher.inproc.setup import InprocSetup as InprocSetup
 from services.launcher.inproc.setup import load_setup as load_setup
 from services.launcher.inproc.summary import inproc_summary as inproc_summary
 from services.launcher.progress import cycle_progress, cycle_status
-from services.launcher.run_config import RunConfig
+from services.launcher.run_config import RunConfig, RunOutcome
 from services.launcher.summary import finish_run
-from services.launcher.up import RunOutcome
 from services.monitor.layout import SUMMARY_FILE, TRACE_FILE, recording_name
 
 __all__ = [

@@ -16,8 +16,8 @@ from protocols.control import CommandRefusedError, check_args, command_event
 from protocols.frames import CommandEvent, CycleFrame, Frame, HealthStatus, KnotFrame, Setpoint
 from protocols.keys import Axis, RigKeys
 from services.controller.core import PositionController
-from services.controller.operator import drive_commands
 from services.disturbance.core import DisturbanceService
+from services.drive.commands import drive_commands
 from services.launcher.inproc.recording import SampleRecord
 from services.launcher.inproc.setup import InprocSetup
 from services.launcher.script import CYCLE_ARGUMENT_SERVICES, ScriptCommand

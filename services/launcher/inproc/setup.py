@@ -8,8 +8,10 @@ from typing import Any
 from plant_emulator.config import EmulatorConfig, load_config
 from plant_emulator.settings import config_with_period
 from services.controller.core import ControllerConfig
-from services.controller.settings import controller_config, disturbance_config, read_document
+from services.controller.settings import controller_config
 from services.disturbance.core import DisturbanceConfig
+from services.disturbance.settings import disturbance_config
+from services.drive.settings import read_document
 from services.launcher.run_config import RunConfig
 from services.rc_trajectory.streamer import StreamerConfig
 from services.rc_trajectory.viapoints import default_via_points, load_via_points

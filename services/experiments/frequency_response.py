@@ -32,9 +32,10 @@ import numpy as np
 
 from plant_emulator.config import EmulatorConfig
 from plant_emulator.emulator import PlantEmulator
+from protocols.errors import ConfigError
 from protocols.frames import DriveFeedback, DriveState, Setpoint
 from protocols.keys import Axis
-from services.controller.core import ControllerConfig, ControllerError, PositionController
+from services.controller.core import ControllerConfig, PositionController
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
 from services.rc_trajectory.frequency_response import load_frequency_response, save_frequency_response
 
@@ -108,9 +109,9 @@ class FrequencyResponse:
 def default_omegas(low_rad_s: float = 3.0, high_rad_s: float = 400.0, count: int = 24) -> np.ndarray:
     """Log-spaced frequencies for a sweep, shape ``(count,)``."""
     if not (0.0 < low_rad_s < high_rad_s and math.isfinite(high_rad_s)):
-        raise ControllerError(f"low_rad_s, high_rad_s: need 0 < low < high, got {low_rad_s}, {high_rad_s}")
+        raise ConfigError(f"low_rad_s, high_rad_s: need 0 < low < high, got {low_rad_s}, {high_rad_s}")
     if count < 2:
-        raise ControllerError(f"count: must be >= 2, got {count}")
+        raise ConfigError(f"count: must be >= 2, got {count}")
     return np.geomspace(low_rad_s, high_rad_s, count)
 
 
@@ -134,13 +135,13 @@ def single_bin_response(
     reference = np.asarray(reference, dtype=float)
     measured = np.asarray(measured, dtype=float)
     if reference.shape != measured.shape or reference.ndim != 1 or reference.size < 2:
-        raise ControllerError("reference, measured: need two 1-D arrays of equal length >= 2")
+        raise ConfigError("reference, measured: need two 1-D arrays of equal length >= 2")
     k = start_sample + np.arange(reference.size)
     kernel = np.exp(-1j * omega_rad_s * period_s * k)
     u = np.dot(reference - reference.mean(), kernel)
     y = np.dot(measured - measured.mean(), kernel)
     if abs(u) == 0.0:
-        raise ControllerError("reference: no excitation at omega_rad_s")
+        raise ConfigError("reference: no excitation at omega_rad_s")
     return complex(y / u)
 
 
@@ -169,9 +170,9 @@ def cutoff_frequency(
     omega = np.asarray(omega_rad_s, dtype=float)
     magnitude_db = 20.0 * np.log10(np.abs(np.asarray(response)))
     if omega.ndim != 1 or omega.shape != magnitude_db.shape or omega.size < 2:
-        raise ControllerError("omega_rad_s, response: need two 1-D arrays of equal length >= 2")
+        raise ConfigError("omega_rad_s, response: need two 1-D arrays of equal length >= 2")
     if np.any(np.diff(omega) <= 0.0):
-        raise ControllerError("omega_rad_s: must be strictly increasing")
+        raise ConfigError("omega_rad_s: must be strictly increasing")
     ref_db = magnitude_db[0] if reference_gain is None else 20.0 * math.log10(reference_gain)
     level = ref_db - drop_db
     below = np.nonzero(magnitude_db < level)[0]
@@ -282,13 +283,11 @@ def measure_frequency_response(
     omegas = np.asarray(omegas_rad_s, dtype=float)
     ts = loop.period_s
     if omegas.ndim != 1 or omegas.size < 2 or np.any(np.diff(omegas) <= 0.0) or omegas[0] <= 0.0:
-        raise ControllerError("omegas_rad_s: need >= 2 positive, strictly increasing frequencies")
+        raise ConfigError("omegas_rad_s: need >= 2 positive, strictly increasing frequencies")
     if omegas[-1] >= math.pi / ts:
-        raise ControllerError(
-            f"omegas_rad_s: {omegas[-1]} is at or above the Nyquist frequency {math.pi / ts}"
-        )
+        raise ConfigError(f"omegas_rad_s: {omegas[-1]} is at or above the Nyquist frequency {math.pi / ts}")
     if not (amplitude_m > 0.0 and math.isfinite(amplitude_m)):
-        raise ControllerError(f"amplitude_m: must be finite and > 0, got {amplitude_m!r}")
+        raise ConfigError(f"amplitude_m: must be finite and > 0, got {amplitude_m!r}")
     responses = np.empty(omegas.size, dtype=complex)
     k = 0
     for index, omega in enumerate(omegas):
@@ -340,9 +339,7 @@ class EmulatedBenchLoop:
         self.disturbance = DisturbanceService(disturbance or DisturbanceConfig(period_ns=period_ns))
         for name, cfg in (("controller", self.controller.config), ("disturbance", self.disturbance.config)):
             if cfg.period_ns != period_ns:
-                raise ControllerError(
-                    f"{name}.period_ns: {cfg.period_ns} differs from the bench's {period_ns}"
-                )
+                raise ConfigError(f"{name}.period_ns: {cfg.period_ns} differs from the bench's {period_ns}")
         self.emulator = PlantEmulator(self.emulator_config)
         self._period_ns = period_ns
         self._m_per_count = self.controller.config.metres_per_count
@@ -383,7 +380,7 @@ class EmulatedBenchLoop:
 
         Raises
         ------
-        ControllerError
+        ConfigError
             If the drives do not reach OPERATION_ENABLED within ``max_samples``.
         """
         for _ in range(max_samples):
@@ -392,7 +389,7 @@ class EmulatedBenchLoop:
             self.step(position_m, 0.0)
         else:
             states = {axis.value: DriveState(fb.state).name for axis, fb in self._feedback.items()}
-            raise ControllerError(f"drives not enabled after {max_samples} samples: {states}")
+            raise ConfigError(f"drives not enabled after {max_samples} samples: {states}")
         start_m = self._feedback[Axis.A].position_counts * self._m_per_count
         speed = math.copysign(0.5, position_m - start_m)
         ramp = math.floor(abs(position_m - start_m) / 0.5 / self.period_s)

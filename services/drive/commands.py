@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 from protocols.control import CommandRefusedError, CommandSpec, Outcome
 from protocols.frames import DriveState
-from services.controller.drive_sequencer import DriveSequencer
+from services.drive.sequencer import DriveSequencer
 
 __all__ = ["drive_commands"]
 
