@@ -2,7 +2,7 @@
 
 The drive host (emulator or drive bridges) and the control host (controller, disturbance, trajectory,
 monitor) each run a router with user/password authentication and a deny-by-default access list
-(:mod:`protocols.security`). The control host's router connects to the drive host's and authenticates
+(:mod:`protocols.access`). The control host's router connects to the drive host's and authenticates
 there as the link identity :data:`CONTROL_LINK_USER`; on the drive router that identity is granted what
 the control host's services need together, and nothing else. The drive router does not authenticate to the
 control router (Zenoh's user/password goes from the connecting side to the listening one), so on the
@@ -14,7 +14,8 @@ Facts this relies on (zenoh-python 1.10.2, checked with two routers in one proce
 (for its outgoing link) at once; the ACL applies to router faces as to clients, so with default deny and
 no policy for the link nothing crosses it; an ACL subject can match a peer by ``zids``.
 
-Like :mod:`protocols.security` this module is pure: it writes files, it does not import ``zenoh``.
+Like :mod:`protocols.security_files` this module is pure: it writes files (certificates too, so it imports
+``cryptography``), it does not import ``zenoh``.
 """
 
 from __future__ import annotations
@@ -25,27 +26,19 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocols.keys import RigKeys
-from protocols.security import (
+from protocols.access import Grant, Service, service_grants
+from protocols.credentials import (
     CREDENTIALS_FILE_SUFFIX,
     DICTIONARY_FILE_NAME,
-    ROUTER_CONFIG_FILE_NAME,
-    TLS_DIR_NAME,
     ClientTls,
     Credentials,
-    Grant,
-    RouterTls,
-    Service,
-    TlsMaterial,
-    _write_private,
     credentials_toml,
     dictionary_text,
     generate_credentials,
-    generate_tls_material,
-    router_config,
-    router_config_json5,
-    service_grants,
 )
+from protocols.keys import RigKeys
+from protocols.router_config import ROUTER_CONFIG_FILE_NAME, RouterTls, router_config, router_config_json5
+from protocols.security_files import TLS_DIR_NAME, TlsMaterial, generate_tls_material, write_private
 
 __all__ = [
     "CONTROL_LINK_USER",
@@ -184,10 +177,10 @@ def _host_files(
             assert isinstance(child, dict)
             node = child
         node[leaf] = value
-    _write_private(router, router_config_json5(config))
-    _write_private(dictionary, dictionary_text(creds.values()))
+    write_private(router, router_config_json5(config))
+    write_private(dictionary, dictionary_text(creds.values()))
     for user, path in credentials.items():
-        _write_private(path, credentials_toml(Credentials(user, creds[user].password, client_tls.get(user))))
+        write_private(path, credentials_toml(Credentials(user, creds[user].password, client_tls.get(user))))
     return router, credentials
 
 

@@ -12,7 +12,7 @@ setting           environment                 embedded default
 ================  ==========================  =====================================================
 
 With credentials in the environment (``RC_HIL_ZENOH_CREDENTIALS`` or ``RC_HIL_ZENOH_USER`` +
-``RC_HIL_ZENOH_PASSWORD``, see :mod:`protocols.security` and docs/security.md) the session authenticates
+``RC_HIL_ZENOH_PASSWORD``, see :mod:`protocols.credentials` and docs/security.md) the session authenticates
 to the router and defaults to client mode; asking for peer mode then is an error, because in the secure
 deployment all traffic must pass the router's access control.
 
@@ -34,7 +34,7 @@ from enum import StrEnum
 
 import zenoh
 
-from protocols.security import Credentials, client_config_entries, credentials_from_env
+from protocols.credentials import Credentials, client_config_entries, credentials_from_env
 
 __all__ = [
     "DEFAULT_CONNECT",

@@ -6,8 +6,11 @@ from typing import Annotated
 
 import typer
 
-from protocols import security, security_link
+from protocols import security_link
+from protocols.access import Service
+from protocols.credentials import ENV_CREDENTIALS
 from protocols.keys import RigKeys
+from protocols.security_files import DEFAULT_TLS_HOSTS, write_security_files
 from protocols.session import validate_endpoint
 
 app = typer.Typer(
@@ -40,14 +43,14 @@ def security_init(
 ) -> None:
     """Write fresh random credentials, the router's dictionary and its auth + ACL config."""
     try:
-        files = security.write_security_files(
+        files = write_security_files(
             out,
             RigKeys(rig),
-            services=service or tuple(security.Service),
+            services=service or tuple(Service),
             listen=listen,
             mount_dir=mount_dir,
             tls=tls,
-            tls_hosts=tls_host or security.DEFAULT_TLS_HOSTS,
+            tls_hosts=tls_host or DEFAULT_TLS_HOSTS,
             overwrite=force,
         )
     except (ValueError, FileExistsError) as exc:
@@ -55,7 +58,7 @@ def security_init(
     typer.echo(f"router config: {files.router_config}")
     typer.echo(f"router dictionary: {files.dictionary}")
     for user, path in files.credentials.items():
-        typer.echo(f"{user}: {security.ENV_CREDENTIALS}={path}")
+        typer.echo(f"{user}: {ENV_CREDENTIALS}={path}")
 
 
 @app.command("split")

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from protocols.access import Service, access_control_config, service_grants
 from protocols.keys import Axis, RigKeys
 from protocols.router import RouterSettings, router_config
-from protocols.security import Service, access_control_config, service_grants
 from protocols.security_link import (
     CONTROL_LINK_USER,
     DRIVE_LINK_USER,

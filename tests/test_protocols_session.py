@@ -82,7 +82,7 @@ CREDENTIALS_ENV = {"RC_HIL_ZENOH_USER": "controller", "RC_HIL_ZENOH_PASSWORD": "
 def test_credentials_make_an_authenticated_client_session() -> None:
     try:
         settings = resolve_settings(["tcp/127.0.0.1:7447"], env=CREDENTIALS_ENV)
-    except ValueError as exc:  # the password rules live in protocols.security; show them if they bite
+    except ValueError as exc:  # the password rules live in protocols.credentials; show them if they bite
         pytest.fail(f"credentials rejected: {exc}")
     assert settings.mode is ZenohMode.CLIENT and settings.listen == ()
     view = settings.to_dict()

@@ -22,14 +22,13 @@ from typing import Any
 import pytest
 import zenoh
 
-from protocols.keys import Axis, RigKeys, parse_key
-from protocols.security import (
+from protocols.access import Service, service_grants
+from protocols.credentials import (
     ENV_CREDENTIALS,
     ENV_PASSWORD,
     ENV_USER,
     ClientTls,
     Credentials,
-    Service,
     client_config_entries,
     credentials_from_env,
     credentials_toml,
@@ -37,10 +36,10 @@ from protocols.security import (
     generate_credentials,
     load_credentials,
     parse_dictionary,
-    router_config,
-    service_grants,
-    write_security_files,
 )
+from protocols.keys import Axis, RigKeys, parse_key
+from protocols.router_config import router_config
+from protocols.security_files import write_security_files
 from protocols.session import resolve_settings, zenoh_config
 
 KEYS = RigKeys("bench")

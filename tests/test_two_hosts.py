@@ -27,8 +27,8 @@ from netns_harness import (
     two_hosts_or_skip,
 )
 
+from protocols.credentials import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
 from protocols.frames import DriveState, ErrorCode
-from protocols.security import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, write_run_config
 

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import zenoh
 
+from protocols.credentials import ENV_CREDENTIALS, ENV_PASSWORD, ENV_USER
 from protocols.exposure import InsecureDriveError, allow_insecure_from_env, drive_exposure_warning
 from protocols.frames import HealthFrame, ProtocolError
-from protocols.security import ENV_CREDENTIALS, ENV_PASSWORD, ENV_USER
 from protocols.session import limit_malloc_arenas, resolve_settings, zenoh_config
 from protocols.zenoh_bus import DEFAULT_RUNTIME, RUNTIME_ENV, ZenohBus
 from services.launcher.errors import LaunchError
