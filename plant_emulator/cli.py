@@ -8,17 +8,9 @@ from typing import Annotated
 
 import typer
 
-from protocols.keys import DEFAULT_RIG, Axis
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
+from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.keys import Axis
+from protocols.node import NodeOptions
 
 from .config import ConfigError, EmulatorConfig, load_config
 from .node import EmulatorNodeConfig, TimingMode, config_with_period, main
@@ -71,7 +63,9 @@ def build_config(
     )
 
 
+@node_command
 def emulator(
+    cli: NodeCli,
     mode: Annotated[str, typer.Option("--mode", help="Timing: realtime or lockstep.")] = "realtime",
     ts: Annotated[
         float | None, typer.Option("--ts", help="Sample period Ts in seconds (default 0.0005 or the file's).")
@@ -103,12 +97,6 @@ def emulator(
     linudp_host: Annotated[
         str, typer.Option("--linudp-host", help="Address the LinUDP face binds.")
     ] = "127.0.0.1",
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
-    check_config: CheckConfigOption = False,
 ) -> None:
     """Emulate the bench: two LinMot-style drives on one rigid axis, feedback every Ts."""
     try:
@@ -119,7 +107,7 @@ def emulator(
             samples=samples,
             duration_s=duration,
             startup_timeout_s=startup_timeout,
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             command_mode=command_mode,
             linudp_port_a=linudp_port_a,
             linudp_port_b=linudp_port_b,
@@ -127,7 +115,7 @@ def emulator(
         )
     except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None
-    if check_config:
+    if cli.check_config:
         print_config(node_config.to_dict())
         return
     raise typer.Exit(main(node_config))

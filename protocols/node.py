@@ -1,4 +1,6 @@
-"""Thin-shell helpers every rc-hil node uses: common CLI options, signals, bus lifetime, health.
+"""Thin-shell helpers every rc-hil node uses: node options, signals, bus lifetime, health.
+
+The command-line side of the node options is :mod:`protocols.cli_options` (this runtime imports no typer).
 
 A node's main looks like::
 
@@ -30,7 +32,6 @@ and reports it once the router is back. Zenoh itself reconnects to the ``--conne
 from __future__ import annotations
 
 import gc
-import json
 import logging
 import os
 import signal
@@ -41,9 +42,8 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from types import FrameType as PyFrame
-from typing import Annotated, Any
+from typing import Any
 
-import typer
 import zenoh
 
 from protocols.bus import Bus, BusClosedError, RecordingPublisher, StreamClass, publisher_for
@@ -69,22 +69,15 @@ from protocols.zenoh_bus import DEFAULT_RUNTIME, RUNTIME_ENV, ZenohBus
 __all__ = [
     "ROUTER_LOSSES",
     "STANDARD_COUNTERS",
-    "CheckConfigOption",
-    "ConnectOption",
     "Counters",
     "Figures",
-    "ListenOption",
     "NodeContext",
     "NodeOptions",
     "RealtimeRefusedError",
-    "RigOption",
-    "RtPriorityOption",
     "ServiceRunningError",
     "StopFlag",
     "TotalsMirror",
-    "ZenohModeOption",
     "apply_rt_priority",
-    "print_config",
     "refuse_if_running",
     "run_node",
     "signals_set_stop",
@@ -95,43 +88,6 @@ ROUTER_LOSSES = "router_losses"
 """Counter of the times a node's router links went from some to none (buses that count them only)."""
 
 _log = logging.getLogger("rc_hil.node")
-
-RigOption = Annotated[str, typer.Option("--rig", help="Rig name: every key lives under hil/{rig}/.")]
-ConnectOption = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--connect",
-        help="Zenoh endpoint to connect to (repeatable). Env RC_HIL_CONNECT; default tcp/127.0.0.1:7447.",
-    ),
-]
-ListenOption = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--listen",
-        help="Zenoh endpoint to listen on (peer mode). Env RC_HIL_LISTEN; default tcp/127.0.0.1:0.",
-    ),
-]
-ZenohModeOption = Annotated[
-    str | None,
-    typer.Option(
-        "--zenoh-mode", help="Zenoh session mode: peer or client. Env RC_HIL_ZENOH_MODE; default peer."
-    ),
-]
-RtPriorityOption = Annotated[
-    str,
-    typer.Option(
-        "--rt-priority",
-        help="auto (SCHED_FIFO where permitted, else a warning naming CAP_SYS_NICE), off, or a base "
-        "priority 1..99 (refused where not permitted). This service runs at base + its offset.",
-    ),
-]
-CheckConfigOption = Annotated[
-    bool,
-    typer.Option(
-        "--check-config",
-        help="Validate the configuration, print it as JSON and exit 0 without opening a session.",
-    ),
-]
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,7 +126,7 @@ class NodeOptions:
         zenoh_mode: str | None = None,
         rt_priority: str = "off",
     ) -> NodeOptions:
-        """Build from typer option values (``None`` for an option not given) and validate the session part."""
+        """Build from command-line values (``None``: not given) and validate the session part."""
         options = cls(
             rig,
             tuple(connect or ()),
@@ -214,11 +170,6 @@ def _router_loss_stop_from_env(env: Mapping[str, str]) -> float | None:
         return float(text)
     except ValueError:
         raise ValueError(f"{ENV_ROUTER_LOSS_STOP} must be a number of seconds, got {text!r}") from None
-
-
-def print_config(config: Mapping[str, Any]) -> None:
-    """Print an effective configuration as indented JSON (what ``--check-config`` shows)."""
-    typer.echo(json.dumps(config, indent=2, sort_keys=True))
 
 
 class StopFlag:

@@ -16,10 +16,11 @@ from typing import Annotated, Any
 import typer
 
 from protocols.bus import Bus
+from protocols.cli_options import ConnectOption, RigOption
 from protocols.control import DEFAULT_REPLY_TIMEOUT_S, send_command
 from protocols.frames import ControlReply, DriveFeedback, DriveState, ProtocolError, decode_record
 from protocols.keys import Axis, RigKeys
-from protocols.node import ConnectOption, NodeOptions, RigOption
+from protocols.node import NodeOptions
 from protocols.zenoh_bus import ZenohBus
 
 __all__ = ["ctl", "parse_args", "rig_status", "status"]

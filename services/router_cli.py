@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from protocols import router as zenoh_router
-from protocols.node import CheckConfigOption, print_config
+from protocols.cli_options import CheckConfigOption, print_config
 from protocols.realtime import RealtimeRefusedError, RtPriority
 
 

@@ -8,24 +8,14 @@ from typing import Annotated
 import typer
 
 from protocols import Axis
+from protocols.cli_options import NodeCli, node_command, print_config
 from protocols.exposure import (
     ENV_ALLOW_INSECURE,
     InsecureDriveError,
     allow_insecure_from_env,
     drive_exposure_warning,
 )
-from protocols.keys import DEFAULT_RIG
 from protocols.linudp import CURRENT_COMMAND_ID, DRIVE_PORT, MASTER_PORT
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
 from services.bridge.core import BridgeConfig
 from services.bridge.endpoint import DriveControl, LinUdpEndpointConfig, LinUdpLinkConfig
 from services.bridge.node import BridgeNodeConfig, main
@@ -48,7 +38,9 @@ def _command_id(text: str) -> tuple[int, int]:
 
 
 @app.command()
+@node_command
 def linudp(
+    cli: NodeCli,
     drive_address: Annotated[str, typer.Option("--drive-address", help="Drive IP address or host name.")],
     drive_port: Annotated[int, typer.Option("--drive-port", help="Drive's LinUDP port.")] = DRIVE_PORT,
     master_port: Annotated[
@@ -80,11 +72,6 @@ def linudp(
     lost_after_samples: Annotated[
         int, typer.Option("--lost-after-samples", help="Unanswered cycles before the drive counts as lost.")
     ] = 10,
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
     allow_insecure: Annotated[
         bool,
         typer.Option(
@@ -93,7 +80,6 @@ def linudp(
             f"as a warning). Env {ENV_ALLOW_INSECURE}=1.",
         ),
     ] = False,
-    check_config: CheckConfigOption = False,
 ) -> None:
     """Bridge one axis to a LinMot drive over LinUDP V2.
 
@@ -117,7 +103,7 @@ def linudp(
                 current_command_id=_command_id(current_command_id),
                 demand_current_channel=demand_current_channel,
             ),
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             bridge=BridgeConfig(mode, command_timeout_samples, lost_after_samples),
             axis=Axis(axis.upper()),
             period_s=ts_us * 1e-6,
@@ -135,7 +121,7 @@ def linudp(
         raise typer.Exit(2) from None
     if warning is not None:
         typer.secho(warning, fg=typer.colors.YELLOW, err=True)
-    if check_config:
+    if cli.check_config:
         print_config(config.to_dict())
         return
     raise typer.Exit(main(config))

@@ -7,24 +7,16 @@ from typing import Annotated
 
 import typer
 
+from protocols.cli_options import NodeCli, node_command, print_config
 from protocols.errors import ConfigError
-from protocols.keys import DEFAULT_RIG
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
 from services.controller.node import ControllerNodeConfig, main
 from services.controller.settings import controller_config
 from services.drive.settings import bench_from_document, period_ns_of, read_document
 
 
+@node_command
 def controller(
+    cli: NodeCli,
     mode: Annotated[
         str, typer.Option("--mode", help="realtime (newest set-point) or lockstep (wait for set-point k).")
     ] = "realtime",
@@ -74,12 +66,6 @@ def controller(
             "--law", help="cascade (demand current) or position-stream (set-point to the drive's own loop)."
         ),
     ] = "cascade",
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
-    check_config: CheckConfigOption = False,
 ) -> None:
     """Position controller of motor A (P position / PI velocity cascade, integral off by default)."""
     try:
@@ -89,7 +75,7 @@ def controller(
             mode = "lockstep"
         document = read_document(config_file)
         config = ControllerNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             controller=controller_config(
                 bench_from_document(document),
                 document,
@@ -110,7 +96,7 @@ def controller(
         )
     except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None
-    if check_config:
+    if cli.check_config:
         print_config(config.to_dict())
         return
     raise typer.Exit(main(config))

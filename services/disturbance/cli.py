@@ -7,23 +7,15 @@ from typing import Annotated
 
 import typer
 
-from protocols.keys import DEFAULT_RIG
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
+from protocols.cli_options import NodeCli, node_command, print_config
 from services.disturbance.node import DisturbanceNodeConfig, main
 from services.disturbance.settings import disturbance_config
 from services.drive.settings import bench_from_document, period_ns_of, read_document
 
 
+@node_command
 def disturbance(
+    cli: NodeCli,
     config_file: Annotated[
         Path | None,
         typer.Option("--config", help="TOML file: bench tables, [disturbance] and [disturbance.load]."),
@@ -60,12 +52,6 @@ def disturbance(
     acknowledge_fault: Annotated[
         bool, typer.Option("--acknowledge-fault", help="Acknowledge a latched drive fault found at start.")
     ] = False,
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
-    check_config: CheckConfigOption = False,
 ) -> None:
     """Load motor B: spring-damper F = -k q - c q' (paper §4) or a constant / periodic force."""
     try:
@@ -83,7 +69,7 @@ def disturbance(
             "knot_span_s": knot_span,
         }
         config = DisturbanceNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             disturbance=disturbance_config(
                 bench_from_document(document),
                 document,
@@ -95,7 +81,7 @@ def disturbance(
         )
     except ValueError as exc:  # ConfigError is a ValueError
         raise typer.BadParameter(str(exc)) from None
-    if check_config:
+    if cli.check_config:
         print_config(config.to_dict())
         return
     raise typer.Exit(main(config))

@@ -9,17 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from protocols.keys import DEFAULT_RIG
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
+from protocols.cli_options import NodeCli, node_command, print_config
 from services.monitor.core import MonitorConfig
 from services.monitor.node import MonitorNodeConfig, ViewerMode, main
 
@@ -38,7 +28,9 @@ def _run_config(path: Path | None) -> dict[str, Any]:
     return data
 
 
+@node_command
 def monitor(
+    cli: NodeCli,
     out: Annotated[
         Path | None,
         typer.Option("--out", help="Run directory for recording.rrd and summary.json (default runs/<time>)."),
@@ -82,12 +74,6 @@ def monitor(
             "--server-memory-limit", help="Memory the live stream keeps for late viewers, e.g. 256MiB."
         ),
     ] = "256MiB",
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
-    check_config: CheckConfigOption = False,
 ) -> None:
     """Record every frame of the rig to Rerun, count frames and gaps, write summary.json at the end."""
     try:
@@ -96,9 +82,9 @@ def monitor(
             raise ValueError(f"--ts must be > 0, got {ts!r}")
         config = MonitorNodeConfig(
             out_dir=out if out is not None else Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             monitor=MonitorConfig(
-                rig=rig,
+                rig=cli.rig,
                 period_ns=period_ns,
                 metres_per_count=metres_per_count,
                 knots_per_cycle=knots_per_cycle,
@@ -114,7 +100,7 @@ def monitor(
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-    if check_config:
+    if cli.check_config:
         print_config(config.to_dict())
         return
     raise typer.Exit(main(config))

@@ -8,23 +8,15 @@ from typing import Annotated
 
 import typer
 
-from protocols.keys import DEFAULT_RIG
-from protocols.node import (
-    CheckConfigOption,
-    ConnectOption,
-    ListenOption,
-    NodeOptions,
-    RigOption,
-    RtPriorityOption,
-    ZenohModeOption,
-    print_config,
-)
+from protocols.cli_options import NodeCli, node_command, print_config
 from services.rc_trajectory.node import TrajectoryNodeConfig, default_lookahead_samples, main
 from services.rc_trajectory.streamer import StreamerConfig
 from services.rc_trajectory.viapoints import default_via_points, load_via_points, stroke_check
 
 
+@node_command
 def trajectory(
+    cli: NodeCli,
     via_points: Annotated[
         Path | None,
         typer.Option("--via-points", help="CSV/TOML file of via-points [m] (default: built-in n = 20)."),
@@ -75,12 +67,6 @@ def trajectory(
             "(n - r - m) N. 0: one set-point per feedback.",
         ),
     ] = None,
-    rig: RigOption = DEFAULT_RIG,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    zenoh_mode: ZenohModeOption = None,
-    rt_priority: RtPriorityOption = "off",
-    check_config: CheckConfigOption = False,
 ) -> None:
     """RC-trajectory streamer: B-spline set-points for motor A, control points learned every period."""
     try:
@@ -102,7 +88,7 @@ def trajectory(
         )
         lookahead = default_lookahead_samples(streamer) if lookahead_samples is None else lookahead_samples
         config = TrajectoryNodeConfig(
-            node=NodeOptions.from_cli(rig, connect, listen, zenoh_mode, rt_priority),
+            node=cli.options(),
             streamer=dataclasses.replace(streamer, lookahead_samples=lookahead),
             metres_per_count=metres_per_count,
             frequency_response_file=frequency_response,
@@ -111,7 +97,7 @@ def trajectory(
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-    if check_config:
+    if cli.check_config:
         print_config(config.to_dict())
         return
     raise typer.Exit(main(config))
