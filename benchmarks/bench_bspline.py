@@ -1,7 +1,7 @@
 """Benchmark: ``generate`` against scipy's ``BSpline.__call__``, and the streaming cost per sample.
 
 Same 1,000,000-sample grid for both (n = 20 via-points, N = 500 samples per knot, 100 periods), p = 3 and 5.
-Prints figures; it is not a timed test.  Run: ``.venv/bin/python benchmarks/bench_bspline.py``.
+Prints figures; it is not a timed test.  Run: ``.venv/bin/python -m benchmarks.bench_bspline``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Plant emulator figures: pure step cost, and real-time / lockstep timing over real Zenoh on loopback.
 
-Run: ``.venv/bin/python benchmarks/bench_emulator.py [--seconds 5]``. Prints one JSON object.
+Run: ``.venv/bin/python -m benchmarks.bench_emulator [--seconds 5]``. Prints one JSON object.
 
 The Zenoh part starts an embedded router on a free port, ``rc-hil emulator`` as a separate process, and
 answers every feedback pair from this process (drive sequencing, a PD current for A, zero for B), so

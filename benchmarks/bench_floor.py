@@ -1,6 +1,6 @@
 """The floor of the control path: rc-hil's real-time topology in bare zenoh-python, no rc-hil code.
 
-Run: ``.venv/bin/python benchmarks/bench_floor.py --ts 0.0005 --duration 60 --rt-priority 10`` (real time)
+Run: ``.venv/bin/python -m benchmarks.bench_floor --ts 0.0005 --duration 60 --rt-priority 10`` (real time)
 or ``--mode lockstep --samples 20000``. Prints one JSON object.
 
 Processes (each its own Python interpreter, as in ``rc-hil up``):
@@ -223,7 +223,7 @@ def _cpu_s(pid: int) -> float:
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, __file__, "--role", *args],
+        [sys.executable, "-m", "benchmarks.bench_floor", "--role", *args],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,

@@ -1,6 +1,6 @@
 """Frame codec cost side by side: the hand-written codec (from git) against protocols.frames (msgspec).
 
-Run ``.venv/bin/python benchmarks/bench_frames.py`` (``--quick`` for a short run). For every frame type it
+Run ``.venv/bin/python -m benchmarks.bench_frames`` (``--quick`` for a short run). For every frame type it
 prints the time per call (best of 5 repeats of timeit, in µs) of
 
 * ``build``: constructing the frame from its field values (the old codec validated here);
@@ -33,12 +33,11 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from msgspec.structs import astuple
+
+from protocols import frames as new
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from msgspec.structs import astuple  # noqa: E402
-
-from protocols import frames as new  # noqa: E402
 
 OLD_CODEC_REV = "7bca92758af71d7d778b74e3c768f50e56293b0f"
 """The last commit whose ``protocols/frames.py`` is the hand-written msgpack codec."""

@@ -1,6 +1,6 @@
 """In-process loop throughput (issue 7, target 3: ``--transport inproc`` at >= 50,000 samples/s).
 
-Run: ``.venv/bin/python benchmarks/bench_inproc.py [--samples 100000] [--repeat 3] [--profile]``.
+Run: ``.venv/bin/python -m benchmarks.bench_inproc [--samples 100000] [--repeat 3] [--profile]``.
 Prints one JSON object: samples/s of the whole loop (emulator + trajectory + controller + disturbance, the
 default bench and trajectory, RC on from cycle 1) without and with the per-sample recording, the CPU time
 per sample, and the box's load average (the machine is shared: wall-clock rates move with it).

@@ -1,6 +1,6 @@
 """The whole loop as a user runs it: ``rc-hil up`` (router + five service processes), timed from outside.
 
-Run: ``.venv/bin/python benchmarks/bench_loop.py --mode realtime --ts 0.0005 --duration 10`` or
+Run: ``.venv/bin/python -m benchmarks.bench_loop --mode realtime --ts 0.0005 --duration 10`` or
 ``--mode lockstep --cycles 2``. Prints one JSON object.
 
 Each run starts ``python -m services.cli up`` on a free router port with ``--grpc-port 0`` in a temporary

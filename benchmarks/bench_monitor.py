@@ -1,6 +1,6 @@
 """CPU use of the monitor on a synthetic 2 kHz stream of every key (target: < 25 % of one core).
 
-Run ``.venv/bin/python benchmarks/bench_monitor.py`` (``--seconds 10`` by default). Measurements:
+Run ``.venv/bin/python -m benchmarks.bench_monitor`` (``--seconds 10`` by default). Measurements:
 
 1. ``core``: in this process, the stream as the monitor receives it (the control frames in the record
    batches their publishers send, ``protocols.bus.publisher_for`` on an in-memory bus, made before the
@@ -40,10 +40,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench_loop import process_cpu_s
-
+from benchmarks.bench_loop import process_cpu_s
 from protocols import (
     Axis,
     ControlWord,
@@ -353,7 +350,7 @@ def bench_zenoh_floor(
 ) -> dict[str, float]:
     """CPU of merely receiving the stream through the protocols inbox (no decoding, no Rerun)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    argv = [sys.executable, str(Path(__file__).resolve()), "--drain-only", endpoint]
+    argv = [sys.executable, "-m", "benchmarks.bench_monitor", "--drain-only", endpoint]
     wall, cpu, rss, out = _publish_to(argv, endpoint, stream, period_ns, out_dir / "floor.log")
     received = int(out.strip().splitlines()[-1])
     return {

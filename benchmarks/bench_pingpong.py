@@ -1,6 +1,6 @@
 """Raw Zenoh ping-pong between two bare Python processes: the floor under the control path's latency.
 
-Run: ``.venv/bin/python benchmarks/bench_pingpong.py [--n 5000] [--receive fifo|callback|poll]``.
+Run: ``.venv/bin/python -m benchmarks.bench_pingpong [--n 5000] [--receive fifo|callback|poll]``.
 Prints one JSON object: round-trip p50/p99/max in µs and the CPU time per round trip of each process.
 
 An embedded router on a free loopback port; this process (ping) puts a ``DriveCommand``-sized payload on
@@ -30,8 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings, zenoh_config
@@ -128,7 +126,18 @@ def ping_pong(endpoint: str, style: str, mode: str, n: int, warmup: int = 200) -
     """Round trips from this process to a pong child; µs percentiles and CPU µs per round trip."""
     total = n + warmup
     child = subprocess.Popen(
-        [sys.executable, __file__, "--pong", endpoint, "--receive", style, "--zenoh-mode", mode],
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.bench_pingpong",
+            "--pong",
+            endpoint,
+            "--receive",
+            style,
+            "--zenoh-mode",
+            mode,
+        ],
+        cwd=Path(__file__).resolve().parents[1],
         stdout=subprocess.PIPE,
         text=True,
     )

@@ -1,6 +1,6 @@
 """Cost of the wire contract: frame encode/decode per type, and Zenoh round trips per QoS choice.
 
-Run ``.venv/bin/python benchmarks/bench_protocols.py`` (``--quick`` for a short run). It prints
+Run ``.venv/bin/python -m benchmarks.bench_protocols`` (``--quick`` for a short run). It prints
 
 1. encode and decode time per frame type (best of 5 repeats of timeit, in µs per call);
 2. a two-process ping-pong over an embedded router on a free loopback port: this process publishes a
@@ -25,8 +25,6 @@ from pathlib import Path
 
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from protocols import (
     Axis,
     ControlWord,
@@ -44,6 +42,14 @@ from protocols.bus import StreamClass
 from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import DEFAULT_QOS, QosSettings, ZenohBus
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _self(*args: str) -> list[str]:
+    """This benchmark as a child process in another role (run from the root: ``-m`` finds the package)."""
+    return [sys.executable, "-m", "benchmarks.bench_protocols", *args]
+
 
 P = zenoh.Priority
 CC = zenoh.CongestionControl
@@ -171,7 +177,7 @@ def ping_pong(
     endpoint: str, qos_name: str, monitor_name: str | None, n: int, rate_hz: int, mode: str
 ) -> tuple[float, float, int, str]:
     """One run: (p50 us, p99 us, lost round trips, knot delivery text)."""
-    child = subprocess.Popen([sys.executable, __file__, "--pong", endpoint, qos_name, mode])
+    child = subprocess.Popen(_self("--pong", endpoint, qos_name, mode), cwd=ROOT)
     flooder = None
     bus = ZenohBus.open(
         resolve_settings([endpoint], None, mode, env={}),
@@ -194,7 +200,8 @@ def ping_pong(
             pass
         if monitor_name:
             flooder = subprocess.Popen(
-                [sys.executable, __file__, "--flood", endpoint, monitor_name, str(rate_hz)],
+                _self("--flood", endpoint, monitor_name, str(rate_hz)),
+                cwd=ROOT,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,

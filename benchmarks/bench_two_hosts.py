@@ -1,6 +1,6 @@
 """What a network hop costs: the real-time loop split across two hosts against the same loop on one host.
 
-Run (root, for the network namespaces): ``.venv/bin/python benchmarks/bench_two_hosts.py --ts 0.002
+Run (root, for the network namespaces): ``.venv/bin/python -m benchmarks.bench_two_hosts --ts 0.002
 --duration 30``. Prints one JSON object with three runs of the same ``rc-hil up`` options:
 
 * ``one_host_peers``: ``rc-hil up`` as on one machine by default (peers, direct links);
@@ -29,12 +29,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks import bench_loop
+from tests.netns_harness import create_two_hosts, remove_two_hosts, start_split_rig
 
-import bench_loop  # noqa: E402
-from netns_harness import create_two_hosts, remove_two_hosts, start_split_rig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 DEFAULT_TS_S = 0.002
 DEFAULT_KNOT_SPAN_S = 0.1

@@ -29,7 +29,7 @@ Two sub-commands:
     timing figures fuzzed vs clean: samples/s, and the emulator's feedback -> command latency p50/p99 per
     health period (median over the window, and the worst period's p99)::
 
-        .venv/bin/python benchmarks/fuzz_load.py run --seconds 10 --rate 10000
+        .venv/bin/python -m benchmarks.fuzz_load run --seconds 10 --rate 10000
 
     ``--realtime-ts 0.001 --rt-priority 10`` runs the loop in real time with the services SCHED_FIFO, as
     ``rc-hil up --rt-priority`` deploys it (router and fuzzer at normal priority), and adds the late +
@@ -58,14 +58,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-from bench_loop import process_cpu_s  # noqa: E402
-
-from protocols.bus import StreamClass, stream_class_of  # noqa: E402
-from protocols.frames import (  # noqa: E402
+from benchmarks.bench_loop import process_cpu_s
+from protocols.bus import StreamClass, stream_class_of
+from protocols.frames import (
     MAX_FRAME_BYTES,
     CycleFrame,
     DriveCommand,
@@ -80,9 +75,11 @@ from protocols.frames import (  # noqa: E402
     Setpoint,
     decode_any,
 )
-from protocols.keys import Axis, KeyKind, RigKeys, parse_key  # noqa: E402
-from protocols.session import resolve_settings  # noqa: E402
-from protocols.zenoh_bus import ZenohBus  # noqa: E402
+from protocols.keys import Axis, KeyKind, RigKeys, parse_key
+from protocols.session import resolve_settings
+from protocols.zenoh_bus import ZenohBus
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SERVICES = ("emulator", "controller", "trajectory", "disturbance", "monitor")
 MALFORMED = (
@@ -442,9 +439,9 @@ def run_publisher(
     endpoint: str, seconds: float, rate: float, seed: int, out: Path
 ) -> subprocess.Popen[bytes]:
     """Start ``fuzz_load.py publish`` as a separate process (the outside fuzzer)."""
-    argv = [sys.executable, str(Path(__file__).resolve()), "publish", "--connect", endpoint]
+    argv = [sys.executable, "-m", "benchmarks.fuzz_load", "publish", "--connect", endpoint]
     argv += ["--seconds", repr(seconds), "--rate", repr(rate), "--seed", str(seed), "--counts", str(out)]
-    return subprocess.Popen(argv)
+    return subprocess.Popen(argv, cwd=ROOT)  # -m finds the benchmarks package from the root
 
 
 # -- the benchmark -----------------------------------------------------------------------------------------
@@ -500,10 +497,10 @@ def benchmark(
     rt_priority: int = 0,
     fuzzer_rt_priority: int = 0,
 ) -> int:
-    from faults_harness import RunHarness
-
+    # Here, not at the top: the ``publish`` child process needs neither the launcher nor rerun.
     from protocols.realtime import RtPriority, make_realtime
     from services.launcher.run_config import TimingMode
+    from tests.faults_harness import RunHarness
 
     counts_file = out_dir / "fuzz_counts.json"
     if realtime_ts_s is None:

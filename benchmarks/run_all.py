@@ -1,6 +1,6 @@
 """Every rc-hil benchmark in one run: one table (figure, target, measured, pass/fail), also written as JSON.
 
-Run: ``.venv/bin/python benchmarks/run_all.py`` (60 s real-time runs) or ``--quick`` (~10 s runs);
+Run: ``.venv/bin/python -m benchmarks.run_all`` (60 s real-time runs) or ``--quick`` (~10 s runs);
 ``--out FILE`` for the JSON (default ``benchmarks/results/latest.json``, not committed),
 ``--markdown FILE`` to print a saved table as Markdown (``docs/performance.md`` holds the latest).
 
@@ -47,16 +47,12 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import BSpline
 
+from benchmarks import bench_floor, bench_loop
+from benchmarks.bench_bspline import best_of_interleaved, streaming_cost_us
+from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState
+from services.rc_trajectory.bspline import generate, periodic_control_points
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-import bench_floor  # noqa: E402
-import bench_loop  # noqa: E402
-from bench_bspline import best_of_interleaved, streaming_cost_us  # noqa: E402
-
-from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState  # noqa: E402
-from services.rc_trajectory.bspline import generate, periodic_control_points  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "latest.json"
 QUIET_LOAD = 0.5
@@ -306,7 +302,7 @@ def _best_us(fn: Callable[[], object], number: int = 20_000) -> float:
 
 def two_hosts_rows(duration_s: float, settle_s: float) -> list[dict[str, Any]]:
     """The network hop's cost (report rows): the same real-time loop on one host and across two."""
-    import bench_two_hosts  # needs the tests' namespace harness: only with --two-hosts
+    from benchmarks import bench_two_hosts  # needs the tests' namespace harness: only with --two-hosts
 
     ts_s = bench_two_hosts.DEFAULT_TS_S
     rows = []

@@ -11,8 +11,8 @@ process of the run once a second (``VmRSS`` of ``/proc/<pid>/status``), and then
 
 ::
 
-    .venv/bin/python benchmarks/soak.py --duration 600            # the 10-minute real-time soak
-    .venv/bin/python benchmarks/soak.py --duration 30 --mode lockstep
+    .venv/bin/python -m benchmarks.soak --duration 600            # the 10-minute real-time soak
+    .venv/bin/python -m benchmarks.soak --duration 30 --mode lockstep
 
 CI runs a 30 s version (``tests/test_soak.py``). In lockstep ``--duration`` is sample time, as for
 ``rc-hil up``.

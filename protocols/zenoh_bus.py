@@ -18,7 +18,7 @@ QoS per stream class (chosen on measurements, ``benchmarks/bench_protocols.py``)
     2 Hz), so batching buys nothing, and a batched frame still queued when a session closes is lost (the
     last burst of every batched run went missing, which would eat a node's final ``stopping`` frame).
 
-Measured (2 shared CPUs, loopback, embedded router, ``python benchmarks/bench_protocols.py``: 3 interleaved
+Measured (2 shared CPUs, loopback, embedded router, ``python -m benchmarks.bench_protocols``: 3 interleaved
 rounds of 2000 command->feedback round trips per setting; median over rounds of p50 / p99; two
 invocations a few minutes apart, series 1 before the monitor stream was made express):
 

@@ -267,7 +267,8 @@ def start_probe(
         name,
         [
             sys.executable,
-            str(TESTS_DIR / "netns_probe.py"),
+            "-m",
+            "tests.netns_probe",
             "--connect",
             connect,
             "--rig",

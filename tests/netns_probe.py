@@ -12,12 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import IO, Any
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from protocols.frames import DriveFeedback, HealthFrame, ProtocolError
 from protocols.keys import Axis, KeyKind, parse_key

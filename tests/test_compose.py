@@ -18,7 +18,8 @@ from typing import Any
 import compose_spec
 import pytest
 import yaml
-from lockfile import locked_versions
+
+from tests.lockfile import locked_versions
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"

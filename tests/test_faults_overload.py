@@ -17,12 +17,12 @@ import sys
 from pathlib import Path
 
 import pytest
-from faults_harness import LOOP_SERVICES, RunHarness
 
 from plant_emulator.config import AxisConfig, DriveConfig
 from protocols.frames import DriveState, ErrorCode
 from protocols.keys import Axis, KeyKind
 from services.launcher.run_config import TimingMode
+from tests.faults_harness import LOOP_SERVICES, RunHarness
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 

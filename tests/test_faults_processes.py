@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-from faults_harness import LOOP_SERVICES, VIA_POINTS_M, FeedbackRow, Observer, RunHarness, rrd_rows
 
 from plant_emulator.config import DriveConfig
 from protocols.frames import DriveState, ErrorCode, KnotFrame, WarnWord
 from protocols.keys import Axis, KeyKind
 from services.rc_trajectory.repetitive import RepetitiveUpdater
+from tests.faults_harness import LOOP_SERVICES, VIA_POINTS_M, FeedbackRow, Observer, RunHarness, rrd_rows
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from faults_harness import LOOP_SERVICES, RunHarness
 
 from protocols.frames import DriveState
 from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import TimingMode
+from tests.faults_harness import LOOP_SERVICES, RunHarness
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 

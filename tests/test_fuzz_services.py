@@ -1,9 +1,9 @@
 """Bad input (issue 8): an outside process fuzzes every key of the rig while the whole loop runs.
 
 Mode: lockstep (20 ms bounded command wait), real processes over a real router on loopback. The fuzzer
-is ``benchmarks/fuzz_load.py publish`` as its own process; CI runs it for ``FUZZ_S`` = 3 s at
+is ``python -m benchmarks.fuzz_load publish`` as its own process; CI runs it for ``FUZZ_S`` = 3 s at
 ``FUZZ_RATE`` = 3000 frames/s (the issue's 10 s at 10,000 frames/s is the benchmark,
-``benchmarks/fuzz_load.py run``). What must hold:
+``python -m benchmarks.fuzz_load run``). What must hold:
 
 * no service crashes;
 * every malformed frame is counted in ``rejected_frames`` by every service subscribed to its key, exactly
@@ -19,21 +19,17 @@ is ``benchmarks/fuzz_load.py publish`` as its own process; CI runs it for ``FUZZ
 
 from __future__ import annotations
 
+import itertools
 import json
-import sys
 from pathlib import Path
 
 import pytest
-from faults_harness import LOOP_SERVICES, HarnessTimeoutError, Observer, RunHarness
 
+from benchmarks import fuzz_load
 from plant_emulator.config import DriveConfig
 from protocols.frames import DriveState
 from protocols.keys import Axis, KeyKind, RigKeys
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import itertools
-
-import fuzz_load
+from tests.faults_harness import LOOP_SERVICES, HarnessTimeoutError, Observer, RunHarness
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 

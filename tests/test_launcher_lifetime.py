@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from launcher_harness import (
+
+from services.rc_trajectory.frequency_response import save_frequency_response
+from tests.launcher_harness import (
     GONE_WITHIN_S,
     UP_SERVICES,
     children,
@@ -25,8 +27,6 @@ from launcher_harness import (
     stop,
     wait_for_children,
 )
-
-from services.rc_trajectory.frequency_response import save_frequency_response
 
 pytestmark = [
     pytest.mark.multiprocess,

@@ -10,9 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from launcher_harness import up_argv
 
 from services.launcher.preflight import AUTO
+from tests.launcher_harness import up_argv
 
 CYCLES, N, SAMPLES_PER_KNOT, KNOT_DELAY = 3, 20, 100, 2
 TOTAL = CYCLES * N * SAMPLES_PER_KNOT + KNOT_DELAY * SAMPLES_PER_KNOT

@@ -13,8 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import RunHarness, free_port
-from test_streamer_commands import exact_control_points
 
 from protocols.bus import Bus, Inbox
 from protocols.control import send_command
@@ -28,6 +26,8 @@ from services.launcher.run_config import RunConfig, TimingMode, Transport
 from services.launcher.script import ScriptCommand, load_script
 from services.operator_cli import rig_status
 from services.rc_trajectory.viapoints import default_via_points
+from tests.faults_harness import RunHarness, free_port
+from tests.test_streamer_commands import exact_control_points
 
 WAIT_S = 60.0
 KEYS = RigKeys("bench")  # the fault harness's rig

@@ -15,10 +15,18 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-from lockfile import LOCK, ROOT, lock_requirements, locked_versions, pinned_version, project_requirements
 from packaging.markers import Marker
 from packaging.requirements import Requirement
 from packaging.utils import NormalizedName, canonicalize_name
+
+from tests.lockfile import (
+    LOCK,
+    ROOT,
+    lock_requirements,
+    locked_versions,
+    pinned_version,
+    project_requirements,
+)
 
 PROJECT = "rc-hil"
 
@@ -129,8 +137,7 @@ def _imported_top_level_modules(path: Path) -> set[str]:
 def test_every_module_a_benchmark_imports_comes_with_an_extra() -> None:
     # The benchmarks run after `pip install -c requirements.lock -e '.[test,bench]'` (README): each
     # third-party module they import is provided by a package pyproject names or one of its dependencies.
-    local = {p.stem for folder in ("benchmarks", "tests") for p in (ROOT / folder).glob("*.py")}
-    local |= {"protocols", "plant_emulator", "services"}
+    local = {"benchmarks", "tests", "protocols", "plant_emulator", "services"}
     named = {canonicalize_name(r.name) for group in project_requirements().values() for r in group}
     providers = metadata.packages_distributions()
     pins = locked_versions()

@@ -1,6 +1,6 @@
 """Data (issue 8): a 30 s real-time soak of the whole loop through ``rc-hil up`` (``benchmarks/soak.py``).
 
-The 10-minute figure is ``.venv/bin/python benchmarks/soak.py --duration 600``. Here: no gaps on any key
+The 10-minute figure is ``.venv/bin/python -m benchmarks.soak --duration 600``. Here: no gaps on any key
 of the recording, ``summary.json`` complete with a pid per process, the recording readable with a feedback
 row per sample, and every process's resident memory under ``MAX_RSS_MIB`` (sampled once a second from
 ``/proc/<pid>/status``; printed with ``pytest -s``).
@@ -8,13 +8,11 @@ row per sample, and every process's resident memory under ``MAX_RSS_MIB`` (sampl
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import soak
+from benchmarks import soak
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(240)]
 

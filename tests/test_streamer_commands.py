@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 from scipy.interpolate import BSpline
-from test_streamer import VIA, config, delay_gain, of_type
 
 from protocols.frames import CycleFrame, Frame, KnotFrame, Setpoint
 from services.rc_trajectory.streamer import TrajectoryStreamer
+from tests.test_streamer import VIA, config, delay_gain, of_type
 
 N = 20  # samples per knot (config(): 0.01 s / 0.5 ms)
 n = len(VIA)

@@ -17,7 +17,12 @@ import time
 from pathlib import Path
 
 import pytest
-from netns_harness import (
+
+from protocols.credentials import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
+from protocols.frames import DriveState, ErrorCode
+from services.launcher.run_config import RunConfig, TimingMode
+from services.launcher.up import service_arguments, write_run_config
+from tests.netns_harness import (
     DRIVE_ROUTER,
     LOCAL_ROUTER,
     Host,
@@ -26,11 +31,6 @@ from netns_harness import (
     start_split_rig,
     two_hosts_or_skip,
 )
-
-from protocols.credentials import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
-from protocols.frames import DriveState, ErrorCode
-from services.launcher.run_config import RunConfig, TimingMode
-from services.launcher.up import service_arguments, write_run_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 
