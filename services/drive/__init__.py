@@ -13,7 +13,8 @@ other, and what both need lives here:
 * :mod:`~services.drive.shutdown`: :func:`serve_then_quick_stop`, the quick stop before a node's session
   closes.
 
-The first four are pure (no bus, no clock); the last three are used by the nodes.
+The sequencer, the estimate and the error are pure (no bus, no clock, no I/O); the settings read files;
+the last three serve the nodes.
 """
 
 from services.drive.sequencer import DriveSequencer as DriveSequencer
