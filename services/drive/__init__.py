@@ -13,7 +13,7 @@ other, and what both need lives here:
 * :mod:`~services.drive.shutdown`: :func:`serve_then_quick_stop`, the quick stop before a node's session
   closes.
 
-The sequencer, the estimate and the error are pure (no bus, no clock, no I/O); the settings read files;
+The sequencer, the estimate and the checks are pure (no bus, no clock, no I/O); the settings read files;
 the last three serve the nodes.
 """
 
