@@ -161,6 +161,15 @@ def figures_of(
         or None
         for q in ("p50", "p99", "max")
     }
+    # The answering node's own part of it: feedback received -> command put.
+    processing = {
+        q: max(
+            (services.get(name, {}).get("figures", {}).get(f"answer_processing_{q}_us") or 0.0)
+            for name in ("controller", "disturbance")
+        )
+        or None
+        for q in ("p50", "p99", "max")
+    }
     return {
         "samples": samples,
         "late_commands": late,
@@ -176,6 +185,9 @@ def figures_of(
         "answer_latency_p50_us": answer["p50"],
         "answer_latency_p99_us": answer["p99"],
         "answer_latency_max_us": answer["max"],
+        "answer_processing_p50_us": processing["p50"],
+        "answer_processing_p99_us": processing["p99"],
+        "answer_processing_max_us": processing["max"],
         "latency_p50_us": latency.get("p50"),
         "latency_p99_us": latency.get("p99"),
         "latency_max_us": latency.get("max"),

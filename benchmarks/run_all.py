@@ -190,7 +190,8 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
             f"{_fmt(run['answer_latency_p50_us'])} / {_fmt(run['answer_latency_p99_us'])} us "
             f"(floor {_fmt(floor['latency_p50_us'])} / {_fmt(floor['latency_p99_us'])}; "
             f"{_ratio(run['answer_latency_p50_us'], floor['latency_p50_us'])} / "
-            f"{_ratio(run['answer_latency_p99_us'], floor['latency_p99_us'])})",
+            f"{_ratio(run['answer_latency_p99_us'], floor['latency_p99_us'])}); of it received -> put "
+            f"{_fmt(run.get('answer_processing_p50_us'))} / {_fmt(run.get('answer_processing_p99_us'))} us",
             None,
             load_avg_1m=load,
         ),

@@ -146,21 +146,29 @@ class AnswerLatency:
     needs no waiting on the drive's side (a drive latches its input at the cycle boundary and never sees
     when a command arrived). Stamps outside :data:`WALL_CLOCK_WINDOW_NS` (lockstep's ``k·Ts``) are not
     wall-clock instants and are skipped.
+
+    Where the node also gives the instant it received the frame, the latency is split in two:
+    ``answer_processing`` (received -> put: the node's own decode, step and encode) and the rest, which is
+    the drive's side and the transport (``answer_latency`` minus it).
     """
 
-    __slots__ = ("_recent", "_spare", "_whole")
+    __slots__ = ("_processing", "_recent", "_spare", "_whole")
 
     def __init__(self) -> None:
         self._whole = DurationHistogram()
         self._recent = DurationHistogram()
         self._spare = DurationHistogram()  # the next window's, already empty
+        self._processing = DurationHistogram()
 
-    def note(self, stamp_ns: int, put_ns: int) -> None:
-        """Add one answer: ``stamp_ns`` of the feedback answered, ``put_ns`` when its command was put."""
+    def note(self, stamp_ns: int, put_ns: int, received_ns: int | None = None) -> None:
+        """Add one answer: ``stamp_ns`` of the feedback answered, ``put_ns`` when its command was put,
+        ``received_ns`` when the node received the feedback (wall clock, all three)."""
         age_ns = put_ns - stamp_ns
         if -WALL_CLOCK_WINDOW_NS < age_ns < WALL_CLOCK_WINDOW_NS:
             self._whole.add(age_ns)
             self._recent.add(age_ns)
+            if received_ns is not None:
+                self._processing.add(put_ns - received_ns)
 
     @property
     def count(self) -> int:
@@ -168,11 +176,15 @@ class AnswerLatency:
         return self._whole.count
 
     def figures(self) -> dict[str, float]:
-        """``answer_latency_{p50,p99,max}_us`` over the run and ``answer_latency_recent_*`` since the last
-        call (empty while nothing was measured)."""
+        """``answer_latency_{p50,p99,max}_us`` over the run, ``answer_latency_recent_*`` since the last
+        call and ``answer_processing_*`` over the run (empty while nothing was measured)."""
         # A swap with the empty spare, no allocation: the loop may add meanwhile (one value lost at most).
         recent, self._recent = self._recent, self._spare
-        figures = {**self._whole.summary_us("answer_latency"), **recent.summary_us("answer_latency_recent")}
+        figures = {
+            **self._whole.summary_us("answer_latency"),
+            **recent.summary_us("answer_latency_recent"),
+            **self._processing.summary_us("answer_processing"),
+        }
         recent.reset()
         self._spare = recent
         return figures

@@ -60,6 +60,19 @@ def test_answer_latency_counts_wall_clock_stamps_only() -> None:
     }
 
 
+def test_answer_processing_is_the_part_from_receipt_to_put() -> None:
+    latency = AnswerLatency()
+    wall_ns = 1_765_000_000_000_000_000
+    for age_us, own_us in ((300, 40), (400, 60), (350, 250)):
+        put_ns = wall_ns + age_us * 1_000
+        latency.note(wall_ns, put_ns, put_ns - own_us * 1_000)
+    latency.note(wall_ns, wall_ns + 900_000)  # no receipt instant: in the latency, not in the split
+    figures = latency.figures()
+    assert figures["answer_latency_max_us"] == 900.0
+    assert figures["answer_processing_max_us"] == 250.0
+    assert 40.0 <= figures["answer_processing_p50_us"] <= 61.0
+
+
 def test_reset_empties_in_place_and_answer_windows_reuse_their_histograms() -> None:
     histogram = DurationHistogram()
     bins = histogram._bins

@@ -130,7 +130,7 @@ class _Loop:
         self.core = make_controller(config.law, config.controller)
         if config.acknowledge_fault:
             self.core.acknowledge_fault()
-        self.pending: deque[DriveFeedback] = deque()
+        self.pending: deque[tuple[DriveFeedback, int]] = deque()  # with the wall clock it came at
         self.feedback = FeedbackGate(node.counters, out)
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
@@ -147,7 +147,8 @@ class _Loop:
         """Decode one message: set-points go to the core, feedback to ``pending``."""
         try:
             if key == self._feedback_key:
-                self.pending.append(DriveFeedback.decode(payload))
+                received_ns = time.time_ns()
+                self.pending.append((DriveFeedback.decode(payload), received_ns))
             else:  # the inbox carries exactly the feedback and set-point keys of axis A
                 # One set-point, or a FrameBatch of them (the trajectory sends them ahead in batches).
                 for setpoint in decode_frames(Setpoint, payload):
@@ -181,15 +182,16 @@ class _Loop:
             if message is not None:
                 self.take(message.key, message.payload)
 
-    def answer(self, feedback: DriveFeedback) -> None:
-        """Step the core on one feedback frame and publish its command."""
+    def answer(self, feedback: DriveFeedback, received_ns: int | None = None) -> None:
+        """Step the core on one feedback frame (received at wall clock ``received_ns``), publish its
+        command."""
         self.last_feedback_s = time.monotonic()
         if self.feedback.settled(feedback):
             return
         if self.config.lockstep and not self.core.sequencer.quick_stop_requested:
             self.wait_for_setpoint(feedback.seq)
         self.feedback.answer(self.core.step(feedback))
-        self.latency.note(feedback.timestamp_ns, time.time_ns())
+        self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
         self.node.counters.add("frames_out")
         self.sync()
 
@@ -232,10 +234,10 @@ class _Loop:
             if control.pending:  # between two samples: a command never lands mid-step
                 control.apply_pending()
             while self.pending:
-                feedback = self.pending.popleft()
+                feedback, received_ns = self.pending.popleft()
                 if not has_setpoint(feedback.seq):
                     self.take_setpoints()  # its set-point may be in the inbox still
-                self.answer(feedback)
+                self.answer(feedback, received_ns)
             # After the answer, off the feedback -> command path: the set-points run ahead (a batch of
             # them, decoded and offered one by one, took its sample's answer ~0.1 ms later).
             self.take_setpoints()

@@ -104,6 +104,7 @@ class _Loop:
         control = self.control
         while running():
             message = self.inbox.recv(0.05)
+            received_ns = time.time_ns()
             if control.pending:  # between two samples: a command never lands mid-step
                 control.apply_pending()
             if message is None:
@@ -119,7 +120,7 @@ class _Loop:
             if self.feedback.settled(feedback):
                 continue
             self.feedback.answer(self.core.step(feedback))
-            self.latency.note(feedback.timestamp_ns, time.time_ns())
+            self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
             self.node.counters.add("frames_out")
             self.sync()
 
