@@ -192,6 +192,7 @@ class _Loop:
             self.wait_for_setpoint(feedback.seq)
         self.feedback.answer(self.core.step(feedback))
         self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
+        self.feedback.record()
         self.node.counters.add("frames_out")
         self.sync()
 

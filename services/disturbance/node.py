@@ -121,6 +121,7 @@ class _Loop:
                 continue
             self.feedback.answer(self.core.step(feedback))
             self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
+            self.feedback.record()
             self.node.counters.add("frames_out")
             self.sync()
 

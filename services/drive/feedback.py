@@ -54,6 +54,13 @@ class FeedbackGate:
         return False
 
     def answer(self, command: DriveCommand) -> None:
-        """Publish the command answering :attr:`last_seq`, kept for a repeat of that sample."""
+        """Publish the command answering :attr:`last_seq` on the control key, kept for a repeat of that
+        sample; its record copy waits for :meth:`record`."""
         self.last_command = command
-        self._out.put_frame(command)
+        self._out.put_control(command)
+
+    def record(self) -> None:
+        """Hold the last answer for the record batch: after the answer's put and its latency stamp, so
+        that building a batch (one sample in 50) is not counted as, nor delays, the answer."""
+        if self.last_command is not None:
+            self._out.hold(self.last_command, checked=True)  # encoded by the put: within its rules
