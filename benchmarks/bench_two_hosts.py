@@ -6,9 +6,10 @@ Run (root, for the network namespaces): ``.venv/bin/python -m benchmarks.bench_t
 * ``one_host_peers``: ``rc-hil up`` as on one machine by default (peers, direct links);
 * ``one_host_clients``: ``rc-hil up --zenoh-mode client``, every frame through the one router (the
   topology of the split rig without the hop);
-* ``two_hosts``: the README's split-rig recipe (``rc-hil up --only emulator`` in a *drive* network
-  namespace, ``rc-hil up --only monitor,disturbance,controller,trajectory --router-connect ...`` in a
-  *control* namespace, one router each, linked over a veth pair: ``tests/netns_harness.py``).
+* ``two_hosts``: the split-rig recipe in docs/real-drive.md, "Across machines" (``rc-hil up --only
+  emulator`` in a *drive* network namespace, ``rc-hil up --only
+  monitor,disturbance,controller,trajectory --router-connect ...`` in a *control* namespace, one router
+  each, linked over a veth pair: ``tests/netns_harness.py``).
 
 Each row has the feedback->command answer latency (p50/p99/max, feedback stamp to command put, worst of
 controller and disturbance), the missed command slots (two per sample) and late commands the emulator

@@ -330,3 +330,13 @@ def load_config(path: str | Path) -> EmulatorConfig:
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"config file {file}: invalid TOML: {error}") from error
     return config_from_mapping({key: value for key, value in data.items() if key not in SERVICE_TABLES})
+
+
+def config_with_period(config: EmulatorConfig, period_s: float | None) -> EmulatorConfig:
+    """``config`` with Ts replaced by ``period_s`` seconds (a whole number of nanoseconds), if given."""
+    if period_s is None:
+        return config
+    period_ns = round(period_s * 1e9)
+    if not (period_s > 0 and abs(period_ns - period_s * 1e9) < 1e-3):
+        raise ConfigError(f"ts: must be a positive whole number of nanoseconds in seconds, got {period_s!r}")
+    return dataclasses.replace(config, period_ns=period_ns)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -12,6 +11,7 @@ from protocols.modes import DriveControl, TimingMode
 from protocols.node import NodeOptions
 
 from .config import ConfigError, EmulatorConfig
+from .config import config_with_period as config_with_period
 from .drive import DemandLaw
 from .emulator import AXES
 from .linudp_face import PositionStreamDemand
@@ -117,13 +117,3 @@ class EmulatorNodeConfig:
             "emulator": self.emulator.to_dict(),
             "node": self.node.to_dict(),
         }
-
-
-def config_with_period(config: EmulatorConfig, period_s: float | None) -> EmulatorConfig:
-    """``config`` with Ts replaced by ``period_s`` seconds (a whole number of nanoseconds), if given."""
-    if period_s is None:
-        return config
-    period_ns = round(period_s * 1e9)
-    if not (period_s > 0 and abs(period_ns - period_s * 1e9) < 1e-3):
-        raise ConfigError(f"ts: must be a positive whole number of nanoseconds in seconds, got {period_s!r}")
-    return dataclasses.replace(config, period_ns=period_ns)

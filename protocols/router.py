@@ -19,9 +19,10 @@ from pathlib import Path
 
 import zenoh
 
+from protocols.endpoints import validate_endpoint
 from protocols.node import StopFlag, signals_set_stop
 from protocols.realtime import CAPABILITY_HINT, RealtimeRefusedError, RtPriority, make_realtime
-from protocols.session import apply_tx_queue_settings, limit_malloc_arenas, validate_endpoint
+from protocols.session import apply_tx_queue_settings, limit_malloc_arenas
 
 __all__ = [
     "DEFAULT_ROUTER_LISTEN",

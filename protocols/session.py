@@ -27,7 +27,6 @@ from __future__ import annotations
 import ctypes
 import json
 import os
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
@@ -35,6 +34,7 @@ from enum import StrEnum
 import zenoh
 
 from protocols.credentials import Credentials, client_config_entries, credentials_from_env
+from protocols.endpoints import validate_endpoint as validate_endpoint
 
 __all__ = [
     "DEFAULT_CONNECT",
@@ -63,34 +63,12 @@ _M_ARENA_MAX = -8  # mallopt parameter number in glibc's malloc.h
 _MALLOC_ARENA_ENV = "MALLOC_ARENA_MAX"
 _arenas_limited = False
 
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
-_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
-
 
 class ZenohMode(StrEnum):
     """Zenoh session mode of a node (routers are started by :mod:`protocols.router`)."""
 
     PEER = "peer"
     CLIENT = "client"
-
-
-def validate_endpoint(endpoint: str, parameter: str) -> str:
-    """Check a Zenoh endpoint such as ``tcp/127.0.0.1:7447``; ``ValueError`` naming ``parameter``."""
-    if not isinstance(endpoint, str):
-        raise ValueError(f"{parameter} must be a string endpoint, got {endpoint!r}")
-    match = _ENDPOINT.match(endpoint.strip())
-    if match is None:
-        raise ValueError(
-            f"{parameter} {endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447' "
-            "(protocol tcp, udp, tls, quic, ws or unixsock-stream)"
-        )
-    protocol, address = match.groups()
-    address = address.split("#", 1)[0]  # endpoint metadata/config after '#' is Zenoh's business
-    if protocol != "unixsock-stream":
-        host_port = _HOST_PORT.match(address)
-        if host_port is None or not 0 <= int(host_port.group(2)) <= 65535:
-            raise ValueError(f"{parameter} {endpoint!r}: address must be host:port with port 0..65535")
-    return endpoint.strip()
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,9 +9,9 @@ import typer
 from protocols import security_link
 from protocols.access import Service
 from protocols.credentials import ENV_CREDENTIALS
+from protocols.endpoints import validate_endpoint
 from protocols.keys import RigKeys
 from protocols.security_files import DEFAULT_TLS_HOSTS, write_security_files
-from protocols.session import validate_endpoint
 
 app = typer.Typer(
     help="Secure deployment: router authentication and access control (docs/security.md).",

@@ -160,9 +160,10 @@ CONTROL_SIDE = "monitor,disturbance,controller,trajectory"
 
 
 def start_split_rig(hosts: TwoHosts, drive_options: Sequence[str], control_options: Sequence[str]) -> None:
-    """The README's split-rig recipe: ``rc-hil up --only emulator`` on the drive host with its router on
-    the link, ``rc-hil up --only <the rest>`` on the control host with its own router on loopback linked to
-    the drive host's; ``*_options`` are each side's further ``rc-hil up`` options (both named ``up``)."""
+    """The split-rig recipe in docs/real-drive.md ("Across machines"): ``rc-hil up --only emulator`` on
+    the drive host with its router on the link, ``rc-hil up --only <the rest>`` on the control host with its
+    own router on loopback linked to the drive host's; ``*_options`` are each side's further ``rc-hil up``
+    options (both named ``up``)."""
     hosts.drive.rc_hil("up", ["up", "--only", "emulator", "--router-listen", DRIVE_ROUTER, *drive_options])
     link = ["--router-listen", LOCAL_ROUTER, "--router-connect", DRIVE_ROUTER]
     hosts.control.rc_hil("up", ["up", "--only", CONTROL_SIDE, *link, *control_options])

@@ -13,10 +13,10 @@ Bottom to top:
 (d) on top: ``services.launcher``, ``services.experiments`` and the top-level commands
     (``services/cli.py``, ``operator_cli.py``, ``router_cli.py``, ``security_cli.py``).
 
-Also: the numerics never reach zenoh, and what a node process loads (a node, the bus, the session)
-reaches neither cryptography nor typer. The graph is read from the source (``ast``), so a test here
-names every offending import with its file and line; the checker is itself checked on made-up
-sources that break each rule.
+Also: the numerics and the in-process runner never reach zenoh, and what a node process loads (a node,
+the bus, the session) reaches neither cryptography nor typer. The graph is read from the source
+(``ast``), so a test here names every offending import with its file and line; the checker is itself
+checked on made-up sources that break each rule.
 """
 
 from __future__ import annotations
@@ -292,6 +292,12 @@ def test_the_frequency_response_measurement_reaches_no_zenoh_by_its_own_imports(
     own = [imp.target for imp in IMPORTS if imp.module == "services.experiments.frequency_response"]
     assert own
     reached = loaded_by(own, MODULES, IMPORTS)
+    assert "zenoh" not in reached, reached.get("zenoh")
+
+
+def test_the_in_process_runner_never_loads_zenoh() -> None:
+    # `--transport inproc` runs the whole loop in one process: its endpoint check is a pure module.
+    reached = loaded_by(["services.launcher.inproc"], MODULES, IMPORTS)
     assert "zenoh" not in reached, reached.get("zenoh")
 
 

@@ -3,8 +3,8 @@
 Two network namespaces joined by a veth pair stand for the drive host (the emulator, where the drives are
 wired) and the control host (monitor, disturbance, controller, trajectory); each runs its own router, the
 control host's router links to the drive host's over the veth (``tests/netns_harness.py``). The commands
-are the README's recipe ("Across machines"); every process is stopped by pid and both namespaces are
-removed however a test ends. Skipped, with the reason, where namespaces cannot be made.
+are the recipe in docs/real-drive.md ("Across machines"); every process is stopped by pid and both
+namespaces are removed however a test ends. Skipped, with the reason, where namespaces cannot be made.
 """
 
 from __future__ import annotations

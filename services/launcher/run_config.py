@@ -8,10 +8,10 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from protocols.endpoints import validate_endpoint
 from protocols.keys import ServiceName
 from protocols.modes import DriveControl, TimingMode
 from protocols.realtime import RtPriority
-from protocols.session import validate_endpoint
 from services.launcher.script import ScriptCommand, load_script
 from services.monitor.viewing import ViewerMode
 from services.rc_trajectory.bspline import BSplineFilter

@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from plant_emulator.config import EmulatorConfig, load_config
-from plant_emulator.settings import config_with_period
+from plant_emulator.config import EmulatorConfig, config_with_period, load_config
 from services.controller.core import ControllerConfig
 from services.controller.settings import controller_config
 from services.disturbance.core import DisturbanceConfig
