@@ -26,15 +26,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
-import types
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 from protocols.errors import ConfigError
+from protocols.toml_tables import UNKNOWN_KEY_IN_TABLE, build_dataclass, read_toml
 
 SERVICE_TABLES = frozenset({"controller", "disturbance"})
 """Top-level tables of the shared run file read by the controller and disturbance services, not the bench."""
@@ -262,50 +260,12 @@ class EmulatorConfig:
         return dataclasses.replace(self, **changes)
 
 
-def _check_scalar(value: Any, annotation: Any, name: str) -> Any:
-    # bool is an int subclass; TOML distinguishes them, and so do we.
-    if annotation is float:
-        _require(
-            isinstance(value, int | float) and not isinstance(value, bool),
-            name,
-            f"expected a number, got {type(value).__name__}",
-        )
-        return float(value)
-    if annotation is int:
-        _require(
-            isinstance(value, int) and not isinstance(value, bool),
-            name,
-            f"expected an integer, got {type(value).__name__}",
-        )
-        return value
-    raise ConfigError(f"{name}: unsupported field type {annotation!r}")
-
-
-def _build(cls: type, data: Mapping[str, Any], prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        where = f"[{prefix.rstrip('.')}]" if prefix else "top level"
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key in {where} (known: {', '.join(sorted(known))})")
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        annotation = hints[key]
-        name = f"{prefix}{key}"
-        if dataclasses.is_dataclass(annotation):
-            _require(isinstance(value, Mapping), name, "expected a table")
-            kwargs[key] = _build(annotation, value, f"{name}.")
-        else:
-            _require(not isinstance(annotation, types.UnionType), name, "unsupported optional field")
-            kwargs[key] = _check_scalar(value, annotation, name)
-    try:
-        return cls(**kwargs)
-    except ConfigError as error:
-        # Validation names the section generically ("drive."); report the table actually read.
-        section = getattr(cls, "_SECTION", None)
-        if section is None or not prefix or prefix == f"{section}.":
-            raise
-        raise ConfigError(str(error).replace(f"{section}.", prefix)) from None
+def _name_the_table(cls: type, prefix: str, error: ConfigError) -> ConfigError | None:
+    # Validation names the section generically ("drive."); report the table actually read.
+    section = getattr(cls, "_SECTION", None)
+    if section is None or not prefix or prefix == f"{section}.":
+        return None
+    return ConfigError(str(error).replace(f"{section}.", prefix))
 
 
 def config_from_mapping(data: Mapping[str, Any]) -> EmulatorConfig:
@@ -313,7 +273,9 @@ def config_from_mapping(data: Mapping[str, Any]) -> EmulatorConfig:
 
     Missing keys keep their defaults; unknown keys and wrongly typed values raise :class:`ConfigError`.
     """
-    return _build(EmulatorConfig, data, "")
+    return build_dataclass(
+        EmulatorConfig, data, "", unknown_key=UNKNOWN_KEY_IN_TABLE, typed=True, reword=_name_the_table
+    )
 
 
 def load_config(path: str | Path) -> EmulatorConfig:
@@ -321,14 +283,7 @@ def load_config(path: str | Path) -> EmulatorConfig:
 
     The tables in :data:`SERVICE_TABLES` are skipped: one file configures the bench and the services.
     """
-    file = Path(path)
-    try:
-        with file.open("rb") as handle:
-            data = tomllib.load(handle)
-    except OSError as error:
-        raise ConfigError(f"config file {file}: {error.strerror}") from error
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"config file {file}: invalid TOML: {error}") from error
+    data = read_toml(path)
     return config_from_mapping({key: value for key, value in data.items() if key not in SERVICE_TABLES})
 
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from protocols.errors import ConfigError
+from protocols.toml_tables import build_dataclass, read_toml
 
 if TYPE_CHECKING:
     from plant_emulator.config import EmulatorConfig
@@ -53,14 +53,7 @@ def read_document(path: str | Path | None) -> dict[str, Any]:
     """
     if path is None:
         return {}
-    file = Path(path)
-    try:
-        with file.open("rb") as handle:
-            return tomllib.load(handle)
-    except OSError as error:
-        raise ConfigError(f"config file {file}: {error.strerror}") from error
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"config file {file}: invalid TOML: {error}") from error
+    return read_toml(path)
 
 
 def bench_from_document(document: Mapping[str, Any]) -> EmulatorConfig:
@@ -89,11 +82,8 @@ def table(document: Mapping[str, Any], name: str) -> dict[str, Any]:
 
 def build(cls: type, values: Mapping[str, Any], prefix: str) -> Any:
     """``cls(**values)``, refusing unknown keys; errors are prefixed with the table's name ``prefix``."""
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"{prefix}.{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
-    try:
-        return cls(**values)
-    except ConfigError as error:
-        raise ConfigError(f"{prefix}: {error}") from None
+    return build_dataclass(cls, values, f"{prefix}.", reword=_name_the_table)
+
+
+def _name_the_table(cls: type, prefix: str, error: ConfigError) -> ConfigError:
+    return ConfigError(f"{prefix.rstrip('.')}: {error}")
