@@ -11,12 +11,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol, TypedDict, TypeVar, Unpack
 
 from protocols.bus import Bus
 from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, run_node
 
-__all__ = ["LOG_FORMAT", "LOG_FORMAT_EPOCH", "NodeShellConfig", "node_main", "open_node"]
+__all__ = ["LOG_FORMAT", "LOG_FORMAT_EPOCH", "NodeShellConfig", "ShellOptions", "node_main", "open_node"]
 
 #: Log lines stamped with the wall-clock date and time.
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -34,6 +34,20 @@ class NodeShellConfig(Protocol):
     def to_dict(self) -> Mapping[str, Any]: ...
 
 
+class ShellOptions(TypedDict, total=False):
+    """How a node's ``run(config, *, bus=None, **shell)`` is run, passed on to :func:`open_node` as given.
+
+    The same in every node shell, so declared once. Keys left out keep :func:`open_node`'s defaults.
+    """
+
+    stop: StopFlag | None
+    """A stop flag a test or runner can set (a fresh one if not given)."""
+    install_signals: bool
+    """SIGINT/SIGTERM set the stop flag (default True; a test running the node in a thread: False)."""
+    health_period_s: float
+    """Period of the health frames (default 0.5 s)."""
+
+
 C = TypeVar("C")
 
 
@@ -43,9 +57,7 @@ def open_node(
     *,
     counters: Counters | None = None,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> AbstractContextManager[NodeContext]:
     """:func:`~protocols.node.run_node` of ``service`` with ``config.node`` and ``config.to_dict``."""
     return run_node(
@@ -53,9 +65,9 @@ def open_node(
         config.node,
         bus=bus,
         counters=counters,
-        health_period_s=health_period_s,
-        install_signals=install_signals,
-        stop=stop,
+        health_period_s=shell.get("health_period_s", 0.5),
+        install_signals=shell.get("install_signals", True),
+        stop=shell.get("stop"),
         describe=config.to_dict,
     )
 

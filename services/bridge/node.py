@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Unpack
 
 from protocols import Axis, DriveCommand, HealthStatus, ProtocolError
 from protocols.bus import Bus
@@ -27,10 +27,9 @@ from protocols.node import (
     Counters,
     NodeContext,
     NodeOptions,
-    StopFlag,
     TotalsMirror,
 )
-from protocols.node_shell import LOG_FORMAT, node_main, open_node
+from protocols.node_shell import LOG_FORMAT, ShellOptions, node_main, open_node
 from services.bridge.core import BridgeConfig, BridgeCore
 from services.bridge.endpoint import DriveEndpoint, LinUdpEndpoint, LinUdpEndpointConfig
 
@@ -161,9 +160,7 @@ def run(
     *,
     endpoint: DriveEndpoint | None = None,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> int:
     """Run the bridge until ``stop`` (or SIGINT/SIGTERM); returns the exit code.
 
@@ -175,15 +172,7 @@ def run(
     period_ns = round(config.period_s * 1e9)
     endpoint.open()
     try:
-        with open_node(
-            config.service,
-            config,
-            counters=counters,
-            bus=bus,
-            stop=stop,
-            install_signals=install_signals,
-            health_period_s=health_period_s,
-        ) as node:
+        with open_node(config.service, config, counters=counters, bus=bus, **shell) as node:
             inbox = node.bus.inbox([node.keys.command(config.axis)])
             feedback_out = node.control_publisher(node.keys.feedback(config.axis))
             health = _Health(node, core, endpoint, config.period_s)

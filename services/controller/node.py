@@ -17,14 +17,12 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Unpack
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
 from protocols.errors import ConfigError
 from protocols.frames import (
     DriveFeedback,
-    DriveState,
-    HealthStatus,
     ProtocolError,
     Setpoint,
     decode_frames,
@@ -35,15 +33,12 @@ from protocols.node import (
     Counters,
     NodeContext,
     NodeOptions,
-    StopFlag,
-    TotalsMirror,
 )
-from protocols.node_shell import LOG_FORMAT_EPOCH, node_main, open_node
-from protocols.timing import AnswerLatency
+from protocols.node_shell import LOG_FORMAT_EPOCH, ShellOptions, node_main, open_node
 from services.controller.core import ControllerConfig, PositionController
 from services.controller.position_stream import ControlLaw, make_controller
-from services.drive.commands import drive_commands
-from services.drive.feedback import FEEDBACK_COUNTERS, FeedbackGate
+from services.drive.answering import AnsweringLoop
+from services.drive.feedback import FEEDBACK_COUNTERS
 from services.drive.shutdown import serve_then_quick_stop
 
 __all__ = ["ControllerNodeConfig", "main", "run"]
@@ -53,7 +48,6 @@ _log = logging.getLogger("rc_hil.controller")
 SERVICE = ServiceName.CONTROLLER
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", *FEEDBACK_COUNTERS)
-_SYNC_EVERY_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -111,8 +105,10 @@ class ControllerNodeConfig:
         }
 
 
-class _Loop:
+class _Loop(AnsweringLoop):
     """The node body: decode, pair, step, publish; counters mirrored into the node's health."""
+
+    core: PositionController
 
     def __init__(
         self,
@@ -122,26 +118,14 @@ class _Loop:
         out: RecordingPublisher,
         setpoints: Inbox,
     ) -> None:
-        self.node = node
+        core = make_controller(config.law, config.controller)
+        super().__init__(node, core, "A", out, config.acknowledge_fault)
         self.config = config
         self.inbox = inbox
         self.setpoints = setpoints
-        self.out = out
-        self.core = make_controller(config.law, config.controller)
-        if config.acknowledge_fault:
-            self.core.acknowledge_fault()
         self.pending: deque[tuple[DriveFeedback, int]] = deque()  # with the wall clock it came at
-        self.feedback = FeedbackGate(node.counters, out)
-        self.last_feedback_s = 0.0
-        self._mirror = TotalsMirror(node.counters)
-        self._next_sync = 0.0
-        self.latency = AnswerLatency()
         self._setpoint_key = node.keys.setpoint(Axis.A)
         self._feedback_key = node.keys.feedback(Axis.A)
-        self.control = node.control
-        stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
-        for spec in drive_commands(self.core, "A", lambda: self.feedback.last_seq + 1, stopping):
-            self.control.register(spec)
 
     def take(self, key: str, payload: bytes) -> None:
         """Decode one message: set-points go to the core, feedback to ``pending``."""
@@ -196,31 +180,17 @@ class _Loop:
         self.node.counters.add("frames_out")
         self.sync()
 
-    def publish_figures(self) -> None:
-        """The answer latency's percentiles into the node's figures (from the health thread)."""
-        for name, value in self.latency.figures().items():
-            self.node.figures.set(name, value)
-
-    def sync(self, force: bool = False) -> None:
-        """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
-        now = time.monotonic()
-        if not force and now < self._next_sync:
-            return
-        self._next_sync = now + _SYNC_EVERY_S
-        if force:
-            self.publish_figures()
+    def mirror_counters(self) -> None:
+        """The core's counters, its stale and missing set-points also as the standard input counters."""
         grown = self._mirror.update(self.core.counters())
         if "setpoints_stale" in grown:
             self.node.counters.add("late_inputs", grown["setpoints_stale"])
         if "setpoints_missing" in grown:
             self.node.counters.add("missing_inputs", grown["setpoints_missing"])
-        faulted = self.core.last_state == DriveState.ERROR or self.core.trajectory_lost
-        if self.node.stop:
-            status = HealthStatus.STOPPING
-        else:
-            status = HealthStatus.FAULTED if faulted else HealthStatus.RUNNING
-        if status != self.node.status:
-            self.node.set_status(status)
+
+    def faulted(self) -> bool:
+        """A drive error, or the set-point stream lost."""
+        return super().faulted() or self.core.trajectory_lost
 
     def serve(self, running: Callable[[], bool]) -> None:
         """Answer feedback frames while ``running()``.
@@ -253,21 +223,11 @@ def run(
     config: ControllerNodeConfig,
     *,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> int:
     """Run the controller node until ``stop`` (or SIGINT/SIGTERM), then quick-stop the drive; exit code."""
     counters = Counters(*[n for n in _CORE_COUNTERS if n not in STANDARD_COUNTERS], *_OWN_COUNTERS)
-    with open_node(
-        SERVICE,
-        config,
-        counters=counters,
-        bus=bus,
-        stop=stop,
-        install_signals=install_signals,
-        health_period_s=health_period_s,
-    ) as node:
+    with open_node(SERVICE, config, counters=counters, bus=bus, **shell) as node:
         keys = node.keys
         inbox = node.bus.inbox([keys.feedback(Axis.A)])
         setpoints = node.bus.inbox([keys.setpoint(Axis.A)])

@@ -12,25 +12,22 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Unpack
 
 from protocols.bus import Bus, Inbox, RecordingPublisher
 from protocols.errors import ConfigError
-from protocols.frames import DriveFeedback, DriveState, HealthStatus, ProtocolError
+from protocols.frames import DriveFeedback, ProtocolError
 from protocols.keys import Axis, ServiceName
 from protocols.node import (
     STANDARD_COUNTERS,
     Counters,
     NodeContext,
     NodeOptions,
-    StopFlag,
-    TotalsMirror,
 )
-from protocols.node_shell import LOG_FORMAT_EPOCH, node_main, open_node
-from protocols.timing import AnswerLatency
+from protocols.node_shell import LOG_FORMAT_EPOCH, ShellOptions, node_main, open_node
 from services.disturbance.core import DisturbanceConfig, DisturbanceService
-from services.drive.commands import drive_commands
-from services.drive.feedback import FEEDBACK_COUNTERS, FeedbackGate
+from services.drive.answering import AnsweringLoop
+from services.drive.feedback import FEEDBACK_COUNTERS
 from services.drive.shutdown import serve_then_quick_stop
 
 __all__ = ["DisturbanceNodeConfig", "main", "run"]
@@ -40,7 +37,6 @@ _log = logging.getLogger("rc_hil.disturbance")
 SERVICE = ServiceName.DISTURBANCE
 _CORE_COUNTERS = tuple(DisturbanceService().counters())
 _OWN_COUNTERS = FEEDBACK_COUNTERS
-_SYNC_EVERY_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -79,25 +75,16 @@ class DisturbanceNodeConfig:
         }
 
 
-class _Loop:
+class _Loop(AnsweringLoop):
+    """The node body: decode, step, publish; counters mirrored into the node's health."""
+
+    core: DisturbanceService
+
     def __init__(
         self, node: NodeContext, config: DisturbanceNodeConfig, inbox: Inbox, out: RecordingPublisher
     ) -> None:
-        self.node = node
+        super().__init__(node, DisturbanceService(config.disturbance), "B", out, config.acknowledge_fault)
         self.inbox = inbox
-        self.out = out
-        self.core = DisturbanceService(config.disturbance)
-        if config.acknowledge_fault:
-            self.core.acknowledge_fault()
-        self.feedback = FeedbackGate(node.counters, out)
-        self.last_feedback_s = 0.0
-        self._mirror = TotalsMirror(node.counters)
-        self._next_sync = 0.0
-        self.latency = AnswerLatency()
-        self.control = node.control
-        stopping = lambda: (node.stop.reason or "stop requested") if node.stop else None  # noqa: E731
-        for spec in drive_commands(self.core, "B", lambda: self.feedback.last_seq + 1, stopping):
-            self.control.register(spec)
 
     def serve(self, running: Callable[[], bool]) -> None:
         """Answer drive B's feedback frames while ``running()``."""
@@ -125,49 +112,16 @@ class _Loop:
             self.node.counters.add("frames_out")
             self.sync()
 
-    def publish_figures(self) -> None:
-        """The answer latency's percentiles into the node's figures (from the health thread)."""
-        for name, value in self.latency.figures().items():
-            self.node.figures.set(name, value)
-
-    def sync(self, force: bool = False) -> None:
-        """Mirror the core's counters into the node's (every 0.1 s) and set the health status."""
-        now = time.monotonic()
-        if not force and now < self._next_sync:
-            return
-        self._next_sync = now + _SYNC_EVERY_S
-        if force:
-            self.publish_figures()
-        self._mirror.update(self.core.counters())
-        if self.node.stop:
-            status = HealthStatus.STOPPING
-        elif self.core.last_state == DriveState.ERROR:
-            status = HealthStatus.FAULTED
-        else:
-            status = HealthStatus.RUNNING
-        if status != self.node.status:
-            self.node.set_status(status)
-
 
 def run(
     config: DisturbanceNodeConfig,
     *,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> int:
     """Run the disturbance node until ``stop`` (or SIGINT/SIGTERM), then quick-stop drive B; exit code."""
     counters = Counters(*[n for n in _CORE_COUNTERS if n not in STANDARD_COUNTERS], *_OWN_COUNTERS)
-    with open_node(
-        SERVICE,
-        config,
-        counters=counters,
-        bus=bus,
-        stop=stop,
-        install_signals=install_signals,
-        health_period_s=health_period_s,
-    ) as node:
+    with open_node(SERVICE, config, counters=counters, bus=bus, **shell) as node:
         inbox = node.bus.inbox([node.keys.feedback(Axis.B)])
         out = node.control_publisher(node.keys.command(Axis.B))
         loop = _Loop(node, config, inbox, out)

@@ -11,10 +11,12 @@ other, and what both need lives here:
 * :mod:`~services.drive.feedback`: :class:`FeedbackGate`, each sample stepped once, a repeat answered again;
 * :mod:`~services.drive.commands`: the operator's live drive commands (acknowledge, quick-stop, resume);
 * :mod:`~services.drive.shutdown`: :func:`serve_then_quick_stop`, the quick stop before a node's session
-  closes.
+  closes;
+* :mod:`~services.drive.answering`: :class:`AnsweringLoop`, a node loop's set-up, figures and health sync
+  around its own answer path.
 
 The sequencer, the estimate and the checks are pure (no bus, no clock, no I/O); the settings read files;
-the last three serve the nodes.
+the last four serve the nodes.
 """
 
 from services.drive.sequencer import DriveSequencer as DriveSequencer

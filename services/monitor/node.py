@@ -28,7 +28,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 
@@ -42,7 +42,7 @@ from protocols.node import (
     StopFlag,
     TotalsMirror,
 )
-from protocols.node_shell import LOG_FORMAT, node_main, open_node
+from protocols.node_shell import LOG_FORMAT, ShellOptions, node_main, open_node
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorConfig, MonitorCore
 from services.monitor.layout import LIVE_NAME, SUMMARY_FILE, TRACE_FILE, recording_name
@@ -187,9 +187,7 @@ def run(
     config: MonitorNodeConfig,
     *,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> int:
     """Run the monitor until stopped; writes the recording and ``summary.json``; returns the exit code.
 
@@ -242,15 +240,7 @@ def run(
             _write_json_atomically(
                 out_dir / LIVE_NAME, {"live_stream": sink.url, "web_viewer": page, "recording": str(path)}
             )
-            with open_node(
-                SERVICE,
-                config,
-                counters=counters,
-                bus=bus,
-                stop=stop,
-                install_signals=install_signals,
-                health_period_s=health_period_s,
-            ) as node:
+            with open_node(SERVICE, config, counters=counters, bus=bus, **shell) as node:
                 mirror = _CounterMirror(node)
                 if sink.url is not None:
                     _log.info("live stream at %s", sink.url)

@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Unpack
 
 from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
@@ -39,8 +39,8 @@ from protocols.frames import (
     decode_record,
 )
 from protocols.keys import Axis, KeyKind, ServiceName
-from protocols.node import Counters, NodeContext, NodeOptions, StopFlag, TotalsMirror
-from protocols.node_shell import LOG_FORMAT, node_main, open_node
+from protocols.node import Counters, NodeContext, NodeOptions, TotalsMirror
+from protocols.node_shell import LOG_FORMAT, ShellOptions, node_main, open_node
 from protocols.units import EncoderScale
 from services.rc_trajectory.commands import trajectory_commands
 from services.rc_trajectory.fault_gate import DriveFaultGate, GateChange
@@ -307,20 +307,10 @@ def run(
     config: TrajectoryNodeConfig,
     *,
     bus: Bus | None = None,
-    stop: StopFlag | None = None,
-    install_signals: bool = True,
-    health_period_s: float = 0.5,
+    **shell: Unpack[ShellOptions],
 ) -> int:
     """Run the trajectory node until ``stop`` (or SIGINT/SIGTERM); exit code."""
-    with open_node(
-        SERVICE,
-        config,
-        counters=Counters(*_COUNTERS),
-        bus=bus,
-        stop=stop,
-        install_signals=install_signals,
-        health_period_s=health_period_s,
-    ) as node:
+    with open_node(SERVICE, config, counters=Counters(*_COUNTERS), bus=bus, **shell) as node:
         keys = node.keys
         feedback_key = keys.feedback(Axis.A)
         inbox = node.bus.inbox([keys.record(feedback_key) if config.uses_record_input else feedback_key])
