@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from protocols.keys import Axis
 from protocols.node import NodeOptions
 
@@ -99,7 +99,7 @@ def emulator(
     ] = "127.0.0.1",
 ) -> None:
     """Emulate the bench: two LinMot-style drives on one rigid axis, feedback every Ts."""
-    try:
+    with bad_parameters():
         node_config = build_config(
             mode=mode,
             ts_s=ts,
@@ -113,9 +113,4 @@ def emulator(
             linudp_port_b=linudp_port_b,
             linudp_host=linudp_host,
         )
-    except ValueError as exc:  # ConfigError is a ValueError
-        raise typer.BadParameter(str(exc)) from None
-    if cli.check_config:
-        print_config(node_config.to_dict())
-        return
-    raise typer.Exit(main(node_config))
+    cli.run(node_config, main)

@@ -9,7 +9,11 @@ module. A node command takes the common options with :func:`node_command`::
         if cli.check_config: ...
 
 and the command line gets ``--rig --connect --listen --zenoh-mode --rt-priority --check-config`` after its
-own options. A command with only some of them uses the ``...Option`` aliases.
+own options. A command with only some of them uses the ``...Option`` aliases. Its body ends alike::
+
+    with bad_parameters():  # a ValueError while building the configuration is a usage error
+        config = ...
+    cli.run(config, main)  # --check-config prints it, else main(config) is the exit code
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ from __future__ import annotations
 import functools
 import inspect
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Protocol, TypeVar
 
 import typer
 
@@ -34,6 +39,7 @@ __all__ = [
     "RigOption",
     "RtPriorityOption",
     "ZenohModeOption",
+    "bad_parameters",
     "node_command",
     "print_config",
 ]
@@ -76,6 +82,13 @@ CheckConfigOption = Annotated[
 ]
 
 
+class _Described(Protocol):
+    def to_dict(self) -> Mapping[str, Any]: ...
+
+
+_Config = TypeVar("_Config", bound=_Described)
+
+
 @dataclass(frozen=True, slots=True)
 class NodeCli:
     """The common node options as given on the command line (``None``: not given)."""
@@ -90,6 +103,13 @@ class NodeCli:
     def options(self) -> NodeOptions:
         """The validated :class:`NodeOptions` (``ValueError`` naming the bad option)."""
         return NodeOptions.from_cli(self.rig, self.connect, self.listen, self.zenoh_mode, self.rt_priority)
+
+    def run(self, config: _Config, main: Callable[[_Config], int]) -> None:
+        """With ``--check-config`` print ``config``; otherwise exit with ``main(config)``."""
+        if self.check_config:
+            print_config(config.to_dict())
+            return
+        raise typer.Exit(main(config))
 
 
 _COMMON = tuple(
@@ -129,6 +149,15 @@ def node_command(command: Callable[..., _Result]) -> Callable[..., _Result]:
     with_node_options.__signature__ = signature  # type: ignore[attr-defined]
     with_node_options.__annotations__ = {p.name: p.annotation for p in parameters}
     return with_node_options
+
+
+@contextmanager
+def bad_parameters() -> Iterator[None]:
+    """A ``ValueError`` inside (:class:`~protocols.errors.ConfigError` is one) becomes typer's usage error."""
+    try:
+        yield
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def print_config(config: Mapping[str, Any]) -> None:

@@ -16,7 +16,7 @@ from typing import Annotated, Any
 import typer
 
 from protocols.bus import Bus
-from protocols.cli_options import ConnectOption, RigOption
+from protocols.cli_options import ConnectOption, RigOption, bad_parameters
 from protocols.control import DEFAULT_REPLY_TIMEOUT_S, send_command
 from protocols.frames import ControlReply, DriveFeedback, DriveState, ProtocolError, decode_record
 from protocols.keys import Axis, RigKeys
@@ -50,10 +50,8 @@ def parse_args(words: list[str]) -> dict[str, Any]:
 
 def _open_client(rig: str, connect: list[str] | None) -> Bus:
     """A client session through the rig's router (the operator is not part of the loop)."""
-    try:
+    with bad_parameters():
         options = NodeOptions.from_cli(rig, connect, None, "client")
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     settings = options.session_settings()
     try:
         return ZenohBus.open(settings, options.rig)

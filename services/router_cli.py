@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from protocols import router as zenoh_router
-from protocols.cli_options import CheckConfigOption, print_config
+from protocols.cli_options import CheckConfigOption, bad_parameters, print_config
 from protocols.realtime import RealtimeRefusedError, RtPriority
 
 
@@ -39,13 +39,11 @@ def router(
     check_config: CheckConfigOption = False,
 ) -> None:
     """Run the embedded Zenoh router (router mode, in Python) until SIGINT/SIGTERM."""
-    try:
+    with bad_parameters():
         settings = dataclasses.replace(
             zenoh_router.RouterSettings.from_cli(listen, config, connect),
             rt_priority=RtPriority.parse(rt_priority),
         )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     if check_config:
         print_config(settings.to_dict())
         return

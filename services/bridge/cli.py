@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from protocols import Axis
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from protocols.exposure import (
     ENV_ALLOW_INSECURE,
     InsecureDriveError,
@@ -86,7 +86,7 @@ def linudp(
     Over a non-loopback Zenoh endpoint the session must authenticate (the secure overlay) unless
     ``--allow-insecure`` says otherwise: whoever reaches the router could command the drive.
     """
-    try:
+    with bad_parameters():
         mode = DriveControl(command_mode)
         link = LinUdpLinkConfig(
             drive_host=drive_address,
@@ -108,8 +108,6 @@ def linudp(
             axis=Axis(axis.upper()),
             period_s=ts_us * 1e-6,
         )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     try:
         warning = drive_exposure_warning(
             "rc-hil bridge linudp",
@@ -121,7 +119,4 @@ def linudp(
         raise typer.Exit(2) from None
     if warning is not None:
         typer.secho(warning, fg=typer.colors.YELLOW, err=True)
-    if cli.check_config:
-        print_config(config.to_dict())
-        return
-    raise typer.Exit(main(config))
+    cli.run(config, main)

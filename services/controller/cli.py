@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from protocols.errors import ConfigError
 from services.controller.node import ControllerNodeConfig, main
 from services.controller.settings import controller_config
@@ -68,7 +68,7 @@ def controller(
     ] = "cascade",
 ) -> None:
     """Position controller of motor A (P position / PI velocity cascade, integral off by default)."""
-    try:
+    with bad_parameters():
         if mode not in ("realtime", "lockstep"):
             raise ConfigError(f"mode: expected realtime or lockstep, got {mode!r}")
         if lockstep:
@@ -94,9 +94,4 @@ def controller(
             acknowledge_fault=acknowledge_fault,
             law=law,
         )
-    except ValueError as exc:  # ConfigError is a ValueError
-        raise typer.BadParameter(str(exc)) from None
-    if cli.check_config:
-        print_config(config.to_dict())
-        return
-    raise typer.Exit(main(config))
+    cli.run(config, main)

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from services.disturbance.node import DisturbanceNodeConfig, main
 from services.disturbance.settings import disturbance_config
 from services.drive.settings import bench_from_document, period_ns_of, read_document
@@ -54,7 +54,7 @@ def disturbance(
     ] = False,
 ) -> None:
     """Load motor B: spring-damper F = -k q - c q' (paper §4) or a constant / periodic force."""
-    try:
+    with bad_parameters():
         document = read_document(config_file)
         load_values = {
             "model": load,
@@ -79,9 +79,4 @@ def disturbance(
             ),
             acknowledge_fault=acknowledge_fault,
         )
-    except ValueError as exc:  # ConfigError is a ValueError
-        raise typer.BadParameter(str(exc)) from None
-    if cli.check_config:
-        print_config(config.to_dict())
-        return
-    raise typer.Exit(main(config))
+    cli.run(config, main)

@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 
+from protocols.cli_options import bad_parameters
 from services.experiments.bandwidth import (
     DEFAULT_COUNT,
     DEFAULT_HIGH_RAD_S,
@@ -69,7 +70,7 @@ def experiment(
 ) -> None:
     """The paper's experiments in process: p × T sweep and Kp study; table, Fig. 6 / Fig. 8 figures."""
     out_dir = out if out is not None else _default_out("experiment")
-    try:
+    with bad_parameters():
         sweep = SweepConfig(
             degrees=tuple(degree or DEFAULT_DEGREES),
             knot_spans_s=tuple(knot_span or DEFAULT_KNOT_SPANS),
@@ -89,8 +90,6 @@ def experiment(
             if frequency_response is not None
             else measure_bandwidth(specs[0].setup)
         )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
     response.save(out_dir / FREQUENCY_RESPONSE_FILE)
     omega_c = response.omega_c_rad_s
@@ -140,11 +139,9 @@ def bandwidth(
     amplitude: Annotated[float, typer.Option("--amplitude", help="Sine amplitude [m].")] = 0.005,
 ) -> None:
     """Measure the controlled plant's frequency response (stepped sines), write it, report omega_c."""
-    try:
+    with bad_parameters():
         setup = setup_for(config, ts)
         response = measure_bandwidth(setup, default_omegas(low, high, count), amplitude_m=amplitude)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     out.parent.mkdir(parents=True, exist_ok=True)
     response.save(out)
     omega_c = response.omega_c_rad_s

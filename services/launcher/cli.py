@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from protocols.cli_options import bad_parameters
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode, Transport, ViewerMode
 from services.launcher.up import LaunchError, run_zenoh
 from services.rc_trajectory.viapoints import load_via_points
@@ -139,7 +140,7 @@ def up(
     ] = False,
 ) -> None:
     """Run the whole loop: router, emulator, controller, disturbance, trajectory and monitor."""
-    try:
+    with bad_parameters():
         n_via_points = len(load_via_points(via_points)) if via_points is not None else 20
         run_config = RunConfig(
             out_dir=out if out is not None else default_out_dir(),
@@ -176,8 +177,6 @@ def up(
         )
         if run_config.router_connect and run_config.connect:
             raise ValueError("--router-connect links the embedded router; with --connect none is started")
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
     if check_config:
         typer.echo(json.dumps(run_config.as_dict(), indent=2, sort_keys=True))
         return

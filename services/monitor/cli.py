@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from services.monitor.core import MonitorConfig
 from services.monitor.node import MonitorNodeConfig, ViewerMode, main
 
@@ -76,7 +76,7 @@ def monitor(
     ] = "256MiB",
 ) -> None:
     """Record every frame of the rig to Rerun, count frames and gaps, write summary.json at the end."""
-    try:
+    with bad_parameters():
         period_ns = round(ts * 1e9)
         if not ts > 0 or period_ns <= 0:
             raise ValueError(f"--ts must be > 0, got {ts!r}")
@@ -98,9 +98,4 @@ def monitor(
             recording_id=recording_id,
             server_memory_limit=server_memory_limit,
         )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
-    if cli.check_config:
-        print_config(config.to_dict())
-        return
-    raise typer.Exit(main(config))
+    cli.run(config, main)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from protocols.cli_options import NodeCli, node_command, print_config
+from protocols.cli_options import NodeCli, bad_parameters, node_command
 from services.rc_trajectory.node import TrajectoryNodeConfig, default_lookahead_samples, main
 from services.rc_trajectory.streamer import StreamerConfig
 from services.rc_trajectory.viapoints import default_via_points, load_via_points, stroke_check
@@ -69,7 +69,7 @@ def trajectory(
     ] = None,
 ) -> None:
     """RC-trajectory streamer: B-spline set-points for motor A, control points learned every period."""
-    try:
+    with bad_parameters():
         stroke = (stroke_min, stroke_max)
         via = load_via_points(via_points) if via_points is not None else default_via_points(via_count, stroke)
         stroke_check(via, stroke)
@@ -95,9 +95,4 @@ def trajectory(
             state_file=state_file,
             stroke_m=stroke,
         )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
-    if cli.check_config:
-        print_config(config.to_dict())
-        return
-    raise typer.Exit(main(config))
+    cli.run(config, main)
