@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import socket
 import threading
 import time
-import warnings
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -26,7 +24,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import msgspec
-import rerun as rr
 
 from protocols.frames import (
     DriveCommand,
@@ -45,6 +42,7 @@ from services.launcher.processes import ProcessGroup, ServiceProcess
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
 from services.rc_trajectory.streamer import default_via_points
+from tests.helpers import free_port
 
 T = TypeVar("T")
 
@@ -66,13 +64,6 @@ position) keeps the drive well inside its ratings for minutes."""
 
 VIA_POINTS_M = default_via_points(20, STROKE_M)
 """The via-points the trajectory service of a fault run follows (n = 20)."""
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class HarnessTimeoutError(AssertionError):
@@ -439,21 +430,6 @@ def _with_option(argv: list[str], option: str, value: str) -> list[str]:
     index = out.index(option)
     out[index + 1] = value
     return out
-
-
-def rrd_rows(path: Path) -> Counter[str]:
-    """Rows per (non-static) entity of an ``.rrd`` file, read with ``rr.chunk.RrdReader``.
-
-    A file whose writer was killed has no footer (the reader warns about that, which is expected here)
-    and may end in a torn message, which the reader leaves out.
-    """
-    rows: Counter[str] = Counter()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
-            if not chunk.is_static:
-                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
-    return rows
 
 
 def rss_kib(pid: int) -> int | None:

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from tests.faults_harness import free_port
+from tests.helpers import free_port
 
 UP_SERVICES = 6
 """Children of a running ``rc-hil up``: router, monitor, disturbance, controller, trajectory, emulator."""

@@ -16,7 +16,7 @@ import pytest
 from scipy.linalg import expm
 
 from protocols.errors import ConfigError
-from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState, Setpoint
+from protocols.frames import ControlWord, DriveCommand, DriveState
 from services.controller.core import (
     CascadeLaw,
     ControllerConfig,
@@ -26,27 +26,9 @@ from services.controller.core import (
 )
 from services.drive.sequencer import BASE_WORD, DriveSequencer
 from services.drive.velocity import VelocityEstimator
+from tests.helpers import TS_NS, feedback, setpoint
 
-TS_NS = 500_000
 TS = TS_NS * 1e-9
-
-
-def feedback(seq: int, counts: int = 0, state: DriveState = DriveState.OPERATION_ENABLED) -> DriveFeedback:
-    return DriveFeedback(
-        seq=seq,
-        timestamp_ns=seq * TS_NS,
-        status_word=0,
-        state=int(state),
-        warn_word=0,
-        error_code=0,
-        position_counts=counts,
-        current_ma=0,
-        demand_current_ma=0,
-    )
-
-
-def setpoint(sample: int, position_m: float, velocity_m_s: float = 0.0) -> Setpoint:
-    return Setpoint(sample=sample, position_m=position_m, velocity_m_s=velocity_m_s, cycle=0, rc_active=False)
 
 
 class MassModel:

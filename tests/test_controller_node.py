@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,7 +19,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from protocols.bus import InprocBus, InprocNetwork, StreamClass
-from protocols.frames import ControlWord, DriveCommand, DriveFeedback, DriveState, HealthFrame, Setpoint
+from protocols.frames import ControlWord, DriveCommand, DriveState, HealthFrame
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
 from services.controller.core import ControllerConfig, PositionController
@@ -29,27 +28,10 @@ from services.controller.node import run as run_controller
 from services.disturbance.core import DisturbanceService
 from services.disturbance.node import DisturbanceNodeConfig
 from services.disturbance.node import run as run_disturbance
+from tests.helpers import feedback, free_port, setpoint
 
 KEYS = RigKeys("bench")
 WAIT_S = 5.0  # generous bound for one frame on 2 shared cores; frames arrive in well under 10 ms
-
-
-def feedback(seq: int, counts: int, state: DriveState = DriveState.OPERATION_ENABLED) -> DriveFeedback:
-    return DriveFeedback(
-        seq=seq,
-        timestamp_ns=seq * 500_000,
-        status_word=0,
-        state=int(state),
-        warn_word=0,
-        error_code=0,
-        position_counts=counts,
-        current_ma=0,
-        demand_current_ma=0,
-    )
-
-
-def setpoint(sample: int, position_m: float) -> Setpoint:
-    return Setpoint(sample=sample, position_m=position_m, velocity_m_s=0.0, cycle=0, rc_active=False)
 
 
 class Peer:
@@ -205,10 +187,6 @@ def test_disturbance_node_answers_drive_b_with_the_spring_force(network: InprocN
 
 
 # -- real processes over Zenoh ------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _cli(*args: str) -> list[str]:
@@ -260,7 +238,7 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
     from protocols import router as zenoh_router
     from protocols.session import resolve_settings, zenoh_config
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh_router.open_router(zenoh_router.RouterSettings.from_cli([endpoint]))
     procs: list[subprocess.Popen] = []
     session = None

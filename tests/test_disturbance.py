@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protocols.errors import ConfigError
-from protocols.frames import ControlWord, DriveFeedback, DriveState
+from protocols.frames import ControlWord, DriveState
 from services.disturbance.core import (
     ConstantForce,
     DisturbanceConfig,
@@ -17,23 +17,9 @@ from services.disturbance.core import (
     PeriodicForce,
     SpringDamper,
 )
+from tests.helpers import TS_NS, feedback
 
-TS_NS = 500_000
 TS = TS_NS * 1e-9
-
-
-def feedback(seq: int, counts: int, state: DriveState = DriveState.OPERATION_ENABLED) -> DriveFeedback:
-    return DriveFeedback(
-        seq=seq,
-        timestamp_ns=seq * TS_NS,
-        status_word=0,
-        state=int(state),
-        warn_word=0,
-        error_code=0,
-        position_counts=counts,
-        current_ma=0,
-        demand_current_ma=0,
-    )
 
 
 def test_paper_spring_damper_is_the_default() -> None:

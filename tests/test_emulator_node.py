@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.drive.sequencer import DriveSequencer
+from tests.helpers import free_port
 
 KEYS = RigKeys("bench")
 ROOT = Path(__file__).resolve().parents[1]
@@ -212,12 +212,6 @@ def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None
 
 # ---------------------------------------------------------------------------------------------------------
 # Over real Zenoh: an embedded router on a random port, the emulator as a separate process.
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture

@@ -24,7 +24,8 @@ from plant_emulator.config import DriveConfig
 from protocols.frames import DriveState, ErrorCode, KnotFrame, WarnWord
 from protocols.keys import Axis, KeyKind
 from services.rc_trajectory.repetitive import RepetitiveUpdater
-from tests.faults_harness import LOOP_SERVICES, VIA_POINTS_M, FeedbackRow, Observer, RunHarness, rrd_rows
+from tests.faults_harness import LOOP_SERVICES, VIA_POINTS_M, FeedbackRow, Observer, RunHarness
+from tests.helpers import rrd_rows
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 

@@ -25,7 +25,8 @@ from protocols.frames import DriveState, ErrorCode
 from protocols.keys import KeyKind
 from protocols.node import ROUTER_LOSSES, NodeOptions, StopFlag, run_node
 from protocols.router import RouterSettings, open_router
-from tests.faults_harness import RunHarness, free_port
+from tests.faults_harness import RunHarness
+from tests.helpers import free_port
 
 WAIT_S = 60.0
 LOOP = ("emulator", "controller", "trajectory", "disturbance")

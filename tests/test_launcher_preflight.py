@@ -17,7 +17,7 @@ from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.preflight import AUTO, prepare_router_endpoint
 from services.launcher.up import wait_for_port
-from tests.faults_harness import free_port
+from tests.helpers import free_port
 from tests.launcher_harness import UP_SERVICES, running, start_up, stop, up_argv, wait_for_children
 
 REFUSED_WITHIN_S = 30.0

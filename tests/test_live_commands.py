@@ -26,7 +26,8 @@ from services.launcher.run_config import RunConfig, TimingMode, Transport
 from services.launcher.script import ScriptCommand, load_script
 from services.operator_cli import rig_status
 from services.rc_trajectory.viapoints import default_via_points
-from tests.faults_harness import RunHarness, free_port
+from tests.faults_harness import RunHarness
+from tests.helpers import free_port
 from tests.test_streamer_commands import exact_control_points
 
 WAIT_S = 60.0

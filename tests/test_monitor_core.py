@@ -30,6 +30,7 @@ from protocols import (
 from services.monitor.accounting import FrameAccounting, RejectReason
 from services.monitor.columns import BlockKind, ColumnBatcher, ColumnBlock
 from services.monitor.core import MonitorConfig, MonitorCore
+from tests.helpers import SUMMARY_KEYS
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
@@ -520,16 +521,6 @@ def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_valu
 
 
 # --------------------------------------------------------------------------------------------- summary
-REQUIRED_KEYS = {
-    "config",
-    "services",
-    "cycles",
-    "stable",
-    "stability_reason",
-    "timing",
-    "streams",
-    "rejected_frames",
-}
 
 
 def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
@@ -547,7 +538,7 @@ def test_summary_has_every_key_and_figures_from_health_and_cycles() -> None:
         core.step(KEYS.cycle(Axis.A), frame.encode(), 0)
     core.step(KEYS.feedback(Axis.A), b"\x00", 0)
     summary = json.loads(json.dumps(core.summary({"degree": 3}, monitor_pid=77, recording_id="r")))
-    assert summary.keys() >= REQUIRED_KEYS
+    assert summary.keys() >= SUMMARY_KEYS
     assert summary["config"] == {"degree": 3}
     assert summary["services"]["emulator"]["pid"] == 4242
     assert summary["services"]["controller"]["stale_setpoints"] == 3

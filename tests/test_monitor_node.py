@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 import warnings
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -26,26 +25,11 @@ from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorConfig
 from services.monitor.node import MonitorNodeConfig, run
+from tests.helpers import SUMMARY_KEYS, free_port, rrd_rows
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
 TRACE_FIELDS = {"sample", "setpoint_m", "position_m", "knot_cycle", "knot_index", "knot_error_m"}
-REQUIRED_KEYS = {
-    "config",
-    "services",
-    "cycles",
-    "stable",
-    "stability_reason",
-    "timing",
-    "streams",
-    "rejected_frames",
-}
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def loop_frames(k: int, skip_feedback_a: frozenset[int] = frozenset()) -> list[tuple[str, bytes]]:
@@ -64,16 +48,6 @@ def loop_frames(k: int, skip_feedback_a: frozenset[int] = frozenset()) -> list[t
     if k % 400 == 399:
         frames.append((KEYS.cycle(Axis.A), CycleFrame(k // 400, 1e-3, 5e-4, 2e-3, k >= 400, True, "")))
     return [(key, frame.encode()) for key, frame in frames]
-
-
-def rows_in(path: Path) -> Counter[str]:
-    rows: Counter[str] = Counter()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
-            if not chunk.is_static:
-                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
-    return rows
 
 
 def run_inproc(
@@ -111,7 +85,7 @@ def run_inproc(
 
 def test_node_records_everything_and_writes_the_summary(tmp_path: Path) -> None:
     summary = run_inproc(tmp_path, range(2000), skip=frozenset({500, 501}))
-    assert summary.keys() >= REQUIRED_KEYS
+    assert summary.keys() >= SUMMARY_KEYS
     assert summary["config"]["degree"] == 3
     assert summary["config"]["monitor"]["out_dir"] == str(tmp_path)
     assert summary["streams"][KEYS.feedback(Axis.A)] == {"received": 1998, "gaps": 2, "gap_events": 1}
@@ -130,7 +104,7 @@ def test_node_records_everything_and_writes_the_summary(tmp_path: Path) -> None:
         assert trace["knot_index"].tolist() == [(k // 20) % 20 for k in range(0, 2000, 20)]
         assert trace["knot_cycle"].tolist() == [k // 400 for k in range(0, 2000, 20)]
         assert trace["knot_error_m"].shape == (100,)
-    rows = rows_in(tmp_path / "recording.rrd")
+    rows = rrd_rows(tmp_path / "recording.rrd")
     assert rows["axis_A/feedback/position_mm"] == 1998
     assert rows["axis_A/setpoint/position_mm"] == 2000
     assert rows["axis_A/knot/error_um"] == 100
@@ -144,7 +118,7 @@ def test_restarted_node_continues_the_same_recording_in_a_new_file(tmp_path: Pat
     assert second["recordings"] == ["recording.rrd", "recording-2.rrd"]
     entries = [rr.chunk.RrdReader(tmp_path / name).recordings()[0] for name in second["recordings"]]
     assert {(e.application_id, e.recording_id) for e in entries} == {("rc-hil", first["recording_id"])}
-    assert rows_in(tmp_path / "recording-2.rrd")["axis_A/feedback/position_mm"] == 500
+    assert rrd_rows(tmp_path / "recording-2.rrd")["axis_A/feedback/position_mm"] == 500
 
 
 def test_node_moves_the_live_stream_off_a_busy_port(tmp_path: Path) -> None:
@@ -155,7 +129,7 @@ def test_node_moves_the_live_stream_off_a_busy_port(tmp_path: Path) -> None:
         summary = run_inproc(tmp_path, range(300), grpc_port=port)
     assert summary["live_stream"].startswith("rerun+http://127.0.0.1:")
     assert summary["live_stream"] != f"rerun+http://127.0.0.1:{port}/proxy"
-    assert rows_in(tmp_path / "recording.rrd")["axis_A/setpoint/position_mm"] == 300
+    assert rrd_rows(tmp_path / "recording.rrd")["axis_A/setpoint/position_mm"] == 300
 
 
 def test_node_config_is_validated(tmp_path: Path) -> None:
@@ -261,7 +235,7 @@ def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Pat
         _stop(router)
         monitor_log.close()
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary.keys() >= REQUIRED_KEYS
+    assert summary.keys() >= SUMMARY_KEYS
     streams = summary["streams"]
     assert streams[KEYS.feedback(Axis.B)] == {"received": 3000, "gaps": 0}
     assert streams[KEYS.feedback(Axis.A)]["received"] == 2997
@@ -270,7 +244,7 @@ def test_rc_hil_monitor_over_zenoh_counts_a_fake_publishers_stream(tmp_path: Pat
     assert summary["rejected_frames"] == 1
     assert streams[KEYS.command(Axis.A)] == {"received": 3000, "gaps": 0}
     assert summary["stop_reason"] == "samples"
-    rows = rows_in(tmp_path / "run" / "recording.rrd")
+    rows = rrd_rows(tmp_path / "run" / "recording.rrd")
     assert rows["axis_A/feedback/position_mm"] == 2997
     assert rows["axis_B/command/demand_current_a"] == 3000
 
@@ -322,7 +296,7 @@ def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_reco
         time.sleep(1.5)  # the monitor's on-disk file may trail by up to a second: this is that promise
         first.kill()
         first.wait(timeout=10)
-        rows = rows_in(run_dir / "recording.rrd")
+        rows = rrd_rows(run_dir / "recording.rrd")
         assert rows["axis_A/feedback/position_mm"] == 2000
         second = _start_monitor(run_dir, endpoint, log)
         _wait_alive(bus, second, log)
@@ -341,5 +315,5 @@ def test_monitor_killed_leaves_a_readable_rrd_and_its_restart_continues_the_reco
         warnings.filterwarnings("ignore", message=".*no footer.*")  # the killed monitor's file
         (first_entry,) = rr.chunk.RrdReader(run_dir / "recording.rrd").recordings()
     assert summary["recording_id"] == first_entry.recording_id
-    assert rows_in(run_dir / "recording-2.rrd")["axis_A/feedback/position_mm"] == 1000
+    assert rrd_rows(run_dir / "recording-2.rrd")["axis_A/feedback/position_mm"] == 1000
     assert summary["streams"][KEYS.feedback(Axis.A)] == {"received": 1000, "gaps": 0}

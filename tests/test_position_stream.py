@@ -8,7 +8,6 @@ error down (the paper's "no access to the plant's control law").
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +28,7 @@ from services.launcher.up import service_arguments, write_run_config
 from services.rc_trajectory.bspline import BSplineFilter
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer
 from services.rc_trajectory.viapoints import default_via_points
+from tests.helpers import free_port
 
 
 def feedback(seq: int, state: DriveState, counts: int) -> DriveFeedback:
@@ -157,9 +157,7 @@ def test_launcher_passes_position_stream_to_controller_and_emulator(tmp_path: Pa
 @pytest.mark.multiprocess
 def test_up_lockstep_position_stream_over_zenoh_converges(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     result = subprocess.run(
         [
             sys.executable,

@@ -17,7 +17,7 @@ from protocols.node import ENV_ROUTER_LOSS_STOP, NodeOptions, StopFlag, run_node
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.up import wait_for_port
-from tests.faults_harness import free_port
+from tests.helpers import free_port
 
 
 class _RoutedBus(InprocBus):

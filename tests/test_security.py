@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import stat
 import subprocess
 import sys
@@ -41,23 +40,18 @@ from protocols.keys import Axis, RigKeys, parse_key
 from protocols.router_config import router_config
 from protocols.security_files import write_security_files
 from protocols.session import resolve_settings, zenoh_config
+from tests.helpers import free_port
 
 KEYS = RigKeys("bench")
 DELIVER_TIMEOUT_S = 5.0  # generous: 2 shared cores; a delivered frame arrives in milliseconds
 ABSENT_WAIT_S = 0.5  # bounded wait for a frame that must not arrive, after the route is proven
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 class Rig:
     """A secured router plus helpers to open client sessions against it; closes everything at the end."""
 
     def __init__(self, directory: Path, acl: bool = True, tls: bool = False) -> None:
-        self.endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{_free_port()}"
+        self.endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         self.files = write_security_files(directory, KEYS, listen=[self.endpoint], tls=tls)
         if acl:
             config = zenoh.Config.from_file(str(self.files.router_config))

@@ -6,7 +6,6 @@ import dataclasses
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -38,6 +37,8 @@ from services.cli import build_app
 from services.rc_trajectory.node import TrajectoryNodeConfig, run
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 from services.rc_trajectory.viapoints import load_via_points
+from tests.helpers import feedback as drive_feedback
+from tests.helpers import free_port
 
 KEYS = RigKeys("bench")
 WAIT_S = 5.0
@@ -47,17 +48,8 @@ STREAMER = StreamerConfig(
 
 
 def feedback(seq: int, position_m: float, state: DriveState = DriveState.OPERATION_ENABLED) -> DriveFeedback:
-    return DriveFeedback(
-        seq=seq,
-        timestamp_ns=seq * 500_000,
-        status_word=0,
-        state=int(state),
-        warn_word=0,
-        error_code=int(ErrorCode.POSITION_LAG) if state == DriveState.ERROR else 0,
-        position_counts=round(position_m * 1e6),
-        current_ma=0,
-        demand_current_ma=0,
-    )
+    error_code = int(ErrorCode.POSITION_LAG) if state == DriveState.ERROR else 0
+    return drive_feedback(seq, round(position_m * 1e6), state, error_code=error_code)
 
 
 class Peer:
@@ -366,19 +358,13 @@ def test_bad_options_are_rejected_naming_the_parameter() -> None:
     assert "--rc-start-cycle" in rc_hil("--help").stdout
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 @pytest.mark.multiprocess
 def test_node_as_a_process_over_zenoh_streams_and_exits_on_sigterm() -> None:
     from protocols import router as zenoh_router
     from protocols.session import resolve_settings
     from protocols.zenoh_bus import ZenohBus
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh_router.open_router(zenoh_router.RouterSettings.from_cli([endpoint]))
     proc = None
     bus = None

@@ -3,49 +3,19 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
-import warnings
-from collections import Counter
 from pathlib import Path
 
 import pytest
-import rerun as rr
 import zenoh
 
 from protocols.keys import Axis, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
-
-SUMMARY_KEYS = {
-    "config",
-    "services",
-    "cycles",
-    "stable",
-    "stability_reason",
-    "timing",
-    "streams",
-    "rejected_frames",
-}
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _rows(path: Path) -> Counter[str]:
-    rows: Counter[str] = Counter()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
-            if not chunk.is_static:
-                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
-    return rows
+from tests.helpers import SUMMARY_KEYS, free_port, rrd_rows
 
 
 @pytest.mark.parametrize("mode", list(TimingMode))
@@ -82,7 +52,7 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
             "--out",
             str(out),
             "--router-listen",
-            f"tcp/127.0.0.1:{_free_port()}",
+            f"tcp/127.0.0.1:{free_port()}",
             "--grpc-port",
             "0",
         ],
@@ -113,7 +83,7 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
     assert streams["hil/bench/trajectory/A/knot"]["gaps"] == 0
     assert (out / "position.png").stat().st_size > 0
     assert (out / "interpolation_error.png").stat().st_size > 0
-    rows = _rows(out / "recording.rrd")
+    rows = rrd_rows(out / "recording.rrd")
     position_entities = [e for e in rows if "position" in e]
     assert position_entities, sorted(rows)
     assert max(rows[e] for e in position_entities) >= total
@@ -129,7 +99,7 @@ def test_summary_counts_what_every_service_refused_at_the_top(tmp_path: Path) ->
     ``rc-hil up``: each service refuses the ones on the keys it reads, and the top-level
     ``rejected_frames`` of ``summary.json`` is the whole rig's total, not the monitor's own count (the
     monitor reads none of these keys)."""
-    out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{_free_port()}"
+    out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{free_port()}"
     argv = ["up", "--mode", "lockstep", "--cycles", "2", "--knot-span", "0.05", "--out", str(out)]
     argv += ["--router-listen", endpoint, "--grpc-port", "0"]
     keys, per_key = RigKeys(), 100

@@ -1,0 +1,70 @@
+"""Helpers many test modules share: drive frames, a free loopback port, a recording's rows, summary keys.
+
+Kept apart from the harnesses (``faults_harness``, ``launcher_harness``) so that a unit test importing one
+helper does not load a process harness.
+"""
+
+from __future__ import annotations
+
+import socket
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import rerun as rr
+
+from protocols.frames import DriveFeedback, DriveState, Setpoint
+
+__all__ = ["SUMMARY_KEYS", "TS_NS", "feedback", "free_port", "rrd_rows", "setpoint"]
+
+TS_NS = 500_000
+"""The sample period Ts of the frames built here (0.5 ms, the bench's)."""
+
+SUMMARY_KEYS = frozenset(
+    {"config", "services", "cycles", "stable", "stability_reason", "timing", "streams", "rejected_frames"}
+)
+"""Top-level keys every ``summary.json`` of a Zenoh run has (its schema: ``services/monitor/summary.py``)."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def rrd_rows(path: Path) -> Counter[str]:
+    """Rows per (non-static) entity of an ``.rrd`` file, read with ``rr.chunk.RrdReader``.
+
+    A file whose writer was killed has no footer (the reader warns about that, which is expected here)
+    and may end in a torn message, which the reader leaves out.
+    """
+    rows: Counter[str] = Counter()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*footer.*")
+        for chunk in rr.chunk.RrdReader(path).stream():
+            if not chunk.is_static:
+                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
+    return rows
+
+
+def feedback(
+    seq: int, counts: int = 0, state: DriveState = DriveState.OPERATION_ENABLED, *, error_code: int = 0
+) -> DriveFeedback:
+    """Sample ``seq`` of a drive at ``counts`` in ``state``, stamped ``seq`` periods Ts after zero."""
+    return DriveFeedback(
+        seq=seq,
+        timestamp_ns=seq * TS_NS,
+        status_word=0,
+        state=int(state),
+        warn_word=0,
+        error_code=error_code,
+        position_counts=counts,
+        current_ma=0,
+        demand_current_ma=0,
+    )
+
+
+def setpoint(sample: int, position_m: float, velocity_m_s: float = 0.0) -> Setpoint:
+    """The set-point of ``sample`` (cycle 0, RC off)."""
+    return Setpoint(sample=sample, position_m=position_m, velocity_m_s=velocity_m_s, cycle=0, rc_active=False)
