@@ -52,12 +52,14 @@ from protocols.keys import DEFAULT_RIG, Axis, KeyKind, RigKeys, parse_key
 
 __all__ = [
     "Bus",
+    "BusBase",
     "BusClosedError",
     "Inbox",
     "InprocBus",
     "InprocNetwork",
     "Message",
     "Publisher",
+    "PublisherBase",
     "Query",
     "QueryInbox",
     "RecordingPublisher",
@@ -516,10 +518,64 @@ class InprocNetwork:
             inbox._fifo.push(message)
 
 
-class _InprocPublisher:
+class BusBase:
+    """What the in-memory and the Zenoh bus share: the rig's keys, open or closed, and what ``close`` ends.
+
+    A subclass registers its inboxes, tokens and queryables in the three lists and closes them in its own
+    ``close`` (the Zenoh session also has its own to close) from what :meth:`_detach` hands it.
+    """
+
+    def __init__(self, rig: str) -> None:
+        self._keys = RigKeys(rig)
+        self.closed = False
+        self._lock = threading.Lock()
+        self._inboxes: list[Inbox] = []
+        self._tokens: list[Token] = []
+        self._queryables: list[QueryInbox] = []
+
+    @property
+    def keys(self) -> RigKeys:
+        """Key builder of this bus's rig."""
+        return self._keys
+
+    def _check_open(self, what: str) -> None:
+        if self.closed:
+            raise BusClosedError(f"{what} on a closed bus")
+
+    @staticmethod
+    def _check_stream(stream: StreamClass) -> None:
+        if not isinstance(stream, StreamClass):
+            raise ValueError(f"stream must be a StreamClass, got {stream!r}")
+
+    def _detach(self) -> tuple[list[Inbox], list[Token], list[QueryInbox]] | None:
+        """Mark the bus closed and take its inboxes, tokens and queryables; ``None`` if already closed."""
+        with self._lock:
+            if self.closed:
+                return None
+            self.closed = True
+            detached = (self._inboxes, self._tokens, self._queryables)
+            self._inboxes, self._tokens, self._queryables = [], [], []
+        return detached
+
+    def close(self) -> None:
+        """End what the bus holds; each bus says how."""
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class PublisherBase:
+    """A bus's publisher on one concrete key: the key and its stream class (``put`` is each bus's own)."""
+
     __slots__ = ("_bus", "_key", "stream")
 
-    def __init__(self, bus: InprocBus, key: str, stream: StreamClass) -> None:
+    def __init__(self, bus: BusBase, key: str, stream: StreamClass) -> None:
         self._bus = bus
         self._key = key
         self.stream = stream
@@ -527,6 +583,10 @@ class _InprocPublisher:
     @property
     def key(self) -> str:
         return self._key
+
+
+class _InprocPublisher(PublisherBase):
+    __slots__ = ()
 
     def put(self, payload: bytes) -> None:
         if self._bus.closed:
@@ -629,7 +689,7 @@ class _InprocToken:
                     del self._network._tokens[self._key]
 
 
-class InprocBus:
+class InprocBus(BusBase):
     """In-memory :class:`Bus`: same semantics as the Zenoh bus, no sockets, no threads of its own.
 
     Parameters
@@ -642,22 +702,8 @@ class InprocBus:
     """
 
     def __init__(self, rig: str = DEFAULT_RIG, network: InprocNetwork | None = None) -> None:
-        self._keys = RigKeys(rig)
+        super().__init__(rig)
         self.network = InprocNetwork() if network is None else network
-        self.closed = False
-        self._inboxes: list[_InprocInbox] = []
-        self._tokens: list[_InprocToken] = []
-        self._queryables: list[_InprocQueryInbox] = []
-        self._lock = threading.Lock()
-
-    @property
-    def keys(self) -> RigKeys:
-        """Key builder of this bus's rig."""
-        return self._keys
-
-    def _check_open(self, what: str) -> None:
-        if self.closed:
-            raise BusClosedError(f"{what} on a closed bus")
 
     def publisher(self, key: str, stream: StreamClass) -> _InprocPublisher:
         """Declare a publisher on concrete ``key`` with QoS class ``stream``."""
@@ -665,8 +711,7 @@ class InprocBus:
         chunks = _check_key_expr(key, "key")
         if "*" in chunks or "**" in chunks:
             raise ValueError(f"key {key!r} must be concrete (no wildcards) to publish on")
-        if not isinstance(stream, StreamClass):
-            raise ValueError(f"stream must be a StreamClass, got {stream!r}")
+        self._check_stream(stream)
         return _InprocPublisher(self, key, stream)
 
     def inbox(self, keys: Sequence[str]) -> _InprocInbox:
@@ -726,24 +771,13 @@ class InprocBus:
 
     def close(self) -> None:
         """Close every inbox, queryable and token of this bus; idempotent."""
-        with self._lock:
-            if self.closed:
-                return
-            self.closed = True
-            inboxes, self._inboxes = self._inboxes, []
-            tokens, self._tokens = self._tokens, []
-            queryables, self._queryables = self._queryables, []
+        detached = self._detach()
+        if detached is None:
+            return
+        inboxes, tokens, queryables = detached
         for queryable in queryables:
             queryable.close()
         for inbox in inboxes:
             inbox.close()
         for token in tokens:
             token.undeclare()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()

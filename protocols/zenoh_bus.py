@@ -69,12 +69,11 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import zenoh
 
-from protocols.bus import BusClosedError, Message, StreamClass
+from protocols.bus import BusBase, BusClosedError, Message, PublisherBase, StreamClass
 from protocols.keys import DEFAULT_RIG, RigKeys, parse_key
 from protocols.session import SessionSettings, limit_malloc_arenas, zenoh_config
 
@@ -117,18 +116,12 @@ _QUERY_FIFO_CAPACITY = 64  # queries waiting for a service (operator commands: a
 _QUERY_NAP_S = 0.02  # poll period of a timed queryable wait
 
 
-class _ZenohPublisher:
-    __slots__ = ("_bus", "_key", "_publisher", "stream")
+class _ZenohPublisher(PublisherBase):
+    __slots__ = ("_publisher",)
 
     def __init__(self, bus: ZenohBus, key: str, stream: StreamClass, publisher: zenoh.Publisher) -> None:
-        self._bus = bus
-        self._key = key
+        super().__init__(bus, key, stream)
         self._publisher = publisher
-        self.stream = stream
-
-    @property
-    def key(self) -> str:
-        return self._key
 
     def put(self, payload: bytes) -> None:
         if self._bus.closed:
@@ -441,7 +434,7 @@ class _ZenohQueryInbox:
             self._queryable.undeclare()
 
 
-class ZenohBus:
+class ZenohBus(BusBase):
     """:class:`protocols.bus.Bus` over one ``zenoh.Session``.
 
     Parameters
@@ -460,16 +453,11 @@ class ZenohBus:
         rig: str = DEFAULT_RIG,
         qos: Mapping[StreamClass, QosSettings] = DEFAULT_QOS,
     ) -> None:
-        self._keys = RigKeys(rig)
+        super().__init__(rig)
         self._session = session
         self._qos = dict(qos)
-        self._lock = threading.Lock()
-        self._inboxes: list[_ZenohInbox] = []
-        self._tokens: list[_ZenohToken] = []
-        self._queryables: list[_ZenohQueryInbox] = []
         self._wake_token = b"rc-hil-wake:" + os.urandom(16)  # never a frame: frames are msgpack arrays
         self._waker = _Waker(session, self._wake_token)
-        self.closed = False
 
     @classmethod
     def open(
@@ -485,24 +473,14 @@ class ZenohBus:
         return cls(zenoh.open(zenoh_config(settings)), keys.rig, qos)
 
     @property
-    def keys(self) -> RigKeys:
-        """Key builder of this bus's rig."""
-        return self._keys
-
-    @property
     def session(self) -> zenoh.Session:
         """The wrapped session (for Zenoh features outside the seam)."""
         return self._session
 
-    def _check_open(self, what: str) -> None:
-        if self.closed:
-            raise BusClosedError(f"{what} on a closed bus")
-
     def publisher(self, key: str, stream: StreamClass) -> _ZenohPublisher:
         """Declare a publisher on ``key`` with the QoS of ``stream``."""
         self._check_open("publisher")
-        if not isinstance(stream, StreamClass):
-            raise ValueError(f"stream must be a StreamClass, got {stream!r}")
+        self._check_stream(stream)
         qos = self._qos[stream]
         publisher = self._session.declare_publisher(
             key,
@@ -582,13 +560,10 @@ class ZenohBus:
 
     def close(self) -> None:
         """Undeclare tokens and subscribers and close the session; idempotent."""
-        with self._lock:
-            if self.closed:
-                return
-            self.closed = True
-            inboxes, self._inboxes = self._inboxes, []
-            tokens, self._tokens = self._tokens, []
-            queryables, self._queryables = self._queryables, []
+        detached = self._detach()
+        if detached is None:
+            return
+        inboxes, tokens, queryables = detached
         try:
             for queryable in queryables:
                 queryable.close()
@@ -599,11 +574,3 @@ class ZenohBus:
         finally:
             self._waker.close()
             self._session.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
