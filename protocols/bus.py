@@ -521,8 +521,8 @@ class InprocNetwork:
 class BusBase:
     """What the in-memory and the Zenoh bus share: the rig's keys, open or closed, and what ``close`` ends.
 
-    A subclass registers its inboxes, tokens and queryables in the three lists and closes them in its own
-    ``close`` (the Zenoh session also has its own to close) from what :meth:`_detach` hands it.
+    A subclass registers its inboxes, tokens and queryables in the three lists; :meth:`close` ends them,
+    then what the bus runs on (:meth:`_release`: the Zenoh bus's session).
     """
 
     def __init__(self, rig: str) -> None:
@@ -547,19 +547,27 @@ class BusBase:
         if not isinstance(stream, StreamClass):
             raise ValueError(f"stream must be a StreamClass, got {stream!r}")
 
-    def _detach(self) -> tuple[list[Inbox], list[Token], list[QueryInbox]] | None:
-        """Mark the bus closed and take its inboxes, tokens and queryables; ``None`` if already closed."""
+    def close(self) -> None:
+        """Close every queryable, token and inbox of this bus, then what it runs on; idempotent."""
         with self._lock:
             if self.closed:
-                return None
+                return
             self.closed = True
-            detached = (self._inboxes, self._tokens, self._queryables)
-            self._inboxes, self._tokens, self._queryables = [], [], []
-        return detached
+            inboxes, self._inboxes = self._inboxes, []
+            tokens, self._tokens = self._tokens, []
+            queryables, self._queryables = self._queryables, []
+        try:
+            for queryable in queryables:
+                queryable.close()
+            for token in tokens:
+                token.undeclare()
+            for inbox in inboxes:
+                inbox.close()
+        finally:
+            self._release()
 
-    def close(self) -> None:
-        """End what the bus holds; each bus says how."""
-        raise NotImplementedError
+    def _release(self) -> None:
+        """Close what the bus runs on, after its inboxes (the in-memory bus runs on nothing to close)."""
 
     def __enter__(self) -> Self:
         return self
@@ -768,16 +776,3 @@ class InprocBus(BusBase):
             if not answered.acquire(timeout=max(0.0, deadline - time.monotonic())):
                 break
         return list(replies)
-
-    def close(self) -> None:
-        """Close every inbox, queryable and token of this bus; idempotent."""
-        detached = self._detach()
-        if detached is None:
-            return
-        inboxes, tokens, queryables = detached
-        for queryable in queryables:
-            queryable.close()
-        for inbox in inboxes:
-            inbox.close()
-        for token in tokens:
-            token.undeclare()

@@ -558,19 +558,7 @@ class ZenohBus(BusBase):
             return 0
         return len(list(self._session.info.peers_zid()))
 
-    def close(self) -> None:
-        """Undeclare tokens and subscribers and close the session; idempotent."""
-        detached = self._detach()
-        if detached is None:
-            return
-        inboxes, tokens, queryables = detached
-        try:
-            for queryable in queryables:
-                queryable.close()
-            for token in tokens:
-                token.undeclare()
-            for inbox in inboxes:
-                inbox.close()
-        finally:
-            self._waker.close()
-            self._session.close()
+    def _release(self) -> None:
+        """After the subscribers and tokens (:meth:`BusBase.close`): the waker, then the session."""
+        self._waker.close()
+        self._session.close()
