@@ -29,6 +29,7 @@ from services.rc_trajectory.bspline import BSplineFilter
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer
 from services.rc_trajectory.viapoints import default_via_points
 from tests.helpers import free_port
+from tests.launcher_harness import up_argv
 
 
 def feedback(seq: int, state: DriveState, counts: int) -> DriveFeedback:
@@ -157,29 +158,17 @@ def test_launcher_passes_position_stream_to_controller_and_emulator(tmp_path: Pa
 @pytest.mark.multiprocess
 def test_up_lockstep_position_stream_over_zenoh_converges(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    port = free_port()
+    argv = up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles=3)
     result = subprocess.run(
         [
             sys.executable,
             "-m",
             "services.cli",
-            "up",
-            "--mode",
-            "lockstep",
+            *argv,
             "--drive-control",
             "position-stream",
-            "--cycles",
-            "3",
-            "--knot-span",
-            "0.05",
             "--rc-start",
             "1",
-            "--out",
-            str(out),
-            "--router-listen",
-            f"tcp/127.0.0.1:{port}",
-            "--grpc-port",
-            "0",
         ],
         capture_output=True,
         text=True,

@@ -16,6 +16,7 @@ from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
 from tests.helpers import SUMMARY_KEYS, free_port, rrd_rows
+from tests.launcher_harness import up_argv
 
 
 @pytest.mark.parametrize("mode", list(TimingMode))
@@ -42,19 +43,7 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
             sys.executable,
             "-m",
             "services.cli",
-            "up",
-            "--mode",
-            "lockstep",
-            "--cycles",
-            str(cycles),
-            "--knot-span",
-            "0.05",
-            "--out",
-            str(out),
-            "--router-listen",
-            f"tcp/127.0.0.1:{free_port()}",
-            "--grpc-port",
-            "0",
+            *up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles),
         ],
         capture_output=True,
         text=True,
@@ -100,8 +89,7 @@ def test_summary_counts_what_every_service_refused_at_the_top(tmp_path: Path) ->
     ``rejected_frames`` of ``summary.json`` is the whole rig's total, not the monitor's own count (the
     monitor reads none of these keys)."""
     out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{free_port()}"
-    argv = ["up", "--mode", "lockstep", "--cycles", "2", "--knot-span", "0.05", "--out", str(out)]
-    argv += ["--router-listen", endpoint, "--grpc-port", "0"]
+    argv = up_argv(out, "bench", endpoint, cycles=2)
     keys, per_key = RigKeys(), 100
     # Who reads each key in this run: the emulator the commands, the controller drive A's feedback and
     # set-points, the disturbance service drive B's feedback (the trajectory may read A's feedback too).
