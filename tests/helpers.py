@@ -1,4 +1,4 @@
-"""Helpers many test modules share: drive frames, a free loopback port, a recording's rows, summary keys.
+"""Helpers many test modules share: drive frames, a free port, running rc-hil, a recording's rows, keys.
 
 Kept apart from the harnesses (``faults_harness``, ``launcher_harness``) so that a unit test importing one
 helper does not load a process harness.
@@ -7,15 +7,18 @@ helper does not load a process harness.
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import warnings
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import rerun as rr
 
 from protocols.frames import DriveFeedback, DriveState, Setpoint
 
-__all__ = ["SUMMARY_KEYS", "TS_NS", "feedback", "free_port", "rrd_rows", "setpoint"]
+__all__ = ["SUMMARY_KEYS", "TS_NS", "feedback", "free_port", "rc_hil", "rrd_rows", "setpoint"]
 
 TS_NS = 500_000
 """The sample period Ts of the frames built here (0.5 ms, the bench's)."""
@@ -68,3 +71,17 @@ def feedback(
 def setpoint(sample: int, position_m: float, velocity_m_s: float = 0.0) -> Setpoint:
     """The set-point of ``sample`` (cycle 0, RC off)."""
     return Setpoint(sample=sample, position_m=position_m, velocity_m_s=velocity_m_s, cycle=0, rc_active=False)
+
+
+def rc_hil(*args: str, timeout_s: float = 60, **options: Any) -> subprocess.CompletedProcess[str]:
+    """Run ``rc-hil args`` (``python -m services.cli``) to its end; its output captured as text.
+
+    ``options`` go to :func:`subprocess.run` (``env``, ``check``, ``cwd``).
+    """
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        **options,
+    )

@@ -10,7 +10,6 @@ import json
 import os
 import re
 import subprocess
-import sys
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ import compose_spec
 import pytest
 import yaml
 
+from tests.helpers import rc_hil
 from tests.lockfile import locked_versions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,13 +157,8 @@ def _find(node: Any, key: str) -> Any:
 
 def _check_config(svc: dict[str, Any], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     argv = [_interpolate(str(arg)) for arg in svc["command"]]
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *argv, "--check-config"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, **{k: _interpolate(str(v)) for k, v in svc["environment"].items()}, **env},
-        timeout=60,
-    )
+    service_env = {k: _interpolate(str(v)) for k, v in svc["environment"].items()}
+    return rc_hil(*argv, "--check-config", env={**os.environ, **service_env, **env})
 
 
 @pytest.mark.parametrize("name", sorted(_rc_hil_services(_load(COMPOSE))))
@@ -196,12 +191,7 @@ def test_real_drive_refuses_the_unauthenticated_router_unless_opted_out_loudly(n
 @pytest.mark.parametrize("name", REAL_DRIVE)
 def test_real_drive_starts_with_the_security_override(name: str, tmp_path: Path) -> None:
     mount = "/etc/rc-hil/security"
-    init = subprocess.run(
-        [sys.executable, "-m", "services.cli", "security", "init", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    init = rc_hil("security", "init", "--out", str(tmp_path))
     assert init.returncode == 0, init.stderr
     svc = _merge(_load(COMPOSE), _load(SECURITY_OVERRIDE))["services"][name]
     # The override's mounts, seen from here: the container path maps to the files init just wrote.

@@ -28,7 +28,7 @@ from services.controller.node import run as run_controller
 from services.disturbance.core import DisturbanceService
 from services.disturbance.node import DisturbanceNodeConfig
 from services.disturbance.node import run as run_disturbance
-from tests.helpers import feedback, free_port, setpoint
+from tests.helpers import feedback, free_port, rc_hil, setpoint
 
 KEYS = RigKeys("bench")
 WAIT_S = 5.0  # generous bound for one frame on 2 shared cores; frames arrive in well under 10 ms
@@ -194,40 +194,17 @@ def _cli(*args: str) -> list[str]:
 
 
 def test_check_config_prints_effective_configuration() -> None:
-    out = subprocess.run(
-        _cli("controller", "--check-config", "--position-gain", "70", "--mode", "lockstep"),
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    )
+    out = rc_hil("controller", "--check-config", "--position-gain", "70", "--mode", "lockstep", check=True)
     config = json.loads(out.stdout)
     assert config["controller"]["position_gain_1_s"] == 70.0 and config["mode"] == "lockstep"
     assert config["controller"]["integral_enabled"] is False
     # The launcher's spelling: --ts in seconds and a --lockstep flag.
-    out = subprocess.run(
-        _cli("controller", "--check-config", "--ts", "0.001", "--lockstep"),
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    )
+    out = rc_hil("controller", "--check-config", "--ts", "0.001", "--lockstep", check=True)
     config = json.loads(out.stdout)
     assert config["controller"]["period_ns"] == 1_000_000 and config["mode"] == "lockstep"
-    out = subprocess.run(
-        _cli("disturbance", "--check-config", "--load", "constant", "--force", "-3"),
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    )
+    out = rc_hil("disturbance", "--check-config", "--load", "constant", "--force", "-3", check=True)
     assert json.loads(out.stdout)["disturbance"]["load"] == {"model": "ConstantForce", "value_n": -3.0}
-    bad = subprocess.run(
-        _cli("controller", "--check-config", "--velocity-gain", "-1"),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    bad = rc_hil("controller", "--check-config", "--velocity-gain", "-1")
     assert bad.returncode != 0 and "velocity_gain_a_s_per_m" in bad.stderr
 
 

@@ -26,7 +26,7 @@ from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.drive.sequencer import DriveSequencer
-from tests.helpers import free_port
+from tests.helpers import free_port, rc_hil
 
 KEYS = RigKeys("bench")
 ROOT = Path(__file__).resolve().parents[1]
@@ -188,25 +188,13 @@ def test_cli_options_are_validated_naming_the_parameter(tmp_path: Path) -> None:
 def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:
     toml = tmp_path / "emu.toml"
     toml.write_text("period_ns = 250000\n[axis]\nmoving_mass_kg = 1.5\n")
-    result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "emulator", "--check-config", "--config", str(toml)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
+    result = rc_hil("emulator", "--check-config", "--config", str(toml), cwd=ROOT)
     assert result.returncode == 0, result.stderr
     printed = json.loads(result.stdout)
     assert printed["emulator"]["period_ns"] == 250_000
     assert printed["emulator"]["axis"]["moving_mass_kg"] == 1.5
     assert printed["mode"] == "realtime" and printed["samples"] is None
-    bad = subprocess.run(
-        [sys.executable, "-m", "services.cli", "emulator", "--check-config", "--mode", "warp"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
+    bad = rc_hil("emulator", "--check-config", "--mode", "warp", cwd=ROOT)
     assert bad.returncode != 0 and "mode" in bad.stderr
 
 

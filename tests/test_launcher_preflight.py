@@ -17,7 +17,7 @@ from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.launcher.preflight import AUTO, prepare_router_endpoint
 from services.launcher.up import wait_for_port
-from tests.helpers import free_port
+from tests.helpers import free_port, rc_hil
 from tests.launcher_harness import UP_SERVICES, running, start_up, stop, up_argv, wait_for_children
 
 REFUSED_WITHIN_S = 30.0
@@ -26,9 +26,7 @@ REFUSED_WITHIN_S = 30.0
 
 def _up(argv: list[str]) -> tuple[subprocess.CompletedProcess[str], float]:
     started = time.monotonic()
-    result = subprocess.run(
-        [sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=120
-    )
+    result = rc_hil(*argv, timeout_s=120)
     return result, time.monotonic() - started
 
 

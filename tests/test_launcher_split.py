@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -25,6 +23,7 @@ from protocols.security_link import (
 )
 from services.launcher.run_config import RunConfig
 from services.launcher.up import service_arguments
+from tests.helpers import rc_hil
 
 CONTROL = ("monitor", "disturbance", "controller", "trajectory")
 
@@ -69,7 +68,7 @@ def test_only_emulator_with_no_emulator_and_a_bad_link_endpoint_are_refused(tmp_
 def test_up_cli_refuses_router_connect_with_connect(tmp_path: Path) -> None:
     argv = ["up", "--only", ",".join(CONTROL), "--router-connect", "tcp/10.0.0.1:7447"]
     argv += ["--connect", "tcp/127.0.0.1:7447", "--out", str(tmp_path), "--check-config"]
-    result = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True)
+    result = rc_hil(*argv)
     assert result.returncode != 0 and "--router-connect" in result.stderr
 
 
@@ -131,9 +130,7 @@ def test_a_real_drive_behind_an_unauthenticated_router_link_is_refused(tmp_path:
     """``--no-emulator --router-connect`` sends a real drive's commands over the link: no open door."""
     argv = ["up", "--no-emulator", "--router-connect", "tcp/10.0.0.1:7447", "--out", str(tmp_path / "run")]
     env = {k: v for k, v in os.environ.items() if not k.startswith("RC_HIL_")}
-    result = subprocess.run(
-        [sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, env=env, timeout=60
-    )
+    result = rc_hil(*argv, env=env)
     assert result.returncode == 1, result.stdout + result.stderr
     assert "tcp/10.0.0.1:7447" in result.stderr and "--allow-insecure" in result.stderr
     assert not (tmp_path / "run").exists()  # refused before anything started

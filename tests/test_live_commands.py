@@ -27,7 +27,7 @@ from services.launcher.script import ScriptCommand, load_script
 from services.operator_cli import rig_status
 from services.rc_trajectory.viapoints import default_via_points
 from tests.faults_harness import RunHarness
-from tests.helpers import free_port
+from tests.helpers import free_port, rc_hil
 from tests.test_streamer_commands import exact_control_points
 
 WAIT_S = 60.0
@@ -248,23 +248,7 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
         moved = ctl(endpoint, rig, "trajectory", "via-points", "--via-points", str(via_file), "--json")
         assert moved.returncode == 0, moved.stdout + moved.stderr
         moved_cycle = json.loads(moved.stdout)["effective_cycle"]
-        status = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "services.cli",
-                "status",
-                "--once",
-                "--json",
-                "--rig",
-                rig,
-                "--connect",
-                endpoint,
-            ],
-            capture_output=True,
-            text=True,
-            timeout=WAIT_S,
-        )
+        status = rc_hil("status", "--once", "--json", "--rig", rig, "--connect", endpoint, timeout_s=WAIT_S)
         assert status.returncode == 0, status.stderr
         snapshot = json.loads(status.stdout)
         assert {"emulator", "controller", "disturbance", "trajectory", "monitor"} <= set(snapshot["services"])

@@ -25,7 +25,7 @@ from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.core import MonitorConfig
 from services.monitor.node import MonitorNodeConfig, run
-from tests.helpers import SUMMARY_KEYS, free_port, rrd_rows
+from tests.helpers import SUMMARY_KEYS, free_port, rc_hil, rrd_rows
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
@@ -142,32 +142,11 @@ def test_node_config_is_validated(tmp_path: Path) -> None:
 
 
 def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None:
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "monitor",
-            "--out",
-            str(tmp_path),
-            "--check-config",
-            "--ts",
-            "0.001",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=True,
-    )
+    result = rc_hil("monitor", "--out", str(tmp_path), "--check-config", "--ts", "0.001", check=True)
     config = json.loads(result.stdout)
     assert config["core"]["period_ns"] == 1_000_000
     assert config["out_dir"] == str(tmp_path)
-    bad = subprocess.run(
-        [sys.executable, "-m", "services.cli", "monitor", "--ts", "-1", "--check-config"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    bad = rc_hil("monitor", "--ts", "-1", "--check-config")
     assert bad.returncode != 0
     assert "--ts" in bad.stderr
 

@@ -8,8 +8,6 @@ error down (the paper's "no access to the plant's control law").
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +26,7 @@ from services.launcher.up import service_arguments, write_run_config
 from services.rc_trajectory.bspline import BSplineFilter
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer
 from services.rc_trajectory.viapoints import default_via_points
-from tests.helpers import free_port
+from tests.helpers import free_port, rc_hil
 from tests.launcher_harness import up_argv
 
 
@@ -143,12 +141,7 @@ def test_launcher_passes_position_stream_to_controller_and_emulator(tmp_path: Pa
     assert arguments["controller"][-2:] == ["--law", "position-stream"]
     assert arguments["emulator"][-2:] == ["--command-mode", "position-stream"]
     for name in ("controller", "emulator"):
-        result = subprocess.run(
-            [sys.executable, "-m", "services.cli", *arguments[name], "--check-config"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        result = rc_hil(*arguments[name], "--check-config")
         assert result.returncode == 0, result.stderr
         effective = json.loads(result.stdout)
         assert effective.get("law", effective.get("command_mode")) == "position-stream"
@@ -159,21 +152,7 @@ def test_launcher_passes_position_stream_to_controller_and_emulator(tmp_path: Pa
 def test_up_lockstep_position_stream_over_zenoh_converges(tmp_path: Path) -> None:
     out = tmp_path / "run"
     argv = up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles=3)
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            *argv,
-            "--drive-control",
-            "position-stream",
-            "--rc-start",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
+    result = rc_hil(*argv, "--drive-control", "position-stream", "--rc-start", "1", timeout_s=240)
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["drive_control"] == "position-stream"

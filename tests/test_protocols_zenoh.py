@@ -19,6 +19,7 @@ from protocols.bus import StreamClass
 from protocols.router import RouterSettings, open_router
 from protocols.session import MALLOC_ARENAS, resolve_settings
 from protocols.zenoh_bus import ZenohBus
+from tests.helpers import rc_hil
 
 pytestmark = pytest.mark.multiprocess
 
@@ -271,13 +272,7 @@ def test_router_command_exits_zero_on_sigint_and_sigterm() -> None:
 
 
 def test_secure_router_from_config_file_authenticates_and_enforces_the_acl(tmp_path: Path) -> None:
-    init = subprocess.run(
-        [sys.executable, "-m", "services.cli", "security", "init", "--out", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    init = rc_hil("security", "init", "--out", str(tmp_path), cwd=ROOT, check=False)
     assert init.returncode == 0, init.stderr
     endpoint = free_endpoint()
     config = str(tmp_path / "router.json5")

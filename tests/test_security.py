@@ -40,7 +40,7 @@ from protocols.keys import Axis, RigKeys, parse_key
 from protocols.router_config import router_config
 from protocols.security_files import write_security_files
 from protocols.session import resolve_settings, zenoh_config
-from tests.helpers import free_port
+from tests.helpers import free_port, rc_hil
 
 KEYS = RigKeys("bench")
 DELIVER_TIMEOUT_S = 5.0  # generous: 2 shared cores; a delivered frame arrives in milliseconds
@@ -304,9 +304,7 @@ def test_feedback_only_from_the_emulator_or_bridge(rig: Rig) -> None:
 def _bridge_service(axis: Axis) -> str:
     """The service name ``rc-hil bridge linudp --axis`` publishes health as (its ``--check-config``)."""
     argv = ["bridge", "linudp", "--axis", axis.value, "--drive-address", "127.0.0.1", "--check-config"]
-    result = subprocess.run(
-        [sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=60
-    )
+    result = rc_hil(*argv)
     assert result.returncode == 0, result.stderr
     return str(json.loads(result.stdout)["service"])
 

@@ -22,6 +22,7 @@ from protocols.credentials import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
 from protocols.frames import DriveState, ErrorCode
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, write_run_config
+from tests.helpers import rc_hil
 from tests.netns_harness import (
     DRIVE_ROUTER,
     LOCAL_ROUTER,
@@ -268,12 +269,7 @@ def test_secure_split_rig_authenticated_link_acl_on_both_routers_and_strangers_r
         drive_router, local_router = (e.replace("tcp/", "tls/", 1) for e in (DRIVE_ROUTER, LOCAL_ROUTER))
     split = ["security", "split", "--out", str(secrets_dir), "--drive-router", drive_router, "--rig", rig]
     split += ["--tls"] if tls else []
-    made = subprocess.run(
-        [sys.executable, "-m", "services.cli", *split],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    made = rc_hil(*split)
     assert made.returncode == 0, made.stderr
 
     def identity(host: str, service: str) -> dict[str, str]:

@@ -15,7 +15,7 @@ from protocols.keys import Axis, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
-from tests.helpers import SUMMARY_KEYS, free_port, rrd_rows
+from tests.helpers import SUMMARY_KEYS, free_port, rc_hil, rrd_rows
 from tests.launcher_harness import up_argv
 
 
@@ -24,12 +24,7 @@ def test_every_service_accepts_the_arguments_the_launcher_gives_it(mode: TimingM
     config = RunConfig(out_dir=tmp_path, mode=mode, cycles=3, knot_span_s=0.1)
     write_run_config(config)
     for name, argv in service_arguments(config).items():
-        result = subprocess.run(
-            [sys.executable, "-m", "services.cli", *argv, "--check-config"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        result = rc_hil(*argv, "--check-config")
         assert result.returncode == 0, f"{name}: {argv}\n{result.stderr}"
 
 
@@ -38,17 +33,7 @@ def test_every_service_accepts_the_arguments_the_launcher_gives_it(mode: TimingM
 def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
     cycles, n, samples_per_knot, knot_delay = 2, 20, 100, 2
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            *up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=170,
-    )
+    result = rc_hil(*up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles), timeout_s=170)
     assert result.returncode == 0, result.stdout + result.stderr
     # The terminal says how to open the recording (no live stream was asked for: --grpc-port 0).
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("rc-hil up: recording")]
