@@ -3,49 +3,20 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
-import warnings
-from collections import Counter
 from pathlib import Path
 
 import pytest
-import rerun as rr
 import zenoh
 
 from protocols.keys import Axis, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, wait_for_port, write_run_config
-
-SUMMARY_KEYS = {
-    "config",
-    "services",
-    "cycles",
-    "stable",
-    "stability_reason",
-    "timing",
-    "streams",
-    "rejected_frames",
-}
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _rows(path: Path) -> Counter[str]:
-    rows: Counter[str] = Counter()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        for chunk in rr.chunk.RrdReader(path).stream():
-            if not chunk.is_static:
-                rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
-    return rows
+from tests.helpers import SUMMARY_KEYS, free_port, rc_hil, rrd_rows
+from tests.launcher_harness import up_argv
 
 
 @pytest.mark.parametrize("mode", list(TimingMode))
@@ -53,12 +24,7 @@ def test_every_service_accepts_the_arguments_the_launcher_gives_it(mode: TimingM
     config = RunConfig(out_dir=tmp_path, mode=mode, cycles=3, knot_span_s=0.1)
     write_run_config(config)
     for name, argv in service_arguments(config).items():
-        result = subprocess.run(
-            [sys.executable, "-m", "services.cli", *argv, "--check-config"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        result = rc_hil(*argv, "--check-config")
         assert result.returncode == 0, f"{name}: {argv}\n{result.stderr}"
 
 
@@ -67,29 +33,7 @@ def test_every_service_accepts_the_arguments_the_launcher_gives_it(mode: TimingM
 def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
     cycles, n, samples_per_knot, knot_delay = 2, 20, 100, 2
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "up",
-            "--mode",
-            "lockstep",
-            "--cycles",
-            str(cycles),
-            "--knot-span",
-            "0.05",
-            "--out",
-            str(out),
-            "--router-listen",
-            f"tcp/127.0.0.1:{_free_port()}",
-            "--grpc-port",
-            "0",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=170,
-    )
+    result = rc_hil(*up_argv(out, "bench", f"tcp/127.0.0.1:{free_port()}", cycles), timeout_s=170)
     assert result.returncode == 0, result.stdout + result.stderr
     # The terminal says how to open the recording (no live stream was asked for: --grpc-port 0).
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("rc-hil up: recording")]
@@ -113,7 +57,7 @@ def test_up_lockstep_over_zenoh_leaves_a_complete_run(tmp_path: Path) -> None:
     assert streams["hil/bench/trajectory/A/knot"]["gaps"] == 0
     assert (out / "position.png").stat().st_size > 0
     assert (out / "interpolation_error.png").stat().st_size > 0
-    rows = _rows(out / "recording.rrd")
+    rows = rrd_rows(out / "recording.rrd")
     position_entities = [e for e in rows if "position" in e]
     assert position_entities, sorted(rows)
     assert max(rows[e] for e in position_entities) >= total
@@ -129,9 +73,8 @@ def test_summary_counts_what_every_service_refused_at_the_top(tmp_path: Path) ->
     ``rc-hil up``: each service refuses the ones on the keys it reads, and the top-level
     ``rejected_frames`` of ``summary.json`` is the whole rig's total, not the monitor's own count (the
     monitor reads none of these keys)."""
-    out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{_free_port()}"
-    argv = ["up", "--mode", "lockstep", "--cycles", "2", "--knot-span", "0.05", "--out", str(out)]
-    argv += ["--router-listen", endpoint, "--grpc-port", "0"]
+    out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{free_port()}"
+    argv = up_argv(out, "bench", endpoint, cycles=2)
     keys, per_key = RigKeys(), 100
     # Who reads each key in this run: the emulator the commands, the controller drive A's feedback and
     # set-points, the disturbance service drive B's feedback (the trajectory may read A's feedback too).
