@@ -9,7 +9,8 @@ Every timing row is measured beside its floor in the same run and given as a rat
 each cycle boundary and publishing two feedback frames, two responders answering each, the same QoS and
 scheduling. Timing needs a quiet box: before each timing measurement the script waits (at most
 ``--settle`` s) for the 1-minute load average to fall below 0.5, prints the load beside every figure,
-and never calls a timing row "pass" when the box was not quiet (its verdict is then ``noisy``).
+measures the CPU time the hypervisor took meanwhile (``steal``), and never calls a timing row "pass"
+when the box was not quiet, by load or by steal (its verdict is then ``noisy``).
 
 Rows (issue 17):
 
@@ -56,6 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "latest.json"
 QUIET_LOAD = 0.5
+#: Most of the CPUs' time the hypervisor may take (``steal`` in /proc/stat) while a timing row is measured.
+QUIET_STEAL_PERCENT = 1.0
 MISS_LIMIT_PERCENT = 0.1
 FLOOR_RT_PRIORITY = 10  # the base rc-hil up's auto gives the loop: the floor runs as the loop does
 KNOT_SPAN_FOR_TS = {0.00025: 0.25, 0.0005: 0.25}
@@ -83,6 +86,38 @@ def settle(limit_s: float) -> float:
     return os.getloadavg()[0]
 
 
+def steal_s() -> float | None:
+    """CPU time the hypervisor has taken from this machine since boot, all CPUs (None: unreadable).
+
+    A quiet load average does not make a quiet box in a virtual machine: in one run the bare floor
+    missed 16.8 % of its slots at load 0.5 while the host took ~48 s of CPU from it within the hour.
+    """
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class StealMeter:
+    """The host's steal over one measurement, as a percentage of the CPUs' time."""
+
+    def __init__(self) -> None:
+        self._start_s = steal_s()
+        self._wall_s = time.monotonic()
+
+    def percent(self) -> float | None:
+        end_s = steal_s()
+        if self._start_s is None or end_s is None:
+            return None
+        capacity_s = (time.monotonic() - self._wall_s) * (os.cpu_count() or 1)
+        return 100.0 * (end_s - self._start_s) / capacity_s if capacity_s > 0 else None
+
+
+def _steal_quiet(percent: float | None) -> bool:
+    return percent is None or percent < QUIET_STEAL_PERCENT
+
+
 def rt_throttling_messages() -> int | None:
     """How many "RT throttling activated" lines the kernel log holds (None: unreadable).
 
@@ -104,6 +139,7 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
     """The floor and the loop at ``ts_s``, one after the other, and the rows comparing them."""
     label = f"{ts_s * 1e6:.0f} us"
     load_floor = settle(settle_s)
+    steal = StealMeter()
     floor = bench_floor.run_floor(ts_s, round(duration_s / ts_s), FLOOR_RT_PRIORITY)
     floor["load_before"] = load_floor
     throttled_before = rt_throttling_messages()
@@ -112,7 +148,8 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
         "realtime", ts_s, duration_s=duration_s, knot_span_s=KNOT_SPAN_FOR_TS.get(ts_s), extra=()
     )
     throttled_after = rt_throttling_messages()
-    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD
+    steal_pct = steal.percent()
+    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD and _steal_quiet(steal_pct)
     load = max(load_floor, load_loop)
     cpu = run["cpu_percent"]
     loop_cpu = sum(cpu.get(name, 0.0) for name in ("emulator", "controller", "disturbance"))
@@ -138,9 +175,11 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
             f"(ticker {floor['cpu_pct']['ticker']:.0f}, responders {floor['cpu_pct']['responder_a']:.0f} + "
             f"{floor['cpu_pct']['responder_b']:.0f}), answer latency p50/p99 "
             f"{_fmt(floor['latency_p50_us'])} / {_fmt(floor['latency_p99_us'])} us, longest stall "
-            f"{_fmt(floor['lateness_max_us'])} us",
+            f"{_fmt(floor['lateness_max_us'])} us; host steal over floor and loop "
+            f"{_fmt(steal_pct, 2, ' %')} of the CPUs",
             None,
             load_avg_1m=load_floor,
+            steal_percent=steal_pct,
             floor=floor,
         ),
         _row(
@@ -208,18 +247,20 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
 
 def lockstep_rows(samples: int, settle_s: float) -> list[dict[str, Any]]:
     load_floor = settle(settle_s)
+    steal = StealMeter()
     floor = bench_floor.run_floor(0.0005, samples, 0, lockstep=True)
     load_loop = settle(settle_s)
     cycles = max(1, round(samples / 10_000))  # a period is 20 knots of 500 samples at the defaults
     run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles)
-    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD
+    steal_pct = steal.percent()
+    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD and _steal_quiet(steal_pct)
     rate, floor_rate = run["samples_per_s"], floor["samples_per_s"]
     return [
         _row(
             "lockstep over Zenoh vs the floor's lockstep (normal priority)",
             ">= 0.8x the floor (within 1.25x)",
             f"{_fmt(rate)} vs {_fmt(floor_rate)} samples/s ({_ratio(rate, floor_rate)}; "
-            f"{run['lockstep_timeouts']} timeouts)",
+            f"{run['lockstep_timeouts']} timeouts; host steal {_fmt(steal_pct, 2, ' %')})",
             _verdict(rate is not None and rate >= 0.8 * floor_rate, quiet),
             load_avg_1m=max(load_floor, load_loop),
             floor=floor,
