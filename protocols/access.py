@@ -40,26 +40,15 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 from protocols.credentials import check_user
-from protocols.keys import RECORDED_KINDS, Axis, RigKeys, parse_key, validate_name
+from protocols.keys import RECORDED_KINDS, Axis, RigKeys, ServiceName, parse_key, validate_name
 
 __all__ = ["Grant", "Service", "access_control_config", "service_grants"]
 
 
-class Service(StrEnum):
-    """The identities the access-control list knows; the value is the Zenoh user name and service name."""
-
-    EMULATOR = "emulator"
-    BRIDGE_A = "bridge-a"
-    BRIDGE_B = "bridge-b"
-    CONTROLLER = "controller"
-    DISTURBANCE = "disturbance"
-    TRAJECTORY = "trajectory"
-    MONITOR = "monitor"
-    LAUNCHER = "launcher"
-    OPERATOR = "operator"
+#: The identities the access-control list knows: the services' own names (the Zenoh user names).
+Service = ServiceName
 
 
 @dataclass(frozen=True, slots=True)
