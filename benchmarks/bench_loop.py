@@ -153,23 +153,19 @@ def figures_of(
     gaps = {key: entry.get("gaps", 0) for key, entry in streams.items()}
     latency = timing.get("latency_us") or {}
     services = summary.get("services", {})
-    answer = {
-        q: max(
-            (services.get(name, {}).get("figures", {}).get(f"answer_latency_{q}_us") or 0.0)
-            for name in ("controller", "disturbance")
-        )
-        or None
-        for q in ("p50", "p99", "max")
-    }
-    # The answering node's own part of it: feedback received -> command put.
-    processing = {
-        q: max(
-            (services.get(name, {}).get("figures", {}).get(f"answer_processing_{q}_us") or 0.0)
-            for name in ("controller", "disturbance")
-        )
-        or None
-        for q in ("p50", "p99", "max")
-    }
+    # The worst of the two answering services; answer_processing is their own part of it (feedback
+    # received -> command put).
+    answer, processing = (
+        {
+            q: max(
+                (services.get(name, {}).get("figures", {}).get(f"{figure}_{q}_us") or 0.0)
+                for name in ("controller", "disturbance")
+            )
+            or None
+            for q in ("p50", "p99", "max")
+        }
+        for figure in ("answer_latency", "answer_processing")
+    )
     return {
         "samples": samples,
         "late_commands": late,

@@ -315,6 +315,16 @@ class ParameterChannel:
         return cls(code=word >> 8, count=word & 0xF, arguments=(a0, a1, a2))
 
 
+def _read_header(what: str, data: bytes) -> tuple[int, int]:
+    """The request and response masks of a ``what`` datagram's header, each checked for reserved bits."""
+    if len(data) < HEADER_BYTES:
+        raise LinUdpError(f"{what} is {len(data)} bytes, shorter than the {HEADER_BYTES}-byte header")
+    request_mask, response_mask = struct.unpack_from("<II", data)
+    _check_mask("request definition", request_mask, _ALL_REQUEST_BITS)
+    _check_mask("response definition", response_mask, _ALL_RESPONSE_BITS)
+    return request_mask, response_mask
+
+
 def _check_mask(name: str, mask: int, allowed: int) -> None:
     _check_uint(name, mask, 32)
     if mask & ~allowed:
@@ -384,11 +394,7 @@ class Request:
             Short datagram, reserved mask bits, length not matching the masks, bad field.
         """
         data = bytes(data)
-        if len(data) < HEADER_BYTES:
-            raise LinUdpError(f"request is {len(data)} bytes, shorter than the {HEADER_BYTES}-byte header")
-        request_mask, response_mask = struct.unpack_from("<II", data)
-        _check_mask("request definition", request_mask, _ALL_REQUEST_BITS)
-        _check_mask("response definition", response_mask, _ALL_RESPONSE_BITS)
+        request_mask, response_mask = _read_header("request", data)
         _check_length("request", data, HEADER_BYTES + _blocks_length(request_mask, REQUEST_BLOCK_BYTES), True)
         offset = HEADER_BYTES
         control_word = motion = parameter = None
@@ -498,11 +504,7 @@ class Response:
             Short datagram, reserved mask bits, masks not echoing ``expect``, length not matching.
         """
         data = bytes(data)
-        if len(data) < HEADER_BYTES:
-            raise LinUdpError(f"response is {len(data)} bytes, shorter than the {HEADER_BYTES}-byte header")
-        request_mask, response_mask = struct.unpack_from("<II", data)
-        _check_mask("request definition", request_mask, _ALL_REQUEST_BITS)
-        _check_mask("response definition", response_mask, _ALL_RESPONSE_BITS)
+        request_mask, response_mask = _read_header("response", data)
         if expect is not None and (request_mask, response_mask) != (
             int(expect.request_mask),
             int(expect.response_mask),
