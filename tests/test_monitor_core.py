@@ -489,7 +489,7 @@ def test_the_drive_schedule_is_recorded_every_sample_with_missed_and_late_slots_
     assert gapped["received"] == 7 and gapped["gaps"] == 3
 
 
-def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_value_changed() -> None:
+def test_slow_groups_flush_every_few_intervals() -> None:
     from services.monitor.columns import SLOW_FLUSHES
 
     batcher = ColumnBatcher(block_rows=1000, flush_interval_ns=100)
@@ -504,20 +504,36 @@ def test_slow_groups_flush_every_few_intervals_and_health_rows_only_where_a_valu
     slow.append((2, 3.0))
     assert [b.entity for b in batcher.drain()] == ["slow"], "drain (the end of a run) takes everything"
 
-    # Counters become their increase per second between frames (0.5 s apart here); a counter that went
-    # down (the service restarted) gives no rate for that frame.
+
+def test_a_services_health_is_two_vector_entities_of_rates_and_figures() -> None:
+    """Counters become their increase per second between frames (0.5 s apart here); a counter that went
+    down (the service restarted) gives no rate for that frame (NaN in its column); a counter first seen
+    later widens the entity from that row on, the earlier columns keeping their place."""
     core = MonitorCore()
-    for i, samples in enumerate((10, 10, 20, 5)):
-        counters = {"samples": samples, "overruns": 0}
-        frame = HealthFrame(
-            "emulator", 4242, 1 + i * 500_000_000, "running", counters, {"jitter_max_us": 5.0}
-        )
+    frames = [
+        ({"samples": 10, "overruns": 0}, {"jitter_max_us": 5.0}),
+        ({"samples": 10, "overruns": 0}, {"jitter_max_us": 5.0}),
+        ({"samples": 20, "overruns": 0}, {"jitter_max_us": 6.0}),
+        ({"samples": 5, "overruns": 0}, {"jitter_max_us": 6.0}),
+        ({"samples": 10, "overruns": 1, "faults": 0}, {"jitter_max_us": 6.0}),
+        ({"samples": 15, "overruns": 1, "faults": 1}, {"jitter_max_us": 6.0}),
+    ]
+    for i, (counters, figures) in enumerate(frames):
+        frame = HealthFrame("emulator", 4242, 1 + i * 500_000_000, "running", counters, figures)
         core.step(KEYS.health("emulator"), frame.encode(), 0)
-    series = _entities(core.close())
-    assert series["timing/emulator/samples_per_s"][1] == [0.0, 20.0]
-    assert series["timing/emulator/overruns_per_s"][1] == [0.0]
-    assert series["timing/emulator/jitter_max_us"][1] == [5.0]
-    assert "timing/emulator/samples" not in series
+    blocks = [b for b in core.close() if b.entity.startswith("timing/emulator/")]
+    assert {b.entity for b in blocks} == {"timing/emulator/rates", "timing/emulator/figures"}
+    rates = [b for b in blocks if b.entity == "timing/emulator/rates"]
+    narrow = next(b for b in rates if b.values.shape[1] == 2)
+    wide = next(b for b in rates if b.values.shape[1] == 3)
+    assert narrow.names == ("samples_per_s", "overruns_per_s")
+    # faults first comes in frame 4 with no rate yet (nothing to differ from): it widens at frame 5.
+    np.testing.assert_array_equal(narrow.values, [[0.0, 0.0], [20.0, 0.0], [np.nan, 0.0], [10.0, 2.0]])
+    assert wide.names == ("samples_per_s", "overruns_per_s", "faults_per_s")
+    np.testing.assert_array_equal(wide.values, [[10.0, 0.0, 2.0]])
+    figures = next(b for b in blocks if b.entity == "timing/emulator/figures")
+    assert figures.names == ("jitter_max_us",)
+    np.testing.assert_array_equal(figures.values[:, 0], [5.0, 5.0, 6.0, 6.0, 6.0, 6.0])
 
 
 # --------------------------------------------------------------------------------------------- summary

@@ -40,6 +40,7 @@ from services.monitor.rerun_sink import (
     recording_paths,
     series_style,
 )
+from services.monitor.thinning import bucket_samples, thin_block
 
 KEYS = RigKeys("bench")
 TS_NS = 500_000
@@ -94,7 +95,8 @@ def expected_rows(blocks: list[ColumnBlock]) -> Counter[str]:
     """Rows per entity path of the recording (the core's path in its display unit)."""
     rows: Counter[str] = Counter()
     for block in blocks:
-        rows[series_style(block.entity).path] += block.rows
+        width = 1 if block.values.ndim == 1 else block.values.shape[1]
+        rows[series_style(block.entity, width, block.names).path] += block.rows
     return rows
 
 
@@ -129,7 +131,7 @@ def test_rrd_holds_every_entity_and_row(tmp_path: Path, free_port: int) -> None:
     assert rows["axis_A/control_points/change_um"] == 40
     assert rows["axis_A/cycle/via_error_max_um"] == 2
     assert rows["axis_A/drive/state"] == 1
-    assert rows["rates/emulator/samples_per_s"] == 1  # 1000 samples a health frame: one constant rate
+    assert rows["rates/emulator"] == 3  # a row of the service's rates per health frame after the first
     assert rows["events"] >= 1
     assert {"sample", "time", "cycle"} <= timelines
     # The live stream had blocks of 200 rows; the closed file is compacted: 4000 rows, one chunk.
@@ -345,3 +347,57 @@ def test_live_viewer_gets_the_stream_and_a_frozen_one_does_not_stall_the_file(tm
             except subprocess.TimeoutExpired:
                 viewer.kill()
                 viewer.wait(timeout=10)
+
+
+def test_the_live_stream_carries_the_envelope_and_the_file_every_sample(tmp_path: Path) -> None:
+    """With ``live_rate_hz`` a viewer (the Rerun CLI saving what it pulls) gets per bucket the rows of
+    the minimum and maximum, the same rows :func:`thin_block` picks; the file keeps every row, and the
+    series that are not per sample reach the viewer whole."""
+    sink = RerunSink(
+        tmp_path / "recording.rrd",
+        recording_id="thin",
+        period_ns=TS_NS,
+        grpc_port=free_port_(),
+        live_rate_hz=50.0,
+    )
+    live_path = tmp_path / "viewer.rrd"
+    viewer_argv = [sys.executable, "-m", "rerun_cli", "--save", str(live_path), "--bind", "127.0.0.1"]
+    viewer = subprocess.Popen(
+        [*viewer_argv, "--port", str(free_port_()), sink.url],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    rng = np.random.default_rng(7)
+    dense = [
+        ColumnBlock("x", BlockKind.SCALARS, np.arange(k, k + 1500), rng.normal(size=1500))
+        for k in range(0, 15_000, 1500)
+    ]
+    knots = ColumnBlock("axis_A/knot/error_m", BlockKind.SCALARS, np.arange(0, 15_000, 250), np.ones(60))
+    expected = sum(thin_block(b, bucket_samples(TS_NS, 50.0)).rows for b in dense)
+    try:
+        deadline = time.monotonic() + 30
+        while not live_path.exists() and time.monotonic() < deadline:
+            sink.write([ColumnBlock("warmup", BlockKind.SCALARS, np.array([0]), np.array([0.0]))])
+            time.sleep(0.1)
+        sink.write([*dense, knots])
+        sink.flush(blocking=True)
+        deadline = time.monotonic() + 30
+        rows = Counter()
+        while rows["x"] < expected and time.monotonic() < deadline:
+            time.sleep(0.1)
+            got = _rows_on_disk(live_path)
+            if got >= 0:
+                rows, _ = read_rows(live_path)
+    finally:
+        sink.close()
+        viewer.send_signal(signal.SIGINT)
+        try:
+            viewer.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait(timeout=10)
+    # 2 kHz as 50 buckets a second: at most two rows per bucket, a bucket split by a block end counted twice
+    assert rows["x"] == expected and expected <= 2 * 10 * 39
+    assert rows["axis_A/knot/error_um"] == 60
+    on_file, _ = read_rows(tmp_path / "recording.rrd")
+    assert on_file["x"] == 15_000 and on_file["axis_A/knot/error_um"] == 60

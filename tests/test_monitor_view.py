@@ -222,20 +222,27 @@ def test_series_have_units_distinct_names_and_colours(recording: Path) -> None:
 def test_counters_are_rates_and_events_are_markers(recording: Path) -> None:
     rows, styles = recorded(recording)
     reader = rr.chunk.RrdReader(recording)
-    values: dict[str, list[float]] = defaultdict(list)
+    values: dict[str, list[list[float]]] = defaultdict(list)
     for chunk in reader.stream():
         if not chunk.is_static and chunk.entity_path.startswith(
             ("/rates/", "/axis_A/markers/", "/axis_B/markers/")
         ):
-            values[chunk.entity_path] += [
-                v[0] for v in chunk.to_record_batch().column("Scalars:scalars").to_pylist()
-            ]
-    # 250 samples of 2 ms between health frames: 500 samples per second, constant after the first.
-    assert values["/rates/emulator/samples_per_s"] == [pytest.approx(500.0)]
+            values[chunk.entity_path] += chunk.to_record_batch().column("Scalars:scalars").to_pylist()
+    # A service's rates are one vector entity, a named column per counter (a viewer's cost is per
+    # entity and chunk: one entity per counter made it fall behind the loop).
+    names = styles["/rates/emulator"]["SeriesLines:names"]
+    assert "emulator samples [1/s]" in names and all(n.endswith("[1/s]") for n in names)
+    column = {
+        name: [row[i] for row in values["/rates/emulator"] if i < len(row)] for i, name in enumerate(names)
+    }
+    # 250 samples of 2 ms between health frames: 500 samples per second in every row.
+    assert column["emulator samples [1/s]"] == [pytest.approx(500.0)] * len(values["/rates/emulator"])
     # A fault counter stepping from 0 to 1 shows as a blip of 2/s, not as a line flat at 0 beside 60,000.
-    assert max(values["/rates/emulator/faults_per_s"]) == pytest.approx(2.0)
-    assert "/timing/emulator/samples" not in rows
-    assert values["/axis_A/markers/rc_on"] == [0.0] and rows["/axis_A/markers/rc_on"] == 1
+    assert max(column["emulator faults [1/s]"]) == pytest.approx(2.0)
+    assert not any(e.startswith("/timing/emulator/") for e in rows)
+    figures = styles["/timing/emulator"]["SeriesLines:names"]
+    assert figures and all(n.endswith("[µs]") for n in figures if "latency" in n or "jitter" in n)
+    assert values["/axis_A/markers/rc_on"] == [[0.0]] and rows["/axis_A/markers/rc_on"] == 1
     assert rows["/axis_B/markers/fault"] == 1
     assert styles["/axis_B/markers/fault"]["SeriesPoints:names"] == ["B drive fault"]
 

@@ -12,6 +12,7 @@ import typer
 from protocols.cli_options import bad_parameters
 from services.launcher.run_config import DriveControl, RunConfig, TimingMode, Transport, ViewerMode
 from services.launcher.up import LaunchError, run_zenoh
+from services.monitor.thinning import DEFAULT_LIVE_RATE_HZ
 from services.rc_trajectory.viapoints import load_via_points
 
 
@@ -69,6 +70,14 @@ def up(
             "--web-host", help="Interface of the web viewer and the live stream (loopback; 0.0.0.0: all)."
         ),
     ] = "127.0.0.1",
+    live_rate: Annotated[
+        float,
+        typer.Option(
+            "--live-rate",
+            help="Envelope buckets a second of the live view's per-sample series (0: every sample; the "
+            "recording keeps every sample).",
+        ),
+    ] = DEFAULT_LIVE_RATE_HZ,
     no_emulator: Annotated[
         bool, typer.Option("--no-emulator", help="Leave the drive keys to a real drive endpoint (bridge).")
     ] = False,
@@ -162,6 +171,7 @@ def up(
             grpc_port=grpc_port,
             web_port=web_port,
             web_host=web_host,
+            live_rate_hz=live_rate,
             no_emulator=no_emulator,
             rig=rig,
             n_via_points=n_via_points,

@@ -13,6 +13,7 @@ from protocols.keys import ServiceName
 from protocols.modes import DriveControl, TimingMode
 from protocols.realtime import RtPriority
 from services.launcher.script import ScriptCommand, load_script
+from services.monitor.thinning import DEFAULT_LIVE_RATE_HZ
 from services.monitor.viewing import ViewerMode
 from services.rc_trajectory.bspline import BSplineFilter
 
@@ -59,6 +60,7 @@ class RunConfig:
     grpc_port: int = 9876
     web_port: int = 9090
     web_host: str = "127.0.0.1"
+    live_rate_hz: float = DEFAULT_LIVE_RATE_HZ
     no_emulator: bool = False
     rig: str = "bench"
     n_via_points: int = 20
@@ -108,6 +110,8 @@ class RunConfig:
             raise ValueError(f"drive_wait_s must be a positive finite number, got {self.drive_wait_s}")
         if self.rc_start_cycle < 0:
             raise ValueError(f"rc_start_cycle must be >= 0, got {self.rc_start_cycle}")
+        if not (math.isfinite(self.live_rate_hz) and self.live_rate_hz >= 0):
+            raise ValueError(f"live_rate_hz must be a finite number >= 0, got {self.live_rate_hz}")
         if self.script_file is not None:
             self.script()  # a bad script is refused before anything starts
 

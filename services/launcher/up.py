@@ -100,6 +100,8 @@ def service_arguments(config: RunConfig) -> dict[str, list[str]]:
             str(config.web_port),
             "--web-host",
             config.web_host,
+            "--live-rate",
+            repr(config.live_rate_hz),
             *monitor_samples,
             "--ts",
             ts,

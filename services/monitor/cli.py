@@ -12,6 +12,7 @@ import typer
 from protocols.cli_options import NodeCli, bad_parameters, node_command
 from services.monitor.core import MonitorConfig
 from services.monitor.node import MonitorNodeConfig, ViewerMode, main
+from services.monitor.thinning import DEFAULT_LIVE_RATE_HZ
 
 __all__ = ["monitor"]
 
@@ -74,6 +75,14 @@ def monitor(
             "--server-memory-limit", help="Memory the live stream keeps for late viewers, e.g. 256MiB."
         ),
     ] = "256MiB",
+    live_rate: Annotated[
+        float,
+        typer.Option(
+            "--live-rate",
+            help="Envelope buckets a second of the live stream's per-sample series (0: every sample; "
+            "the recording keeps every sample).",
+        ),
+    ] = DEFAULT_LIVE_RATE_HZ,
 ) -> None:
     """Record every frame of the rig to Rerun, count frames and gaps, write summary.json at the end."""
     with bad_parameters():
@@ -97,5 +106,6 @@ def monitor(
             run_config=_run_config(run_config),
             recording_id=recording_id,
             server_memory_limit=server_memory_limit,
+            live_rate_hz=live_rate,
         )
     cli.run(config, main)

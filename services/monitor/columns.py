@@ -54,6 +54,9 @@ class ColumnBlock:
         ``(rows,)`` int64 trajectory cycle of every row, or ``None`` for series without a cycle timeline.
     levels
         ``(rows,)`` object array of log levels (``"INFO"``, ``"WARN"``) for text, else ``None``.
+    names
+        The name of each column of a vector block whose columns are named by what arrived (a service's
+        counters and figures), else ``None``.
     """
 
     entity: str
@@ -62,6 +65,7 @@ class ColumnBlock:
     values: np.ndarray
     cycle: np.ndarray | None = None
     levels: np.ndarray | None = None
+    names: tuple[str, ...] | None = None
 
     @property
     def rows(self) -> int:
@@ -88,6 +92,7 @@ class SeriesGroup:
         "entities",
         "kind",
         "limit",
+        "names",
         "rows",
         "slow",
         "vector",
@@ -101,6 +106,7 @@ class SeriesGroup:
         kind: BlockKind,
         slow: bool = False,
         vector: bool = False,
+        names: tuple[str, ...] | None = None,
     ) -> None:
         self._batcher = batcher
         self.entities = entities
@@ -108,6 +114,7 @@ class SeriesGroup:
         self.kind = kind
         self.slow = slow
         self.vector = vector
+        self.names = names
         self.rows: list[tuple[Any, ...]] = []
         self.chunks: list[np.ndarray] = []  # held before ``rows``, in order
         self._chunk_rows = 0
@@ -165,7 +172,7 @@ class SeriesGroup:
             first = 2
         if self.vector:
             values = np.ascontiguousarray(table[:, first:])
-            return [ColumnBlock(self.entities[0], BlockKind.SCALARS, sample, values, cycle)]
+            return [ColumnBlock(self.entities[0], BlockKind.SCALARS, sample, values, cycle, names=self.names)]
         return [
             ColumnBlock(entity, BlockKind.SCALARS, sample, np.ascontiguousarray(table[:, first + i]), cycle)
             for i, entity in enumerate(self.entities)
@@ -226,11 +233,12 @@ class ColumnBatcher:
         kind: BlockKind = BlockKind.SCALARS,
         slow: bool = False,
         vector: bool = False,
+        names: tuple[str, ...] | None = None,
     ) -> SeriesGroup:
         """Declare (once) a group of entities sharing a time index; returns it (the same one again).
 
         ``slow``: flushed by time only every :data:`SLOW_FLUSHES` intervals (still at once when full).
-        ``vector``: one entity whose rows are vectors (see :class:`SeriesGroup`).
+        ``vector``: one entity whose rows are vectors (see :class:`SeriesGroup`), ``names`` its columns'.
         """
         existing = self._groups.get(name)
         entities = tuple(entities)
@@ -242,7 +250,9 @@ class ColumnBatcher:
             raise ValueError(f"group {name!r}: entities must not be empty")
         if (kind is BlockKind.TEXT or vector) and len(entities) != 1:
             raise ValueError(f"group {name!r}: a text or vector group has one entity, got {len(entities)}")
-        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind, slow, vector)
+        if names is not None and not vector:
+            raise ValueError(f"group {name!r}: only a vector group names its columns")
+        group = self._groups[name] = SeriesGroup(self, entities, cycle, kind, slow, vector, names)
         return group
 
     def append(self, name: str, row: tuple[Any, ...]) -> None:

@@ -15,6 +15,7 @@ their own (cycle, health) are placed at the newest sample seen so far.
 
 from __future__ import annotations
 
+import math
 import re
 from array import array
 from collections.abc import Callable, Mapping
@@ -168,9 +169,12 @@ class MonitorCore:
     - ``axis_X/timing/lateness_us`` (the drive's wake-up lateness, every sample), ``axis_X/timing/{missed,
       late}`` (only samples whose command slot was missed or that brought late commands).
     - ``axis_X/cycle/{via_error_max_m, via_error_rms_m, intersample_error_max_m, rc_active, stable}``.
-    - ``timing/{service}/{counter}_per_s`` (a counter's increase per second between two health frames of
-      the service), ``timing/{service}/{figure}`` (figures as reported), ``monitor/{received, gaps,
-      rejected}_per_s`` (the monitor's own counts, per second).
+    - ``timing/{service}/rates`` (one vector entity: each counter's increase per second between two
+      health frames of the service, a column per counter named ``{counter}_per_s``),
+      ``timing/{service}/figures`` (the figures as reported, a column each), ``monitor/{received, gaps,
+      rejected}_per_s`` (the monitor's own counts, per second). A service's health is two entities, not
+      one per counter: a viewer's cost grows with entities and chunks, and ~140 health entities made the
+      web viewer fall behind a 2 kHz loop.
     - ``events``: text log of drive state changes, health status changes and instability reasons.
     """
 
@@ -681,30 +685,35 @@ class MonitorCore:
         # Counters are totals since the service started: plotted as their increase per second since the
         # service's previous frame (a total of 60,000 beside a fault count of 1 shows neither), figures
         # as they are. A counter that went down (the service restarted) gives no rate for that frame.
-        values: list[tuple[str, float]] = []
+        rates: dict[str, float] = {}
         if previous is not None and frame.timestamp_ns > previous.timestamp_ns:
             per_s = 1e9 / (frame.timestamp_ns - previous.timestamp_ns)
             for name, value in frame.counters.items():
                 before = previous.counters.get(name)
-                if before is not None and value >= before and _ENTITY_PART.fullmatch(name):
-                    values.append((f"{name}_per_s", (value - before) * per_s))
-        values.extend(frame.figures.items())
-        groups = route.groups
-        last = route.values
-        for name, value in values:
-            if last.get(name) == value:
-                continue  # a row only where the value changed: most counters stay put
-            group = groups.get(name)
-            if group is None:
-                if len(groups) >= _MAX_HEALTH_SERIES or not _ENTITY_PART.fullmatch(name):
-                    continue
-                entity = f"{route.prefix}/{name}"
-                group = groups[name] = self.batcher.group(entity, (entity,), slow=True)
-            last[name] = value
-            group.append((self.latest_sample, value))
+                if before is not None and value >= before:
+                    rates[f"{name}_per_s"] = (value - before) * per_s
+        self._health_row(route, "rates", rates)
+        self._health_row(route, "figures", frame.figures)
         if previous is None or previous.status != frame.status:
             level = "INFO" if frame.status in _OK_STATUSES else "WARN"
             self._event(f"service {frame.service} (pid {frame.pid}): {frame.status}", level)
+
+    def _health_row(self, route: Route, part: str, values: Mapping[str, float]) -> None:
+        """One row of the vector entity ``timing/{service}/{part}``: a column per name in the order the
+        names first came (NaN where a frame lacks one); a new name widens the entity from that row on."""
+        columns = route.columns.setdefault(part, [])
+        for name in values:
+            if name not in columns and len(columns) < _MAX_HEALTH_SERIES and _ENTITY_PART.fullmatch(name):
+                columns.append(name)
+        if not values or not columns:
+            return
+        entity = f"{route.prefix}/{part}"
+        group = route.groups.get(f"{part}/{len(columns)}")
+        if group is None:
+            group = route.groups[f"{part}/{len(columns)}"] = self.batcher.group(
+                f"{entity}/{len(columns)}", (entity,), slow=True, vector=True, names=tuple(columns)
+            )
+        group.append((self.latest_sample, *(values.get(name, math.nan) for name in columns)))
 
     def _on_command_event(self, key: str, route: Route, frame: CommandEvent) -> None:
         if not self._from_its_service(key, route, frame, "command event"):

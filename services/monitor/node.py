@@ -57,6 +57,7 @@ from services.monitor.rerun_sink import (
     serve_web_viewer,
     spawn_viewer,
 )
+from services.monitor.thinning import DEFAULT_LIVE_RATE_HZ, bucket_samples
 from services.monitor.viewing import ViewerMode
 
 __all__ = ["SERVICE", "MonitorNodeConfig", "ViewerMode", "main", "run"]
@@ -105,6 +106,9 @@ class MonitorNodeConfig:
         Recording id; default: that of the run's existing recording, else a new one.
     server_memory_limit
         Memory the gRPC server keeps for late viewers.
+    live_rate_hz
+        Envelope buckets a second of the live stream's per-sample series (0: every sample; the file
+        always keeps every sample).
     """
 
     out_dir: Path
@@ -118,6 +122,7 @@ class MonitorNodeConfig:
     run_config: dict[str, Any] = field(default_factory=dict)
     recording_id: str | None = None
     server_memory_limit: str = "256MiB"
+    live_rate_hz: float = DEFAULT_LIVE_RATE_HZ
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
@@ -132,6 +137,7 @@ class MonitorNodeConfig:
             raise ValueError(f"web_port must be in 1..65535, got {self.web_port!r}")
         if self.viewer is not ViewerMode.NONE and self.grpc_port is None:
             raise ValueError(f"viewer {self.viewer.value!r} needs the gRPC stream: give a grpc_port")
+        bucket_samples(self.monitor.period_ns, self.live_rate_hz)  # refuses a negative or NaN rate
         if self.samples is not None and (isinstance(self.samples, bool) or self.samples < 1):
             raise ValueError(f"samples must be >= 1, got {self.samples!r}")
 
@@ -147,6 +153,7 @@ class MonitorNodeConfig:
             "samples": self.samples,
             "recording_id": self.recording_id,
             "server_memory_limit": self.server_memory_limit,
+            "live_rate_hz": self.live_rate_hz,
             "core": self.monitor.as_dict(),
         }
 
@@ -221,6 +228,7 @@ def run(
             grpc_port=grpc_port,
             bind_ip=host,
             server_memory_limit=config.server_memory_limit,
+            live_rate_hz=config.live_rate_hz,
             blueprint=default_blueprint(),
             recording_name=recording_name(config.node.rig, out_dir.name),
         )

@@ -35,6 +35,7 @@ import rerun.blueprint as rrb
 import rerun_cli
 
 from services.monitor.columns import BlockKind, ColumnBlock
+from services.monitor.thinning import bucket_samples, thin_block
 
 __all__ = [
     "APPLICATION_ID",
@@ -208,13 +209,24 @@ def _palette(count: int) -> tuple[tuple[int, int, int], ...]:
     return tuple(out)
 
 
-def series_style(entity: str, width: int = 1) -> SeriesStyle:
-    """The :class:`SeriesStyle` of the core's entity ``entity`` (``width``: columns of a vector entity).
+def series_style(entity: str, width: int = 1, names: tuple[str, ...] | None = None) -> SeriesStyle:
+    """The :class:`SeriesStyle` of the core's entity ``entity`` (``width``: columns of a vector entity,
+    ``names``: their names where the core named them).
 
     Lengths in metres are shown in mm (positions) or µm (errors), currents in A; counters are shown as
     the rates the core made of them, per service under ``rates/``; what is not listed keeps its path.
     """
     head, _, rest = entity.partition("/")
+    if head == "timing" and names is not None:
+        service, _, part = rest.partition("/")
+        if part == "rates":
+            shown = tuple(f"{service} {name.removesuffix('_per_s')} [1/s]" for name in names)
+            return SeriesStyle(f"rates/{service}", 1.0, shown)
+        shown = tuple(
+            f"{service} {name.removesuffix('_us')} [µs]" if name.endswith("_us") else f"{service} {name}"
+            for name in names
+        )
+        return SeriesStyle(f"timing/{service}" if part == "figures" else entity, 1.0, shown)
     if head.startswith("axis_") and rest:
         axis = head.removeprefix("axis_")
         if rest == _CONTROL_POINTS:
@@ -233,13 +245,6 @@ def series_style(entity: str, width: int = 1) -> SeriesStyle:
                 points=marker is not None,
                 marker=marker or "circle",
             )
-    if head == "timing" and rest.endswith("_per_s"):
-        service, _, counter = rest.removesuffix("_per_s").partition("/")
-        return SeriesStyle(f"rates/{service}/{counter}_per_s", 1.0, (f"{service} {counter} [1/s]",))
-    if head == "timing":
-        service, _, figure = rest.partition("/")
-        unit = " [µs]" if figure.endswith("_us") else ""
-        return SeriesStyle(entity, 1.0, (f"{service} {figure.removesuffix('_us')}{unit}",))
     if head == "monitor":
         return SeriesStyle(entity, 1.0, (f"monitor {rest.removesuffix('_per_s')} frames [1/s]",))
     return SeriesStyle(entity, 1.0, (entity.rsplit("/", 1)[-1],))
@@ -394,12 +399,14 @@ def compact_recording(
 class RerunSink:
     """Writes column blocks to a ``.rrd`` file and serves them live over gRPC.
 
-    Each block is one chunk, sent at once to both sinks (``rr.send_columns`` chunks go to the sinks as
-    they are; Rerun's chunk batcher, ``RERUN_FLUSH_*``, only merges ``rr.log`` rows): the monitor's core
-    made it ~0.75 s of rows of one entity, so the live view trails the loop by under a second and the
-    file on disk by as much. At :meth:`close` the file is compacted (:func:`compact_recording`) into
-    chunks of thousands of rows, so a finished recording loads in seconds; a monitor killed before that
-    leaves the file as streamed, complete up to its last block.
+    Each block is one chunk (``rr.send_columns`` chunks go to the sinks as they are; Rerun's chunk
+    batcher, ``RERUN_FLUSH_*``, only merges ``rr.log`` rows): the monitor's core made it ~0.75 s of rows
+    of one entity, so the file on disk trails the loop by as much. The live stream is a second recording
+    stream of the same recording id: it gets every block too, the per-sample series thinned to their
+    envelope (:func:`~services.monitor.thinning.thin_block`, ``live_rate_hz`` buckets a second), so a
+    viewer can keep up with a 2 kHz loop; the file keeps every sample. At :meth:`close` the file is
+    compacted (:func:`compact_recording`) into chunks of thousands of rows, so a finished recording loads
+    in seconds; a monitor killed before that leaves the file as streamed, complete up to its last block.
 
     Parameters
     ----------
@@ -415,6 +422,8 @@ class RerunSink:
         Interface of the gRPC server (loopback by default).
     server_memory_limit
         Memory the gRPC server keeps for late viewers (oldest data dropped beyond it; the file keeps all).
+    live_rate_hz
+        Envelope buckets a second of the live stream's per-sample series (0: every sample, as the file).
     blueprint
         Default layout sent with the recording (``None``: none).
     recording_name
@@ -432,6 +441,7 @@ class RerunSink:
         grpc_port: int | None = None,
         bind_ip: str = "127.0.0.1",
         server_memory_limit: str = "256MiB",
+        live_rate_hz: float = 0.0,
         blueprint: rrb.Blueprint | None = None,
         recording_name: str | None = None,
         compact: bool = True,
@@ -449,20 +459,26 @@ class RerunSink:
         self._period_s = period_ns * 1e-9
         self._blueprint = blueprint
         self._compact = compact
+        self._live_bucket = bucket_samples(period_ns, live_rate_hz)
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-        sinks: list[rr.FileSink | rr.GrpcServerSink] = [rr.FileSink(str(self.path))]
+        self._rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=blueprint)
+        self._live: rr.RecordingStream | None = None
         self.url: str | None = None
         if grpc_port is not None:
-            sinks.append(
-                rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit)
+            self._live = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+            self._live.set_sinks(
+                rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit),
+                default_blueprint=blueprint,
             )
             self.url = f"rerun+http://{page_host(bind_ip)}:{grpc_port}/proxy"
-        self._rec.set_sinks(*sinks, default_blueprint=blueprint)
+        self._streams = [self._rec] if self._live is None else [self._rec, self._live]
         if recording_name:
-            self._rec.send_recording_name(recording_name)
+            for stream in self._streams:
+                stream.send_recording_name(recording_name)
         self._styles: dict[str, tuple[SeriesStyle, int]] = {}
         self.rows_written = 0
         self.blocks_written = 0
+        self.live_rows_written = 0
         self.compacted = False
         self._closed = False
 
@@ -472,30 +488,38 @@ class RerunSink:
         return self._rec
 
     def write(self, blocks: Iterable[ColumnBlock]) -> int:
-        """Send every block with ``rr.send_columns``, in its display unit; returns the rows sent."""
+        """Send every block with ``rr.send_columns``, in its display unit, to the file and (its envelope)
+        to the live stream; returns the rows sent to the file."""
         rows = 0
-        rec = self._rec
+        live = self._live
         for block in blocks:
             n = block.rows
             if n == 0:
                 continue
             style = self._style(block)
-            indexes = [
-                rr.TimeColumn("sample", sequence=block.sample),
-                rr.TimeColumn("time", duration=block.sample * self._period_s),
-            ]
-            if block.cycle is not None:
-                indexes.append(rr.TimeColumn("cycle", sequence=block.cycle))
-            if block.kind is BlockKind.TEXT:
-                columns = rr.TextLog.columns(text=block.values.tolist(), level=block.levels.tolist())
-            else:
-                values = block.values if style.factor == 1.0 else block.values * style.factor
-                columns = rr.Scalars.columns(scalars=values)
-            rec.send_columns(style.path, indexes=indexes, columns=columns)
+            self._send(self._rec, style, block)
             rows += n
             self.blocks_written += 1
+            if live is not None:
+                thinned = thin_block(block, self._live_bucket)
+                self._send(live, style, thinned)
+                self.live_rows_written += thinned.rows
         self.rows_written += rows
         return rows
+
+    def _send(self, stream: rr.RecordingStream, style: SeriesStyle, block: ColumnBlock) -> None:
+        indexes = [
+            rr.TimeColumn("sample", sequence=block.sample),
+            rr.TimeColumn("time", duration=block.sample * self._period_s),
+        ]
+        if block.cycle is not None:
+            indexes.append(rr.TimeColumn("cycle", sequence=block.cycle))
+        if block.kind is BlockKind.TEXT:
+            columns = rr.TextLog.columns(text=block.values.tolist(), level=block.levels.tolist())
+        else:
+            values = block.values if style.factor == 1.0 else block.values * style.factor
+            columns = rr.Scalars.columns(scalars=values)
+        stream.send_columns(style.path, indexes=indexes, columns=columns)
 
     def _style(self, block: ColumnBlock) -> SeriesStyle:
         """The block's display style; on first sight (or a wider vector), its names and colours, sent
@@ -504,7 +528,7 @@ class RerunSink:
         known = self._styles.get(block.entity)
         if known is not None and known[1] >= width:
             return known[0]
-        style = series_style(block.entity, width)
+        style = series_style(block.entity, width, block.names)
         self._styles[block.entity] = (style, width)
         if block.kind is BlockKind.SCALARS:
             if style.points:
@@ -513,20 +537,23 @@ class RerunSink:
                 )
             else:
                 archetype = rr.SeriesLines(names=list(style.names), colors=style.colors)
-            self._rec.log(style.path, archetype, static=True)
+            for stream in self._streams:
+                stream.log(style.path, archetype, static=True)
         return style
 
     def flush(self, blocking: bool = False) -> None:
         """Push everything sent so far to the file (``blocking``: wait until it is written)."""
-        self._rec.flush(timeout_sec=5.0 if blocking else 0.0)
+        for stream in self._streams:
+            stream.flush(timeout_sec=5.0 if blocking else 0.0)
 
     def close(self) -> None:
         """Flush and close the file (it gets its footer), stop the gRPC server, compact the file."""
         if self._closed:
             return
         self._closed = True
-        self._rec.flush(timeout_sec=10.0)
-        self._rec.disconnect()
+        for stream in self._streams:
+            stream.flush(timeout_sec=10.0)
+            stream.disconnect()
         if self._compact and self.path.stat().st_size <= COMPACT_MAX_BYTES:
             self.compacted = compact_recording(self.path, self._blueprint)
 

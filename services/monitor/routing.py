@@ -38,6 +38,7 @@ class Route:
 
     __slots__ = (
         "axis",
+        "columns",
         "frame_type",
         "groups",
         "handler",
@@ -52,7 +53,6 @@ class Route:
         "rows_handler",
         "source",
         "stats",
-        "values",
     )
 
     def __init__(
@@ -60,7 +60,7 @@ class Route:
     ) -> None:
         self.parsed = parsed
         self.stats = stats
-        self.values: dict[str, float] = {}  # health: the last value written per series
+        self.columns: dict[str, list[str]] = {}  # health: the column names of each vector entity
         # The last few accepted frames (bytes, or the frames themselves in process): an identical repeat
         # is a retransmission, not a bad frame. Lockstep re-publishes feedback k until it is answered and
         # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.

@@ -174,8 +174,12 @@ def recording_blocks(result: InprocResult) -> list[ColumnBlock]:
                 events.append((sample, unstable_cycle_event(str(Axis.A), frame.cycle, frame.reason), "WARN"))
     last = np.array([samples - 1], dtype=np.int64)
     for service, counters in result.counters.items():
-        for name, value in counters.items():
-            blocks += _blocks(f"timing/{service}/{name}", last, np.array([float(value)]))
+        if counters:  # the run's totals, one row: a vector entity per service, as the monitor's health
+            totals = np.array([[float(value) for value in counters.values()]])
+            names = tuple(counters)
+            blocks.append(
+                ColumnBlock(f"timing/{service}/totals", BlockKind.SCALARS, last, totals, names=names)
+            )
     if events:
         events.sort(key=lambda e: e[0])
         blocks.append(

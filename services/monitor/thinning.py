@@ -1,0 +1,75 @@
+"""Peak-detect thinning of the live stream: the file keeps every sample, a viewer gets the envelope.
+
+A browser viewer re-tessellates every plotted point on every frame; at 2 kHz the per-sample series alone
+are ~26,000 rows a second, which a software-rendered page cannot take in while the loop shares its CPUs
+(it fell 16 s behind at Ts = 2 ms). The live stream therefore carries, per bucket of ``bucket`` samples,
+only the smallest and the largest value with the sample each came from, like an oscilloscope's
+peak-detect mode: a one-sample spike stays visible, the line between them is what a plot a few hundred
+pixels wide would draw anyway. Pure numpy: no Rerun, no clock.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.monitor.columns import BlockKind, ColumnBlock
+
+__all__ = ["DEFAULT_LIVE_RATE_HZ", "bucket_samples", "thin_block"]
+
+#: Envelope buckets a second of the live stream (two rows each at most): 100 rows a second per series, a
+#: point per 1-2 pixels of a 10 s plot window.
+DEFAULT_LIVE_RATE_HZ = 50.0
+
+
+def bucket_samples(period_ns: int, live_rate_hz: float) -> int:
+    """Samples per envelope bucket for ``live_rate_hz`` buckets a second at sample period ``period_ns``.
+
+    ``live_rate_hz`` 0 (or a rate at or above the sample rate) gives 1: no thinning.
+    """
+    if isinstance(period_ns, bool) or not isinstance(period_ns, int) or period_ns <= 0:
+        raise ValueError(f"period_ns must be an integer > 0, got {period_ns!r}")
+    if not math.isfinite(live_rate_hz) or live_rate_hz < 0:
+        raise ValueError(f"live_rate_hz must be finite and >= 0, got {live_rate_hz!r}")
+    if live_rate_hz == 0:
+        return 1
+    return max(1, int(1e9 / (period_ns * live_rate_hz)))
+
+
+def thin_block(block: ColumnBlock, bucket: int) -> ColumnBlock:
+    """The block's envelope: per bucket (``sample // bucket``) the rows of its minimum and its maximum.
+
+    Rows stay in sample order, a bucket whose minimum and maximum are one row gives that row once, and
+    buckets are fixed by the sample index so that consecutive blocks line up. Blocks that would not get
+    smaller (at most two rows per bucket: the slow series), vector and text blocks, and blocks holding a
+    NaN (where ``min``/``max`` would not pick a row) are returned as they are.
+    """
+    rows = block.rows
+    if bucket <= 1 or rows <= 2 or block.kind is not BlockKind.SCALARS or block.values.ndim != 1:
+        return block
+    ids = block.sample // bucket
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    if 2 * starts.size >= rows:
+        return block
+    values = block.values
+    if np.isnan(values).any():
+        return block
+    counts = np.diff(np.r_[starts, rows])
+    segment = np.repeat(np.arange(starts.size), counts)
+    lows = np.minimum.reduceat(values, starts)
+    highs = np.maximum.reduceat(values, starts)
+    # First row of each bucket equal to its minimum (and to its maximum).
+    low_rows = np.flatnonzero(values == lows[segment])
+    low_rows = low_rows[np.r_[True, segment[low_rows][1:] != segment[low_rows][:-1]]]
+    high_rows = np.flatnonzero(values == highs[segment])
+    high_rows = high_rows[np.r_[True, segment[high_rows][1:] != segment[high_rows][:-1]]]
+    keep = np.union1d(low_rows, high_rows)  # sorted, each row once
+    return ColumnBlock(
+        block.entity,
+        block.kind,
+        block.sample[keep],
+        values[keep],
+        cycle=None if block.cycle is None else block.cycle[keep],
+        levels=None,
+    )
