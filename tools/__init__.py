@@ -1,0 +1,1 @@
+"""Tools run from the checkout: ``python -m tools.<name>``."""
