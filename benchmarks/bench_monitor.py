@@ -367,7 +367,7 @@ def bench_zenoh(stream: list[list[tuple[str, bytes]]], period_ns: int, out_dir: 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_dir = out_dir / "zenoh"
     argv = [sys.executable, "-m", "services.cli", "monitor", "--out", str(run_dir), "--connect", endpoint]
-    argv += ["--grpc-port", str(free_port())]
+    argv += ["--grpc-port", str(free_port()), *MONITOR_OPTIONS]
     wall, cpu, rss, _ = _publish_to(argv, endpoint, stream, period_ns, out_dir / "monitor.log")
     summary = json.loads((run_dir / "summary.json").read_text())
     streams = summary["streams"]
@@ -398,8 +398,11 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="Stream length in seconds of real time.")
     parser.add_argument("--ts", type=float, default=0.0005, help="Sample period Ts in seconds.")
     parser.add_argument("--only", choices=tuple(BENCHES), help="Run one measurement only.")
+    parser.add_argument("--live-rate", type=float, help="The zenoh run's monitor --live-rate (its default).")
     parser.add_argument("--drain-only", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.live_rate is not None:
+        MONITOR_OPTIONS.extend(["--live-rate", repr(args.live_rate)])
     if args.drain_only:
         return drain_only(args.drain_only)
     period_ns = round(args.ts * 1e9)
@@ -420,6 +423,9 @@ def main() -> int:
                 print(f"  monitor CPU {result['cpu_percent']:.1f} % of one core (target < 25 %): {verdict}")
     return 0
 
+
+#: Extra ``rc-hil monitor`` options of the ``zenoh`` run (``--live-rate``).
+MONITOR_OPTIONS: list[str] = []
 
 BENCHES = {
     "chunks": (bench_chunks, "the recording's chunks and rows per chunk (simulated clock, not timed)"),

@@ -67,6 +67,7 @@ class Block:
 def up_argv(args: argparse.Namespace, out: Path, *extra: str) -> list[str]:
     argv = [sys.executable, "-m", "services.cli", "up", "--mode", "realtime", "--ts", str(args.ts)]
     argv += ["--knot-span", str(args.knot_span), "--duration", str(args.seconds), "--rc-start", "2"]
+    argv += ["--live-rate", repr(args.live_rate)]
     return [*argv, "--router-listen", "auto", "--out", str(out), *extra]
 
 
@@ -273,6 +274,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="Length of each run (s).")
     parser.add_argument("--settle", type=float, default=5.0, help="Loop start-up before a loaded replay (s).")
     parser.add_argument("--size", default="800x600", help="Browser window, WIDTHxHEIGHT.")
+    parser.add_argument("--live-rate", type=float, default=0.0, help="The monitor's --live-rate (0: all).")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "chromium", help="Browser binary.")
     parser.add_argument("--only", default="", help="Comma list of floor-idle, floor-loaded, rc-hil.")
     parser.add_argument("--quiet-load", type=float, default=0.5, help="Start a run below this load.")
@@ -291,6 +293,7 @@ def main() -> int:
         "ts_s": args.ts,
         "seconds": args.seconds,
         "window": "x".join(map(str, args.size)),
+        "live_rate_hz": args.live_rate,
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     with tempfile.TemporaryDirectory(prefix="bench-viewer-") as tmp:

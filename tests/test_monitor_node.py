@@ -149,9 +149,9 @@ def test_check_config_prints_the_effective_configuration(tmp_path: Path) -> None
     bad = rc_hil("monitor", "--ts", "-1", "--check-config")
     assert bad.returncode != 0
     assert "--ts" in bad.stderr
-    assert config["live_rate_hz"] == 50.0  # the live view's envelope: 50 buckets a second by default
-    thin = rc_hil("monitor", "--out", str(tmp_path), "--check-config", "--live-rate", "0", check=True)
-    assert json.loads(thin.stdout)["live_rate_hz"] == 0.0
+    assert config["live_rate_hz"] == 0.0  # every sample live by default
+    thin = rc_hil("monitor", "--out", str(tmp_path), "--check-config", "--live-rate", "50", check=True)
+    assert json.loads(thin.stdout)["live_rate_hz"] == 50.0
     bad_rate = rc_hil("monitor", "--live-rate", "-1", "--check-config")
     assert bad_rate.returncode != 0 and "live_rate_hz must be finite and >= 0" in bad_rate.stderr
 

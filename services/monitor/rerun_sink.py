@@ -401,10 +401,11 @@ class RerunSink:
 
     Each block is one chunk (``rr.send_columns`` chunks go to the sinks as they are; Rerun's chunk
     batcher, ``RERUN_FLUSH_*``, only merges ``rr.log`` rows): the monitor's core made it ~0.75 s of rows
-    of one entity, so the file on disk trails the loop by as much. The live stream is a second recording
-    stream of the same recording id: it gets every block too, the per-sample series thinned to their
-    envelope (:func:`~services.monitor.thinning.thin_block`, ``live_rate_hz`` buckets a second), so a
-    viewer can keep up with a 2 kHz loop; the file keeps every sample. At :meth:`close` the file is
+    of one entity, so the file on disk and the live stream trail the loop by as much. The live stream is
+    the file's stream with a second sink, or, with ``live_rate_hz``, a second recording stream of the same
+    recording id that gets every block with the per-sample series cut to their envelope
+    (:func:`~services.monitor.thinning.thin_block`) for a viewer on a thin link; the file keeps every
+    sample. At :meth:`close` the file is
     compacted (:func:`compact_recording`) into chunks of thousands of rows, so a finished recording loads
     in seconds; a monitor killed before that leaves the file as streamed, complete up to its last block.
 
@@ -461,16 +462,22 @@ class RerunSink:
         self._compact = compact
         self._live_bucket = bucket_samples(period_ns, live_rate_hz)
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-        self._rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=blueprint)
+        sinks: list[rr.FileSink | rr.GrpcServerSink] = [rr.FileSink(str(self.path))]
+        # Every sample live too: one stream with both sinks (each block is sent once); an envelope: a
+        # second stream of the same recording id for the gRPC server alone.
         self._live: rr.RecordingStream | None = None
         self.url: str | None = None
         if grpc_port is not None:
-            self._live = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-            self._live.set_sinks(
-                rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit),
-                default_blueprint=blueprint,
+            server = rr.GrpcServerSink(
+                bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit
             )
+            if self._live_bucket == 1:
+                sinks.append(server)
+            else:
+                self._live = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+                self._live.set_sinks(server, default_blueprint=blueprint)
             self.url = f"rerun+http://{page_host(bind_ip)}:{grpc_port}/proxy"
+        self._rec.set_sinks(*sinks, default_blueprint=blueprint)
         self._streams = [self._rec] if self._live is None else [self._rec, self._live]
         if recording_name:
             for stream in self._streams:
@@ -504,6 +511,8 @@ class RerunSink:
                 thinned = thin_block(block, self._live_bucket)
                 self._send(live, style, thinned)
                 self.live_rows_written += thinned.rows
+            elif self.url is not None:
+                self.live_rows_written += n
         self.rows_written += rows
         return rows
 

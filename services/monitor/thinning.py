@@ -1,11 +1,9 @@
 """Peak-detect thinning of the live stream: the file keeps every sample, a viewer gets the envelope.
 
-A browser viewer re-tessellates every plotted point on every frame; at 2 kHz the per-sample series alone
-are ~26,000 rows a second, which a software-rendered page cannot take in while the loop shares its CPUs
-(it fell 16 s behind at Ts = 2 ms). The live stream therefore carries, per bucket of ``bucket`` samples,
-only the smallest and the largest value with the sample each came from, like an oscilloscope's
-peak-detect mode: a one-sample spike stays visible, the line between them is what a plot a few hundred
-pixels wide would draw anyway. Pure numpy: no Rerun, no clock.
+At 2 kHz the per-sample series are ~26,000 rows a second; a viewer on a thin link (``--live-rate``) can
+get instead, per bucket of ``bucket`` samples, only the smallest and the largest value with the sample
+each came from, like an oscilloscope's peak-detect mode: a one-sample spike stays visible, and the line
+between them is what a plot a few hundred pixels wide would draw anyway. Pure numpy: no Rerun, no clock.
 """
 
 from __future__ import annotations
@@ -18,9 +16,11 @@ from services.monitor.columns import BlockKind, ColumnBlock
 
 __all__ = ["DEFAULT_LIVE_RATE_HZ", "bucket_samples", "thin_block"]
 
-#: Envelope buckets a second of the live stream (two rows each at most): 100 rows a second per series, a
-#: point per 1-2 pixels of a 10 s plot window.
-DEFAULT_LIVE_RATE_HZ = 50.0
+#: Envelope buckets a second of the live stream by default: 0, every sample, one recording stream for
+#: file and gRPC server. An envelope takes a second stream (each block sent twice): +2-3 % of a core in
+#: the monitor at 2 kHz (bench_monitor zenoh: 16.3-18.5 % against 14.9-15.7 %) for 20x fewer live rows
+#: at 50 buckets a second, which did not make a software-rendered page keep up (bench_viewer).
+DEFAULT_LIVE_RATE_HZ = 0.0
 
 
 def bucket_samples(period_ns: int, live_rate_hz: float) -> int:
