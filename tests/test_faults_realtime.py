@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from benchmarks.run_all import QUIET_STEAL_PERCENT, StealMeter
 from protocols.frames import DriveState
 from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.session import resolve_settings, zenoh_config
@@ -97,6 +98,7 @@ def test_a_subscriber_that_never_reads_the_records_cannot_hold_back_the_loop(tmp
     so the reader subscribes mid-run, like a monitor stopped mid-run.
     """
     run_s = 12.0
+    host = StealMeter()
     with RunHarness(
         tmp_path / "run",
         mode=TimingMode.REALTIME,
@@ -132,6 +134,14 @@ def test_a_subscriber_that_never_reads_the_records_cannot_hold_back_the_loop(tmp
             never_read.undeclare()
     counters = final["counters"]
     assert counters["samples"] == round(run_s / TS_S)
+    # A put held back by the stuck reader blocks the drive's cycle for as long as the link stays full
+    # (seconds): that shows whatever the host does.
+    assert final["figures"]["jitter_max_us"] < 500_000, f"the schedule stalled: {final['figures']}"
+    steal = host.percent()
+    if steal is not None and steal >= QUIET_STEAL_PERCENT:
+        # Seen on this VM: the host took 8-24 % of the CPUs from a 2 kHz loop, and the bare floor
+        # (benchmarks/bench_floor.py) missed 16 % of its slots; the bounds below would measure the host.
+        pytest.skip(f"the host took {steal:.1f} % of the CPUs during the run: schedule bounds not measurable")
     assert counters["faults_a"] == counters["faults_b"] == 0, counters
     after_subscribe = counters["samples"] - operating.seq
     assert counters["missed_a"] + counters["missed_b"] <= 0.01 * 2 * after_subscribe, counters

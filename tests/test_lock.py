@@ -137,7 +137,7 @@ def _imported_top_level_modules(path: Path) -> set[str]:
 def test_every_module_a_benchmark_imports_comes_with_an_extra() -> None:
     # The benchmarks run after `pip install -c requirements.lock -e '.[test,bench]'` (README): each
     # third-party module they import is provided by a package pyproject names or one of its dependencies.
-    local = {"benchmarks", "tests", "protocols", "plant_emulator", "services"}
+    local = {"benchmarks", "tests", "tools", "protocols", "plant_emulator", "services"}
     named = {canonicalize_name(r.name) for group in project_requirements().values() for r in group}
     providers = metadata.packages_distributions()
     pins = locked_versions()
