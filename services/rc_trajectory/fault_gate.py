@@ -16,6 +16,8 @@ from services.rc_trajectory.streamer import TrajectoryStreamer
 
 __all__ = ["DriveFaultGate", "GateChange"]
 
+_OPERATION_ENABLED = int(DriveState.OPERATION_ENABLED)  # a module int: an enum member read costs ~6x more
+
 
 class GateChange(Enum):
     """What :meth:`DriveFaultGate.observe` told the streamer."""
@@ -52,6 +54,8 @@ class DriveFaultGate:
 
     def observe(self, state: int, error_code: int, seq: int) -> GateChange | None:
         """Take one feedback's drive state and error code (sample ``seq``); the change reported, if any."""
+        if state == _OPERATION_ENABLED and error_code == 0 and self.operating and not self.faulted:
+            return None  # every sample of a run that goes well
         change = None
         if state == DriveState.OPERATION_ENABLED and error_code == 0:
             self.operating = True

@@ -177,6 +177,7 @@ class _Loop:
         if config.state_file is not None and config.state_file.is_file():
             self.saved = json.loads(config.state_file.read_text())
         self.mirror = TotalsMirror(node.counters)
+        self.frames_out = 0  # frames the steps of the current message made, counted once per message
         self.record_input = config.uses_record_input
         self.fault_gate = DriveFaultGate(self.streamer)
         self.control = node.control
@@ -243,10 +244,12 @@ class _Loop:
         elif change is GateChange.RECOVERED:
             _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
         frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
+        self.frames_out += len(frames)
+        if len(frames) == 1 and type(frames[0]) is Setpoint:  # all samples but the via-points'
+            return frames  # type: ignore[return-value]
         setpoints: list[Setpoint] = []
         for frame in frames:
-            self.node.counters.add("frames_out")
-            if isinstance(frame, Setpoint):
+            if type(frame) is Setpoint:
                 setpoints.append(frame)
                 continue
             self.publishers[type(frame)].put(frame.encode())
@@ -280,6 +283,7 @@ class _Loop:
         """
         setpoint_out = self.publishers[Setpoint]
         control = self.control
+        counters = self.node.counters
         while running():
             message = inbox.recv(0.05)
             if control.pending:  # between two steps: a live change never lands mid-step
@@ -297,8 +301,10 @@ class _Loop:
                 feedbacks = []
             setpoints: list[Setpoint] = []
             for feedback in feedbacks:
-                self.node.counters.add("frames_in")
                 setpoints += self.answer(feedback)
+            counters.add("frames_in", len(feedbacks))  # once per message: the counter's lock is per call
+            counters.add("frames_out", self.frames_out)
+            self.frames_out = 0
             setpoint_out.put_frames(setpoints)
             self.sync()
 

@@ -228,7 +228,7 @@ class TrajectoryStreamer:
         self._growth = 0
         self._last_active_max: float | None = None
         self._last_stats: CycleStats | None = None
-        self._last_setpoints: tuple[Setpoint, ...] = ()
+        self._last_frames: list[Frame] = []  # the last step's frames: its set-points answer a repeat
         self._counters = {"duplicate_feedback": 0, "lost_feedback": 0, "missed_via_points": 0}
         # The RC schedule the operator wants (rc_start_cycle, then live commands); a fault pause or a
         # divergence stop overrides it in the updater, a recovery or reset restores it.
@@ -472,13 +472,15 @@ class TrajectoryStreamer:
             self._counters["duplicate_feedback"] += 1
             # A repeat of the last feedback (lockstep re-publishes sample 0 until answered) gets the same
             # set-points again, in case the first answer reached nobody; older ones get nothing.
-            return list(self._last_setpoints) if seq == self._next_seq - 1 else []
+            if seq != self._next_seq - 1:
+                return []
+            return [f for f in self._last_frames if type(f) is Setpoint]
         for lost in range(self._next_seq, seq):
             self._counters["lost_feedback"] += 1
             self._sample(lost, None, frames, seq)
         self._sample(seq, measured, frames, seq)
-        self._last_setpoints = tuple(f for f in frames if isinstance(f, Setpoint))
-        return frames
+        self._last_frames = frames  # filtered only on a repeat, which is rare
+        return list(frames)
 
     def _start(self, seq: int, measured: float) -> None:
         start = self._config.initial_position_m
