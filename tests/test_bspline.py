@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.interpolate import BSpline
 
+from services.rc_trajectory import bspline
 from services.rc_trajectory.bspline import (
     BSplineFilter,
     cardinal_bspline_exact,
@@ -133,8 +134,9 @@ def test_property_constant_control_points_give_a_constant(value: float, degree: 
     assert np.max(np.abs(steady - value)) <= 1e-13 * max(1.0, abs(value))
 
 
-def test_derivative_matches_scipy() -> None:
-    degree, n_per = 5, 7
+@pytest.mark.parametrize("n_per", [7, 40])  # Horner per sample; a block evaluated at its start
+def test_derivative_matches_scipy(n_per: int) -> None:
+    degree = 5
     control_points = np.random.default_rng(7).uniform(-1, 1, 10)
     coefficients = np.concatenate([np.zeros(degree), control_points])
     spline = BSpline(np.arange(-degree, 10 + degree + 1, dtype=float), coefficients, degree).derivative()
@@ -148,6 +150,38 @@ def test_derivative_matches_scipy() -> None:
             derivatives.append(gen.derivative_per_knot())
     x = np.arange(1, 10 * n_per + 1) / n_per
     np.testing.assert_allclose(derivatives, spline(x), atol=1e-11)
+
+
+def run_filter(degree: int, n_per: int, control_points: np.ndarray) -> tuple[list[float], list[float]]:
+    """Samples and derivative_per_knot after each, pushing ``control_points`` knot by knot."""
+    gen = BSplineFilter(degree, n_per, initial_value=0.25)
+    samples, slopes = [gen.step()], [gen.derivative_per_knot()]
+    for value in control_points:
+        gen.push(value)
+        for _ in range(n_per):
+            samples.append(gen.step())
+            slopes.append(gen.derivative_per_knot())
+    return samples, slopes
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    hnp.arrays(np.float64, st.integers(1, 6), elements=finite_floats),
+    st.integers(1, 7),
+    st.integers(bspline.BLOCK_EVALUATION_MIN_SAMPLES, 80),
+)
+def test_property_block_evaluation_is_bit_for_bit_horner(
+    control_points: np.ndarray, degree: int, n_per: int
+) -> None:
+    # The same filter with blocks evaluated at their start and with Horner per sample: equal floats.
+    by_block = run_filter(degree, n_per, control_points)
+    saved = bspline.BLOCK_EVALUATION_MIN_SAMPLES
+    bspline.BLOCK_EVALUATION_MIN_SAMPLES = n_per + 1
+    try:
+        by_horner = run_filter(degree, n_per, control_points)
+    finally:
+        bspline.BLOCK_EVALUATION_MIN_SAMPLES = saved
+    assert by_block == by_horner
 
 
 def test_filter_protocol_errors_and_reset() -> None:

@@ -263,6 +263,11 @@ def generate_by_filters(
     return signal
 
 
+#: Samples per knot from which :class:`BSplineFilter` evaluates a knot's block at once when it starts
+#: (numpy over the block, then one list read per sample): below it Horner per sample costs less.
+BLOCK_EVALUATION_MIN_SAMPLES = 16
+
+
 class BSplineFilter:
     """Streaming B-spline generator: one control point per knot in, one sample per :meth:`step` out.
 
@@ -336,6 +341,8 @@ class BSplineFilter:
         self._initial_value = value
         self._window = [value] * (self._p + 1)  # window[lag] = p_{i-lag}
         self._coeffs: tuple[float, ...] = self._coefficients(self._window)
+        self._block: list[float] | None = None  # the current block's samples, when evaluated at its start
+        self._block_slopes: list[float] | None = None  # ... and their derivative_per_knot values
         self._pending: float | None = None
         self._phase = self._n - 1  # sample 0 is the last phase of the block of knot -1
         self._k = 0
@@ -372,6 +379,7 @@ class BSplineFilter:
         pending = state["pending"]
         self._window = window
         self._coeffs = self._coefficients(window)
+        self._block = self._block_slopes = None  # the rest of this block by Horner
         self._pending = None if pending is None else float(pending)
         self._phase = phase
         self._k = check_positive_int(state["samples_emitted"], "samples_emitted", minimum=0)
@@ -401,13 +409,33 @@ class BSplineFilter:
             raise ValueError(f"control_point must be finite, got {value}")
         self._pending = value
 
-    def _start_block(self) -> None:
+    def _start_block(self, evaluate: bool = True) -> None:
         assert self._pending is not None
         self._window = [self._pending, *self._window[:-1]]
         self._pending = None
         self._coeffs = self._coefficients(self._window)
         self._phase = 0
         self._knots += 1
+        if evaluate and self._n >= BLOCK_EVALUATION_MIN_SAMPLES:
+            values, slopes = self._evaluate_block()
+            self._block, self._block_slopes = values.tolist(), slopes.tolist()
+        else:
+            self._block = self._block_slopes = None
+
+    def _evaluate_block(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The current block's samples and derivatives over its phases: the operations of :meth:`step` and
+        :meth:`derivative_per_knot`, in the same order, on arrays (so bit-for-bit the same values)."""
+        c, p, tau = self._coeffs, self._p, self._tau_array
+        values = np.multiply(c[p], tau)
+        np.add(values, c[p - 1], out=values)
+        for d in range(p - 2, -1, -1):
+            np.multiply(values, tau, out=values)
+            np.add(values, c[d], out=values)
+        slopes = np.full(self._n, p * c[p])
+        for d in range(p - 1, 0, -1):
+            np.multiply(slopes, tau, out=slopes)
+            np.add(slopes, d * c[d], out=slopes)
+        return values, slopes
 
     def step(self) -> float:
         """Return the next sample (Horner on the current knot's polynomial)."""
@@ -417,13 +445,18 @@ class BSplineFilter:
                     f"sample {self._k} starts knot {self._knots}: push its control point first"
                 )
             self._start_block()
-        tau = self._tau[self._phase]
-        c = self._coeffs
-        p = self._p
-        y = c[p] * tau + c[p - 1]
-        for d in range(p - 2, -1, -1):
-            y = y * tau + c[d]
-        self._phase += 1
+        phase = self._phase
+        tau = self._tau[phase]
+        block = self._block
+        if block is not None:
+            y = block[phase]
+        else:
+            c = self._coeffs
+            p = self._p
+            y = c[p] * tau + c[p - 1]
+            for d in range(p - 2, -1, -1):
+                y = y * tau + c[d]
+        self._phase = phase + 1
         self._k += 1
         self._last_tau = tau
         return y
@@ -434,7 +467,7 @@ class BSplineFilter:
         Call :meth:`step` once first for sample 0.  Same arithmetic as :meth:`step`, vectorised.
         """
         self.push(control_point)
-        self._start_block()
+        self._start_block(evaluate=False)
         c, p, tau = self._coeffs, self._p, self._tau_array
         out = np.multiply(c[p], tau)
         np.add(out, c[p - 1], out=out)
@@ -448,6 +481,9 @@ class BSplineFilter:
 
     def derivative_per_knot(self) -> float:
         """Derivative :math:`dq/d(t/T)` at the last emitted sample (divide by T for units per second)."""
+        slopes = self._block_slopes
+        if slopes is not None and self._phase > 0:
+            return slopes[self._phase - 1]
         c, p, tau = self._coeffs, self._p, self._last_tau
         y = p * c[p]
         for d in range(p - 1, 0, -1):
