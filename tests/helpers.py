@@ -16,9 +16,10 @@ from typing import Any
 
 import rerun as rr
 
+from benchmarks.run_all import QUIET_STEAL_PERCENT, StealMeter
 from protocols.frames import DriveFeedback, DriveState, Setpoint
 
-__all__ = ["SUMMARY_KEYS", "TS_NS", "feedback", "free_port", "rc_hil", "rrd_rows", "setpoint"]
+__all__ = ["SUMMARY_KEYS", "TS_NS", "feedback", "free_port", "host_noise", "rc_hil", "rrd_rows", "setpoint"]
 
 TS_NS = 500_000
 """The sample period Ts of the frames built here (0.5 ms, the bench's)."""
@@ -85,3 +86,16 @@ def rc_hil(*args: str, timeout_s: float = 60, **options: Any) -> subprocess.Comp
         timeout=timeout_s,
         **options,
     )
+
+
+def host_noise(host: StealMeter) -> str | None:
+    """Why the schedule's bounds (faults, misses, stalls) measure the host, not the loop; None if they don't.
+
+    Seen on our VMs: the host took 2-24 % of the CPUs from a 2 kHz loop, and the bare floor
+    (benchmarks/bench_floor.py) missed 16-55 % of its 500 us slots; the drives' watchdogs then trip
+    whatever the monitor does.
+    """
+    steal = host.percent()
+    if steal is not None and steal >= QUIET_STEAL_PERCENT:
+        return f"the host took {steal:.1f} % of the CPUs during the run: schedule bounds not measurable"
+    return None

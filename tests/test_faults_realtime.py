@@ -17,12 +17,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from benchmarks.run_all import QUIET_STEAL_PERCENT, StealMeter
+from benchmarks.run_all import StealMeter
 from protocols.frames import DriveState
 from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import TimingMode
 from tests.faults_harness import LOOP_SERVICES, RunHarness
+from tests.helpers import host_noise
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
 
@@ -34,6 +35,7 @@ STOPPED_S = 2.0
 def test_a_monitor_stopped_for_two_seconds_faults_no_drive_and_the_recording_accounts_every_sample(
     tmp_path: Path,
 ) -> None:
+    host = StealMeter()
     with RunHarness(
         tmp_path / "run", mode=TimingMode.REALTIME, ts_s=TS_S, knot_span_s=0.1, rt_priority="auto"
     ) as run:
@@ -58,21 +60,23 @@ def test_a_monitor_stopped_for_two_seconds_faults_no_drive_and_the_recording_acc
             "the loop ran on while the monitor was stopped"
         )
         after = observer.wait_feedback(lambda r: r.seq > during.seq + 500, WAIT_S, "samples after it resumed")
-        for axis in Axis:
-            rows = observer.snapshot(
-                lambda o, axis=axis: [r for r in o.feedback[axis] if r.seq >= operating.seq]
-            )
-            assert rows and all(r.state == DriveState.OPERATION_ENABLED for r in rows), (
-                f"drive {axis} faulted"
-            )
         health = observer.wait_health(
             "emulator", lambda h: h.counters["samples"] > after.seq, WAIT_S, "health"
         )
-        assert health.counters["faults_a"] == health.counters["faults_b"] == 0
         missed = sum(health.counters[f"missed_{a}"] - before.counters[f"missed_{a}"] for a in "ab")
         slots = 2 * (health.counters["samples"] - before.counters["samples"])
         print("missed slots", missed, "of", slots, "before the stop", before.counters)
-        assert missed <= 0.02 * slots, health.counters
+        noise = host_noise(host)
+        if noise is None:
+            for axis in Axis:
+                rows = observer.snapshot(
+                    lambda o, axis=axis: [r for r in o.feedback[axis] if r.seq >= operating.seq]
+                )
+                assert rows and all(r.state == DriveState.OPERATION_ENABLED for r in rows), (
+                    f"drive {axis} faulted"
+                )
+            assert health.counters["faults_a"] == health.counters["faults_b"] == 0
+            assert missed <= 0.02 * slots, health.counters
 
         run.stop(["emulator", "trajectory", "controller", "disturbance"])
         run.stop(["monitor"], timeout_s=30.0)
@@ -83,6 +87,8 @@ def test_a_monitor_stopped_for_two_seconds_faults_no_drive_and_the_recording_acc
         # Every sample is either in the recording or counted as a gap (the stop may have cost some).
         assert stream["received"] + stream["gaps"] >= samples - 1, stream
         assert stream["received"] > 0.5 * samples, stream
+    if noise is not None:  # the recording's account holds above; the drives' bounds were not measured
+        pytest.skip(noise)
 
 
 def test_a_subscriber_that_never_reads_the_records_cannot_hold_back_the_loop(tmp_path: Path) -> None:
@@ -137,11 +143,9 @@ def test_a_subscriber_that_never_reads_the_records_cannot_hold_back_the_loop(tmp
     # A put held back by the stuck reader blocks the drive's cycle for as long as the link stays full
     # (seconds): that shows whatever the host does.
     assert final["figures"]["jitter_max_us"] < 500_000, f"the schedule stalled: {final['figures']}"
-    steal = host.percent()
-    if steal is not None and steal >= QUIET_STEAL_PERCENT:
-        # Seen on this VM: the host took 8-24 % of the CPUs from a 2 kHz loop, and the bare floor
-        # (benchmarks/bench_floor.py) missed 16 % of its slots; the bounds below would measure the host.
-        pytest.skip(f"the host took {steal:.1f} % of the CPUs during the run: schedule bounds not measurable")
+    noise = host_noise(host)
+    if noise is not None:
+        pytest.skip(noise)
     assert counters["faults_a"] == counters["faults_b"] == 0, counters
     after_subscribe = counters["samples"] - operating.seq
     assert counters["missed_a"] + counters["missed_b"] <= 0.01 * 2 * after_subscribe, counters

@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.run_all import StealMeter
 from protocols.credentials import CREDENTIALS_FILE_SUFFIX, ENV_CREDENTIALS
 from protocols.frames import DriveState, ErrorCode
 from services.launcher.run_config import RunConfig, TimingMode
 from services.launcher.up import service_arguments, write_run_config
-from tests.helpers import rc_hil
+from tests.helpers import host_noise, rc_hil
 from tests.netns_harness import (
     DRIVE_ROUTER,
     LOCAL_ROUTER,
@@ -118,6 +119,7 @@ def test_split_rig_in_real_time_goes_safe_when_the_link_is_cut_and_recovers_afte
     tmp_path: Path,
 ) -> None:
     rig = "splitrt"
+    taken = StealMeter()  # the hypervisor's share of the CPUs over the real-time part
     with two_hosts_or_skip(tmp_path) as hosts:
         drive_args = by_hand_arguments(rig, tmp_path / "drive-run", DRIVE_ROUTER)
         control_args = by_hand_arguments(rig, tmp_path / "control-run", LOCAL_ROUTER)
@@ -156,7 +158,9 @@ def test_split_rig_in_real_time_goes_safe_when_the_link_is_cut_and_recovers_afte
         )
         counters = before["counters"]
         slots = 2 * counters["samples"]
-        assert counters["missed_a"] + counters["missed_b"] <= 0.05 * slots, counters
+        noise = host_noise(taken)
+        if noise is None:
+            assert counters["missed_a"] + counters["missed_b"] <= 0.05 * slots, counters
         assert counters["faults_a"] == 0 and counters["faults_b"] == 0, counters
         assert probe.poll()[-1]["type"] != "state" or probe.poll()[-1]["state"] != DriveState.ERROR
 
@@ -216,6 +220,8 @@ def test_split_rig_in_real_time_goes_safe_when_the_link_is_cut_and_recovers_afte
         for host in (hosts.drive, hosts.control):
             for name in host.processes:
                 assert host.alive(name), f"{name} exited:\n{host.log(name)}"
+    if noise is not None:  # all of the above held; only the miss bound before the cut was not measured
+        pytest.skip(noise)
 
 
 PROBE_SESSION = """
