@@ -69,6 +69,41 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15)
 
 
+def thread_cpu_s(pid: int) -> dict[str, float] | None:
+    """CPU seconds (user + system) of process ``pid`` per thread name, threads of one name summed
+    (Zenoh's runtimes are ``rx-0``, ``tx-0``, ``net-0``, ``acc-0``; Python's threads are all ``python``);
+    ``None`` once the process is gone."""
+    per_name: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for tid in tids:
+        try:
+            name = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the thread ended between the listing and the read
+        per_name[name] = per_name.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return per_name
+
+
+def _percent_by_thread(
+    first: Mapping[str, tuple[float, dict[str, float]]], last: Mapping[str, tuple[float, dict[str, float]]]
+) -> dict[str, dict[str, float]]:
+    """Each service's threads' CPU between its first and last sample, % of a core (>= 0.1 % shown)."""
+    out = {}
+    for service, (t1, threads1) in last.items():
+        t0, threads0 = first[service]
+        if t1 - t0 > 1.0:
+            shares = {
+                name: round(100.0 * (cpu - threads0.get(name, 0.0)) / (t1 - t0), 1)
+                for name, cpu in threads1.items()
+            }
+            out[service] = {name: share for name, share in sorted(shares.items()) if share >= 0.1}
+    return out
+
+
 def run_up(
     mode: str,
     ts_s: float,
@@ -101,6 +136,8 @@ def run_up(
         )
         first: dict[str, tuple[float, float]] = {}
         last: dict[str, tuple[float, float]] = {}
+        first_threads: dict[str, tuple[float, dict[str, float]]] = {}
+        last_threads: dict[str, tuple[float, dict[str, float]]] = {}
         pids: dict[str, int] = {}
         try:
             while proc.poll() is None:
@@ -117,6 +154,10 @@ def run_up(
                         if cpu is not None:
                             first.setdefault(name, (now, cpu))
                             last[name] = (now, cpu)
+                        threads = thread_cpu_s(pid)
+                        if threads is not None:
+                            first_threads.setdefault(name, (now, threads))
+                            last_threads[name] = (now, threads)
                 time.sleep(_POLL_S)
             stderr = proc.stderr.read() if proc.stderr is not None else ""
         finally:
@@ -136,7 +177,9 @@ def run_up(
         t0, c0 = first[name]
         if t1 - t0 > 1.0:
             cpu_percent[name] = round(100.0 * (c1 - c0) / (t1 - t0), 1)
-    return figures_of(summary, cpu_percent, load_before, time.monotonic() - started)
+    figures = figures_of(summary, cpu_percent, load_before, time.monotonic() - started)
+    figures["cpu_percent_by_thread"] = _percent_by_thread(first_threads, last_threads)
+    return figures
 
 
 def figures_of(
