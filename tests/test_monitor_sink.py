@@ -295,6 +295,27 @@ def test_sink_refuses_a_busy_grpc_port_instead_of_losing_the_file(tmp_path: Path
             RerunSink(tmp_path / "r.rrd", recording_id="r", period_ns=TS_NS, grpc_port=port)
 
 
+def start_saving_viewer(url: str, path: Path) -> subprocess.Popen[bytes]:
+    """The Rerun CLI as a viewer of ``url`` that saves what it pulls to ``path``."""
+    argv = [sys.executable, "-m", "rerun_cli", "--save", str(path), "--bind", "127.0.0.1"]
+    return subprocess.Popen(
+        [*argv, "--port", str(free_port_()), url], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+
+
+def stop_viewer(viewer: subprocess.Popen[bytes]) -> None:
+    """End a viewer from :func:`start_saving_viewer`, also one stopped with SIGSTOP."""
+    if viewer.poll() is not None:
+        return
+    os.kill(viewer.pid, signal.SIGCONT)
+    viewer.send_signal(signal.SIGINT)
+    try:
+        viewer.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        viewer.kill()
+        viewer.wait(timeout=10)
+
+
 @pytest.mark.multiprocess
 def test_live_viewer_gets_the_stream_and_a_frozen_one_does_not_stall_the_file(tmp_path: Path) -> None:
     """The Rerun CLI stands in for a viewer: it pulls from the hosted gRPC stream and saves what it gets.
@@ -304,12 +325,7 @@ def test_live_viewer_gets_the_stream_and_a_frozen_one_does_not_stall_the_file(tm
     total = 400_000
     sink = RerunSink(tmp_path / "recording.rrd", recording_id="live", period_ns=TS_NS, grpc_port=free_port_())
     live_path = tmp_path / "viewer.rrd"
-    viewer_argv = [sys.executable, "-m", "rerun_cli", "--save", str(live_path), "--bind", "127.0.0.1"]
-    viewer = subprocess.Popen(
-        [*viewer_argv, "--port", str(free_port_()), sink.url],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    viewer = start_saving_viewer(sink.url, live_path)
 
     def live_rows(at_least: int) -> int:
         deadline = time.monotonic() + 30
@@ -339,14 +355,7 @@ def test_live_viewer_gets_the_stream_and_a_frozen_one_does_not_stall_the_file(tm
         assert live_rows(total) == total  # it catches up from the server's buffer
     finally:
         sink.close()
-        if viewer.poll() is None:
-            os.kill(viewer.pid, signal.SIGCONT)
-            viewer.send_signal(signal.SIGINT)
-            try:
-                viewer.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                viewer.kill()
-                viewer.wait(timeout=10)
+        stop_viewer(viewer)
 
 
 def test_the_live_stream_carries_the_envelope_and_the_file_every_sample(tmp_path: Path) -> None:
@@ -361,12 +370,7 @@ def test_the_live_stream_carries_the_envelope_and_the_file_every_sample(tmp_path
         live_rate_hz=50.0,
     )
     live_path = tmp_path / "viewer.rrd"
-    viewer_argv = [sys.executable, "-m", "rerun_cli", "--save", str(live_path), "--bind", "127.0.0.1"]
-    viewer = subprocess.Popen(
-        [*viewer_argv, "--port", str(free_port_()), sink.url],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    viewer = start_saving_viewer(sink.url, live_path)
     rng = np.random.default_rng(7)
     dense = [
         ColumnBlock("x", BlockKind.SCALARS, np.arange(k, k + 1500), rng.normal(size=1500))
@@ -390,12 +394,7 @@ def test_the_live_stream_carries_the_envelope_and_the_file_every_sample(tmp_path
                 rows, _ = read_rows(live_path)
     finally:
         sink.close()
-        viewer.send_signal(signal.SIGINT)
-        try:
-            viewer.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            viewer.kill()
-            viewer.wait(timeout=10)
+        stop_viewer(viewer)
     # 2 kHz as 50 buckets a second: at most two rows per bucket, a bucket split by a block end counted twice
     assert rows["x"] == expected and expected <= 2 * 10 * 39
     assert rows["axis_A/knot/error_um"] == 60

@@ -426,16 +426,22 @@ class BSplineFilter:
         """The current block's samples and derivatives over its phases: the operations of :meth:`step` and
         :meth:`derivative_per_knot`, in the same order, on arrays (so bit-for-bit the same values)."""
         c, p, tau = self._coeffs, self._p, self._tau_array
-        values = np.multiply(c[p], tau)
-        np.add(values, c[p - 1], out=values)
-        for d in range(p - 2, -1, -1):
-            np.multiply(values, tau, out=values)
-            np.add(values, c[d], out=values)
+        values = self._block_values()
         slopes = np.full(self._n, p * c[p])
         for d in range(p - 1, 0, -1):
             np.multiply(slopes, tau, out=slopes)
             np.add(slopes, d * c[d], out=slopes)
         return values, slopes
+
+    def _block_values(self) -> npt.NDArray[np.float64]:
+        """The current block's samples over its phases: :meth:`step`'s Horner operations on an array."""
+        c, p, tau = self._coeffs, self._p, self._tau_array
+        values = np.multiply(c[p], tau)
+        np.add(values, c[p - 1], out=values)
+        for d in range(p - 2, -1, -1):
+            np.multiply(values, tau, out=values)
+            np.add(values, c[d], out=values)
+        return values
 
     def step(self) -> float:
         """Return the next sample (Horner on the current knot's polynomial)."""
@@ -468,12 +474,7 @@ class BSplineFilter:
         """
         self.push(control_point)
         self._start_block(evaluate=False)
-        c, p, tau = self._coeffs, self._p, self._tau_array
-        out = np.multiply(c[p], tau)
-        np.add(out, c[p - 1], out=out)
-        for d in range(p - 2, -1, -1):
-            np.multiply(out, tau, out=out)
-            np.add(out, c[d], out=out)
+        out = self._block_values()
         self._phase = self._n
         self._k += self._n
         self._last_tau = 1.0
