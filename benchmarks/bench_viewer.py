@@ -46,8 +46,8 @@ from protocols.keys import Axis
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
 from services.monitor.layout import LIVE_NAME
-from services.monitor.rerun_sink import default_blueprint, serve_web_viewer
-from tools.browser import Page, free_port, port_open, stop, viewer_latest, wait_for
+from services.monitor.rerun_sink import default_blueprint, free_port, serve_web_viewer
+from tools.browser import Page, port_open, stop, viewer_latest, wait_for
 
 RIG = "bench"
 

@@ -27,7 +27,8 @@ from pathlib import Path
 import rerun_cli
 
 from services.monitor.layout import LIVE_NAME
-from tools.browser import Page, free_port, port_open, stop, wait_for
+from services.monitor.rerun_sink import free_port
+from tools.browser import Page, port_open, stop, wait_for
 
 
 def main() -> int:

@@ -59,12 +59,10 @@ def thin_block(block: ColumnBlock, bucket: int) -> ColumnBlock:
     segment = np.repeat(np.arange(starts.size), counts)
     lows = np.minimum.reduceat(values, starts)
     highs = np.maximum.reduceat(values, starts)
-    # First row of each bucket equal to its minimum (and to its maximum).
-    low_rows = np.flatnonzero(values == lows[segment])
-    low_rows = low_rows[np.r_[True, segment[low_rows][1:] != segment[low_rows][:-1]]]
-    high_rows = np.flatnonzero(values == highs[segment])
-    high_rows = high_rows[np.r_[True, segment[high_rows][1:] != segment[high_rows][:-1]]]
-    keep = np.union1d(low_rows, high_rows)  # sorted, each row once
+    keep = np.union1d(  # sorted, each row once
+        _first_per_bucket(values == lows[segment], segment),
+        _first_per_bucket(values == highs[segment], segment),
+    )
     return ColumnBlock(
         block.entity,
         block.kind,
@@ -73,3 +71,9 @@ def thin_block(block: ColumnBlock, bucket: int) -> ColumnBlock:
         cycle=None if block.cycle is None else block.cycle[keep],
         levels=None,
     )
+
+
+def _first_per_bucket(hits: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """The first row of each bucket (``segment``: each row's bucket) where ``hits`` is true."""
+    rows = np.flatnonzero(hits)
+    return rows[np.r_[True, segment[rows][1:] != segment[rows][:-1]]]

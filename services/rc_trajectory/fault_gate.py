@@ -57,7 +57,7 @@ class DriveFaultGate:
         if state == _OPERATION_ENABLED and error_code == 0 and self.operating and not self.faulted:
             return None  # every sample of a run that goes well
         change = None
-        if state == DriveState.OPERATION_ENABLED and error_code == 0:
+        if state == _OPERATION_ENABLED and error_code == 0:
             self.operating = True
             if self.faulted:
                 self.faulted = False
