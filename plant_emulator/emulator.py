@@ -1,8 +1,13 @@
 """The emulator step object: two drives on one rigid axis, one feedback frame per drive per sample.
 
 Sample timing (docs/architecture.md, "Sample timing"): ``step`` number k returns ``DriveFeedback(seq=k)``
-for A and B, the state at ``t = k·Ts``. For k ≥ 1 it first advances the axis over ``[(k-1)·Ts, k·Ts)``
-with the latest valid command of each drive (zero-order hold), i.e. the command answering feedback k-1.
+for A and B, the state at ``t = k·Ts``, then latches the commands handed to it (those answering feedback
+k-1) and advances the axis over ``[k·Ts, (k+1)·Ts)`` with the latest valid command of each drive
+(zero-order hold). A drive on a cyclic bus works so: what it latches at a cycle boundary acts from that
+cycle on and shows in the next feedback, so the feedback of a cycle is ready at its boundary and leaves
+before any computation (the real-time loop calls :meth:`PlantEmulator.feedback` and
+:meth:`PlantEmulator.advance` apart). Seen from the controller, the plant has one sample of transport
+delay more than a model that applies each answer over the period before it was computed.
 
 Commands handed to ``step`` are everything that arrived for that drive since the previous step, in any
 order. Per drive and sample:
@@ -34,6 +39,9 @@ AXES: tuple[Axis, Axis] = (Axis.A, Axis.B)
 _A, _B = AXES  # module globals: an enum member read (Axis.A) costs ~130 ns on Python 3.11
 # Counter-name suffix per axis, computed once (Axis.value is an enum property: slow per sample).
 _SUFFIX = {axis: axis.value.lower() for axis in AXES}
+# One drive's feedback fields after seq and time stamp: status word, state, warn word, error code,
+# position counts, actual and demand current (mA).
+_Observed = tuple[int, int, int, int, int, int, int]
 
 
 class PlantEmulator:
@@ -83,6 +91,7 @@ class PlantEmulator:
             suffix = axis.value.lower()
             for name in ("missed", "late", "stale", "rejected"):
                 self._counts[f"{name}_{suffix}"] = 0
+        self._observed = self._observe()  # sample 0: the initial state, before any command
 
     @property
     def sample(self) -> int:
@@ -112,12 +121,16 @@ class PlantEmulator:
         t_ns: int,
         rejected: Mapping[Axis, int] | None = None,
     ) -> dict[Axis, DriveFeedback]:
-        """Produce feedback sample k (advancing the axis over the previous period first when k ≥ 1).
+        """Return feedback sample k, then latch ``commands`` and advance the axis to sample k+1.
+
+        ``step`` is :meth:`feedback` followed by :meth:`advance`; the real-time loop calls the two apart,
+        so that feedback k leaves at the cycle boundary before any of the period's computation.
 
         Parameters
         ----------
         commands
-            Per axis, the commands received since the previous step (missing axes: none received).
+            Per axis, the commands received since the previous step (missing axes: none received): the
+            commands latched at the boundary of sample k, answering feedback k-1.
         t_ns
             Time stamp of sample k in nanoseconds (written to ``DriveFeedback.timestamp_ns``).
         rejected
@@ -128,46 +141,68 @@ class PlantEmulator:
         dict[Axis, DriveFeedback]
             ``DriveFeedback(seq=k)`` for ``Axis.A`` and ``Axis.B``.
         """
+        feedback = self.feedback(t_ns)
+        self.advance(commands, rejected)
+        return feedback
+
+    def feedback(self, t_ns: int) -> dict[Axis, DriveFeedback]:
+        """Feedback sample k, the state at ``t = k·Ts`` (computed by the previous :meth:`advance`).
+
+        Nothing is computed here but the two frames, stamped ``t_ns``; calling it twice before an
+        :meth:`advance` returns the same sample again.
+        """
         if isinstance(t_ns, bool) or not isinstance(t_ns, int) or t_ns < 0:
             raise ValueError(f"t_ns: must be a non-negative int, got {t_ns!r}")
         k = self._sample
         if k > U32_MAX:
             raise OverflowError("sample: the u32 feedback sequence number is exhausted")
-        for axis, count in (rejected or {}).items():
-            if count < 0:
-                raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
-            self._counts[f"rejected_{axis.value.lower()}"] += count
+        observed_a, observed_b = self._observed
+        return {_A: DriveFeedback(k, t_ns, *observed_a), _B: DriveFeedback(k, t_ns, *observed_b)}
+
+    def advance(
+        self, commands: Mapping[Axis, Sequence[DriveCommand]], rejected: Mapping[Axis, int] | None = None
+    ) -> None:
+        """Latch the commands of sample k's boundary and advance the axis over ``[k·Ts, (k+1)·Ts)``.
+
+        Each drive holds the newest valid command (zero-order hold) over the next period, as a drive on
+        a cyclic bus applies what it latched from its next cycle on; the state at ``(k+1)·Ts`` is what
+        the next :meth:`feedback` returns.
+        """
+        if rejected:
+            for axis, count in rejected.items():
+                if count < 0:
+                    raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
+                self._counts[f"rejected_{_SUFFIX[axis]}"] += count
+        k = self._sample
         drive_a, drive_b = self._drive_pair
-        axis = self._axis
-        if k > 0:
-            out_a = drive_a.apply(self._select(_A, commands.get(_A, ()), k - 1))
-            out_b = drive_b.apply(self._select(_B, commands.get(_B, ()), k - 1))
-            axis.advance(
-                out_a.demand_current_ma * 1e-3,
-                out_b.demand_current_ma * 1e-3,
-                self._period_s,
-                out_a.powered,
-                out_b.powered,
-            )
-        position_m, current_a_amp, current_b_amp = axis.position_and_currents()
-        encoder_a, encoder_b = self._encoder_pair
-        feedback = {
-            _A: self._feedback(drive_a, encoder_a.read(position_m), current_a_amp * 1e3, k, t_ns),
-            _B: self._feedback(drive_b, encoder_b.read(position_m), current_b_amp * 1e3, k, t_ns),
-        }
+        out_a = drive_a.apply(self._select(_A, commands.get(_A, ()), k - 1))
+        out_b = drive_b.apply(self._select(_B, commands.get(_B, ()), k - 1))
+        self._axis.advance(
+            out_a.demand_current_ma * 1e-3,
+            out_b.demand_current_ma * 1e-3,
+            self._period_s,
+            out_a.powered,
+            out_b.powered,
+        )
+        self._observed = self._observe()
         self._sample = k + 1
-        return feedback
+
+    def _observe(self) -> tuple[_Observed, _Observed]:
+        """Both drives observe the axis at the sample instant: each one's feedback fields but seq and time."""
+        position_m, current_a_amp, current_b_amp = self._axis.position_and_currents()
+        encoder_a, encoder_b = self._encoder_pair
+        drive_a, drive_b = self._drive_pair
+        return (
+            self._observed_by(drive_a, encoder_a.read(position_m), current_a_amp * 1e3),
+            self._observed_by(drive_b, encoder_b.read(position_m), current_b_amp * 1e3),
+        )
 
     @staticmethod
-    def _feedback(
-        drive: LinMotDrive, position_counts: int, current_ma: float, k: int, t_ns: int
-    ) -> DriveFeedback:
-        """Drive ``drive`` observes the end of the sample; its feedback frame for sample ``k``."""
+    def _observed_by(drive: LinMotDrive, position_counts: int, current_ma: float) -> _Observed:
+        """Drive ``drive`` observes the end of the period; its feedback fields after seq and time stamp."""
         drive.observe(position_counts, current_ma)
         status_word, warn_word = drive.status_and_warn_words()
-        return DriveFeedback(
-            k,
-            t_ns,
+        return (
             status_word,
             int(drive.state),
             warn_word,

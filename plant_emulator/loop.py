@@ -12,7 +12,7 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-from protocols.bus import Inbox, RecordingPublisher
+from protocols.bus import Inbox, Message, RecordingPublisher
 from protocols.frames import (
     U16_MAX,
     U32_MAX,
@@ -123,32 +123,51 @@ class DriveLoop:
             for message in inbox.drain():
                 self.take(message.payload, message.key, time.monotonic_ns() if timed else None)
 
+    def latch(self) -> list[Message]:
+        """The command frames of both drives received by now, not yet decoded (the cycle boundary)."""
+        latched: list[Message] = []
+        for inbox in self.inboxes.values():
+            latched += inbox.drain()
+        return latched
+
     def close(self) -> None:
         for inbox in self.inboxes.values():
             inbox.close()
 
     # -- one sample -------------------------------------------------------------------------------------
     def step_and_publish(self, t_ns: int) -> Mapping[Axis, DriveFeedback]:
-        """Step the emulator with everything received, publish both feedback frames (A then B)."""
+        """Publish feedback sample k (A then B), then advance the emulator with everything received."""
+        feedback = self.publish(t_ns)
+        self.advance(feedback)
+        return feedback
+
+    def publish(self, t_ns: int) -> Mapping[Axis, DriveFeedback]:
+        """Put feedback sample k of both drives on their control keys (A then B): it is ready at the
+        cycle boundary, so nothing is computed before it leaves."""
+        feedback = self.emulator.feedback(t_ns)
+        self._put_a(feedback[Axis.A])
+        self._put_b(feedback[Axis.B])
+        if self._lockstep:
+            self.note_sent(self.emulator.sample)
+        return feedback
+
+    def advance(self, feedback: Mapping[Axis, DriveFeedback]) -> None:
+        """Advance the emulator to the next sample with the commands taken, then hold the published
+        ``feedback`` for the record batches (after both puts: one sample in 50 builds a batch)."""
         pending, rejected = self.pending, self.rejected
-        feedback = self.emulator.step(pending, t_ns, rejected)
-        for commands in pending.values():  # step is done with them: reuse the lists, no new objects
+        self.emulator.advance(pending, rejected)
+        for commands in pending.values():  # advance is done with them: reuse the lists, no new objects
             commands.clear()
         for axis in AXES:
             rejected[axis] = 0
         frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
-        self._put_a(frame_a)
-        self._put_b(frame_b)
-        self._hold_a(frame_a, checked=True)  # encoded above: within its fields' rules
+        self._hold_a(frame_a, checked=True)  # encoded by the put: within its fields' rules
         self._hold_b(frame_b, checked=True)
-        if self._lockstep:
-            self.note_sent(frame_a.seq)
         self.node.counters.add("frames_out", 2)
         faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
         if faulted != self._faulted:
             self._faulted = faulted
             self.node.set_status(HealthStatus.FAULTED if faulted else HealthStatus.RUNNING)
-        return feedback
 
     def note_sent(self, seq: int) -> None:
         """Lockstep: feedback ``seq`` left now (its command's arrival then gives the latency)."""

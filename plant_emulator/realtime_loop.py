@@ -2,7 +2,8 @@
 
 The emulator behaves like a drive's cycle: it sleeps to each absolute deadline ``start + k·Ts``
 (deadlines from the start time, so errors never accumulate), latches the commands that have arrived
-by then (a non-blocking read of each drive's inbox), steps and publishes sample k. Nothing in the
+by then (a non-blocking read of each drive's inbox), publishes sample k (computed in the cycle before),
+then decodes what it latched and advances the emulator to sample k+1. Nothing in the
 period waits on a subscriber or on another thread. A command for sample k-1 not there at the
 boundary of k is a *missed* slot (and *late* if it comes afterwards). Measured here: the wake-up
 lateness of every sample (``jitter_*``, the longest and its sample as ``jitter_max_sample``),
@@ -75,8 +76,12 @@ class RealtimeLoop(DriveLoop):
                 sleep(nap_ns / 1e9)
             while spin_ns and clock_ns() < deadline_ns:
                 pass
-            lateness_ns = self.note_wake(clock_ns(), deadline_ns, k)
-            self.poll_all(timed=False)  # the commands latched at this cycle boundary
-            self.step_and_publish(wall_start_ns + k * period_ns)
+            wake_ns = clock_ns()
+            latched = self.latch()  # the commands that arrived by this cycle boundary
+            feedback = self.publish(wall_start_ns + k * period_ns)  # ready since the last cycle
+            lateness_ns = self.note_wake(wake_ns, deadline_ns, k)
+            for message in latched:
+                self.take(message.payload, message.key, None)
+            self.advance(feedback)
             self.record_timing(k, lateness_ns)
             k += 1

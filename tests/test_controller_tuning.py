@@ -97,9 +97,13 @@ def test_enabling_sequence_fault_acknowledge_and_quick_stop_on_the_real_drive() 
             states.append(fb[Axis.A].state)
 
     play(10)
-    # One transition per sample, each following the reported state.
-    assert states[:3] == [
+    # One transition per reported state: the answer to feedback k is latched at the boundary of k+1 and
+    # shows in feedback k+2, so each state is reported twice before the next.
+    assert states[:6] == [
+        DriveState.SWITCH_ON_DISABLED,
         DriveState.READY_TO_SWITCH_ON,
+        DriveState.READY_TO_SWITCH_ON,
+        DriveState.READY_TO_OPERATE,
         DriveState.READY_TO_OPERATE,
         DriveState.OPERATION_ENABLED,
     ]

@@ -25,12 +25,21 @@ def commands(seq: int, cw_a: int, current_a: int, cw_b: int = OPERATE, current_b
     }
 
 
+def respond(
+    emu: PlantEmulator, sent: dict, t_ns: int, rejected: dict[Axis, int] | None = None
+) -> dict[Axis, DriveFeedback]:
+    """One step with ``sent`` latched, and the sample after it: the first that shows what was latched
+    (a drive applies a command from the cycle it latched it in; module docstring of the emulator)."""
+    emu.step(sent, t_ns, rejected)
+    return emu.feedback(t_ns)
+
+
 def enable_both(emu: PlantEmulator) -> dict[Axis, DriveFeedback]:
-    """Sample 0, then ARM and OPERATE: both drives OPERATION_ENABLED from sample 2 on."""
+    """Sample 0, then ARM and OPERATE: both drives OPERATION_ENABLED from sample 3 on."""
     period = emu.config.period_ns
     emu.step({}, 0)
     emu.step(commands(0, ARM, 0, ARM), period)
-    fb = emu.step(commands(1, OPERATE, 0), 2 * period)
+    fb = respond(emu, commands(1, OPERATE, 0), 2 * period)
     assert all(f.state == DriveState.OPERATION_ENABLED for f in fb.values())
     return fb
 
@@ -43,6 +52,26 @@ def test_feedback_has_the_same_seq_for_both_drives_and_the_given_timestamp() -> 
         assert fb[Axis.A].timestamp_ns == fb[Axis.B].timestamp_ns == 1_000 + k * 500_000
         assert fb[Axis.A].position_counts == fb[Axis.B].position_counts == 0
     assert emu.sample == 5
+
+
+def test_a_latched_command_acts_from_its_cycle_on_and_shows_in_the_next_feedback() -> None:
+    """Feedback k is ready at its boundary: the commands latched with it act over [k·Ts, (k+1)·Ts)."""
+    period = 500_000
+    emu, reference = PlantEmulator(EmulatorConfig()), PlantEmulator(EmulatorConfig())
+    for e in (emu, reference):
+        enable_both(e)
+    ready = emu.feedback(3 * period)
+    assert emu.feedback(3 * period) == ready, "feedback() computes nothing: asking twice gives the same"
+    returned = emu.step(commands(2, OPERATE, 2000), 3 * period)
+    quiet = reference.step(commands(2, OPERATE, 0), 3 * period)
+    assert returned == ready == quiet, "sample 3 does not depend on the commands latched at its boundary"
+    assert returned[Axis.A].seq == 3 and emu.sample == 4
+    moved, held = emu.feedback(4 * period), reference.feedback(4 * period)
+    assert moved[Axis.A].demand_current_ma == 2000 and held[Axis.A].demand_current_ma == 0
+    assert moved[Axis.A].current_ma > 0 == held[Axis.A].current_ma
+    # Over the period it acted on: a current loop's first-order response to the 2 A step.
+    omega = 2 * np.pi * emu.config.drive_a.current_loop_bandwidth_hz
+    assert moved[Axis.A].current_ma == round(2000 * (1 - np.exp(-omega * emu.config.period_s)))
 
 
 def test_no_current_flows_unless_operation_is_enabled() -> None:
@@ -59,7 +88,7 @@ def test_commanded_current_moves_the_axis_through_the_encoder() -> None:
     emu = PlantEmulator(EmulatorConfig())
     enable_both(emu)
     for k in range(3, 200):
-        fb = emu.step(commands(k - 1, OPERATE, 1000), k * 500_000)
+        fb = respond(emu, commands(k - 1, OPERATE, 1000), k * 500_000)
     assert fb[Axis.A].current_ma == 1000 and fb[Axis.A].demand_current_ma == 1000
     assert fb[Axis.A].position_counts > 100
     assert fb[Axis.A].position_counts == round(emu.axis_state.position_m * 1e6)
@@ -68,22 +97,22 @@ def test_commanded_current_moves_the_axis_through_the_encoder() -> None:
 def test_zero_order_hold_missed_late_and_future_commands_are_counted() -> None:
     emu = PlantEmulator(EmulatorConfig())
     enable_both(emu)
-    emu.step(commands(2, OPERATE, 2000), 3)
-    fb = emu.step({}, 4)  # missed: the held 2000 mA stays
+    respond(emu, commands(2, OPERATE, 2000), 3)
+    fb = respond(emu, {}, 4)  # missed: the held 2000 mA stays
     assert fb[Axis.A].demand_current_ma == 2000
     c = emu.counters
     assert c["missed_a"] == 1 and c["missed_b"] == 1 and c["late_a"] == 0
     # The command answering feedback 3 arrives a sample late: late, yet the newest the controller said.
-    fb = emu.step({Axis.A: [DriveCommand(3, OPERATE, 3000, None)], Axis.B: []}, 5)
+    fb = respond(emu, {Axis.A: [DriveCommand(3, OPERATE, 3000, None)], Axis.B: []}, 5)
     assert fb[Axis.A].demand_current_ma == 3000
     # On time for feedback 5, with the late answer to feedback 4 behind it.
     late = DriveCommand(4, OPERATE, 2500, None)
     on_time = DriveCommand(5, OPERATE, 1500, None)
-    fb = emu.step({Axis.A: [on_time, late], Axis.B: [DriveCommand(9, OPERATE, 0, None)]}, 6)
+    fb = respond(emu, {Axis.A: [on_time, late], Axis.B: [DriveCommand(9, OPERATE, 0, None)]}, 6)
     assert fb[Axis.A].demand_current_ma == 1500, "the newest valid command wins"
     c = emu.counters
     assert c["late_a"] == 2 and c["late_b"] == 0
-    fb = emu.step({Axis.A: [on_time, DriveCommand(6, OPERATE, 1200, None)], Axis.B: []}, 7)
+    fb = respond(emu, {Axis.A: [on_time, DriveCommand(6, OPERATE, 1200, None)], Axis.B: []}, 7)
     assert fb[Axis.A].demand_current_ma == 1200
     c = emu.counters
     assert c["stale_a"] == 1 and c["late_a"] == 2, "a repeated, already applied command is only stale"
@@ -95,9 +124,9 @@ def test_zero_order_hold_missed_late_and_future_commands_are_counted() -> None:
 def test_decode_failures_reported_by_the_node_count_as_rejected_and_missing() -> None:
     emu = PlantEmulator(EmulatorConfig(drive_a=DriveConfig(watchdog_samples=2)))
     enable_both(emu)
-    emu.step(commands(2, OPERATE, 500), 3)
-    emu.step({Axis.B: commands(3, OPERATE, 0)[Axis.B]}, 4, rejected={Axis.A: 1})
-    fb = emu.step({Axis.B: commands(4, OPERATE, 0)[Axis.B]}, 5, rejected={Axis.A: 1})
+    respond(emu, commands(2, OPERATE, 500), 3)
+    respond(emu, {Axis.B: commands(3, OPERATE, 0)[Axis.B]}, 4, rejected={Axis.A: 1})
+    fb = respond(emu, {Axis.B: commands(4, OPERATE, 0)[Axis.B]}, 5, rejected={Axis.A: 1})
     assert fb[Axis.A].error_code == ErrorCode.COMMAND_WATCHDOG
     assert fb[Axis.B].state == DriveState.OPERATION_ENABLED
     assert emu.counters["rejected_a"] == 2 and emu.counters["missed_a"] == 2
@@ -110,11 +139,11 @@ def test_watchdog_on_a_silent_controller_cuts_the_current() -> None:
     period = config.period_ns
     k = 3
     for k in range(3, 20):
-        fb = emu.step(commands(k - 1, OPERATE, 1000), k * period)
+        fb = respond(emu, commands(k - 1, OPERATE, 1000), k * period)
     # The controller of drive A falls silent; the load drive B keeps answering.
     silent_from = k + 1
     for k in range(silent_from, silent_from + 30):
-        fb = emu.step({Axis.B: commands(k - 1, OPERATE, 0)[Axis.B]}, k * period)
+        fb = respond(emu, {Axis.B: commands(k - 1, OPERATE, 0)[Axis.B]}, k * period)
         samples_silent = k - silent_from + 1
         if samples_silent < 10:
             assert fb[Axis.A].state == DriveState.OPERATION_ENABLED
@@ -133,13 +162,13 @@ def test_fault_and_acknowledge_through_the_emulator() -> None:
     config = EmulatorConfig(drive_a=DriveConfig(watchdog_samples=1))
     emu = PlantEmulator(config)
     enable_both(emu)
-    emu.step({Axis.B: commands(2, OPERATE, 0)[Axis.B]}, 3)
-    fb = emu.step(commands(3, OPERATE, 0), 4)
+    respond(emu, {Axis.B: commands(2, OPERATE, 0)[Axis.B]}, 3)
+    fb = respond(emu, commands(3, OPERATE, 0), 4)
     assert fb[Axis.A].error_code == ErrorCode.COMMAND_WATCHDOG
-    fb = emu.step(commands(4, OPERATE | int(ControlWord.ERROR_ACKNOWLEDGE), 0), 5)
+    fb = respond(emu, commands(4, OPERATE | int(ControlWord.ERROR_ACKNOWLEDGE), 0), 5)
     assert fb[Axis.A].state == DriveState.SWITCH_ON_DISABLED and fb[Axis.A].error_code == ErrorCode.NONE
-    emu.step(commands(5, ARM, 0), 6)
-    fb = emu.step(commands(6, OPERATE, 300), 7)
+    respond(emu, commands(5, ARM, 0), 6)
+    fb = respond(emu, commands(6, OPERATE, 300), 7)
     assert fb[Axis.A].state == DriveState.OPERATION_ENABLED and fb[Axis.A].demand_current_ma == 300
 
 
@@ -148,7 +177,7 @@ def test_position_out_of_stroke_fault_through_the_emulator() -> None:
     emu = PlantEmulator(config)
     enable_both(emu)
     for k in range(3, 400):
-        fb = emu.step(commands(k - 1, OPERATE, 2000), k)
+        fb = respond(emu, commands(k - 1, OPERATE, 2000), k)
         if fb[Axis.A].state == DriveState.ERROR:
             break
     assert fb[Axis.A].error_code == ErrorCode.POSITION_OUT_OF_STROKE
@@ -175,7 +204,7 @@ def run_spring_damper(
             v_m_s = (q_m - previous_m) / ts
             previous_m = q_m
             load_ma = round((-k_n_m * q_m - c_n_s_m * v_m_s) / k_b * 1000)
-        fb = emu.step(commands(k - 1, OPERATE, current_a, OPERATE, load_ma), k * config.period_ns)
+        fb = respond(emu, commands(k - 1, OPERATE, current_a, OPERATE, load_ma), k * config.period_ns)
         fb_b = fb[Axis.B]
         positions[k] = fb_b.position_counts * config.encoder.metres_per_count
     return positions
