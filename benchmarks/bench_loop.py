@@ -233,6 +233,8 @@ def figures_of(
         "jitter_p99_us": figures.get("jitter_p99_us"),
         "jitter_max_us": figures.get("jitter_max_us"),
         "overruns": emulator.get("overruns"),
+        # Emulated time lost to the emulator's own stalls (its schedule moved back: realtime_loop).
+        "slipped_us": figures.get("slipped_us", 0.0),
         "lockstep_timeouts": emulator.get("lockstep_timeouts"),
         "samples_per_s": figures.get("samples_per_s"),
         "monitor_gaps_total": sum(gaps.values()),

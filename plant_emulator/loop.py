@@ -79,6 +79,7 @@ class DriveLoop:
         self._started_ns = time.monotonic_ns()
         self._faulted = False
         self.worst_lateness_sample = -1
+        self.slipped_ns = 0  # real time: periods the schedule moved back after overruns, summed
         self._lockstep = config.mode is TimingMode.LOCKSTEP  # the one mode that measures latency here
 
     # -- inputs ---------------------------------------------------------------------------------------
@@ -193,6 +194,11 @@ class DriveLoop:
             self._first_wake_ns = wake_ns
         self._last_wake_ns = wake_ns
         return lateness
+
+    def note_slip(self, slip_ns: int) -> None:
+        """The schedule moved back by ``slip_ns`` after an overrun (emulated time stopped so long)."""
+        self.slipped_ns += slip_ns
+        self.node.figures.set("slipped_us", self.slipped_ns / 1e3)
 
     def record_timing(self, k: int, lateness_ns: int) -> None:
         """Hold sample ``k``'s schedule for the recording (per drive: missed slot, late commands)."""

@@ -7,7 +7,10 @@ then decodes what it latched and advances the emulator to sample k+1. Nothing in
 period waits on a subscriber or on another thread. A command for sample k-1 not there at the
 boundary of k is a *missed* slot (and *late* if it comes afterwards). Measured here: the wake-up
 lateness of every sample (``jitter_*``, the longest and its sample as ``jitter_max_sample``),
-overruns (a wake-up more than one period late). The answer latency is measured where the answer is
+overruns (a wake-up more than one period late). After an overrun the schedule moves back by the whole
+periods it lost (``slipped_us``, summed): emulated time stops while the emulator stalls, so its next
+sample is the one after the last it published, latched and published at once, not a burst of samples
+no peer could answer, each a missed command. The answer latency is measured where the answer is
 made, by the controller and the disturbance service (feedback time stamp -> command put), so no
 waiting is needed here. Feedback ``timestamp_ns`` is the nominal sample instant in wall-clock
 (``time.time_ns``) nanoseconds. Under a normal scheduling policy ``timing.spin_ns`` (default 0)
@@ -77,6 +80,15 @@ class RealtimeLoop(DriveLoop):
             while spin_ns and clock_ns() < deadline_ns:
                 pass
             wake_ns = clock_ns()
+            behind = (wake_ns - deadline_ns) // period_ns
+            if behind > 0:
+                # The emulator itself stalled for whole periods: emulated time stops with it (the
+                # schedule moves back), instead of a burst of samples no peer could answer in time,
+                # each a missed command, until the drives' watchdogs tripped.
+                slip_ns = behind * period_ns
+                start_ns += slip_ns
+                wall_start_ns += slip_ns
+                self.note_slip(slip_ns)
             latched = self.latch()  # the commands that arrived by this cycle boundary
             feedback = self.publish(wall_start_ns + k * period_ns)  # ready since the last cycle
             lateness_ns = self.note_wake(wake_ns, deadline_ns, k)

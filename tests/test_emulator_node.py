@@ -257,7 +257,7 @@ def test_two_lockstep_runs_over_zenoh_give_identical_feedback_streams(router_end
 def test_realtime_schedule_does_not_drift_over_10000_samples(router_endpoint: str) -> None:
     samples = 10_000
     period_s = 500e-6
-    arrivals: list[tuple[int, int]] = []
+    arrivals: list[tuple[int, int, int]] = []  # seq, time stamp, arrival
     with ZenohBus.open(resolve_settings([router_endpoint]), "bench") as bus:
         inbox = bus.inbox([KEYS.feedback(Axis.A)])
         process = start_emulator(router_endpoint, "--mode", "realtime", "--samples", str(samples))
@@ -269,26 +269,34 @@ def test_realtime_schedule_does_not_drift_over_10000_samples(router_endpoint: st
                     if process.poll() is not None:
                         break
                     continue
-                arrivals.append((DriveFeedback.decode(message.payload).seq, time.monotonic_ns()))
+                frame = DriveFeedback.decode(message.payload)
+                arrivals.append((frame.seq, frame.timestamp_ns, time.monotonic_ns()))
                 if arrivals[-1][0] == samples - 1:
                     break
         finally:
             code, out, err = finish(process, 30.0)
     assert code == 0, err
-    seqs = np.array([s for s, _ in arrivals], dtype=float)
-    times_s = np.array([t for _, t in arrivals], dtype=float) / 1e9
+    seqs = np.array([s for s, _, _ in arrivals], dtype=float)
+    stamps_ns = np.array([t for _, t, _ in arrivals], dtype=np.int64)
+    times_s = np.array([t for _, _, t in arrivals], dtype=float) / 1e9
     assert len(seqs) > 0.99 * samples and seqs[-1] == samples - 1
-    # Drift = how far the arrivals moved against the ideal grid k·Ts between the first and the last 1000
-    # samples. Lateness is one-sided (a stall of this busy 2-core box, then a catch-up burst, only ever
-    # delays frames), so the frames that left on time are the low percentile of each window's offsets.
-    # A loop timed from its previous wake-up would add its wake-up latency every sample: tens of percent.
-    offsets_s = times_s - seqs * period_s
+    # The time stamps are the grid k·Ts, moved back by whole periods where the emulator itself stalled
+    # (its schedule slips instead of bursting: plant_emulator.realtime_loop), summed in ``slipped_us``.
+    summary = json.loads(out.strip().splitlines()[-1])
+    period_ns = round(period_s * 1e9)
+    slips_ns = (stamps_ns - stamps_ns[0]) - (seqs.astype(np.int64) - seqs[0].astype(np.int64)) * period_ns
+    assert np.all(slips_ns % period_ns == 0) and np.all(np.diff(slips_ns) >= 0)
+    assert slips_ns[-1] / 1e3 <= summary["figures"].get("slipped_us", 0.0)
+    # Drift = how far the arrivals moved against the time stamps between the first and the last 1000
+    # samples. Lateness is one-sided (a stall of this busy 2-core box only ever delays frames), so the
+    # frames that left on time are the low percentile of each window's offsets. A loop timed from its
+    # previous wake-up would add its wake-up latency every sample: tens of percent.
+    offsets_s = times_s - stamps_ns / 1e9
     head, tail = slice(0, 1000), slice(-1000, None)
     drift_s = np.percentile(offsets_s[tail], 10) - np.percentile(offsets_s[head], 10)
     span = np.median(seqs[tail]) - np.median(seqs[head])
     mean_period_s = period_s + drift_s / span
     assert abs(mean_period_s - period_s) / period_s < 1e-3, f"mean period {mean_period_s * 1e6:.3f} us"
-    summary = json.loads(out.strip().splitlines()[-1])
     assert summary["counters"]["samples"] == samples
     assert summary["figures"]["period_mean_us"] > 0
     print(f"realtime: mean period {mean_period_s * 1e6:.3f} us, figures {summary['figures']}")

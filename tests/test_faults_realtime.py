@@ -150,3 +150,45 @@ def test_a_subscriber_that_never_reads_the_records_cannot_hold_back_the_loop(tmp
     after_subscribe = counters["samples"] - operating.seq
     assert counters["missed_a"] + counters["missed_b"] <= 0.01 * 2 * after_subscribe, counters
     assert final["figures"]["jitter_max_us"] < 20_000, "no stall of the schedule"
+
+
+def test_an_emulator_that_stalls_moves_its_schedule_back_instead_of_bursting(tmp_path: Path) -> None:
+    """The emulator stopped for 100 periods resumes at the sample after its last: no burst of samples no
+    peer can answer (each a missed command, then the drives' watchdog), its stall summed in
+    ``slipped_us``."""
+    host = StealMeter()
+    stalled_s = 0.2
+    with RunHarness(
+        tmp_path / "run", mode=TimingMode.REALTIME, ts_s=TS_S, knot_span_s=0.1, rt_priority="auto"
+    ) as run:
+        run.start_router()
+        observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH))
+        run.start_loop(observer, services=LOOP_SERVICES)
+        operating = observer.wait_feedback(
+            lambda r: r.seq > 500 and r.state == DriveState.OPERATION_ENABLED, WAIT_S, "a running loop"
+        )
+        emulator = run.group.processes["emulator"].pid
+        os.kill(emulator, signal.SIGSTOP)
+        try:
+            time.sleep(stalled_s)
+            last = observer.latest_feedback()
+        finally:
+            os.kill(emulator, signal.SIGCONT)
+        resumed_s = time.monotonic()
+        assert last is not None and last.seq >= operating.seq
+        after = observer.wait_feedback(lambda r: r.seq > last.seq + 250, WAIT_S, "samples after it resumed")
+        took_s = time.monotonic() - resumed_s
+        # A burst would have published the ~100 stalled samples at once, ahead of the schedule.
+        assert took_s > 0.8 * 250 * TS_S, f"250 samples in {took_s:.3f} s: a burst"
+        health = observer.wait_health(
+            "emulator", lambda h: h.counters["samples"] > after.seq, WAIT_S, "health after the stall"
+        )
+        assert health.figures["slipped_us"] >= 0.8 * stalled_s * 1e6, health.figures
+        noise = host_noise(host)
+        if noise is None:
+            assert health.counters["faults_a"] == health.counters["faults_b"] == 0, health.counters
+            rows = observer.snapshot(lambda o: [r for r in o.feedback[Axis.A] if r.seq >= operating.seq])
+            assert rows and all(r.state == DriveState.OPERATION_ENABLED for r in rows), "drive A faulted"
+        run.stop(["emulator", "trajectory", "controller", "disturbance"])
+    if noise is not None:
+        pytest.skip(noise)
