@@ -72,6 +72,7 @@ class RealtimeLoop(DriveLoop):
         start_ns = clock_ns() + period_ns
         wall_start_ns = time.time_ns() + period_ns
         k = 0
+        self.node.figures.set("slipped_us", 0.0)  # a real-time figure: none in lockstep
         while not self._done(k):
             deadline_ns = start_ns + k * period_ns
             nap_ns = deadline_ns - spin_ns - clock_ns()

@@ -587,7 +587,7 @@ def test_summary_real_time_latency_is_the_answering_services_and_names_the_longe
     emulator = health(
         "emulator",
         {"samples": 120_000, "missed_a": 3, "missed_b": 1},
-        {"jitter_max_us": 612.5, "jitter_max_sample": 81_234.0, "jitter_p99_us": 40.0},
+        {"jitter_max_us": 612.5, "jitter_max_sample": 81_234.0, "jitter_p99_us": 40.0, "slipped_us": 1500.0},
     )
     core.step(KEYS.health("emulator"), emulator.encode(), 0)
     answers = {"controller": (210.0, 390.0, 1100.0), "disturbance": (190.0, 420.0, 800.0)}
@@ -601,6 +601,7 @@ def test_summary_real_time_latency_is_the_answering_services_and_names_the_longe
     assert timing["latency_us"] == {"p50": 210.0, "p99": 420.0, "max": 1100.0}, "the worst of the two"
     assert timing["latency_source"].startswith("answer latency")
     assert timing["longest_stall_us"] == 612.5 and timing["longest_stall_sample"] == 81_234
+    assert timing["slipped_us"] == 1500.0, "emulated time the emulator's own stalls took"
     assert timing["missed_commands"] == 4
 
 

@@ -153,6 +153,8 @@ def build_summary(
     timing["longest_stall_us"] = stall
     sample = figures.get("jitter_max_sample")
     timing["longest_stall_sample"] = int(sample) if stall is not None and sample is not None else None
+    # Real time: emulated time lost to the emulator's own stalls (its schedule moved back by them).
+    timing["slipped_us"] = _finite_or_none(figures.get("slipped_us"))
     timing["source"] = timing_service if timing_frame is not None else None
 
     return {
