@@ -3,7 +3,9 @@
 The emulator behaves like a drive's cycle: it sleeps to each absolute deadline ``start + k·Ts``
 (deadlines from the start time, so errors never accumulate), latches the commands that have arrived
 by then (a non-blocking read of each drive's inbox), publishes sample k (computed in the cycle before),
-then decodes what it latched and advances the emulator to sample k+1. Nothing in the
+then decodes what it latched and advances the emulator to sample k+1. Under SCHED_FIFO it computes
+that below its own priority (``protocols.realtime.EMULATOR_COMPUTE_STEP_DOWN``), under the controller
+and the disturbance answering sample k, and steps back up before it sleeps. Nothing in the
 period waits on a subscriber or on another thread. A command for sample k-1 not there at the
 boundary of k is a *missed* slot (and *late* if it comes afterwards). Measured here: the wake-up
 lateness of every sample (``jitter_*``, the longest and its sample as ``jitter_max_sample``),
@@ -23,6 +25,8 @@ import ctypes
 import os
 import sys
 import time
+
+from protocols.realtime import EMULATOR_COMPUTE_STEP_DOWN
 
 from .loop import DriveLoop
 
@@ -65,8 +69,11 @@ class RealtimeLoop(DriveLoop):
         """One drive cycle per sample: sleep to the deadline, latch what arrived, step, publish."""
         period_ns = self.config.emulator.period_ns
         spin_ns = self.config.emulator.timing.spin_ns
+        publishing = computing = None
         if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             spin_ns = 0  # the kernel wakes a real-time sleeper on time; a spin only starves the peers
+            publishing = os.sched_getparam(0)
+            computing = os.sched_param(max(publishing.sched_priority - EMULATOR_COMPUTE_STEP_DOWN, 1))
         clock_ns = time.monotonic_ns
         sleep = time.sleep
         start_ns = clock_ns() + period_ns
@@ -93,8 +100,12 @@ class RealtimeLoop(DriveLoop):
             latched = self.latch()  # the commands that arrived by this cycle boundary
             feedback = self.publish(wall_start_ns + k * period_ns)  # ready since the last cycle
             lateness_ns = self.note_wake(wake_ns, deadline_ns, k)
+            if computing is not None:  # the answers to this feedback first (this thread only)
+                os.sched_setparam(0, computing)
             for message in latched:
                 self.take(message.payload, message.key, None)
             self.advance(feedback)
             self.record_timing(k, lateness_ns)
+            if publishing is not None:
+                os.sched_setparam(0, publishing)
             k += 1

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 __all__ = [
     "AUTO_BASE_PRIORITY",
     "CAPABILITY_HINT",
+    "EMULATOR_COMPUTE_STEP_DOWN",
     "REALTIME_OFFSETS",
     "RealtimeRefusedError",
     "RtPriority",
@@ -49,6 +50,12 @@ REALTIME_OFFSETS = {
     # and command passes the router twice: as high as the services that answer a feedback.
     "router": 2,
 }
+
+#: How far below its own priority the emulator computes its next sample (decodes what it latched, steps
+#: the drives and the axis) once that sample's feedback is out: to the trajectory's level, under the
+#: controller and the disturbance, whose answers are due in the same period; it has until the next
+#: boundary. Back up before it sleeps, so it wakes on time. Measured: docs/performance.md, "Ninth session".
+EMULATOR_COMPUTE_STEP_DOWN = REALTIME_OFFSETS["emulator"] - REALTIME_OFFSETS["trajectory"]
 
 CAPABILITY_HINT = (
     "SCHED_FIFO is not permitted here: run as root, grant CAP_SYS_NICE (docker compose: cap_add: "

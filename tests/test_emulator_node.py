@@ -11,17 +11,21 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from plant_emulator import realtime_loop
 from plant_emulator.cli import build_config
 from plant_emulator.config import ConfigError, EmulatorConfig, TimingConfig
+from plant_emulator.loop import DriveLoop
 from plant_emulator.node import EmulatorNodeConfig, TimingMode, main
 from protocols.bus import Bus, Inbox, InprocBus, InprocNetwork, StreamClass
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, ErrorCode, HealthFrame, decode_any
 from protocols.keys import Axis, RigKeys
 from protocols.node import StopFlag
+from protocols.realtime import EMULATOR_COMPUTE_STEP_DOWN, REALTIME_OFFSETS
 from protocols.router import RouterSettings, open_router
 from protocols.session import resolve_settings
 from protocols.zenoh_bus import ZenohBus
@@ -168,6 +172,44 @@ def test_realtime_in_process_stops_on_request_and_reports_timing() -> None:
     for name in ("jitter_p50_us", "jitter_p99_us", "jitter_max_us", "period_mean_us"):
         assert name in final.figures
     assert final.figures["jitter_p50_us"] <= final.figures["jitter_p99_us"] <= final.figures["jitter_max_us"]
+
+
+def test_under_sched_fifo_the_emulator_publishes_at_its_priority_and_computes_below_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The feedback leaves at the emulator's own priority; decoding and the next sample's step run at the
+    trajectory's level, under the controller and the disturbance answering that feedback."""
+    own = REALTIME_OFFSETS["emulator"] + 10
+    priority = [own]  # this thread's SCHED_FIFO priority, as the loop sets it
+    events: list[tuple[str, int]] = []
+    monkeypatch.setattr(realtime_loop.os, "sched_getscheduler", lambda pid: os.SCHED_FIFO)
+    monkeypatch.setattr(realtime_loop.os, "sched_getparam", lambda pid: os.sched_param(own))
+    monkeypatch.setattr(
+        realtime_loop.os, "sched_setparam", lambda pid, param: priority.__setitem__(0, param.sched_priority)
+    )
+    publish, advance = DriveLoop.publish, DriveLoop.advance
+
+    def logged_publish(self: DriveLoop, t_ns: int) -> Any:
+        events.append(("publish", priority[0]))
+        return publish(self, t_ns)
+
+    def logged_advance(self: DriveLoop, feedback: Any) -> None:
+        events.append(("advance", priority[0]))
+        advance(self, feedback)
+
+    monkeypatch.setattr(DriveLoop, "publish", logged_publish)
+    monkeypatch.setattr(DriveLoop, "advance", logged_advance)
+    stop = StopFlag()
+    thread = run_in_thread(EmulatorNodeConfig(samples=200), InprocBus(network=InprocNetwork()), stop)
+    thread.join(timeout=10.0)
+    stop.set()
+    assert not thread.is_alive()
+    assert [name for name, _ in events] == ["publish", "advance"] * 200
+    computing = own - EMULATOR_COMPUTE_STEP_DOWN
+    assert computing == REALTIME_OFFSETS["trajectory"] + 10 < REALTIME_OFFSETS["controller"] + 10
+    assert {p for name, p in events if name == "publish"} == {own}
+    assert {p for name, p in events if name == "advance"} == {computing}
+    assert priority == [own], "back up before it sleeps, so it wakes on time"
 
 
 def test_cli_options_are_validated_naming_the_parameter(tmp_path: Path) -> None:
