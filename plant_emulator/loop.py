@@ -117,12 +117,11 @@ class DriveLoop:
             return None
         return self.take(message.payload, message.key, time.monotonic_ns())
 
-    def poll_all(self, timed: bool = True) -> None:
-        """Take every command already received, of both drives, without waiting (``timed``: stamp each
-        with the time it was taken, for the lockstep latency)."""
-        for inbox in self.inboxes.values():
-            for message in inbox.drain():
-                self.take(message.payload, message.key, time.monotonic_ns() if timed else None)
+    def poll_all(self) -> None:
+        """Take every command already received, of both drives, without waiting; each stamped with the
+        time it was taken (the lockstep latency)."""
+        for message in self.latch():
+            self.take(message.payload, message.key, time.monotonic_ns())
 
     def latch(self) -> list[Message]:
         """The command frames of both drives received by now, not yet decoded (the cycle boundary)."""

@@ -22,7 +22,7 @@ from protocols.frames import DriveState
 from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.session import resolve_settings, zenoh_config
 from services.launcher.run_config import TimingMode
-from tests.faults_harness import LOOP_SERVICES, RunHarness
+from tests.faults_harness import LOOP_SERVICES, FeedbackRow, Observer, RunHarness
 from tests.helpers import host_noise
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(170)]
@@ -30,6 +30,19 @@ pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(17
 WAIT_S = 60.0
 TS_S = 0.002
 STOPPED_S = 2.0
+
+
+def stopped_for(pid: int, seconds: float, observer: Observer) -> FeedbackRow | None:
+    """Stop process ``pid`` (SIGSTOP) for ``seconds``, then resume it; the newest feedback seen by then.
+
+    The stop itself is the fault and lasts this long; nothing is waited for meanwhile.
+    """
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+        return observer.latest_feedback()
+    finally:
+        os.kill(pid, signal.SIGCONT)
 
 
 def test_a_monitor_stopped_for_two_seconds_faults_no_drive_and_the_recording_accounts_every_sample(
@@ -48,14 +61,7 @@ def test_a_monitor_stopped_for_two_seconds_faults_no_drive_and_the_recording_acc
         before = observer.wait_health(
             "emulator", lambda h: h.counters["samples"] > operating.seq, WAIT_S, "health before the stop"
         )
-        monitor = run.group.processes["monitor"].pid
-        os.kill(monitor, signal.SIGSTOP)
-        try:
-            # The fault itself lasts this long; nothing is waited for here.
-            time.sleep(STOPPED_S)
-            during = observer.latest_feedback()
-        finally:
-            os.kill(monitor, signal.SIGCONT)
+        during = stopped_for(run.group.processes["monitor"].pid, STOPPED_S, observer)
         assert during is not None and during.seq >= operating.seq + 0.8 * STOPPED_S / TS_S, (
             "the loop ran on while the monitor was stopped"
         )
@@ -167,13 +173,7 @@ def test_an_emulator_that_stalls_moves_its_schedule_back_instead_of_bursting(tmp
         operating = observer.wait_feedback(
             lambda r: r.seq > 500 and r.state == DriveState.OPERATION_ENABLED, WAIT_S, "a running loop"
         )
-        emulator = run.group.processes["emulator"].pid
-        os.kill(emulator, signal.SIGSTOP)
-        try:
-            time.sleep(stalled_s)
-            last = observer.latest_feedback()
-        finally:
-            os.kill(emulator, signal.SIGCONT)
+        last = stopped_for(run.group.processes["emulator"].pid, stalled_s, observer)
         resumed_s = time.monotonic()
         assert last is not None and last.seq >= operating.seq
         after = observer.wait_feedback(lambda r: r.seq > last.seq + 250, WAIT_S, "samples after it resumed")
