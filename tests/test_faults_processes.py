@@ -90,10 +90,15 @@ def test_controller_dies_the_watchdog_stops_the_drive_and_a_restarted_controller
         assert faulted  # latched until the acknowledge (how long depends on the restart)
         assert all(r.current_ma == 0 and r.demand_current_ma == 0 for r in safe)
         assert all(LIMITS_COUNTS[0] <= r.position_counts <= LIMITS_COUNTS[1] for r in safe)
-        acknowledged = observer.wait_health(
-            "controller", lambda h: h.counters.get("fault_acknowledges_sent", 0) >= 1, WAIT_S, "ack"
+        # The controller reports the recovery. Its health frame from the acknowledge itself (status
+        # faulted, sent before the drive left ERROR) comes from another process at a lower priority than
+        # the feedback: it may reach the observer after the feedback showing the drive in operation.
+        observer.wait_health(
+            "controller",
+            lambda h: h.counters.get("fault_acknowledges_sent", 0) >= 1 and h.status == "running",
+            WAIT_S,
+            "running after the acknowledge",
         )
-        assert acknowledged.status == "running"
 
         # The loop continues: commands answer feedback again, and the RC update resumes from the kept
         # control points (the trajectory service was never touched) once a clean period has started.
