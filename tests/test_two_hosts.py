@@ -198,18 +198,31 @@ def test_split_rig_in_real_time_goes_safe_when_the_link_is_cut_and_recovers_afte
         state("A", DriveState.OPERATION_ENABLED, back, 60.0)
         state("B", DriveState.OPERATION_ENABLED, back, 60.0)
         operating = len(probe.poll())
+        _, recovered = probe.wait_for(
+            lambda e: e["type"] == "health" and e["service"] == "emulator",
+            30.0,
+            "health after the recovery",
+            operating,
+        )
         _, after = probe.wait_for(
             lambda e: (
                 e["type"] == "health"
                 and e["service"] == "emulator"
-                and e["counters"]["samples"] >= counted["counters"]["samples"] + 1500
+                and e["counters"]["samples"] >= recovered["counters"]["samples"] + 1500
             ),
             60.0,
             "three seconds of loop after the recovery",
             operating,
         )
-        assert after["counters"]["faults_a"] == counted["counters"]["faults_a"], after["counters"]
-        assert after["counters"]["faults_b"] == counted["counters"]["faults_b"], after["counters"]
+        # Which drive state each change after the acknowledge reached, with its error code: a second fault
+        # names its cause in the failure message.
+        changes = [
+            (e["axis"], e["seq"], e["state"], e["error_code"])
+            for e in probe.poll()[back:]
+            if e["type"] == "state"
+        ]
+        assert after["counters"]["faults_a"] == counted["counters"]["faults_a"], (after["counters"], changes)
+        assert after["counters"]["faults_b"] == counted["counters"]["faults_b"], (after["counters"], changes)
         assert not any(
             e["type"] == "state" and e["state"] == DriveState.ERROR for e in probe.poll()[operating:]
         )
