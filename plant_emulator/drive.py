@@ -35,8 +35,7 @@ position controller to brake with).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from protocols.frames import ControlWord, DriveCommand, DriveState, ErrorCode, StatusWord, WarnWord
 from protocols.units import EncoderScale
@@ -102,9 +101,11 @@ class CurrentDemand:
         return command.demand_current_ma
 
 
-@dataclass(frozen=True)
-class DriveOutput:
+class DriveOutput(NamedTuple):
     """What the drive applies to its motor over the next sample.
+
+    A named tuple, not a frozen dataclass: two are made every sample, and a frozen dataclass's
+    ``__init__`` (``object.__setattr__`` per field) cost ~4x a tuple's construction.
 
     Parameters
     ----------
@@ -116,6 +117,9 @@ class DriveOutput:
 
     powered: bool
     demand_current_ma: int
+
+
+_UNPOWERED = DriveOutput(False, 0)
 
 
 class LinMotDrive:
@@ -158,6 +162,9 @@ class LinMotDrive:
         self._error = ErrorCode.NONE
         self._held: DriveCommand | None = None
         self._control_word = 0
+        # The (state, control word) pair the last transition walk ended in: a fixed point (see apply).
+        self._settled_state: DriveState | None = None
+        self._settled_word = -1
         self._armed = False
         self._missing_run = 0
         self._i2t_a2 = 0.0
@@ -259,7 +266,8 @@ class LinMotDrive:
             if self._state == _ERROR and rising & _CW_ACK and cooled:
                 self._state = _SWITCH_ON_DISABLED
                 self._error = _NO_ERROR
-        self._run_transitions()
+        if self._state is not self._settled_state or self._control_word != self._settled_word:
+            self._run_transitions()
         if self._state == _OPERATION_ENABLED and self._held is not None:
             position = self._position_counts if self._position_counts is not None else 0
             peak = self.config.peak_current_ma
@@ -267,7 +275,7 @@ class LinMotDrive:
             self._demand_ma = min(max(demand, -peak), peak)
             return DriveOutput(True, self._demand_ma)
         self._demand_ma = 0
-        return DriveOutput(False, 0)
+        return _UNPOWERED
 
     def observe(self, position_counts: int, actual_current_ma: float) -> None:
         """Take the encoder position and actual current at the end of a sample; check the protections."""
@@ -292,11 +300,15 @@ class LinMotDrive:
 
     def _run_transitions(self) -> None:
         # Follow transitions until the state is stable; the graph has no cycle under one control word.
+        # The stable pair is kept: the same state under the same word has no transition (the common
+        # sample), so apply() skips the walk until the word or the state (a fault) changes.
         for _ in range(_STATE_COUNT):
             following = self._next_state()
             if following == self._state:
-                return
+                break
             self._state = following
+        self._settled_state = self._state
+        self._settled_word = self._control_word
 
     def _next_state(self) -> DriveState:
         state = self._state

@@ -170,9 +170,10 @@ class PlantEmulator:
         """
         if rejected:
             for axis, count in rejected.items():
-                if count < 0:
-                    raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
-                self._counts[f"rejected_{_SUFFIX[axis]}"] += count
+                if count:  # the loop hands both drives' zeros every sample: no key to build for them
+                    if count < 0:
+                        raise ValueError(f"rejected[{axis}]: must be >= 0, got {count}")
+                    self._counts[f"rejected_{_SUFFIX[axis]}"] += count
         k = self._sample
         drive_a, drive_b = self._drive_pair
         out_a = drive_a.apply(self._select(_A, commands.get(_A, ()), k - 1))
