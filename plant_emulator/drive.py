@@ -121,6 +121,9 @@ class DriveOutput(NamedTuple):
 
 _UNPOWERED = DriveOutput(False, 0)
 
+Reported = tuple[int, int, int, int, int, int, int]
+"""A drive's feedback fields after seq and time stamp (:meth:`LinMotDrive.report`)."""
+
 
 class LinMotDrive:
     """One emulated E2010-style drive.
@@ -276,6 +279,27 @@ class LinMotDrive:
             return DriveOutput(True, self._demand_ma)
         self._demand_ma = 0
         return _UNPOWERED
+
+    def report(
+        self, position_counts: int, actual_current_ma: float
+    ) -> tuple[int, int, int, int, int, int, int]:
+        """:meth:`observe`, then the feedback fields after seq and time stamp: status word, state, warn
+        word, error code, position counts, actual current (mA, rounded) and demand current (mA).
+
+        One call per drive and sample (the emulator's hot path) instead of :meth:`observe`,
+        :meth:`status_and_warn_words` and four property reads.
+        """
+        self.observe(position_counts, actual_current_ma)
+        status_word, warn_word = self.status_and_warn_words()
+        return (
+            status_word,
+            int(self._state),
+            warn_word,
+            int(self._error),
+            position_counts,
+            round(actual_current_ma),
+            self._demand_ma,
+        )
 
     def observe(self, position_counts: int, actual_current_ma: float) -> None:
         """Take the encoder position and actual current at the end of a sample; check the protections."""

@@ -32,16 +32,13 @@ from protocols.frames import U32_MAX, DriveCommand, DriveFeedback
 from protocols.keys import Axis
 
 from .config import EmulatorConfig
-from .drive import DemandLaw, LinMotDrive
+from .drive import DemandLaw, LinMotDrive, Reported
 from .physics import AxisState, Encoder, RigidAxis
 
 AXES: tuple[Axis, Axis] = (Axis.A, Axis.B)
 _A, _B = AXES  # module globals: an enum member read (Axis.A) costs ~130 ns on Python 3.11
 # Counter-name suffix per axis, computed once (Axis.value is an enum property: slow per sample).
 _SUFFIX = {axis: axis.value.lower() for axis in AXES}
-# One drive's feedback fields after seq and time stamp: status word, state, warn word, error code,
-# position counts, actual and demand current (mA).
-_Observed = tuple[int, int, int, int, int, int, int]
 
 
 class PlantEmulator:
@@ -188,29 +185,14 @@ class PlantEmulator:
         self._observed = self._observe()
         self._sample = k + 1
 
-    def _observe(self) -> tuple[_Observed, _Observed]:
+    def _observe(self) -> tuple[Reported, Reported]:
         """Both drives observe the axis at the sample instant: each one's feedback fields but seq and time."""
         position_m, current_a_amp, current_b_amp = self._axis.position_and_currents()
         encoder_a, encoder_b = self._encoder_pair
         drive_a, drive_b = self._drive_pair
         return (
-            self._observed_by(drive_a, encoder_a.read(position_m), current_a_amp * 1e3),
-            self._observed_by(drive_b, encoder_b.read(position_m), current_b_amp * 1e3),
-        )
-
-    @staticmethod
-    def _observed_by(drive: LinMotDrive, position_counts: int, current_ma: float) -> _Observed:
-        """Drive ``drive`` observes the end of the period; its feedback fields after seq and time stamp."""
-        drive.observe(position_counts, current_ma)
-        status_word, warn_word = drive.status_and_warn_words()
-        return (
-            status_word,
-            int(drive.state),
-            warn_word,
-            int(drive.error_code),
-            position_counts,
-            round(current_ma),
-            drive.last_demand_ma,
+            drive_a.report(encoder_a.read(position_m), current_a_amp * 1e3),
+            drive_b.report(encoder_b.read(position_m), current_b_amp * 1e3),
         )
 
     def _select(self, axis: Axis, received: Sequence[DriveCommand], expected_seq: int) -> DriveCommand | None:
