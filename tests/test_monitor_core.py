@@ -210,6 +210,24 @@ def test_identical_repeats_are_duplicates_not_rejections() -> None:
     assert rows["axis_A/setpoint/position_m"][0].tolist() == [0, 1]
 
 
+def test_a_resent_lookahead_of_setpoints_is_duplicates_not_rejections() -> None:
+    """On a repeat of feedback 0 the trajectory sends its whole first answer again: the 201 set-points of
+    a 0.1 s look-ahead at 2 kHz, as record batches. Every one of them was accepted before."""
+    core = MonitorCore()
+    sp_key = KEYS.setpoint(Axis.A)
+    record = KEYS.record(sp_key)
+    first_answer = [Setpoint(sample, 0.001 * sample, 0.0, 0, False) for sample in range(201)]
+    for start in range(0, 201, 100):  # the recording publisher's batches (100 rows)
+        core.step(record, RecordColumns.from_frames(first_answer[start : start + 100]).encode(), 0)
+    for start in range(0, 201, 100):  # the same answer again
+        core.step(record, RecordColumns.from_frames(first_answer[start : start + 100]).encode(), 0)
+    core.step(record, RecordColumns.from_frames([Setpoint(201, 0.201, 0.0, 0, False)]).encode(), 0)
+    core.step(sp_key, Setpoint(150, 9.0, 0.0, 0, False).encode(), 0)  # an old sample, other content
+    stats = core.accounting.streams[sp_key]
+    assert (stats.received, stats.duplicates, stats.gaps) == (202, 201, 0)
+    assert stats.rejected == {"stale_sequence": 1}
+
+
 def test_record_batches_are_accounted_on_their_control_key() -> None:
     core = MonitorCore()
     key = KEYS.feedback(Axis.A)

@@ -53,7 +53,7 @@ from services.monitor.accounting import (
 )
 from services.monitor.columns import BlockKind, ColumnBatcher, ColumnBlock, SeriesGroup, stack_columns
 from services.monitor.layout import CONTROL_POINTS, EVENTS, axis_prefix, drive_event, unstable_cycle_event
-from services.monitor.routing import JOIN_WINDOW, RECENT_FRAMES, Join, Route, declare_groups
+from services.monitor.routing import JOIN_WINDOW, Join, Route, declare_groups
 from services.monitor.summary import build_summary
 
 __all__ = ["MonitorConfig", "MonitorCore"]
@@ -280,7 +280,7 @@ class MonitorCore:
         if rows_handler is not None and rows_handler(source, route, table.columns):
             # Taken at once; its last rows are the key's most recent frames (a batch shorter than that
             # keeps the ones before it).
-            if route.recent_table is not None and table.rows < RECENT_FRAMES:
+            if route.recent_table is not None and table.rows < route.recent.maxlen:
                 self._settle_recent(route)
             route.recent_table = table
             return
@@ -315,7 +315,9 @@ class MonitorCore:
         """The last rows of the batch taken at once, as bytes in ``route.recent`` (for the next check)."""
         table, route.recent_table = route.recent_table, None
         if table is not None:
-            route.recent.extend(frame.encode() for frame in table.frames(max(0, table.rows - RECENT_FRAMES)))
+            route.recent.extend(
+                frame.encode() for frame in table.frames(max(0, table.rows - route.recent.maxlen))
+            )
 
     def _take_row(self, key: str, route: Route, frame: Frame) -> None:
         """One row of a record batch, as :meth:`_take` takes the frame's bytes (the same duplicate check)."""

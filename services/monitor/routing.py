@@ -4,7 +4,7 @@ the series each key kind writes, and the join of a sample's set-point with its m
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -23,7 +23,15 @@ from services.monitor.layout import (
     axis_prefix,
 )
 
-__all__ = ["JOIN_WINDOW", "RECENT_FRAMES", "Join", "Route", "declare_groups"]
+__all__ = [
+    "JOIN_WINDOW",
+    "RECENT_FRAMES",
+    "SETPOINT_RECENT_FRAMES",
+    "Join",
+    "RecentFrames",
+    "Route",
+    "declare_groups",
+]
 
 # Ring slots (samples) of the tracking-error join: a sample's set-point and feedback come in record batches
 # of different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
@@ -31,6 +39,45 @@ __all__ = ["JOIN_WINDOW", "RECENT_FRAMES", "Join", "Route", "declare_groups"]
 JOIN_WINDOW = 1024
 # Accepted frames per key remembered for recognising retransmissions.
 RECENT_FRAMES = 4
+# ... and of the set-point key: on a repeat of the feedback it answered last (lockstep re-publishes sample
+# 0 until both drives answer), the trajectory sends that answer again, its whole look-ahead (0.1 s: 200
+# set-points at 2 kHz). Remembered, those are duplicates; with the last 4 only, 196 of them were
+# refused as stale.
+SETPOINT_RECENT_FRAMES = JOIN_WINDOW
+
+
+class RecentFrames:
+    """The last ``maxlen`` accepted frames of a key (bytes, or frames in process), in order, with an O(1)
+    membership test (a deque's ``in`` scans it, once per frame on the row-by-row path)."""
+
+    __slots__ = ("_count", "_order", "maxlen")
+
+    def __init__(self, maxlen: int) -> None:
+        self.maxlen = maxlen
+        self._order: deque[object] = deque()
+        self._count: dict[object, int] = {}
+
+    def append(self, item: object) -> None:
+        """Remember ``item`` as the newest; the oldest goes once ``maxlen`` are held."""
+        self._order.append(item)
+        self._count[item] = self._count.get(item, 0) + 1
+        if len(self._order) > self.maxlen:
+            oldest = self._order.popleft()
+            left = self._count[oldest] - 1
+            if left:
+                self._count[oldest] = left
+            else:
+                del self._count[oldest]
+
+    def extend(self, items: Iterable[object]) -> None:
+        for item in items:
+            self.append(item)
+
+    def __contains__(self, item: object) -> bool:
+        return item in self._count
+
+    def __len__(self) -> int:
+        return len(self._order)
 
 
 class Route:
@@ -64,7 +111,8 @@ class Route:
         # The last few accepted frames (bytes, or the frames themselves in process): an identical repeat
         # is a retransmission, not a bad frame. Lockstep re-publishes feedback k until it is answered and
         # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.
-        self.recent: deque[object] = deque(maxlen=RECENT_FRAMES)
+        depth = SETPOINT_RECENT_FRAMES if parsed.kind is KeyKind.SETPOINT else RECENT_FRAMES
+        self.recent = RecentFrames(depth)
         # A record batch taken at once leaves its last rows here; they become bytes in ``recent`` only
         # when a frame has to be checked against them (MonitorCore._settle_recent).
         self.recent_table: RecordTable | None = None
