@@ -280,9 +280,7 @@ class LinMotDrive:
         self._demand_ma = 0
         return _UNPOWERED
 
-    def report(
-        self, position_counts: int, actual_current_ma: float
-    ) -> tuple[int, int, int, int, int, int, int]:
+    def report(self, position_counts: int, actual_current_ma: float) -> Reported:
         """:meth:`observe`, then the feedback fields after seq and time stamp: status word, state, warn
         word, error code, position counts, actual current (mA, rounded) and demand current (mA).
 

@@ -76,9 +76,6 @@ class RecentFrames:
     def __contains__(self, item: object) -> bool:
         return item in self._count
 
-    def __len__(self) -> int:
-        return len(self._order)
-
 
 class Route:
     """One valid key: its handler, its series groups and the per-key state, set up on its first frame."""
