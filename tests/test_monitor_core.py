@@ -30,6 +30,7 @@ from protocols import (
 from services.monitor.accounting import FrameAccounting, RejectReason
 from services.monitor.columns import BlockKind, ColumnBatcher, ColumnBlock
 from services.monitor.core import MonitorConfig, MonitorCore
+from services.monitor.routing import SETPOINT_RECENT_FRAMES
 from tests.helpers import SUMMARY_KEYS
 
 KEYS = RigKeys("bench")
@@ -225,6 +226,24 @@ def test_a_resent_lookahead_of_setpoints_is_duplicates_not_rejections() -> None:
     core.step(sp_key, Setpoint(150, 9.0, 0.0, 0, False).encode(), 0)  # an old sample, other content
     stats = core.accounting.streams[sp_key]
     assert (stats.received, stats.duplicates, stats.gaps) == (202, 201, 0)
+    assert stats.rejected == {"stale_sequence": 1}
+
+
+def test_the_setpoint_memory_is_its_last_accepted_rows_over_many_batches() -> None:
+    """Batches taken at once are held, not encoded, until a frame has to be checked against them; the
+    memory is still the key's last ``SETPOINT_RECENT_FRAMES`` accepted rows, across batches."""
+    core = MonitorCore()
+    sp_key = KEYS.setpoint(Axis.A)
+    record = KEYS.record(sp_key)
+    answer = [Setpoint(sample, 0.001 * sample, 0.0, 0, False) for sample in range(1500)]
+    for start in range(0, 1500, 100):
+        core.step(record, RecordColumns.from_frames(answer[start : start + 100]).encode(), 0)
+    oldest_held = 1500 - SETPOINT_RECENT_FRAMES
+    core.step(sp_key, answer[oldest_held].encode(), 0)  # inside the memory: a repeat
+    core.step(sp_key, answer[1499].encode(), 0)
+    core.step(sp_key, answer[oldest_held - 1].encode(), 0)  # one row older: no longer recognised
+    stats = core.accounting.streams[sp_key]
+    assert (stats.received, stats.duplicates) == (1500, 2)
     assert stats.rejected == {"stale_sequence": 1}
 
 

@@ -246,8 +246,7 @@ class MonitorCore:
         return self.poll(t_ns)
 
     def _take(self, key: str, route: Route, payload: bytes) -> None:
-        if route.recent_table is not None:
-            self._settle_recent(route)
+        route.settle_recent()
         if payload in route.recent:
             route.stats.duplicates += 1
             return
@@ -278,13 +277,9 @@ class MonitorCore:
             return
         rows_handler = route.rows_handler
         if rows_handler is not None and rows_handler(source, route, table.columns):
-            # Taken at once; its last rows are the key's most recent frames (a batch shorter than that
-            # keeps the ones before it).
-            if route.recent_table is not None and table.rows < route.recent.maxlen:
-                self._settle_recent(route)
-            route.recent_table = table
+            route.hold_recent(table)  # taken at once: its rows are the key's most recent frames
             return
-        self._settle_recent(route)
+        route.settle_recent()
         for frame in table.frames():
             self._take_row(source, route, frame)
 
@@ -310,15 +305,6 @@ class MonitorCore:
         for frame in batch.frames:
             self._take(source, route, frame)
 
-    @staticmethod
-    def _settle_recent(route: Route) -> None:
-        """The last rows of the batch taken at once, as bytes in ``route.recent`` (for the next check)."""
-        table, route.recent_table = route.recent_table, None
-        if table is not None:
-            route.recent.extend(
-                frame.encode() for frame in table.frames(max(0, table.rows - route.recent.maxlen))
-            )
-
     def _take_row(self, key: str, route: Route, frame: Frame) -> None:
         """One row of a record batch, as :meth:`_take` takes the frame's bytes (the same duplicate check)."""
         payload = frame.encode()
@@ -331,8 +317,7 @@ class MonitorCore:
         """Same as :meth:`step` for an already decoded frame (the in-process transport)."""
         route = self._routes.get(key) or self._route(key)
         if route is not None:
-            if route.recent_table is not None:
-                self._settle_recent(route)
+            route.settle_recent()
             if frame in route.recent:
                 route.stats.duplicates += 1
             else:

@@ -93,7 +93,8 @@ class Route:
         "point_change",
         "prefix",
         "recent",
-        "recent_table",
+        "recent_rows",
+        "recent_tables",
         "rows_handler",
         "source",
         "stats",
@@ -110,9 +111,11 @@ class Route:
         # the trajectory then answers with set-points k and k+1 again, so "the last one" is not enough.
         depth = SETPOINT_RECENT_FRAMES if parsed.kind is KeyKind.SETPOINT else RECENT_FRAMES
         self.recent = RecentFrames(depth)
-        # A record batch taken at once leaves its last rows here; they become bytes in ``recent`` only
-        # when a frame has to be checked against them (MonitorCore._settle_recent).
-        self.recent_table: RecordTable | None = None
+        # Record batches taken at once, newest last, enough of them to hold ``recent.maxlen`` rows: their
+        # rows become bytes in ``recent`` only when a frame has to be checked against them
+        # (:meth:`settle_recent`), which is rare; encoding every batch's rows cost the monitor ~5 % of a core.
+        self.recent_tables: deque[RecordTable] = deque()
+        self.recent_rows = 0
         self.rows_handler: Callable[..., bool] | None = None  # a record batch's rows at once
         self.kind = parsed.kind
         self.axis = parsed.axis
@@ -126,6 +129,30 @@ class Route:
         self.p_star: dict[int, float] = {}  # knots: each control point before its first update seen
         self.point_change: list[float] = []  # knots: p^r_j - p*_j of every control point j so far
         self.source: str | None = None  # a record key's control key
+
+    def hold_recent(self, table: RecordTable) -> None:
+        """Hold a batch taken at once as the newest accepted frames (encoded by :meth:`settle_recent`)."""
+        tables = self.recent_tables
+        tables.append(table)
+        self.recent_rows += table.rows
+        depth = self.recent.maxlen
+        while self.recent_rows - tables[0].rows >= depth:  # the newer ones alone cover the depth
+            self.recent_rows -= tables.popleft().rows
+
+    def settle_recent(self) -> None:
+        """The held batches' last ``recent.maxlen`` rows, as bytes in ``recent`` (before a check)."""
+        tables = self.recent_tables
+        if not tables:
+            return
+        skip = max(0, self.recent_rows - self.recent.maxlen)
+        for table in tables:
+            if skip >= table.rows:
+                skip -= table.rows
+                continue
+            self.recent.extend(frame.encode() for frame in table.frames(skip))
+            skip = 0
+        tables.clear()
+        self.recent_rows = 0
 
 
 class Join:
