@@ -83,6 +83,24 @@ class DurationHistogram:
             if index > self._top:
                 self._top = index
 
+    def merge(self, other: DurationHistogram) -> None:
+        """Add every duration of ``other`` (a histogram of the same bins) to this one."""
+        if (other._fine_ns, other._fine_range_ns, other._coarse_ns, len(other._bins)) != (
+            self._fine_ns,
+            self._fine_range_ns,
+            self._coarse_ns,
+            len(self._bins),
+        ):
+            raise ValueError("merge: the two histograms have different bins")
+        used = other._top + 1
+        if used > 0:
+            mine = np.frombuffer(self._bins, dtype=np.int64, count=used)
+            mine += np.frombuffer(other._bins, dtype=np.int64, count=used)
+        self._count += other._count
+        self._sum_ns += other._sum_ns
+        self._max_ns = max(self._max_ns, other._max_ns)
+        self._top = max(self._top, other._top)
+
     def reset(self) -> None:
         """Empty it again, in place: zeroes only the bins used (a new histogram allocates and zeroes
         ~160 KB, ~0.15 ms with the GIL held, a stall of a loop thread waiting for it)."""
@@ -132,6 +150,45 @@ class DurationHistogram:
         }
 
 
+class WindowedHistogram:
+    """The durations of a run and of its latest window, for a loop thread that adds one every sample.
+
+    :attr:`add` puts a duration in the current window only (one histogram add a sample, not one each for
+    the run and the window); :meth:`roll`, from the thread that publishes the figures, starts the next
+    window and merges the finished one into the run's histogram. A value added by the loop while a roll
+    swaps the windows may be lost (one at most), as with any unlocked figure of a loop.
+    """
+
+    __slots__ = ("_run", "_spare", "_window", "add")
+
+    def __init__(self) -> None:
+        self._run = DurationHistogram()
+        self._window = DurationHistogram()
+        self._spare = DurationHistogram()  # the next window's, already empty: a roll allocates nothing
+        self.add = self._window.add
+
+    @property
+    def count(self) -> int:
+        """Durations added so far (the run's and the current window's)."""
+        return self._run.count + self._window.count
+
+    @property
+    def max_ns(self) -> int:
+        """Largest duration added so far."""
+        return max(self._run.max_ns, self._window.max_ns)
+
+    def roll(self, prefix: str, window_prefix: str) -> dict[str, float]:
+        """End the window: ``{prefix}_*`` of the whole run and ``{window_prefix}_*`` of the window
+        (:meth:`DurationHistogram.summary_us`; none for a window without values)."""
+        window, self._window = self._window, self._spare
+        self.add = self._window.add
+        self._run.merge(window)
+        figures = {**self._run.summary_us(prefix), **window.summary_us(window_prefix)}
+        window.reset()
+        self._spare = window
+        return figures
+
+
 #: A feedback stamp this close to the answering node's wall clock is a real-time (wall-clock) stamp;
 #: lockstep stamps are ``k·Ts`` (decades away), a real drive's its own wall clock.
 WALL_CLOCK_WINDOW_NS = 3_600 * 1_000_000_000
@@ -152,12 +209,10 @@ class AnswerLatency:
     the drive's side and the transport (``answer_latency`` minus it).
     """
 
-    __slots__ = ("_processing", "_recent", "_spare", "_whole")
+    __slots__ = ("_latency", "_processing")
 
     def __init__(self) -> None:
-        self._whole = DurationHistogram()
-        self._recent = DurationHistogram()
-        self._spare = DurationHistogram()  # the next window's, already empty
+        self._latency = WindowedHistogram()
         self._processing = DurationHistogram()
 
     def note(self, stamp_ns: int, put_ns: int, received_ns: int | None = None) -> None:
@@ -165,26 +220,19 @@ class AnswerLatency:
         ``received_ns`` when the node received the feedback (wall clock, all three)."""
         age_ns = put_ns - stamp_ns
         if -WALL_CLOCK_WINDOW_NS < age_ns < WALL_CLOCK_WINDOW_NS:
-            self._whole.add(age_ns)
-            self._recent.add(age_ns)
+            self._latency.add(age_ns)
             if received_ns is not None:
                 self._processing.add(put_ns - received_ns)
 
     @property
     def count(self) -> int:
         """Answers measured so far."""
-        return self._whole.count
+        return self._latency.count
 
     def figures(self) -> dict[str, float]:
         """``answer_latency_{p50,p99,max}_us`` over the run, ``answer_latency_recent_*`` since the last
         call and ``answer_processing_*`` over the run (empty while nothing was measured)."""
-        # A swap with the empty spare, no allocation: the loop may add meanwhile (one value lost at most).
-        recent, self._recent = self._recent, self._spare
-        figures = {
-            **self._whole.summary_us("answer_latency"),
-            **recent.summary_us("answer_latency_recent"),
+        return {
+            **self._latency.roll("answer_latency", "answer_latency_recent"),
             **self._processing.summary_us("answer_processing"),
         }
-        recent.reset()
-        self._spare = recent
-        return figures

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from protocols.timing import AnswerLatency, DurationHistogram
+from protocols.timing import AnswerLatency, DurationHistogram, WindowedHistogram
 
 
 @pytest.mark.parametrize("scale_ns", [50_000, 3_000_000, 40_000_000])
@@ -92,3 +92,21 @@ def test_reset_empties_in_place_and_answer_windows_reuse_their_histograms() -> N
     second = latency.figures()
     assert second["answer_latency_recent_p50_us"] == 300.0 and second["answer_latency_max_us"] == 300.0
     assert "answer_latency_recent_p50_us" not in latency.figures()  # an empty window has no figure
+
+
+def test_a_windowed_histogram_rolls_its_windows_into_the_run() -> None:
+    """One add per value, and the run's figures are those of one histogram fed every value."""
+    rng = np.random.default_rng(7)
+    windowed, reference = WindowedHistogram(), DurationHistogram()
+    for window in range(4):
+        values = rng.integers(0, 30_000_000, size=200 + 50 * window)
+        for value in values.tolist():
+            windowed.add(value)
+            reference.add(value)
+        rolled = windowed.roll("run", "window")
+        assert {k: v for k, v in rolled.items() if k.startswith("run_")} == reference.summary_us("run")
+        assert rolled["window_max_us"] == max(values.tolist()) / 1e3
+        assert windowed.count == reference.count and windowed.max_ns == reference.max_ns
+    assert set(windowed.roll("run", "window")) == {"run_p50_us", "run_p99_us", "run_max_us"}
+    with pytest.raises(ValueError, match="different bins"):
+        DurationHistogram().merge(DurationHistogram(fine_ns=2_000))
