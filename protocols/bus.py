@@ -269,11 +269,14 @@ class RecordingPublisher:
         self._control.put(frame.encode())
         self._hold((frame,), checked=True)
 
-    def put_control(self, frame: Frame) -> None:
+    def put_control(self, frame: Frame, checked: bool = False) -> None:
         """:meth:`put_frame` without the hold: encode and publish on the control key only. The caller
         holds it afterwards (``hold(frame, checked=True)``), so that several control frames of one sample
-        all leave before any record batch is built (the emulator: feedback A and B, then their records)."""
-        self._control.put(frame.encode())
+        all leave before any record batch is built (the emulator: feedback A and B, then their records).
+
+        ``checked``: built within its fields' rules (:meth:`~protocols.frames.Frame.encode_checked`).
+        """
+        self._control.put(frame.encode_checked() if checked else frame.encode())
 
     def hold(self, frame: Frame, checked: bool = False) -> None:
         """Hold ``frame`` for the record batch only (a stream nobody reads in the loop: a drive's timing).

@@ -449,6 +449,15 @@ class Frame(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=
         """
         return _wire(_normalised(self))
 
+    def encode_checked(self) -> bytes:
+        """:meth:`encode` of a frame its builder kept within its fields' rules by construction (ints in
+        range, clamped currents): the same bytes, without checking each field again (~0.9 of 1.2 us).
+
+        For the control path's own frames only (the emulator's feedback, a core's command). The reader's
+        :meth:`decode` still checks every field, so a frame that broke a rule is refused there.
+        """
+        return _wire(self)
+
     @classmethod
     def decode(cls: type[F], data: bytes) -> F:
         """Decode bytes produced by :meth:`encode`.

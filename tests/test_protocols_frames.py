@@ -105,6 +105,21 @@ def test_round_trip_every_frame_type(cls: type[Frame], data: st.DataObject) -> N
     assert type(decode_any(encoded)) is cls
 
 
+@pytest.mark.parametrize("cls", [DriveFeedback, DriveCommand])
+@given(data=st.data())
+@settings(max_examples=60, deadline=None)
+def test_encode_checked_is_encode_within_the_rules(cls: type[Frame], data: st.DataObject) -> None:
+    frame = data.draw(FRAMES[cls])
+    assert frame.encode_checked() == frame.encode()
+
+
+def test_a_frame_encoded_unchecked_against_its_rules_is_refused_by_the_reader() -> None:
+    """encode_checked trusts its builder; the reader's decode is still the guard."""
+    for frame in (feedback(status_word=70_000), feedback(state=7), DriveCommand(0, 0, 2**31)):
+        with pytest.raises(ProtocolError):
+            type(frame).decode(frame.encode_checked())
+
+
 @given(st.binary(max_size=200))
 @settings(max_examples=500, deadline=None)
 def test_arbitrary_bytes_only_raise_protocol_error(data: bytes) -> None:
