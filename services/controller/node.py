@@ -138,9 +138,9 @@ class _Loop(AnsweringLoop):
                 for setpoint in decode_frames(Setpoint, payload):
                     self.core.offer_setpoint(setpoint)
         except ProtocolError:
-            self.node.counters.add("rejected_frames")
+            self.rejected_frames += 1
             return
-        self.node.counters.add("frames_in")
+        self.frames_in += 1
 
     def take_setpoints(self) -> None:
         """Offer the core every set-point already received (they arrive a sample ahead of their feedback)."""
@@ -177,16 +177,17 @@ class _Loop(AnsweringLoop):
         self.feedback.answer(self.core.step(feedback))
         self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
         self.feedback.record()
-        self.node.counters.add("frames_out")
+        self.frames_out += 1
         self.sync()
 
-    def mirror_counters(self) -> None:
+    def mirror_counters(self) -> dict[str, int]:
         """The core's counters, its stale and missing set-points also as the standard input counters."""
-        grown = self._mirror.update(self.core.counters())
+        grown = super().mirror_counters()
         if "setpoints_stale" in grown:
             self.node.counters.add("late_inputs", grown["setpoints_stale"])
         if "setpoints_missing" in grown:
             self.node.counters.add("missing_inputs", grown["setpoints_missing"])
+        return grown
 
     def faulted(self) -> bool:
         """A drive error, or the set-point stream lost."""

@@ -100,16 +100,16 @@ class _Loop(AnsweringLoop):
             try:
                 feedback = DriveFeedback.decode(message.payload)
             except ProtocolError:
-                self.node.counters.add("rejected_frames")
+                self.rejected_frames += 1
                 continue
-            self.node.counters.add("frames_in")
+            self.frames_in += 1
             self.last_feedback_s = time.monotonic()
             if self.feedback.settled(feedback):
                 continue
             self.feedback.answer(self.core.step(feedback))
             self.latency.note(feedback.timestamp_ns, time.time_ns(), received_ns)
             self.feedback.record()
-            self.node.counters.add("frames_out")
+            self.frames_out += 1
             self.sync()
 
 

@@ -64,6 +64,11 @@ class AnsweringLoop:
         self.feedback = FeedbackGate(node.counters, out)
         self.last_feedback_s = 0.0
         self._mirror = TotalsMirror(node.counters)
+        # Frame counts of the answer path, plain ints: mirrored into the node's locked counters with the
+        # core's totals (every sync), not two locked adds per answer.
+        self.frames_in = 0
+        self.frames_out = 0
+        self.rejected_frames = 0
         self._next_sync = 0.0
         self.latency = AnswerLatency()
         self.control = node.control
@@ -76,9 +81,19 @@ class AnsweringLoop:
         for name, value in self.latency.figures().items():
             self.node.figures.set(name, value)
 
-    def mirror_counters(self) -> None:
-        """Mirror the core's counters into the node's (a subclass may map some onto standard ones)."""
-        self._mirror.update(self.core.counters())
+    def totals(self) -> dict[str, int]:
+        """The core's counters and the loop's frame counts, cumulative (what the mirror takes)."""
+        return {
+            **self.core.counters(),
+            "frames_in": self.frames_in,
+            "frames_out": self.frames_out,
+            "rejected_frames": self.rejected_frames,
+        }
+
+    def mirror_counters(self) -> dict[str, int]:
+        """Mirror :meth:`totals` into the node's counters; the names that grew and by how much (a
+        subclass may map some onto standard ones)."""
+        return self._mirror.update(self.totals())
 
     def faulted(self) -> bool:
         """Whether the health status is ``FAULTED``: the drive reports an error."""

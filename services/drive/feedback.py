@@ -57,7 +57,8 @@ class FeedbackGate:
         """Publish the command answering :attr:`last_seq` on the control key, kept for a repeat of that
         sample; its record copy waits for :meth:`record`."""
         self.last_command = command
-        self._out.put_control(command)
+        # A core's command: seq of a decoded feedback, its sequencer's control word, a saturated current.
+        self._out.put_control(command, checked=True)
 
     def record(self) -> None:
         """Hold the last answer for the record batch: after the answer's put and its latency stamp, so
