@@ -25,7 +25,7 @@ from protocols.frames import (
 )
 from protocols.keys import Axis
 from protocols.node import NodeContext, TotalsMirror
-from protocols.timing import DurationHistogram
+from protocols.timing import WindowedHistogram
 
 from .emulator import AXES, PlantEmulator
 from .settings import CORE_COUNTERS, EmulatorNodeConfig, TimingMode, demand_laws
@@ -33,6 +33,7 @@ from .settings import CORE_COUNTERS, EmulatorNodeConfig, TimingMode, demand_laws
 __all__ = ["DriveLoop"]
 
 _ERROR = int(DriveState.ERROR)
+_A, _B = Axis.A, Axis.B  # an enum member's class attribute costs ~0.13 us a lookup, a global ~0.01
 _LATENCY_RING = 1024  # publish times kept for matching commands to their feedback
 
 
@@ -62,18 +63,25 @@ class DriveLoop:
         self.timing: dict[Axis, RecordingPublisher] = {
             axis: node.control_publisher(keys.timing(axis)) for axis in AXES
         }
+        self._hold_timing_a = self.timing[Axis.A].hold
+        self._hold_timing_b = self.timing[Axis.B].hold
         self.axis_of_key = {keys.command(axis): axis for axis in AXES}
         self.pending: dict[Axis, list[DriveCommand]] = {axis: [] for axis in AXES}
         self.rejected: dict[Axis, int] = dict.fromkeys(AXES, 0)
-        self.jitter = DurationHistogram()
-        self.latency = DurationHistogram()
-        self._recent_jitter = DurationHistogram()  # since the last health figures (swapped with a spare)
-        self._recent_latency = DurationHistogram()
-        self._spare_jitter = DurationHistogram()  # already empty: a swap allocates nothing
-        self._spare_latency = DurationHistogram()
+        # The run's and the latest health period's (one add a sample; the figures thread rolls them).
+        self.jitter = WindowedHistogram()
+        self.latency = WindowedHistogram()
+        self._worst_lateness_ns = -(1 << 62)  # the first wake-up always sets the worst sample
+        self._wakes = 0
         self._sent_seq = [-1] * _LATENCY_RING
         self._sent_ns = [0] * _LATENCY_RING
         self._mirror = TotalsMirror(node.counters)
+        # Frame counts of the loop thread, plain ints: the node's locked counters take their growth with
+        # the other totals (publish_figures), not three locked adds a sample on the loop's path.
+        self._frames_in = 0
+        self._frames_out = 0
+        self._rejected_frames = 0
+        self._period_ns = config.emulator.period_ns
         self._first_wake_ns: int | None = None
         self._last_wake_ns = 0
         self._started_ns = time.monotonic_ns()
@@ -89,7 +97,7 @@ class DriveLoop:
         ``now_ns`` is its arrival time when it was waited for (lockstep: the latency figures), ``None``
         when it was latched at a cycle boundary (real time: its arrival time is not known there).
         """
-        self.node.counters.add("frames_in")
+        self._frames_in += 1
         axis = self.axis_of_key.get(key)
         if axis is None:
             return None
@@ -97,18 +105,32 @@ class DriveLoop:
             command = DriveCommand.decode(payload)
         except ProtocolError:
             self.rejected[axis] += 1
-            self.node.counters.add("rejected_frames")
+            self._rejected_frames += 1
             return None
         slot = command.seq % _LATENCY_RING
         if now_ns is not None and self._sent_seq[slot] == command.seq:
-            latency_ns = now_ns - self._sent_ns[slot]
-            self.latency.add(latency_ns)
-            self._recent_latency.add(latency_ns)
+            self.latency.add(now_ns - self._sent_ns[slot])
             # Only the first answer to a sample is its latency: a repeat (a re-answered duplicate
             # feedback, or a replayed old command) arriving later would count its age as latency.
             self._sent_seq[slot] = -1
         self.pending[axis].append(command)
         return axis, command
+
+    def take_latched(self, latched: list[Message]) -> None:
+        """Decode the commands latched at a cycle boundary (real time: :meth:`take` without the arrival
+        time, in one call for the cycle); a frame that fails to decode counts as rejected (and missing)."""
+        axis_of_key, pending, rejected = self.axis_of_key, self.pending, self.rejected
+        decode = DriveCommand.decode
+        for message in latched:
+            axis = axis_of_key.get(message.key)
+            if axis is None:
+                continue
+            try:
+                pending[axis].append(decode(message.payload))
+            except ProtocolError:
+                rejected[axis] += 1
+                self._rejected_frames += 1
+        self._frames_in += len(latched)
 
     def wait_for_command(self, axis: Axis, timeout_s: float) -> tuple[Axis, DriveCommand] | None:
         """Wait up to ``timeout_s`` for one command of ``axis`` and take it; ``None`` if none or invalid."""
@@ -145,8 +167,10 @@ class DriveLoop:
         """Put feedback sample k of both drives on their control keys (A then B): it is ready at the
         cycle boundary, so nothing is computed before it leaves."""
         feedback = self.emulator.feedback(t_ns)
-        self._put_a(feedback[Axis.A])
-        self._put_b(feedback[Axis.B])
+        # Within the fields' rules by construction: seq and stamp checked by feedback(), words and
+        # state from the drive model, counts and currents from a bounded axis and clamped demands.
+        self._put_a(feedback[_A], checked=True)
+        self._put_b(feedback[_B], checked=True)
         if self._lockstep:
             self.note_sent(self.emulator.sample)
         return feedback
@@ -158,12 +182,11 @@ class DriveLoop:
         self.emulator.advance(pending, rejected)
         for commands in pending.values():  # advance is done with them: reuse the lists, no new objects
             commands.clear()
-        for axis in AXES:
-            rejected[axis] = 0
-        frame_a, frame_b = feedback[Axis.A], feedback[Axis.B]
+        rejected[_A] = rejected[_B] = 0
+        frame_a, frame_b = feedback[_A], feedback[_B]
         self._hold_a(frame_a, checked=True)  # encoded by the put: within its fields' rules
         self._hold_b(frame_b, checked=True)
-        self.node.counters.add("frames_out", 2)
+        self._frames_out += 2
         faulted = frame_a.state == _ERROR or frame_b.state == _ERROR
         if faulted != self._faulted:
             self._faulted = faulted
@@ -178,16 +201,17 @@ class DriveLoop:
     def republish(self, feedback: Mapping[Axis, DriveFeedback]) -> None:
         for axis in AXES:
             self.publishers[axis].put_frame(feedback[axis])
-        self.node.counters.add("frames_out", len(AXES))
+        self._frames_out += len(AXES)
 
     def note_wake(self, wake_ns: int, deadline_ns: int, k: int) -> int:
         """Account the wake-up of sample ``k``; its lateness in ns."""
         lateness = wake_ns - deadline_ns
-        if self.worst_lateness_sample < 0 or lateness > self.jitter.max_ns:
+        if lateness > self._worst_lateness_ns:
+            self._worst_lateness_ns = lateness
             self.worst_lateness_sample = k  # the sample of the histogram's maximum (jitter_max_us)
         self.jitter.add(lateness)
-        self._recent_jitter.add(lateness)
-        if lateness > self.config.emulator.period_ns:
+        self._wakes += 1
+        if lateness > self._period_ns:
             self.node.counters.add("overruns")
         if self._first_wake_ns is None:
             self._first_wake_ns = wake_ns
@@ -204,9 +228,9 @@ class DriveLoop:
         lateness = min(max(lateness_ns, 0), U32_MAX)
         emulator = self.emulator
         missed, late = emulator.cycle_missed, emulator.cycle_late
-        for axis, recorder in self.timing.items():
-            # Within the fields' rules by construction (clamped above, bools): the fast column build.
-            recorder.hold(DriveTiming(k, lateness, missed[axis], min(late[axis], U16_MAX)), checked=True)
+        # Within the fields' rules by construction (clamped here, bools): the fast column build.
+        self._hold_timing_a(DriveTiming(k, lateness, missed[_A], min(late[_A], U16_MAX)), checked=True)
+        self._hold_timing_b(DriveTiming(k, lateness, missed[_B], min(late[_B], U16_MAX)), checked=True)
 
     def publish_figures(self) -> None:
         """Move the core's counters and the timing figures into the node's health."""
@@ -215,30 +239,26 @@ class DriveLoop:
         totals["samples"] = counts["samples"]
         totals["late_inputs"] = counts["late_a"] + counts["late_b"]
         totals["missing_inputs"] = counts["missed_a"] + counts["missed_b"]
+        totals["frames_in"] = self._frames_in
+        totals["frames_out"] = self._frames_out
+        totals["rejected_frames"] = self._rejected_frames
         self._mirror.update(totals)
         figures = self.node.figures
-        # A swap with the empty spares, not a clear: the loop thread may be adding to the old one right
-        # now (one value lost at most); no allocation (a new histogram held the GIL ~0.15 ms).
-        recent_jitter, self._recent_jitter = self._recent_jitter, self._spare_jitter
-        recent_latency, self._recent_latency = self._recent_latency, self._spare_latency
-        for prefix, histogram in (("jitter_recent", recent_jitter), ("latency_recent", recent_latency)):
-            if histogram.count == 0:  # nothing in this window: no stale figure of an earlier one
+        rolled = {
+            **self.jitter.roll("jitter", "jitter_recent"),
+            **self.latency.roll("latency", "latency_recent"),
+        }
+        for prefix in ("jitter_recent", "latency_recent"):
+            if f"{prefix}_max_us" not in rolled:  # nothing in this window: no stale figure of an earlier one
                 figures.discard(*(f"{prefix}_{q}_us" for q in ("p50", "p99", "max")))
         if self.worst_lateness_sample >= 0:
             figures.set("jitter_max_sample", self.worst_lateness_sample)
-        for name, value in {
-            **self.jitter.summary_us("jitter"),
-            **self.latency.summary_us("latency"),
-            **recent_jitter.summary_us("jitter_recent"),
-            **recent_latency.summary_us("latency_recent"),
-        }.items():
+        for name, value in rolled.items():
             figures.set(name, value)
-        recent_jitter.reset()  # the next windows' spares
-        recent_latency.reset()
-        self._spare_jitter, self._spare_latency = recent_jitter, recent_latency
         samples = counts["samples"]
-        if self._first_wake_ns is not None and self.jitter.count > 1:
-            mean_ns = (self._last_wake_ns - self._first_wake_ns) / (self.jitter.count - 1)
+        wakes = self._wakes
+        if self._first_wake_ns is not None and wakes > 1:
+            mean_ns = (self._last_wake_ns - self._first_wake_ns) / (wakes - 1)
             figures.set("period_mean_us", mean_ns / 1e3)
         elapsed_s = (time.monotonic_ns() - self._started_ns) / 1e9
         if elapsed_s > 0:

@@ -102,8 +102,7 @@ class RealtimeLoop(DriveLoop):
             lateness_ns = self.note_wake(wake_ns, deadline_ns, k)
             if computing is not None:  # the answers to this feedback first (this thread only)
                 os.sched_setparam(0, computing)
-            for message in latched:
-                self.take(message.payload, message.key, None)
+            self.take_latched(latched)
             self.advance(feedback)
             self.record_timing(k, lateness_ns)
             if publishing is not None:
