@@ -71,7 +71,10 @@ _DRAIN_S = 1.0
 # A quiet spell that ends the drain: longer than a publisher holds its last record batch (its node sends
 # batches older than 20 ms every 20 ms, protocols.node.RECORD_FLUSH_PERIOD_S).
 _QUIET_S = 0.1
-_NAP_S = 0.002
+# Between two drains of the inbox. The monitor is not in the loop and cuts 0.75 s blocks: 10 ms of queueing
+# cost nothing, and 100 wakes a second instead of 500 took 13.3 -> 11.9 % of a core on the 2 kHz stream
+# (bench_monitor --only zenoh, five interleaved pairs).
+_NAP_S = 0.01
 _COUNTER_UPDATE_NS = 250_000_000
 _SWITCH_INTERVAL_S = 0.0005
 
