@@ -264,7 +264,8 @@ def linear_reference(config: ControllerConfig, target_m: float, samples: int, mo
 
 
 def test_step_response_matches_linear_loop_and_static_gain() -> None:
-    config = ControllerConfig(metres_per_count=1e-9)
+    # The law's own step response: the whole step at once, no catch-up.
+    config = ControllerConfig(metres_per_count=1e-9, catch_up_speed_m_s=math.inf)
     target = 0.002
     samples = 600  # 0.3 s, many closed-loop time constants
     got = run_step_objects(config, target, samples, MassModel())
@@ -286,7 +287,7 @@ def test_integral_term_removes_the_static_error() -> None:
 
 
 def test_current_limit_holds_on_a_large_step() -> None:
-    config = ControllerConfig(current_limit_ma=2000)
+    config = ControllerConfig(current_limit_ma=2000, catch_up_speed_m_s=math.inf)
     controller = PositionController(config)
     model = MassModel(stiffness=0.0)
     peak = 0
@@ -297,6 +298,66 @@ def test_current_limit_holds_on_a_large_step() -> None:
         model.advance(command.demand_current_ma * 1e-3)
     assert peak == 2000
     assert controller.counters()["saturated_samples"] > 0
+
+
+def test_operation_entered_away_from_the_stream_closes_the_gap_at_the_catch_up_speed() -> None:
+    """After an acknowledge the axis may sit centimetres from the trajectory (it coasted while the drive
+    was off): the reference starts at the axis and closes the gap at catch_up_speed_m_s, no step."""
+    config = ControllerConfig()
+    controller = PositionController(config)
+    model = MassModel(mass_kg=3.5, damping=105.0, stiffness=500.0)
+    target_m = -0.02  # the stream's position; the axis is at 0
+    step_m = config.catch_up_speed_m_s * TS
+    references, positions, currents = [], [], []
+    for k in range(2000):
+        counts = round(model.x[0] / config.metres_per_count)
+        controller.offer_setpoint(setpoint(k, target_m))
+        command = controller.step(feedback(k, counts))
+        model.advance(command.demand_current_ma * 1e-3)
+        references.append(controller.last_reference_m)
+        positions.append(counts * config.metres_per_count)
+        currents.append(command.demand_current_ma)
+    gap = np.asarray(references) - target_m
+    closing = math.ceil(0.02 / step_m)  # 400 samples at 0.05 m/s, Ts = 500 us
+    np.testing.assert_allclose(gap[: closing - 1], 0.02 - step_m * np.arange(1, closing), atol=1e-12)
+    assert np.all(gap[closing:] == 0.0)  # on the stream from then on
+    assert max(abs(c) for c in currents) < config.current_limit_ma  # never the current limit
+    assert min(positions) > target_m - 0.001  # no overshoot past the stream's position
+    # The same gap taken as one step: the current limit, and an overshoot several times larger.
+    stepped = PositionController(config.replace(catch_up_speed_m_s=math.inf))
+    model = MassModel(mass_kg=3.5, damping=105.0, stiffness=500.0)
+    peak_ma, lowest_m = 0, 0.0
+    for k in range(2000):
+        counts = round(model.x[0] / config.metres_per_count)
+        stepped.offer_setpoint(setpoint(k, target_m))
+        command = stepped.step(feedback(k, counts))
+        model.advance(command.demand_current_ma * 1e-3)
+        peak_ma = max(peak_ma, abs(command.demand_current_ma))
+        lowest_m = min(lowest_m, counts * config.metres_per_count)
+    assert peak_ma == config.current_limit_ma
+    assert target_m - lowest_m > 3 * max(0.0, target_m - min(positions))
+
+
+def test_a_fault_restarts_the_catch_up_from_where_the_axis_then_is() -> None:
+    config = ControllerConfig()
+    controller = PositionController(config)
+    for k in range(10):  # operating at the stream's position: nothing to close
+        controller.offer_setpoint(setpoint(k, 0.01))
+        controller.step(feedback(k, 10_000))
+    assert controller.last_reference_m == 0.01 and controller.catch_up.gap_m == 0.0
+    controller.offer_setpoint(setpoint(10, 0.01))
+    controller.step(feedback(10, 40_000, DriveState.ERROR))  # faulted: the axis coasts to 40 mm
+    for k in range(11, 14):
+        controller.offer_setpoint(setpoint(k, 0.01))
+        controller.step(feedback(k, 40_000, DriveState.OPERATION_ENABLED))
+    step_m = config.catch_up_speed_m_s * TS
+    assert controller.last_reference_m == pytest.approx(0.04 - 3 * step_m, abs=1e-12)
+
+
+def test_catch_up_speed_is_validated() -> None:
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ConfigError, match="catch_up_speed_m_s"):
+            ControllerConfig(catch_up_speed_m_s=bad)
 
 
 def test_core_modules_do_not_import_zenoh() -> None:

@@ -8,6 +8,7 @@ error down (the paper's "no access to the plant's control law").
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ def feedback(seq: int, state: DriveState, counts: int) -> DriveFeedback:
 
 
 def test_position_stream_command_carries_the_setpoint_in_counts_and_no_current() -> None:
-    config = ControllerConfig(metres_per_count=2e-6)
+    config = ControllerConfig(metres_per_count=2e-6, catch_up_speed_m_s=math.inf)  # the mapping alone
     stream = PositionStreamController(config)
     cascade = PositionController(config)
     states = [DriveState.SWITCH_ON_DISABLED, DriveState.READY_TO_SWITCH_ON, DriveState.READY_TO_OPERATE]
@@ -163,3 +164,16 @@ def test_up_lockstep_position_stream_over_zenoh_converges(tmp_path: Path) -> Non
     assert errors[0] > 0.01 and errors[2] < 0.2 * errors[0], errors
     assert summary["services"]["emulator"]["rejected_a"] == 0  # every command fit position-stream mode
     assert summary["services"]["emulator"]["faults_a"] == 0
+
+
+def test_position_stream_demand_starts_at_the_axis_and_catches_up_with_the_stream() -> None:
+    config = ControllerConfig()  # 1 um per count, 0.2 m/s: 100 counts a sample at Ts = 500 us
+    stream = PositionStreamController(config)
+    demands = []
+    for seq in range(6):
+        stream.offer_setpoint(Setpoint(seq, 0.01, 0.0, 0, False))
+        demands.append(
+            stream.step(feedback(seq, DriveState.OPERATION_ENABLED, counts=0)).demand_position_counts
+        )
+    step = round(config.catch_up_speed_m_s * config.period_s / config.metres_per_count)
+    assert demands == [step * (k + 1) for k in range(6)]  # from the axis at 0 towards 10 mm, no jump

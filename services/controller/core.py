@@ -95,6 +95,11 @@ class ControllerConfig:
     setpoint_timeout_samples
         Samples without any new set-point after which the trajectory stream counts as lost and the drive
         is quick-stopped (the newest set-point is held until then).
+    catch_up_speed_m_s
+        When the drive enters operation away from the set-point stream (after a fault the axis coasted
+        while the drive was off), the reference starts at the measured position and closes the gap at
+        this speed relative to the stream (:class:`CatchUp`), as a drive's move to its initial position
+        does, instead of taking the gap as one step (``inf``: one step).
     """
 
     period_ns: int = 500_000
@@ -107,6 +112,7 @@ class ControllerConfig:
     velocity_filter_cutoff_rad_s: float = 100.0  # was 2000: quiet demand, phase lag near ω_c
     current_limit_ma: int = 8000
     setpoint_timeout_samples: int = 200
+    catch_up_speed_m_s: float = 0.2
 
     def __post_init__(self) -> None:
         require(type(self.period_ns) is int and self.period_ns > 0, "period_ns", "must be an integer > 0")
@@ -141,6 +147,13 @@ class ControllerConfig:
             "setpoint_timeout_samples",
             "must be an integer >= 1",
         )
+        require(
+            isinstance(self.catch_up_speed_m_s, int | float)
+            and not math.isnan(self.catch_up_speed_m_s)
+            and self.catch_up_speed_m_s > 0.0,
+            "catch_up_speed_m_s",
+            "must be > 0 (inf: no catch-up)",
+        )
 
     @property
     def period_s(self) -> float:
@@ -154,6 +167,57 @@ class ControllerConfig:
     def replace(self, **changes: Any) -> ControllerConfig:
         """Copy with fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+
+class CatchUp:
+    """The reference's way back to the set-point stream when the drive (re-)enters operation.
+
+    A drive enabled away from its trajectory (the axis coasted while the drive was off after a fault)
+    would get the whole gap as a step of its reference: the position loop answers at the current limit
+    and the axis overshoots, out of its stroke at worst (seen: ``POSITION_OUT_OF_STROKE`` 47 samples after
+    an acknowledge). Here the reference starts at the measured position and the gap to the stream
+    closes at ``speed_m_s`` relative to it; once closed, the reference is the stream itself.
+
+    Parameters
+    ----------
+    speed_m_s
+        Closing speed (``inf``: the gap goes in one step).
+    period_s
+        Sample period Ts.
+    """
+
+    __slots__ = ("_period_s", "_step_m", "_velocity_m_s", "gap_m", "pending")
+
+    def __init__(self, speed_m_s: float, period_s: float) -> None:
+        self._period_s = period_s
+        self._step_m = speed_m_s * period_s
+        self._velocity_m_s = speed_m_s
+        self.gap_m = 0.0
+        """Reference minus stream now (0: on the stream)."""
+        self.pending = True
+        """Operation (re-)entered: the gap is taken with the next set-point."""
+
+    def restart(self) -> None:
+        """The drive left operation: the next time it operates, the reference starts where the axis is."""
+        self.pending = True
+        self.gap_m = 0.0
+
+    def start(self, gap_m: float) -> None:
+        """Start at ``gap_m`` = measured position minus the stream's set-point."""
+        self.pending = False
+        self.gap_m = gap_m if math.isfinite(self._step_m) else 0.0
+
+    def advance(self) -> float:
+        """Close the gap by one sample; the velocity this adds to the stream's (m/s)."""
+        gap, step = self.gap_m, self._step_m
+        if gap > step:
+            self.gap_m = gap - step
+            return -self._velocity_m_s
+        if gap < -step:
+            self.gap_m = gap + step
+            return self._velocity_m_s
+        self.gap_m = 0.0
+        return -gap / self._period_s
 
 
 class CascadeLaw:
@@ -371,6 +435,7 @@ class PositionController:
         self.selector = SetpointSelector(self.config.setpoint_timeout_samples)
         self.sequencer = DriveSequencer()
         self._hold_position_m: float | None = None
+        self.catch_up = CatchUp(self.config.catch_up_speed_m_s, self.config.period_s)
         self._trajectory_lost = False
         self._shutdown = False
         self.last_state = int(DriveState.NOT_READY)
@@ -456,6 +521,20 @@ class PositionController:
         operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
         return position_m, choice, control_word, operating
 
+    def _caught_up(
+        self, reference_m: float, reference_velocity: float, position_m: float, choice: SetpointChoice
+    ) -> tuple[float, float]:
+        """The reference on its way back to the stream after the drive (re-)entered operation (CatchUp)."""
+        catch_up = self.catch_up
+        if catch_up.pending:
+            if choice.setpoint is None:
+                return reference_m, reference_velocity  # holding where operation began: no stream yet
+            catch_up.start(position_m - reference_m)
+        if catch_up.gap_m == 0.0:
+            return reference_m, reference_velocity
+        extra_velocity = catch_up.advance()
+        return reference_m + catch_up.gap_m, reference_velocity + extra_velocity
+
     def step(self, feedback: DriveFeedback) -> DriveCommand:
         """Answer feedback ``k`` of drive A with ``DriveCommand(seq=k)``.
 
@@ -474,6 +553,7 @@ class PositionController:
         if not operating:
             self._law.reset()
             self._hold_position_m = None
+            self.catch_up.restart()
             return DriveCommand(seq=feedback.seq, control_word=control_word, demand_current_ma=0)
 
         if self._hold_position_m is None:
@@ -484,6 +564,7 @@ class PositionController:
             reference_m, reference_velocity = choice.setpoint.position_m, choice.setpoint.velocity_m_s
         else:  # STALE: hold the newest position, without feed-forward of a velocity no longer current
             reference_m, reference_velocity = choice.setpoint.position_m, 0.0
+        reference_m, reference_velocity = self._caught_up(reference_m, reference_velocity, position_m, choice)
         self.last_reference_m = reference_m
         current_a = self._law.update(reference_m, reference_velocity, position_m, velocity_m_s)
         if self._law.saturated:

@@ -45,10 +45,12 @@ class PositionStreamController(PositionController):
         position_m, choice, control_word, operating = self._observe(feedback)
         if not operating:
             self._hold_position_m = None
+            self.catch_up.restart()
             return DriveCommand(feedback.seq, control_word, 0, feedback.position_counts)
         if self._hold_position_m is None:
             self._hold_position_m = position_m
         reference_m = self._hold_position_m if choice.setpoint is None else choice.setpoint.position_m
+        reference_m, _ = self._caught_up(reference_m, 0.0, position_m, choice)
         self.last_reference_m = reference_m
         counts = round(reference_m / self._m_per_count)
         if not I32_MIN <= counts <= I32_MAX:
