@@ -29,7 +29,7 @@ from enum import StrEnum
 from typing import Any
 
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, Setpoint
-from services.drive.errors import require, require_finite
+from services.drive.errors import require, require_finite, require_positive_or_inf
 from services.drive.sequencer import DriveSequencer
 from services.drive.velocity import VelocityEstimator
 
@@ -130,13 +130,8 @@ class ControllerConfig:
         require(self.integral_time_s > 0.0, "integral_time_s", "must be > 0")
         require(type(self.integral_enabled) is bool, "integral_enabled", "must be a bool")
         require(0.0 <= self.velocity_feedforward <= 1.0, "velocity_feedforward", "must be in [0, 1]")
-        require(
-            isinstance(self.velocity_filter_cutoff_rad_s, int | float)
-            and not math.isnan(self.velocity_filter_cutoff_rad_s)
-            and self.velocity_filter_cutoff_rad_s > 0.0,
-            "velocity_filter_cutoff_rad_s",
-            "must be > 0 (inf: no filter)",
-        )
+        cutoff = self.velocity_filter_cutoff_rad_s
+        require_positive_or_inf(cutoff, "velocity_filter_cutoff_rad_s", "no filter")
         require(
             type(self.current_limit_ma) is int and self.current_limit_ma > 0,
             "current_limit_ma",
@@ -147,13 +142,7 @@ class ControllerConfig:
             "setpoint_timeout_samples",
             "must be an integer >= 1",
         )
-        require(
-            isinstance(self.catch_up_speed_m_s, int | float)
-            and not math.isnan(self.catch_up_speed_m_s)
-            and self.catch_up_speed_m_s > 0.0,
-            "catch_up_speed_m_s",
-            "must be > 0 (inf: no catch-up)",
-        )
+        require_positive_or_inf(self.catch_up_speed_m_s, "catch_up_speed_m_s", "no catch-up")
 
     @property
     def period_s(self) -> float:
@@ -521,6 +510,11 @@ class PositionController:
         operating = DriveSequencer.current_allowed(feedback.state) and not self.sequencer.quick_stop_requested
         return position_m, choice, control_word, operating
 
+    def _left_operation(self) -> None:
+        """The drive does not operate: the next operation holds, then catches up, from where it begins."""
+        self._hold_position_m = None
+        self.catch_up.restart()
+
     def _caught_up(
         self, reference_m: float, reference_velocity: float, position_m: float, choice: SetpointChoice
     ) -> tuple[float, float]:
@@ -552,8 +546,7 @@ class PositionController:
         position_m, choice, control_word, operating = self._observe(feedback)
         if not operating:
             self._law.reset()
-            self._hold_position_m = None
-            self.catch_up.restart()
+            self._left_operation()
             return DriveCommand(seq=feedback.seq, control_word=control_word, demand_current_ma=0)
 
         if self._hold_position_m is None:

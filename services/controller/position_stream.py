@@ -44,8 +44,7 @@ class PositionStreamController(PositionController):
         """Answer feedback ``k`` of drive A with ``DriveCommand(seq=k, demand_position_counts=...)``."""
         position_m, choice, control_word, operating = self._observe(feedback)
         if not operating:
-            self._hold_position_m = None
-            self.catch_up.restart()
+            self._left_operation()
             return DriveCommand(feedback.seq, control_word, 0, feedback.position_counts)
         if self._hold_position_m is None:
             self._hold_position_m = position_m

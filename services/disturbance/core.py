@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from protocols.frames import DriveCommand, DriveFeedback, DriveState
-from services.drive.errors import require, require_finite
+from services.drive.errors import require, require_finite, require_positive_or_inf
 from services.drive.sequencer import DriveSequencer
 from services.drive.velocity import VelocityEstimator
 
@@ -212,13 +212,8 @@ class DisturbanceConfig:
             "current_limit_ma",
             "must be an integer > 0",
         )
-        require(
-            isinstance(self.velocity_filter_cutoff_rad_s, int | float)
-            and not math.isnan(self.velocity_filter_cutoff_rad_s)
-            and self.velocity_filter_cutoff_rad_s > 0.0,
-            "velocity_filter_cutoff_rad_s",
-            "must be > 0 (inf: no filter)",
-        )
+        cutoff = self.velocity_filter_cutoff_rad_s
+        require_positive_or_inf(cutoff, "velocity_filter_cutoff_rad_s", "no filter")
         require(isinstance(self.load, LoadModel), "load", "must provide force_n(sample, position_m, ...)")
 
     @property
