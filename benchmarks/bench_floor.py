@@ -21,7 +21,10 @@ Figures, defined as rc-hil's (``docs/performance.md``): missed slots (of 2 per s
 lateness of the ticker (p50/p99/max and the sample of the max), the *answer latency* measured by each
 responder as the time from the feedback's nominal sample instant to its command put, and the CPU of
 each process over the ticking window (user + system, all threads, % of one core). Lockstep: the ticker
-waits (blocking) for both answers before the next sample; the figure is samples per second.
+waits (blocking) for both answers to sample k - depth before it publishes sample k; the figure is
+samples per second. ``--lockstep-depth 1`` (the default) is a strict round trip per sample; depth 2 is
+what rc-hil's emulator does, whose feedback k+1 does not depend on the answer to k (a latched command
+shows in the feedback after next), so two samples are in flight.
 """
 
 from __future__ import annotations
@@ -143,7 +146,7 @@ def role_responder(port: int, axis: str, priority: int) -> int:
     return 0
 
 
-def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep: bool) -> int:
+def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep_depth: int) -> int:
     import zenoh
 
     rt = _realtime(priority)
@@ -165,9 +168,9 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
     monotonic_ns = time.monotonic_ns
     pub_a, pub_b = pubs["A"].put, pubs["B"].put
     for k in range(samples):
-        if lockstep:
+        if lockstep_depth:
             for axis in "AB":
-                while newest[axis] < k - 1:
+                while newest[axis] < k - lockstep_depth:
                     seq = FRAME.unpack(subs[axis].recv().payload.to_bytes())[0]
                     newest[axis] = max(newest[axis], seq)
         else:
@@ -238,8 +241,15 @@ def _expect_ready(proc: subprocess.Popen[str], what: str) -> None:
         raise RuntimeError(f"{what}: expected 'ready', got {line!r}")
 
 
-def run_floor(ts_s: float, samples: int, rt_priority: int = 0, lockstep: bool = False) -> dict[str, Any]:
-    """Run the floor once; the ticker's, responders' and router's figures as one dict."""
+def run_floor(
+    ts_s: float, samples: int, rt_priority: int = 0, lockstep: bool = False, lockstep_depth: int = 1
+) -> dict[str, Any]:
+    """Run the floor once; the ticker's, responders' and router's figures as one dict.
+
+    ``lockstep_depth``: lockstep only, the samples in flight (1: a strict round trip per sample).
+    """
+    if lockstep and lockstep_depth < 1:
+        raise ValueError(f"lockstep_depth: must be >= 1, got {lockstep_depth}")
     port = free_port()
     period_ns = round(ts_s * 1e9)
     router = _spawn("router", str(port))
@@ -259,7 +269,7 @@ def run_floor(ts_s: float, samples: int, rt_priority: int = 0, lockstep: bool = 
             str(period_ns),
             str(samples),
             str(rt_priority + 3 if rt_priority else 0),
-            "1" if lockstep else "0",
+            str(lockstep_depth if lockstep else 0),
         )
         procs.append(ticker)
         out, _ = ticker.communicate(timeout=samples * ts_s * 5 + 60)
@@ -288,6 +298,7 @@ def run_floor(ts_s: float, samples: int, rt_priority: int = 0, lockstep: bool = 
     latencies = sorted((answers[a]["latency_p99_us"] or 0.0) for a in "AB")
     return {
         "mode": "lockstep" if lockstep else "realtime",
+        **({"lockstep_depth": lockstep_depth} if lockstep else {}),
         "ts_s": ts_s,
         "rt_priority": rt_priority,
         "realtime_policy": bool(tick["realtime"]),
@@ -309,6 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="real time: seconds to run (20)")
     parser.add_argument("--samples", type=int, default=None, help="samples (overrides --duration)")
     parser.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO base priority (0 = off)")
+    parser.add_argument(
+        "--lockstep-depth", type=int, default=1, help="lockstep: samples in flight (1 = strict round trip)"
+    )
     args = parser.parse_args(argv)
     if args.role:
         role, *rest = args.role
@@ -317,11 +331,17 @@ def main(argv: list[str] | None = None) -> int:
         if role == "responder":
             return role_responder(int(rest[0]), rest[1], int(rest[2]))
         if role == "ticker":
-            return role_ticker(int(rest[0]), int(rest[1]), int(rest[2]), int(rest[3]), rest[4] == "1")
+            return role_ticker(int(rest[0]), int(rest[1]), int(rest[2]), int(rest[3]), int(rest[4]))
         parser.error(f"unknown role {role!r}")
     samples = args.samples or round(args.duration / args.ts)
     load_before = os.getloadavg()[0]
-    result = run_floor(args.ts, samples, args.rt_priority, lockstep=args.mode == "lockstep")
+    result = run_floor(
+        args.ts,
+        samples,
+        args.rt_priority,
+        lockstep=args.mode == "lockstep",
+        lockstep_depth=args.lockstep_depth,
+    )
     result["load_before"] = load_before
     result["load_after"] = os.getloadavg()[0]
     print(json.dumps(result, indent=2))
