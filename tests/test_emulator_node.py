@@ -19,6 +19,7 @@ import pytest
 from plant_emulator import realtime_loop
 from plant_emulator.cli import build_config
 from plant_emulator.config import ConfigError, EmulatorConfig, TimingConfig
+from plant_emulator.emulator import PlantEmulator
 from plant_emulator.loop import DriveLoop
 from plant_emulator.node import EmulatorNodeConfig, TimingMode, main
 from protocols.bus import Bus, Inbox, InprocBus, InprocNetwork, StreamClass
@@ -393,3 +394,73 @@ def test_recent_timing_figures_cover_only_the_last_health_period() -> None:
             assert not any("recent" in name for name in third) and third["jitter_max_us"] == 900.0
         finally:
             loop.close()
+
+
+class AnsweringNetwork(InprocNetwork):
+    """An in-memory network whose peer answers each feedback pair inside the emulator's put of B.
+
+    So the answers to feedback k are always queued before the emulator waits for those to k-1.
+    """
+
+    def __init__(self, peer: BenchPeer) -> None:
+        super().__init__()
+        self.peer = peer
+        self.stream: dict[int, tuple[bytes, bytes]] = {}
+        self._feedback_a = b""
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        super()._deliver(key, payload)
+        if key == KEYS.feedback(Axis.A):
+            self._feedback_a = payload
+        elif key == KEYS.feedback(Axis.B):
+            feedback_a, feedback_b = DriveFeedback.decode(self._feedback_a), DriveFeedback.decode(payload)
+            self.stream.setdefault(feedback_b.seq, (self._feedback_a, payload))
+            pair = self.peer.answer(feedback_a, feedback_b)
+            if pair is not None:
+                super()._deliver(KEYS.command(Axis.A), pair[0].encode())
+                super()._deliver(KEYS.command(Axis.B), pair[1].encode())
+
+
+def test_lockstep_with_two_samples_in_flight_gives_the_strict_round_trip_stream() -> None:
+    """The emulator publishes feedback k+1 before it waits for the answers to k (they show in k+2).
+
+    Here the answers to the newest feedback are already queued while the emulator waits for the older
+    ones: they must wait for their own boundary, neither refused nor applied a sample early. The stream
+    must equal the pure emulator stepped one strict round trip at a time with the same peer.
+    """
+    samples = 300
+    network = AnsweringNetwork(BenchPeer())
+    emulator_bus, observer = InprocBus(network=network), InprocBus(network=network)
+    health = observer.inbox([KEYS.health("emulator")])
+    config = EmulatorNodeConfig(mode=TimingMode.LOCKSTEP, samples=samples, health_period_s=0.05)
+    stop = StopFlag()
+    thread = run_in_thread(config, emulator_bus, stop)
+    try:
+        thread.join(timeout=30.0)
+        assert not thread.is_alive()
+    finally:
+        stop.set()
+        thread.join(timeout=5.0)
+
+    reference = PlantEmulator(config.emulator)
+    peer = BenchPeer()
+    answers: dict[Axis, list[DriveCommand]] = {Axis.A: [], Axis.B: []}
+    period_ns = config.emulator.period_ns
+    assert sorted(network.stream) == list(range(samples))
+    for seq in range(samples):
+        expected = reference.step(answers, seq * period_ns)
+        got = network.stream[seq]
+        assert (DriveFeedback.decode(got[0]), DriveFeedback.decode(got[1])) == (
+            expected[Axis.A],
+            expected[Axis.B],
+        ), f"sample {seq}"
+        pair = peer.answer(expected[Axis.A], expected[Axis.B])
+        assert pair is not None
+        answers = {Axis.A: [pair[0]], Axis.B: [pair[1]]}
+    assert DriveFeedback.decode(network.stream[samples - 1][0]).state == DriveState.OPERATION_ENABLED
+    final = last_health(health)
+    assert final is not None
+    counts = final.counters
+    assert counts["lockstep_timeouts"] == 0
+    assert counts["missing_inputs"] == 0 and counts["late_inputs"] == 0
+    assert counts["rejected_a"] == 0 and counts["rejected_b"] == 0
