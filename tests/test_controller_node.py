@@ -275,7 +275,11 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
         for axis in ("A", "B"):  # sample 0 may have been answered more than once (handshake)
             seqs = [c.seq for c in got[axis]]
             assert seqs == sorted(seqs) and sorted(set(seqs)) == list(range(10))
-        assert all(c.demand_current_ma > 0 for c in got["A"])  # toward the 1 mm set-point
+        # Toward the 1 mm set-point. Not the handshake's sample 0: its first copy may reach the controller
+        # before the router knows the controller's set-point subscription, and without a set-point the
+        # controller holds the axis (no current).
+        answers = [c for c in got["A"] if c.seq > 0]
+        assert all(c.demand_current_ma > 0 for c in answers), answers
         signalled = time.time()
         for proc in procs:
             proc.send_signal(signal.SIGTERM)
