@@ -285,9 +285,13 @@ class _ZenohInbox:
         """Next message, or ``None`` after ``timeout_s`` (``0`` polls) or once the inbox is closed."""
         if self._closed:
             return None
-        message = self._poll()
-        if message is not None or (timeout_s is not None and timeout_s <= 0):
-            return message
+        polls = timeout_s is not None and timeout_s <= 0
+        if polls or not self._blocking:
+            # A blocking wait needs no poll first: the FIFO's recv() returns a queued sample at once, and
+            # the poll's try_recv() came back empty on almost every wait of an answering service.
+            message = self._poll()
+            if message is not None or polls:
+                return message
         deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
         if not self._blocking:
             nap_s = _MULTI_NAP_S
