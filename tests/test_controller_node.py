@@ -14,16 +14,16 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import pytest
 
-from protocols.bus import InprocBus, InprocNetwork, StreamClass
+from protocols.bus import Inbox, InprocBus, InprocNetwork, Message, StreamClass
 from protocols.frames import ControlWord, DriveCommand, DriveState, HealthFrame
 from protocols.keys import Axis, RigKeys
 from protocols.node import NodeOptions, StopFlag
 from services.controller.core import ControllerConfig, PositionController
-from services.controller.node import ControllerNodeConfig
+from services.controller.node import SETPOINT_POLL_AHEAD_SAMPLES, ControllerNodeConfig
 from services.controller.node import run as run_controller
 from services.disturbance.core import DisturbanceService
 from services.disturbance.node import DisturbanceNodeConfig
@@ -301,3 +301,79 @@ def test_nodes_as_processes_over_zenoh_answer_a_fake_emulator_and_exit_on_sigter
         if session is not None:
             session.close()
         router.close()
+
+
+class _CountingInbox:
+    """An inbox that counts the calls to ``recv`` that found nothing (the set-point inbox's empty polls)."""
+
+    def __init__(self, inbox: Inbox) -> None:
+        self._inbox = inbox
+        self.empty_polls = 0
+
+    def recv(self, timeout_s: float | None) -> Message | None:
+        message = self._inbox.recv(timeout_s)
+        if message is None:
+            self.empty_polls += 1
+        return message
+
+    def drain(self) -> list[Message]:
+        return self._inbox.drain()
+
+    def close(self) -> None:
+        self._inbox.close()
+
+
+class _SetpointCountingBus(InprocBus):
+    """An in-memory bus whose set-point inbox counts its polls."""
+
+    setpoints: _CountingInbox | None = None
+
+    def inbox(self, keys: Sequence[str]) -> Inbox:
+        inbox = super().inbox(keys)
+        if list(keys) == [KEYS.setpoint(Axis.A)]:
+            self.setpoints = _CountingInbox(inbox)
+            return self.setpoints
+        return inbox
+
+
+def test_set_points_held_far_ahead_are_not_polled_after_every_answer(network: InprocNetwork) -> None:
+    """The inbox is polled again once the set-points held reach less than
+    ``SETPOINT_POLL_AHEAD_SAMPLES`` past the answered sample, and every sample still gets its own."""
+    bus = _SetpointCountingBus("bench", network)
+    stop = StopFlag()
+    config = ControllerNodeConfig(node=NodeOptions())
+    thread = threading.Thread(
+        target=run_controller,
+        args=(config,),
+        kwargs={"bus": bus, "stop": stop, "install_signals": False, "health_period_s": 0.05},
+        daemon=True,
+    )
+    thread.start()
+    peer = Peer(InprocBus("bench", network), Axis.A)
+    try:
+        handshake(peer, with_setpoint=True)
+        ahead = SETPOINT_POLL_AHEAD_SAMPLES
+        for k in range(1, 2 * ahead + 1):
+            peer.setpoint.put(setpoint(k, 0.001).encode())
+        assert bus.setpoints is not None
+        time.sleep(0.05)  # all of them queued before the first answer takes them
+        empty_before = bus.setpoints.empty_polls
+        for k in range(1, ahead):
+            peer.feedback.put(feedback(k, 0).encode())
+            peer.command(k)
+        empty_while_far_ahead = bus.setpoints.empty_polls - empty_before
+        # Held up to 2 * ahead: from sample `ahead` on, the lead is short and every answer polls again.
+        for k in range(2 * ahead + 1, 3 * ahead + 1):
+            peer.setpoint.put(setpoint(k, 0.001).encode())
+        for k in range(ahead, 3 * ahead):
+            peer.feedback.put(feedback(k, 0).encode())
+            peer.command(k)
+        health = peer.wait_health("controller", lambda h: h.counters["steps"] == 3 * ahead)
+    finally:
+        stop.set("test")
+        thread.join(timeout=10.0)
+    # The first answer takes the whole queue; after that an empty poll per answer would be ~100 (an
+    # idle wait of the controller, 50 ms without feedback on a slow box, polls once too).
+    assert empty_while_far_ahead <= 10
+    assert health.counters["setpoints_exact"] == 3 * ahead, health.counters
+    assert health.counters["late_inputs"] == 0 and health.counters["missing_inputs"] == 0

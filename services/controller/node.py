@@ -48,6 +48,10 @@ _log = logging.getLogger("rc_hil.controller")
 SERVICE = ServiceName.CONTROLLER
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", *FEEDBACK_COUNTERS)
+#: While set-points are held this many samples past the one answered, the set-point inbox is not polled
+#: after an answer (the trajectory's default lead is 0.1 s, 200 samples at 2 kHz; a shorter lead polls
+#: after every answer, as before).
+SETPOINT_POLL_AHEAD_SAMPLES = 100
 
 
 @dataclass(frozen=True)
@@ -202,17 +206,23 @@ class _Loop(AnsweringLoop):
         """
         control = self.control
         has_setpoint = self.core.has_setpoint
+        setpoint_passed = self.core.setpoint_passed
         while running():
             if control.pending:  # between two samples: a command never lands mid-step
                 control.apply_pending()
+            answered = None
             while self.pending:
                 feedback, received_ns = self.pending.popleft()
                 if not has_setpoint(feedback.seq):
                     self.take_setpoints()  # its set-point may be in the inbox still
                 self.answer(feedback, received_ns)
+                answered = feedback.seq
             # After the answer, off the feedback -> command path: the set-points run ahead (a batch of
-            # them, decoded and offered one by one, took its sample's answer ~0.1 ms later).
-            self.take_setpoints()
+            # them, decoded and offered one by one, took its sample's answer ~0.1 ms later). While the
+            # ones held reach far enough ahead, the inbox is left for later: a batch comes every ~50
+            # samples, and a poll of an empty inbox after each answer was a Zenoh call in vain.
+            if answered is None or not setpoint_passed(answered + SETPOINT_POLL_AHEAD_SAMPLES):
+                self.take_setpoints()
             message = self.inbox.recv(0.05)
             if message is None:
                 self.sync()  # idle: keep the health counters current
