@@ -22,7 +22,8 @@ Rows (issue 17):
    (feedback stamp -> command put) beside the floor's, and whether the kernel logged RT throttling;
 2. the same at Ts = 250 µs;
 3. lockstep over Zenoh (normal priority, as ``auto`` runs it) against the floor's lockstep rate (>= 0.8x,
-   i.e. within 1.25x);
+   i.e. within 1.25x), and as a report against the floor with two samples in flight, as the emulator
+   keeps them (``bench_floor.py --lockstep-depth 2``);
 4. lockstep in-process (``--transport inproc``) and the core numerics against scipy (no floor: ratios
    to scipy in the same run);
 5. with ``--two-hosts`` (root, issue 21): the loop at Ts = 2 ms split across two network namespaces
@@ -76,6 +77,12 @@ def _fmt(value: float | None, digits: int = 0, unit: str = "") -> str:
 
 def _ratio(value: float | None, floor: float | None) -> str:
     return "n/a" if value is None or not floor else f"{value / floor:.2f}x"
+
+
+def _loop_cpu(run: dict[str, Any]) -> float:
+    """CPU of the emulator, the controller and the disturbance (% of a core): the floor's three roles."""
+    cpu = run["cpu_percent"]
+    return sum(cpu.get(name, 0.0) for name in ("emulator", "controller", "disturbance"))
 
 
 def settle(limit_s: float) -> float:
@@ -152,7 +159,7 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
     quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD and _steal_quiet(steal_pct)
     load = max(load_floor, load_loop)
     cpu = run["cpu_percent"]
-    loop_cpu = sum(cpu.get(name, 0.0) for name in ("emulator", "controller", "disturbance"))
+    loop_cpu = _loop_cpu(run)
     floor_cpu = floor["cpu_loop_pct"]
     miss_limit = max(MISS_LIMIT_PERCENT, 2 * floor["missed_slots_pct"])
     missed = run["missed_slots_percent"]
@@ -246,26 +253,40 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
 
 
 def lockstep_rows(samples: int, settle_s: float) -> list[dict[str, Any]]:
+    """Lockstep over Zenoh against the floor's strict round trip (the target) and, as a report, against
+    the floor with two samples in flight, as the emulator runs (its feedback k+1 does not wait for the
+    answers to k): the second ratio is the cost of rc-hil's code alone, the overlap being in both."""
     load_floor = settle(settle_s)
     steal = StealMeter()
     floor = bench_floor.run_floor(0.0005, samples, 0, lockstep=True)
+    load_alike = settle(settle_s)
+    alike = bench_floor.run_floor(0.0005, samples, 0, lockstep=True, lockstep_depth=2)
     load_loop = settle(settle_s)
     cycles = max(1, round(samples / 10_000))  # a period is 20 knots of 500 samples at the defaults
     run = bench_loop.run_up("lockstep", 0.0005, cycles=cycles)
     steal_pct = steal.percent()
-    quiet = load_floor < QUIET_LOAD and load_loop < QUIET_LOAD and _steal_quiet(steal_pct)
-    rate, floor_rate = run["samples_per_s"], floor["samples_per_s"]
+    quiet = all(load < QUIET_LOAD for load in (load_floor, load_alike, load_loop)) and _steal_quiet(steal_pct)
+    rate, floor_rate, alike_rate = run["samples_per_s"], floor["samples_per_s"], alike["samples_per_s"]
+    measured = f"{run['lockstep_timeouts']} timeouts; host steal {_fmt(steal_pct, 2, ' %')}"
     return [
         _row(
             "lockstep over Zenoh vs the floor's lockstep (normal priority)",
             ">= 0.8x the floor (within 1.25x)",
-            f"{_fmt(rate)} vs {_fmt(floor_rate)} samples/s ({_ratio(rate, floor_rate)}; "
-            f"{run['lockstep_timeouts']} timeouts; host steal {_fmt(steal_pct, 2, ' %')})",
+            f"{_fmt(rate)} vs {_fmt(floor_rate)} samples/s ({_ratio(rate, floor_rate)}; {measured})",
             _verdict(rate is not None and rate >= 0.8 * floor_rate, quiet),
             load_avg_1m=max(load_floor, load_loop),
             floor=floor,
             run=run,
-        )
+        ),
+        _row(
+            "lockstep over Zenoh vs the floor with two samples in flight, as the emulator",
+            "(report)",
+            f"{_fmt(rate)} vs {_fmt(alike_rate)} samples/s ({_ratio(rate, alike_rate)}; CPU loop "
+            f"{_fmt(_loop_cpu(run))} % vs floor {_fmt(alike['cpu_loop_pct'])} %)",
+            None,
+            load_avg_1m=max(load_alike, load_loop),
+            floor=alike,
+        ),
     ]
 
 
