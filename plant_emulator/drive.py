@@ -120,6 +120,7 @@ class DriveOutput(NamedTuple):
 
 
 _UNPOWERED = DriveOutput(False, 0)
+_new_tuple = tuple.__new__
 
 Reported = tuple[int, int, int, int, int, int, int]
 """A drive's feedback fields after seq and time stamp (:meth:`LinMotDrive.report`)."""
@@ -156,6 +157,10 @@ class LinMotDrive:
             raise ValueError(f"period_s: must be finite and > 0, got {period_s!r}")
         self.config = config
         self._law: DemandLaw = law if law is not None else CurrentDemand()
+        # The default law's two one-line methods are inlined in apply() (two calls a drive and sample).
+        self._current_law = type(self._law) is CurrentDemand
+        self._watchdog_samples = config.watchdog_samples
+        self._peak_ma = config.peak_current_ma
         self._limit_min_counts = scale.to_counts(config.position_limit_min_m)
         self._limit_max_counts = scale.to_counts(config.position_limit_max_m)
         self._i2t_alpha = -math.expm1(-period_s / config.i2t_time_constant_s)
@@ -175,6 +180,9 @@ class LinMotDrive:
         self._demand_ma = 0
         self.rejected = 0
         self.faults = 0
+        # report()'s memo: the inputs of the words it last computed, and those words.
+        self._reported_key: tuple[object, ...] | None = None
+        self._reported_words = (0, 0, 0, 0)
 
     # -- state reported in feedback -----------------------------------------------------------------
     @property
@@ -249,13 +257,15 @@ class LinMotDrive:
 
         A command the demand law does not accept is counted in :attr:`rejected` and treated as missing.
         """
-        if command is not None and not self._law.accepts(command):
+        if command is not None and not (
+            command.demand_position_counts is None if self._current_law else self._law.accepts(command)
+        ):
             self.rejected += 1
             command = None
         if command is None:
             if self._armed:
                 self._missing_run += 1
-                if self._missing_run >= self.config.watchdog_samples:
+                if self._missing_run >= self._watchdog_samples:
                     self._fault(ErrorCode.COMMAND_WATCHDOG)
         else:
             previous = self._control_word
@@ -272,11 +282,16 @@ class LinMotDrive:
         if self._state is not self._settled_state or self._control_word != self._settled_word:
             self._run_transitions()
         if self._state == _OPERATION_ENABLED and self._held is not None:
-            position = self._position_counts if self._position_counts is not None else 0
-            peak = self.config.peak_current_ma
-            demand = self._law.demand_current_ma(self._held, position)
-            self._demand_ma = min(max(demand, -peak), peak)
-            return DriveOutput(True, self._demand_ma)
+            if self._current_law:
+                demand = self._held.demand_current_ma
+            else:
+                position = self._position_counts if self._position_counts is not None else 0
+                demand = self._law.demand_current_ma(self._held, position)
+            peak = self._peak_ma
+            self._demand_ma = demand = min(max(demand, -peak), peak)
+            # tuple.__new__ builds the named tuple without its Python-level __new__ (a frame a drive
+            # and sample): the same object DriveOutput(True, demand) gives.
+            return _new_tuple(DriveOutput, (True, demand))
         self._demand_ma = 0
         return _UNPOWERED
 
@@ -288,12 +303,24 @@ class LinMotDrive:
         :meth:`status_and_warn_words` and four property reads.
         """
         self.observe(position_counts, actual_current_ma)
-        status_word, warn_word = self.status_and_warn_words()
+        # The words change only with their inputs, which hold still over most samples: recompute them
+        # (and the enums' ints) only when one moved. ``status_and_warn_words`` stays the definition.
+        warn = 0
+        if self._i2t_a2 >= self._i2t_warn_a2:
+            warn |= _WW_I2T
+        if self._armed and self._missing_run > 0:
+            warn |= _WW_WATCHDOG
+        key = (self._state, self._error, self._control_word, self._demand_ma != 0, warn)
+        if key != self._reported_key:
+            status_word, _ = self.status_and_warn_words()
+            self._reported_key = key
+            self._reported_words = (status_word, int(self._state), warn, int(self._error))
+        status_word, state, warn_word, error = self._reported_words
         return (
             status_word,
-            int(self._state),
+            state,
             warn_word,
-            int(self._error),
+            error,
             position_counts,
             round(actual_current_ma),
             self._demand_ma,

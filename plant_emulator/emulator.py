@@ -75,7 +75,7 @@ class PlantEmulator:
             Axis.B: LinMotDrive(config.drive_b, scale, config.period_s, laws.get(Axis.B)),
         }
         self._drive_pair = (self.drives[Axis.A], self.drives[Axis.B])
-        self._encoder_pair = (self._encoders[Axis.A], self._encoders[Axis.B])
+        self._read_pair = (self._encoders[Axis.A].reader(), self._encoders[Axis.B].reader())
         self._period_s = config.period_s
         self._sample = 0
         self._last_seq: dict[Axis, int] = {Axis.A: -1, Axis.B: -1}
@@ -188,38 +188,39 @@ class PlantEmulator:
     def _observe(self) -> tuple[Reported, Reported]:
         """Both drives observe the axis at the sample instant: each one's feedback fields but seq and time."""
         position_m, current_a_amp, current_b_amp = self._axis.position_and_currents()
-        encoder_a, encoder_b = self._encoder_pair
+        read_a, read_b = self._read_pair
         drive_a, drive_b = self._drive_pair
         return (
-            drive_a.report(encoder_a.read(position_m), current_a_amp * 1e3),
-            drive_b.report(encoder_b.read(position_m), current_b_amp * 1e3),
+            drive_a.report(read_a(position_m), current_a_amp * 1e3),
+            drive_b.report(read_b(position_m), current_b_amp * 1e3),
         )
 
     def _select(self, axis: Axis, received: Sequence[DriveCommand], expected_seq: int) -> DriveCommand | None:
         """Newest valid command among ``received`` for the sample answering feedback ``expected_seq``."""
         suffix = _SUFFIX[axis]
+        last_seq = self._last_seq[axis]
         newest: DriveCommand | None = None
         on_time = False
         late = 0
         for command in received:
-            if command.seq > expected_seq:
+            seq = command.seq
+            if seq > expected_seq:
                 self._counts[f"rejected_{suffix}"] += 1
                 continue
-            if command.seq <= self._last_seq[axis]:
+            if seq <= last_seq:
                 # Older than the command already held: a duplicate (e.g. an answer to a repeated
                 # feedback), or late behind a newer one; either way it changes nothing.
-                if command.seq < expected_seq:
+                if seq < expected_seq:
                     self._counts[f"stale_{suffix}"] += 1
                 continue
-            if command.seq == expected_seq:
+            if seq == expected_seq:
                 on_time = True
             else:
                 self._counts[f"late_{suffix}"] += 1
                 late += 1
-            if newest is None or command.seq > newest.seq:
+            if newest is None or seq > newest.seq:
                 newest = command
-        armed = self._last_seq[axis] >= 0 or newest is not None
-        missed = armed and not on_time
+        missed = not on_time and (last_seq >= 0 or newest is not None)
         if missed:
             self._counts[f"missed_{suffix}"] += 1
         self.cycle_missed[axis] = missed

@@ -19,6 +19,7 @@ ever loses kinetic energy.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,11 @@ class Encoder:
             position_m += noise_m
         return self.scale.to_counts(position_m)
 
+    def reader(self) -> Callable[[float], int]:
+        """The function :meth:`read` amounts to: the scale's ``to_counts`` itself without noise (the
+        emulator reads both encoders every sample; this saves it a call each)."""
+        return self.read if self.noise_std_counts > 0.0 else self.scale.to_counts
+
 
 class RigidAxis:
     """Two motors rigidly coupled on one moving mass, with their drives' current loops.
@@ -130,6 +136,11 @@ class RigidAxis:
         self._i_a = 0.0
         self._i_b = 0.0
         self._cache: dict[float, _SubstepCoefficients] = {}
+        self._peak_a = self.loop_a.peak_current_amp
+        self._peak_b = self.loop_b.peak_current_amp
+        # _advance_whole's two coefficient sets for the last interval (the emulator's is always Ts).
+        self._whole_for: float | None = None
+        self._whole_pair: tuple[_SubstepCoefficients, _SubstepCoefficients] | None = None
 
     @property
     def state(self) -> AxisState:
@@ -172,12 +183,15 @@ class RigidAxis:
         if not (math.isfinite(duration_s) and duration_s > 0.0):
             raise ValueError(f"duration_s: must be finite and > 0, got {duration_s!r}")
         # An unpowered drive's bridge is off: no demand, and its current is gone at once.
+        # CurrentLoop.saturate inlined (same min/max, so a NaN passes as it would): two calls a sample.
         if powered_a:
-            d_a = self.loop_a.saturate(demand_a_amp)
+            peak = self._peak_a
+            d_a = min(max(demand_a_amp, -peak), peak)
         else:
             d_a = self._i_a = 0.0
         if powered_b:
-            d_b = self.loop_b.saturate(demand_b_amp)
+            peak = self._peak_b
+            d_b = min(max(demand_b_amp, -peak), peak)
         else:
             d_b = self._i_b = 0.0
         if self.substeps > 1 and self._advance_whole(d_a, d_b, duration_s):
@@ -209,11 +223,14 @@ class RigidAxis:
         accel_const = (k_a * d_a + k_b * d_b - axis.coulomb_friction_n * direction) / m
         accel_a = k_a * (i_a0 - d_a) / m
         accel_b = k_b * (i_b0 - d_b) / m
-        half = self._coefficients(0.5 * duration_s)
+        if duration_s == self._whole_for and self._whole_pair is not None:
+            half, c = self._whole_pair
+        else:
+            half, c = self._coefficients(0.5 * duration_s), self._coefficients(duration_s)
+            self._whole_for, self._whole_pair = duration_s, (half, c)
         v_mid = v0 * half.decay_v + accel_const * half.v_from_const + accel_a * half.v_from_a
         if (v_mid + accel_b * half.v_from_b) * direction <= 0.0:
             return False
-        c = self._coefficients(duration_s)
         v1 = v0 * c.decay_v + accel_const * c.v_from_const + accel_a * c.v_from_a + accel_b * c.v_from_b
         x1 = (
             x0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from plant_emulator.config import DriveConfig
 from plant_emulator.drive import LinMotDrive
@@ -226,3 +228,40 @@ def test_continuous_current_never_faults() -> None:
         assert d.send(OPERATE, 1990) == 1990
     assert d.drive.state == DriveState.OPERATION_ENABLED
     assert d.drive.i2t_fraction == pytest.approx((1.99 / 2.0) ** 2, rel=1e-6)
+
+
+_WORDS = [int(word) for word in (0, ARM, OPERATE, OPERATE | ACK, ARM | ACK, ControlWord.VOLTAGE_ENABLE)]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.one_of(st.none(), st.sampled_from(_WORDS)),  # None: no command this sample
+            # commanded current, mA, zero often (motion active or not), beyond the peak and I²t rating
+            st.one_of(st.just(0), st.integers(-20_000, 20_000)),
+            st.integers(-300_000, 300_000),  # encoder position, counts (beyond the stroke limits)
+            st.floats(-20_000.0, 20_000.0),  # actual current, mA
+        ),
+        max_size=120,
+    )
+)
+def test_report_gives_the_words_of_their_definitions_after_any_commands(
+    steps: list[tuple[int | None, int, int, float]],
+) -> None:
+    """report() memoises the words between samples; after every sample they equal a fresh reading."""
+    drive = LinMotDrive(DriveConfig(watchdog_samples=3), SCALE, TS_S)
+    enable = [(int(ARM), 0, 0, 0.0), (int(OPERATE), 0, 0, 0.0)]  # most runs should reach operation
+    for seq, (word, current_ma, position, actual_ma) in enumerate(enable + steps):
+        command = None if word is None else DriveCommand(seq, word, current_ma, None)
+        drive.apply(command)
+        reported = drive.report(position, actual_ma)
+        assert reported == (
+            drive.status_word,
+            int(drive.state),
+            drive.warn_word,
+            int(drive.error_code),
+            position,
+            round(actual_ma),
+            drive.last_demand_ma,
+        )
