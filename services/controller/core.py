@@ -26,7 +26,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 from protocols.frames import DriveCommand, DriveFeedback, DriveState, Setpoint
 from services.drive.errors import require, require_finite, require_positive_or_inf
@@ -272,9 +272,12 @@ class SetpointStatus(StrEnum):
     """No set-point for ``setpoint_timeout_samples`` samples: the trajectory stream is lost."""
 
 
-@dataclass(frozen=True, slots=True)
-class SetpointChoice:
-    """The set-point chosen for one sample and how it was found (``setpoint`` is None unless EXACT/STALE)."""
+class SetpointChoice(NamedTuple):
+    """The set-point chosen for one sample and how it was found (``setpoint`` is None unless EXACT/STALE).
+
+    A named tuple, not a frozen dataclass: one is made per answer, and a frozen dataclass's ``__init__``
+    (``object.__setattr__`` per field) costs several times a tuple's construction.
+    """
 
     setpoint: Setpoint | None
     status: SetpointStatus
@@ -286,6 +289,9 @@ _LATE_SETPOINT_SAMPLES = 16
 _ERROR = int(DriveState.ERROR)
 _EXACT, _STALE = SetpointStatus.EXACT, SetpointStatus.STALE
 _WAITING, _MISSING = SetpointStatus.WAITING, SetpointStatus.MISSING
+_CHOICE_WAITING = SetpointChoice(None, _WAITING)
+_CHOICE_MISSING = SetpointChoice(None, _MISSING)
+_new_tuple = tuple.__new__  # builds a named tuple without its Python-level __new__ frame
 
 
 class SetpointSelector:
@@ -386,14 +392,14 @@ class SetpointSelector:
         if sp is not None:
             self._samples_since_exact = 1  # counted like an arrival just before this select
             self.exact += 1
-            return SetpointChoice(sp, _EXACT)
+            return _new_tuple(SetpointChoice, (sp, _EXACT))
         if self._newest is None:
-            return SetpointChoice(None, _WAITING)
+            return _CHOICE_WAITING
         if waited > self._timeout:
             self.missing += 1
-            return SetpointChoice(None, _MISSING)
+            return _CHOICE_MISSING
         self.stale += 1
-        return SetpointChoice(self._newest, _STALE)
+        return _new_tuple(SetpointChoice, (self._newest, _STALE))
 
 
 class PositionController:
@@ -557,7 +563,11 @@ class PositionController:
             reference_m, reference_velocity = choice.setpoint.position_m, choice.setpoint.velocity_m_s
         else:  # STALE: hold the newest position, without feed-forward of a velocity no longer current
             reference_m, reference_velocity = choice.setpoint.position_m, 0.0
-        reference_m, reference_velocity = self._caught_up(reference_m, reference_velocity, position_m, choice)
+        catch_up = self.catch_up
+        if catch_up.pending or catch_up.gap_m != 0.0:  # else _caught_up changes nothing (most samples)
+            reference_m, reference_velocity = self._caught_up(
+                reference_m, reference_velocity, position_m, choice
+            )
         self.last_reference_m = reference_m
         current_a = self._law.update(reference_m, reference_velocity, position_m, velocity_m_s)
         if self._law.saturated:
