@@ -262,6 +262,11 @@ class _ZenohInbox:
                         return message
         except zenoh.ZError:
             return None  # closed meanwhile in another thread (subscriber undeclared)
+        except RuntimeError:
+            # "Already mutably borrowed": close() in another thread is undeclaring this subscriber.
+            if self._closed:
+                return None
+            raise
         return None
 
     def drain(self) -> list[Message]:
@@ -279,6 +284,9 @@ class _ZenohInbox:
                         out.append(Message(str(sample.key_expr) if key is None else key, payload))
         except zenoh.ZError:
             pass  # closed meanwhile in another thread (subscriber undeclared): what was taken stands
+        except RuntimeError:
+            if not self._closed:  # else close() in another thread holds the subscriber (undeclare)
+                raise
         return out
 
     def recv(self, timeout_s: float | None) -> Message | None:
