@@ -305,11 +305,7 @@ class LinMotDrive:
         self.observe(position_counts, actual_current_ma)
         # The words change only with their inputs, which hold still over most samples: recompute them
         # (and the enums' ints) only when one moved. ``status_and_warn_words`` stays the definition.
-        warn = 0
-        if self._i2t_a2 >= self._i2t_warn_a2:
-            warn |= _WW_I2T
-        if self._armed and self._missing_run > 0:
-            warn |= _WW_WATCHDOG
+        warn = self.warn_word
         key = (self._state, self._error, self._control_word, self._demand_ma != 0, warn)
         if key != self._reported_key:
             status_word, _ = self.status_and_warn_words()
