@@ -85,9 +85,11 @@ def serve(bus: Bus, peer: BenchPeer, last_seq: int, timeout_s: float) -> dict[in
             if axis in seen:
                 assert seen[axis] == message.payload, "a re-published sample must be identical"
             seen[axis] = message.payload
-            if axis is Axis.B and Axis.A in seen:
+            # Either frame of a pair may come first: a poll of the two FIFOs can find A's empty and B's
+            # filled when both arrive during it (answering on B only left pairs unanswered for good).
+            if len(seen) == 2:
                 stream[frame.seq] = (seen[Axis.A], seen[Axis.B])
-                pair = peer.answer(DriveFeedback.decode(seen[Axis.A]), frame)
+                pair = peer.answer(DriveFeedback.decode(seen[Axis.A]), DriveFeedback.decode(seen[Axis.B]))
                 if pair is not None:
                     pub[Axis.A].put(pair[0].encode())
                     pub[Axis.B].put(pair[1].encode())
