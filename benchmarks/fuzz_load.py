@@ -13,10 +13,10 @@ Two sub-commands:
       truncated frames, wrong schema version, wrong type tag (unknown tag, or a valid frame of another
       type), NaN / inf in a field, out-of-range integers, a wrong field count, huge frames (over
       ``protocols.frames.MAX_FRAME_BYTES``). Every payload is checked here to fail the key's decoder;
-    * stale: a live frame of the key seen at least 0.5 s and 5 frames earlier (live frames are collected
-      during the first ``LIVE_WINDOW_S``), replayed twice (byte-identical, so also a repeated sequence
-      number). Not malformed: receivers must count it as
-      stale / out of order / duplicate and not apply it.
+    * stale: a live frame of the key seen at least 0.5 s (``--stale-min-age``) and 5 frames earlier (live
+      frames are collected during the first ``LIVE_WINDOW_S``), replayed twice (byte-identical, so also a
+      repeated sequence number). Not malformed: receivers must count it as stale / out of order /
+      duplicate / repeated and not apply it.
 
     Frames are built by mutating the msgpack arrays of valid frames (``encode()`` output): the fuzzer must
     write what no encoder would. Publishers use each key's own QoS (BLOCK), so nothing is lost in transit
@@ -262,8 +262,11 @@ def malformed_pool(cls: type[Frame], rng: np.random.Generator) -> dict[str, list
 class LiveFrames:
     """Recent live frames per key (arrival time, payload), for stale replays; ignores the fuzzer's own."""
 
-    def __init__(self, own: dict[str, set[bytes]], depth: int = 256) -> None:
+    def __init__(
+        self, own: dict[str, set[bytes]], depth: int = 256, min_age_s: float = STALE_MIN_AGE_S
+    ) -> None:
         self._own = own
+        self._min_age_s = min_age_s
         self._frames: dict[str, deque[tuple[float, bytes]]] = {}
         self._known: dict[str, set[bytes]] = {}
         self._depth = depth
@@ -284,17 +287,24 @@ class LiveFrames:
             known.discard(frames.popleft()[1])
 
     def stale(self, key: str, now_s: float, rng: np.random.Generator) -> bytes | None:
-        """A frame at least ``STALE_MIN_AGE_S`` old with ``STALE_MIN_NEWER`` newer ones, or None."""
+        """A frame at least ``min_age_s`` old with ``STALE_MIN_NEWER`` newer ones, or None."""
         frames = self._frames.get(key)
         if not frames or len(frames) <= STALE_MIN_NEWER:
             return None
         candidates = len(frames) - STALE_MIN_NEWER
         index = int(rng.integers(0, candidates))
         arrived, payload = frames[index]
-        return payload if now_s - arrived >= STALE_MIN_AGE_S else None
+        return payload if now_s - arrived >= self._min_age_s else None
 
 
-def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "bench") -> dict[str, Any]:
+def publish(
+    endpoint: str,
+    seconds: float,
+    rate: float,
+    seed: int,
+    rig: str = "bench",
+    stale_min_age_s: float = STALE_MIN_AGE_S,
+) -> dict[str, Any]:
     """Fuzz every key of ``rig`` via the router at ``endpoint``; returns what was sent (see module doc)."""
     rng = np.random.default_rng(seed)
     bus = ZenohBus.open(resolve_settings([endpoint], None, "client"), rig)
@@ -302,7 +312,7 @@ def publish(endpoint: str, seconds: float, rate: float, seed: int, rig: str = "b
         keys = rig_keys(bus.keys)
         pools = {key: malformed_pool(frame_type_of(key), rng) for key in keys}
         own = {key: {p for payloads in pool.values() for p in payloads} for key, pool in pools.items()}
-        live = LiveFrames(own)
+        live = LiveFrames(own, min_age_s=stale_min_age_s)
         # Replays of frames with a sequence number; a record batch replayed would be many stale frames.
         replayable = [k for k in keys if parse_key(k).kind is not KeyKind.HEALTH and not parse_key(k).record]
         # Live frames are collected only during the first LIVE_WINDOW_S: replays of them stay stale for the
@@ -417,7 +427,7 @@ def expected_stale(
     return {
         "emulator": ("stale_a+stale_b", stale[keys.command(Axis.A)] + stale[keys.command(Axis.B)]),
         "controller": (
-            "feedback_out_of_order+setpoints_out_of_order",
+            "feedback_out_of_order+setpoints_out_of_order+setpoints_repeated",
             stale[keys.feedback(Axis.A)] + frames[keys.setpoint(Axis.A)],
         ),
         # Record keys get no replays (module docstring): none reach a trajectory reading one.
@@ -436,11 +446,12 @@ def _blocking_class(key: str) -> StreamClass:
 
 
 def run_publisher(
-    endpoint: str, seconds: float, rate: float, seed: int, out: Path
+    endpoint: str, seconds: float, rate: float, seed: int, out: Path, stale_min_age_s: float = STALE_MIN_AGE_S
 ) -> subprocess.Popen[bytes]:
     """Start ``fuzz_load.py publish`` as a separate process (the outside fuzzer)."""
     argv = [sys.executable, "-m", "benchmarks.fuzz_load", "publish", "--connect", endpoint]
     argv += ["--seconds", repr(seconds), "--rate", repr(rate), "--seed", str(seed), "--counts", str(out)]
+    argv += ["--stale-min-age", repr(stale_min_age_s)]
     return subprocess.Popen(argv, cwd=ROOT)  # -m finds the benchmarks package from the root
 
 
@@ -647,6 +658,12 @@ def main(argv: list[str] | None = None) -> int:
     pub.add_argument("--seed", type=int, default=1)
     pub.add_argument("--counts", type=Path, required=True)
     pub.add_argument("--rig", default="bench")
+    pub.add_argument(
+        "--stale-min-age",
+        type=float,
+        default=STALE_MIN_AGE_S,
+        help="youngest live frame replayed (s); young replays of set-points are still ahead of their use",
+    )
     bench = sub.add_parser("run", help="the benchmark: clean vs fuzzed lockstep loop")
     bench.add_argument("--seconds", type=float, default=10.0)
     bench.add_argument("--rate", type=float, default=10_000.0)
@@ -670,7 +687,7 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--out", type=Path, default=Path("runs") / time.strftime("fuzz-%Y%m%d-%H%M%S"))
     args = parser.parse_args(argv)
     if args.command == "publish":
-        counts = publish(args.connect, args.seconds, args.rate, args.seed, args.rig)
+        counts = publish(args.connect, args.seconds, args.rate, args.seed, args.rig, args.stale_min_age)
         args.counts.write_text(json.dumps(counts, indent=2, sort_keys=True))
         return 0
     if args.command in (None, "run"):

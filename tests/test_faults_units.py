@@ -162,6 +162,42 @@ def test_a_replayed_set_point_is_no_sign_of_life_of_a_dead_trajectory() -> None:
     assert selector.select(104).status is SetpointStatus.MISSING
 
 
+def test_a_replay_still_ahead_of_the_served_sample_is_counted_as_repeated_and_changes_nothing() -> None:
+    # Set-points go out ~200 samples ahead: a replay 0.5 s old can still lie ahead of the served sample,
+    # where the served-sample rule cannot see it. Issue 8: counted, not applied, no sign of life.
+    selector = SetpointSelector(timeout_samples=3, depth=1024)
+    live = Setpoint(sample=300, position_m=0.05, velocity_m_s=0.0, cycle=0, rc_active=False)
+    for sample in range(100, 301):
+        selector.offer(live if sample == 300 else setpoint(sample))
+    assert selector.select(100).status is SetpointStatus.EXACT
+    replay = Setpoint(sample=300, position_m=0.07, velocity_m_s=0.0, cycle=0, rc_active=False)
+    selector.offer(replay)  # held, not served yet
+    selector.offer(setpoint(100))  # served just now: within the late window
+    assert (selector.repeated, selector.out_of_order) == (2, 0)
+    choices = [selector.select(k) for k in range(101, 301)]
+    assert [choice.status for choice in choices] == [SetpointStatus.EXACT] * 200
+    assert choices[-1].setpoint == live  # the first one stands
+
+
+def test_repeats_of_a_dead_trajectory_are_no_sign_of_life_but_a_late_first_arrival_is() -> None:
+    selector = SetpointSelector(timeout_samples=3, depth=1024)
+    for sample in range(100, 104):
+        selector.offer(setpoint(sample))
+    assert [selector.select(k).status for k in range(100, 107)] == [
+        *[SetpointStatus.EXACT] * 4,
+        *[SetpointStatus.STALE] * 3,
+    ]
+    for sample in range(100, 104):  # replayed within the late window: repeats
+        selector.offer(setpoint(sample))
+    assert selector.repeated == 4 and selector.select(107).status is SetpointStatus.MISSING
+    late = SetpointSelector(timeout_samples=3, depth=1024)
+    late.offer(setpoint(100))
+    for k in range(100, 104):
+        late.select(k)
+    late.offer(setpoint(103))  # first arrival of 103, late: the stream lives (real time, no lookahead)
+    assert late.repeated == 0 and late.select(104).status is SetpointStatus.STALE
+
+
 def test_the_controller_knows_when_the_set_point_stream_has_passed_a_sample() -> None:
     controller = PositionController()
     assert not controller.setpoint_passed(5)

@@ -9,8 +9,8 @@ is ``python -m benchmarks.fuzz_load publish`` as its own process; CI runs it for
 * every malformed frame is counted in ``rejected_frames`` by every service subscribed to its key, exactly
   (all streams are BLOCK, so nothing is lost in transit), and the monitor's per-key reasons match too
   (on the keys it subscribes to: record, knot, cycle, health);
-* stale / repeated frames (old live frames replayed twice) are not rejected as malformed but counted as
-  stale or out of order, exactly, and not applied;
+* stale / repeated frames (live frames 50 ms or older replayed twice) are not rejected as malformed but
+  counted as stale, out of order or repeated, exactly, and not applied;
 * the drive never applies a bad command: every demand current the emulator reports is the one the
   controller commanded for that sample, or the one held from before;
 * the loop's pace under the fuzz stays within a loose bound of the clean pace (0.2x here; the benchmark
@@ -35,6 +35,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(17
 
 FUZZ_S = 3.0
 FUZZ_RATE = 3000.0
+# Young replays too (0.5 s is the benchmark's): a set-point sent ~200 samples ahead and replayed 50 ms
+# later is still ahead of its use, where only the repeat check sees it (CI of stop 27 lost 204 of 468).
+STALE_MIN_AGE_S = 0.05
 WAIT_S = 30.0
 SERVICES = ("emulator", *LOOP_SERVICES, "monitor")
 PEAK_MA = DriveConfig().peak_current_ma
@@ -72,7 +75,7 @@ def test_fuzzing_every_key_is_counted_exactly_and_changes_nothing(tmp_path: Path
         clean = pace(observer, 2.0)
         base = {name: observer.wait_health(name, lambda h: True, WAIT_S, "baseline") for name in SERVICES}
         counts_file = tmp_path / "fuzz_counts.json"
-        fuzzer = fuzz_load.run_publisher(run.endpoint, FUZZ_S, FUZZ_RATE, 7, counts_file)
+        fuzzer = fuzz_load.run_publisher(run.endpoint, FUZZ_S, FUZZ_RATE, 7, counts_file, STALE_MIN_AGE_S)
         try:
             fuzzed = pace(observer, FUZZ_S - 1.0)
             assert fuzzer.wait(timeout=WAIT_S) == 0

@@ -330,9 +330,14 @@ class SetpointSelector:
         self.received = 0
         """Set-points offered."""
         self.out_of_order = 0
-        """Set-points refused for lying more than 16 samples behind the one served, or more than ``depth``
+        """Set-points refused for lying more than 16 samples behind the one served, or ``depth`` or more
         behind the newest (a replay)."""
+        self.repeated = 0
+        """Set-points refused as a second arrival of a sample already received (a replay)."""
         self._depth = depth
+        # The newest sample received per residue modulo ``depth``: every sample received within
+        # ``depth`` of the newest is found here, so a repeat is told from a late first arrival.
+        self._received_at = [-1] * depth
 
     def offer(self, setpoint: Setpoint) -> None:
         """Store a received set-point; one far behind the sample served or the newest is counted and
@@ -340,16 +345,23 @@ class SetpointSelector:
 
         One trajectory service publishes the set-points in order and ahead of their use, so such a
         set-point can only be a replay (or hopelessly late): keeping it would push live ones out of the
-        window, and taking it as a sign of life would hide a dead trajectory stream.
+        window, and taking it as a sign of life would hide a dead trajectory stream. So is a second one
+        for a sample already received (counted in ``repeated``; the first one stands): a replay that is
+        still ahead of the served sample, as set-points sent far ahead are for a while.
         """
         self.received += 1
         sample = setpoint.sample
         newest = self._newest
         if sample < self._served - _LATE_SETPOINT_SAMPLES or (
-            newest is not None and sample < newest.sample - self._depth
+            newest is not None and sample <= newest.sample - self._depth
         ):
             self.out_of_order += 1
             return
+        slot = sample % self._depth
+        if self._received_at[slot] == sample:
+            self.repeated += 1
+            return
+        self._received_at[slot] = sample
         self._samples_since_receive = 0
         if sample > self._served:
             held = self._by_sample
@@ -486,6 +498,7 @@ class PositionController:
             "setpoints_stale": self.selector.stale,
             "setpoints_missing": self.selector.missing,
             "setpoints_out_of_order": self.selector.out_of_order,
+            "setpoints_repeated": self.selector.repeated,
             "trajectory_lost": int(self._trajectory_lost),
             "saturated_samples": self.saturated_samples,
             "faults_seen": self.faults_seen,
