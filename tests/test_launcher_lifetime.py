@@ -16,7 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.launcher.processes import ProcessGroup
+from services.launcher.up import sigterm_interrupts
 from services.rc_trajectory.frequency_response import save_frequency_response
+from tests.helpers import free_port
 from tests.launcher_harness import (
     GONE_WITHIN_S,
     UP_SERVICES,
@@ -87,3 +90,31 @@ def test_sigkill_of_experiment_leaves_no_worker_behind(tmp_path: Path) -> None:
         assert not left, f"workers still running {GONE_WITHIN_S} s after SIGKILL: {sorted(left)}"
     finally:
         stop(launcher, pids)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_signal_while_a_child_starts_leaves_it_known_to_the_orderly_shutdown(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, signum: int
+) -> None:
+    # Popen waits for the child's exec after the fork; the signal lands there, with the child running.
+    real_popen = subprocess.Popen
+    handlers = {n: signal.getsignal(n) for n in (signal.SIGINT, signal.SIGTERM)}
+
+    def popen_then_signal(*args: object, **kwargs: object) -> subprocess.Popen[bytes]:
+        popen = real_popen(*args, **kwargs)  # type: ignore[call-overload]
+        signal.raise_signal(signum)
+        return popen
+
+    monkeypatch.setattr(subprocess, "Popen", popen_then_signal)
+    group = ProcessGroup(tmp_path / "logs")
+    with sigterm_interrupts(), pytest.raises(KeyboardInterrupt):
+        group.start("router", ["router", "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    monkeypatch.undo()
+    try:
+        assert "router" in group.processes  # so the shutdown below stops it
+        child = group.processes["router"]
+        assert child.returncode() is None
+    finally:
+        codes = group.stop(timeout_s=10.0)
+    assert not running(child.pid) and codes["router"] is not None
+    assert {n: signal.getsignal(n) for n in handlers} == handlers  # the handlers are back

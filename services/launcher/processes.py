@@ -9,12 +9,14 @@ sends each one SIGTERM.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -48,6 +50,37 @@ class ServiceProcess:
         except OSError:
             return ""
         return "\n".join(text.splitlines()[-lines:])
+
+
+_DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _interrupts_deferred() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM until the block ends, then deliver them to the handlers they had.
+
+    ``Popen`` forks, then waits for the child's exec: a KeyboardInterrupt raised in that wait left a
+    running child that the group did not know, so the orderly shutdown passed it by (the launcher exited
+    while the emulator still ran, once, under load). Handlers caught here are reset to the default by
+    the child's exec, as any caught signal is. Main thread only: elsewhere no signal handler runs.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {}
+    for signum in _DEFERRED_SIGNALS:
+        handler = signal.getsignal(signum)
+        # An ignored signal stays ignored, in the child too; one set outside Python cannot be restored.
+        if handler is not signal.SIG_IGN and handler is not None:
+            previous[signum] = signal.signal(signum, lambda signum, _frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for signum in dict.fromkeys(caught):
+            signal.raise_signal(signum)
 
 
 class ProcessGroup:
@@ -86,11 +119,12 @@ class ProcessGroup:
         env = {**self._env, **child_environment()}
         # A new session keeps Ctrl-C in the terminal from reaching children directly: the launcher
         # decides the shutdown order (producers last) and escalates only if a child ignores SIGTERM.
-        popen = subprocess.Popen(
-            argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
-        )
-        process = ServiceProcess(name=name, argv=argv, popen=popen, log_path=log_path, _log_file=log_file)
-        self._processes[name] = process
+        with _interrupts_deferred():
+            popen = subprocess.Popen(
+                argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            )
+            process = ServiceProcess(name=name, argv=argv, popen=popen, log_path=log_path, _log_file=log_file)
+            self._processes[name] = process
         return process
 
     def dead(self) -> dict[str, int]:
