@@ -5,6 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+
 from protocols.frames import I32_MAX, I32_MIN
 
 __all__ = ["EncoderScale"]
@@ -40,6 +43,11 @@ class EncoderScale:
     def to_metres(self, counts: int) -> float:
         """Position in metres of ``counts`` encoder counts."""
         return counts * self.metres_per_count
+
+    def to_metres_list(self, counts: npt.NDArray[np.integer]) -> list[float]:
+        """:meth:`to_metres` of each count of a column (a record batch's), as Python floats: the same
+        values, since an i32 converts to a float64 exactly before the one multiplication."""
+        return (counts * self.metres_per_count).tolist()  # type: ignore[no-any-return]
 
     def to_counts(self, position_m: float) -> int:
         """Nearest encoder count of ``position_m`` (round half to even).

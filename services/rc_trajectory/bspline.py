@@ -467,6 +467,40 @@ class BSplineFilter:
         self._last_tau = tau
         return y
 
+    @property
+    def block_remaining(self) -> int:
+        """Samples :meth:`step` gives before the next knot's control point is needed (0: push first)."""
+        return self._n - self._phase
+
+    def take(self, count: int) -> list[float]:
+        """The next ``count`` samples of the current knot block: :meth:`step` ``count`` times.
+
+        ``count`` may not exceed :attr:`block_remaining` (a take never starts a knot).
+        """
+        return self._take(count, with_slopes=False)[0]
+
+    def take_with_slopes(self, count: int) -> tuple[list[float], list[float]]:
+        """:meth:`take`, with :meth:`derivative_per_knot` after each of those samples."""
+        return self._take(count, with_slopes=True)
+
+    def _take(self, count: int, with_slopes: bool) -> tuple[list[float], list[float]]:
+        phase = self._phase
+        if not 0 <= count <= self._n - phase:
+            raise ValueError(f"count must be 0..{self._n - phase} (the rest of this knot block), got {count}")
+        block, block_slopes = self._block, self._block_slopes
+        if block is None or block_slopes is None or count == 0:  # Horner per sample: same values
+            values, slopes = [], []
+            for _ in range(count):
+                values.append(self.step())
+                if with_slopes:
+                    slopes.append(self.derivative_per_knot())
+            return values, slopes
+        end = phase + count
+        self._phase = end
+        self._k += count
+        self._last_tau = self._tau[end - 1]
+        return block[phase:end], block_slopes[phase:end] if with_slopes else []
+
     def knot(self, control_point: float) -> npt.NDArray[np.float64]:
         """Push the next knot's control point and return its ``N`` samples (``i*N + 1 .. i*N + N``).
 

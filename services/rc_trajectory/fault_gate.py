@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from enum import Enum
 
+import numpy as np
+import numpy.typing as npt
+
 from protocols.frames import DriveState
 from services.rc_trajectory.streamer import TrajectoryStreamer
 
@@ -51,6 +54,16 @@ class DriveFaultGate:
         self.operating = False
         self.faulted = False
         self.faults = 0
+
+    def steady_over(self, states: npt.NDArray[np.integer], error_codes: npt.NDArray[np.integer]) -> bool:
+        """Whether :meth:`observe` would take each row of these columns without a change (the drive
+        operating, no fault reported, every row OPERATION_ENABLED without an error code)."""
+        return (
+            self.operating
+            and not self.faulted
+            and bool((states == _OPERATION_ENABLED).all())
+            and not error_codes.any()
+        )
 
     def observe(self, state: int, error_code: int, seq: int) -> GateChange | None:
         """Take one feedback's drive state and error code (sample ``seq``); the change reported, if any."""

@@ -32,11 +32,13 @@ from protocols.bus import Bus, Publisher, StreamClass, record_batch_rows
 from protocols.frames import (
     CycleFrame,
     DriveFeedback,
+    Frame,
     HealthStatus,
     KnotFrame,
     ProtocolError,
     Setpoint,
     decode_record,
+    decode_record_table,
 )
 from protocols.keys import Axis, KeyKind, ServiceName
 from protocols.node import Counters, NodeContext, NodeOptions, TotalsMirror
@@ -243,7 +245,34 @@ class _Loop:
             self.node.counters.add("drive_faults")
         elif change is GateChange.RECOVERED:
             _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
-        frames = self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq)
+        return self.publish(self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq))
+
+    def answer_record(self, payload: bytes) -> tuple[int, list[Setpoint]]:
+        """Step the streamer on a record batch of feedback: (rows taken, their set-points).
+
+        The common batch (columns, the drive operating throughout) goes to the streamer at once
+        (:meth:`TrajectoryStreamer.step_many`); anything else row by row through :meth:`answer`.
+        """
+        try:
+            table = decode_record_table(payload)
+        except ProtocolError:
+            table = None  # a FrameBatch of feedback, or not a record: decode_record says which
+        if table is None or table.frame_type is not DriveFeedback:
+            feedbacks = decode_record(DriveFeedback, payload)
+        else:
+            columns = table.columns
+            if self.saved is None and self.fault_gate.steady_over(columns["state"], columns["error_code"]):
+                seqs = columns["seq"].tolist()
+                positions = self.scale.to_metres_list(columns["position_counts"])
+                return table.rows, self.publish(self.streamer.step_many(seqs, positions))
+            feedbacks = table.frames()  # type: ignore[assignment]
+        setpoints: list[Setpoint] = []
+        for feedback in feedbacks:
+            setpoints += self.answer(feedback)
+        return len(feedbacks), setpoints
+
+    def publish(self, frames: list[Frame]) -> list[Setpoint]:
+        """Publish the knot and cycle frames of a step; return its set-points (sent by the caller)."""
         self.frames_out += len(frames)
         if len(frames) == 1 and type(frames[0]) is Setpoint:  # all samples but the via-points'
             return frames  # type: ignore[return-value]
@@ -291,18 +320,17 @@ class _Loop:
             if message is None:
                 self.sync()
                 continue
+            rows = 0
+            setpoints: list[Setpoint] = []
             try:
                 if self.record_input:  # columns (or a FrameBatch), refused as a whole if one is bad
-                    feedbacks = decode_record(DriveFeedback, message.payload)
+                    rows, setpoints = self.answer_record(message.payload)
                 else:
-                    feedbacks = [DriveFeedback.decode(message.payload)]
+                    feedback = DriveFeedback.decode(message.payload)
+                    rows, setpoints = 1, self.answer(feedback)
             except ProtocolError:
                 self.node.counters.add("rejected_frames")
-                feedbacks = []
-            setpoints: list[Setpoint] = []
-            for feedback in feedbacks:
-                setpoints += self.answer(feedback)
-            counters.add("frames_in", len(feedbacks))  # once per message: the counter's lock is per call
+            counters.add("frames_in", rows)  # once per message: the counter's lock is per call
             counters.add("frames_out", self.frames_out)
             self.frames_out = 0
             setpoint_out.put_frames(setpoints)

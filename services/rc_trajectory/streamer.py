@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -481,6 +482,90 @@ class TrajectoryStreamer:
         self._sample(seq, measured, frames, seq)
         self._last_frames = frames  # filtered only on a repeat, which is rare
         return list(frames)
+
+    def step_many(self, seqs: Sequence[int], positions_m: Sequence[float]) -> list[Frame]:
+        """:meth:`step` on each feedback in turn (``seqs[i]`` measured at ``positions_m[i]``): their frames.
+
+        ``seqs`` and ``positions_m`` are lists of Python ints and floats (a numpy column's ``tolist()``).
+
+        The same frames and state as the single steps (tested). A run of consecutive samples that holds
+        no via-point, no period end and no knot start on either generator goes a piece of a knot at a
+        time: the samples are list slices of the knot's evaluated block (:meth:`BSplineFilter.take`).
+        """
+        count = len(seqs)
+        if len(positions_m) != count:
+            raise ValueError(f"seqs and positions_m differ in length: {count} and {len(positions_m)}")
+        frames: list[Frame] = []
+        i = 0
+        while i < count:
+            run = self._steady_run(seqs, positions_m, i)
+            if run:
+                self._steady(seqs[i], positions_m[i : i + run], frames)
+                i += run
+            else:
+                frames += self.step(positions_m[i], seqs[i])
+                i += 1
+        return frames
+
+    def _steady_run(self, seqs: Sequence[int], positions_m: Sequence[float], start: int) -> int:
+        """How many feedbacks from ``start`` on :meth:`_steady` may take (0: the next one goes alone)."""
+        seq = seqs[start]
+        origin = self._origin
+        if origin is None or self._next_seq != seq or type(seq) is not int:
+            return 0
+        j = seq - origin
+        n_per, period = self._n_per, self._n * self._n_per
+        offset = j - self._m * n_per
+        if offset < 0 or self._generator_step != j + self._lookahead:
+            return 0  # start-up, or the generator not one step per sample (caught up, resumed)
+        offset_in_knot = offset % n_per
+        if offset_in_knot == 0:
+            return 0  # a via-point
+        first_setpoint = j + 1 + self._lookahead
+        first_period = self._m * n_per  # the set-points' cycle_of() changes at first_period + c * period
+        next_cycle_change = first_period + (max(first_setpoint - first_period, 0) // period + 1) * period
+        run = min(
+            len(seqs) - start,
+            n_per - offset_in_knot,  # up to the next via-point
+            period - 1 - offset % period,  # up to the period's end
+            self._ideal.block_remaining,
+            self._filter.block_remaining,
+            next_cycle_change - first_setpoint,  # the set-points' cycle is one per run
+        )
+        if run <= 0:
+            return 0
+        if seqs[start : start + run] != list(range(seq, seq + run)):
+            return 0  # a gap or a repeat: the next feedback goes alone
+        try:
+            if not math.isfinite(sum(positions_m[start : start + run])):  # finite sum: all values finite
+                return 0
+        except TypeError:
+            return 0  # not numbers: step() names the bad one
+        return run
+
+    def _steady(self, seq: int, measured: Sequence[float], frames: list[Frame]) -> None:
+        """:meth:`_sample` for the feedbacks ``seq ..`` of a run :meth:`_steady_run` allowed."""
+        assert self._origin is not None
+        run = len(measured)
+        ideal = self._ideal.take(run)  # the ideal samples after each measured one
+        before = [self._ideal_sample, *ideal[:-1]]  # ... and the one each is compared with
+        self._intersample_max = max(self._intersample_max, *map(abs, map(operator.sub, before, measured)))
+        self._ideal_sample = ideal[-1]
+        values, slopes = self._filter.take_with_slopes(run)
+        self._filter_sample = values[-1]
+        first = self._generator_step + 1  # the trajectory sample of the run's first set-point
+        self._generator_step += run
+        self._next_seq = seq + run
+        cycle = self._cycle_of(first)
+        active = self._rc_active(cycle)
+        span = self._knot_span_s
+        sample = self._origin + first
+        setpoints = [
+            Setpoint(sample + t, value, slope / span, cycle, active)
+            for t, (value, slope) in enumerate(zip(values, slopes, strict=True))
+        ]
+        frames += setpoints
+        self._last_frames = setpoints[-1:]
 
     def _start(self, seq: int, measured: float) -> None:
         start = self._config.initial_position_m
