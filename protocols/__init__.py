@@ -59,6 +59,7 @@ from protocols.frames import decode_any as decode_any
 from protocols.frames import decode_frames as decode_frames
 from protocols.frames import decode_record as decode_record
 from protocols.frames import decode_record_table as decode_record_table
+from protocols.frames import encode_all as encode_all
 from protocols.keys import DEFAULT_RIG as DEFAULT_RIG
 from protocols.keys import Axis as Axis
 from protocols.keys import KeyKind as KeyKind

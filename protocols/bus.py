@@ -46,6 +46,7 @@ from protocols.frames import (
     RecordColumns,
     checked_record_payload,
     decode_any,
+    encode_all,
     record_payloads,
 )
 from protocols.keys import DEFAULT_RIG, Axis, KeyKind, RigKeys, parse_key
@@ -312,7 +313,7 @@ class RecordingPublisher:
         if len(frames) == 1:
             self.put_frame(frames[0])
             return
-        self._put_control_batches([frame.encode() for frame in frames])
+        self._put_control_batches(encode_all(frames))
         self._hold(frames, checked=True)
 
     def _put_control_batches(self, encoded: Sequence[bytes]) -> None:

@@ -88,6 +88,7 @@ __all__ = [
     "decode_frames",
     "decode_record",
     "decode_record_table",
+    "encode_all",
     "record_payloads",
 ]
 
@@ -500,6 +501,39 @@ def _wire(frame: Frame) -> bytes:
         _check_values(cls, astuple(frame))
         raise
     return cls._encode_head + body[1:]
+
+
+def encode_all(frames: Sequence[Frame]) -> list[bytes]:
+    """:meth:`Frame.encode` of each frame, the same bytes, with the rules of frames of one type checked
+    by one msgspec conversion of them all (a batch of set-points: one C call, not two Python calls a frame).
+
+    Raises
+    ------
+    ProtocolError
+        As :meth:`Frame.encode` of the first frame that breaks a rule (any refusal of the whole goes
+        through it frame by frame, which names the field).
+    """
+    if not frames:
+        return []
+    cls = type(frames[0])
+    if len(set(map(type, frames))) != 1:  # one conversion needs one type
+        return [frame.encode() for frame in frames]
+    target = _LIST_TYPES.get(cls)
+    if target is None:
+        target = _LIST_TYPES[cls] = list[cls]  # type: ignore[valid-type]
+    tag = cls._tag
+    try:
+        checked = msgspec.convert([(tag, *astuple(frame)) for frame in frames], target)
+    except _CONVERT_ERRORS:  # numpy scalars, or a broken rule: encode() normalises or names it
+        return [frame.encode() for frame in frames]
+    head = cls._encode_head
+    try:
+        return [head + _ENCODE(frame)[1:] for frame in checked]
+    except OverflowError:  # an integer above U64_MAX: encode() names the field
+        return [frame.encode() for frame in frames]
+
+
+_LIST_TYPES: dict[type[Frame], Any] = {}
 
 
 def _check_values(cls: type[Frame], values: Sequence[Any]) -> tuple[Any, ...]:

@@ -35,6 +35,7 @@ from protocols import (
     Setpoint,
     StatusWord,
     decode_any,
+    encode_all,
 )
 
 U16 = st.integers(0, 2**16 - 1)
@@ -376,3 +377,27 @@ def test_frames_are_frozen_hashable_and_compare_by_value() -> None:
         seq=1, control_word=2, demand_current_ma=3, demand_position_counts=None
     )
     assert type(DriveFeedback.decode(frame.encode()).state) is int  # an enum field decodes as a plain int
+
+
+@pytest.mark.parametrize("cls", list(FRAMES))
+@given(data=st.data())
+@settings(max_examples=40, deadline=None)
+def test_encode_all_is_encode_of_each(cls: type[Frame], data: st.DataObject) -> None:
+    frames = data.draw(st.lists(FRAMES[cls], min_size=1, max_size=8))
+    assert encode_all(frames) == [frame.encode() for frame in frames]
+
+
+def test_encode_all_of_mixed_or_numpy_frames_is_encode_of_each() -> None:
+    mixed = [Setpoint(1, 0.5, 0.0, 0, True), DriveTiming(1, 2, False, 3), Setpoint(2, 0.6, 0.1, 0, False)]
+    assert encode_all(mixed) == [frame.encode() for frame in mixed]
+    numpy_values = [Setpoint(np.uint32(4), np.float32(0.5), 1, 0, True), Setpoint(5, 0.5, 1.0, 0, True)]  # type: ignore[arg-type]
+    assert encode_all(numpy_values) == [frame.encode() for frame in numpy_values]
+    assert encode_all([]) == []
+
+
+def test_encode_all_names_the_frame_field_that_breaks_a_rule() -> None:
+    frames = [Setpoint(1, 0.5, 0.0, 0, True), Setpoint(2, math.inf, 0.0, 0, True)]
+    with pytest.raises(ProtocolError, match=r"Setpoint\.position_m: expected a finite float"):
+        encode_all(frames)
+    with pytest.raises(ProtocolError, match=r"DriveFeedback\.timestamp_ns: expected an integer in"):
+        encode_all([feedback(), feedback(timestamp_ns=2**64)])
