@@ -161,7 +161,11 @@ def test_split_rig_in_real_time_goes_safe_when_the_link_is_cut_and_recovers_afte
         noise = host_noise(taken)
         if noise is None:
             assert counters["missed_a"] + counters["missed_b"] <= 0.05 * slots, counters
-        assert counters["faults_a"] == 0 and counters["faults_b"] == 0, counters
+        # A fault here names its cause (drive, seq, state, error code) and the host's share of the CPUs.
+        early = [
+            (e["axis"], e["seq"], e["state"], e["error_code"]) for e in probe.poll() if e["type"] == "state"
+        ]
+        assert counters["faults_a"] == 0 and counters["faults_b"] == 0, (counters, early, noise)
         assert probe.poll()[-1]["type"] != "state" or probe.poll()[-1]["state"] != DriveState.ERROR
 
         # Pull the cable for 1 s: no command reaches the drives, whose watchdogs latch, current zero.
