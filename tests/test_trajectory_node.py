@@ -34,6 +34,7 @@ from protocols.frames import (
 from protocols.keys import Axis, KeyKind, RigKeys
 from protocols.node import NodeOptions, StopFlag
 from services.cli import build_app
+from services.rc_trajectory.fault_gate import DriveFaultGate
 from services.rc_trajectory.node import TrajectoryNodeConfig, run
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 from services.rc_trajectory.viapoints import load_via_points
@@ -270,6 +271,60 @@ def test_with_lookahead_the_node_reads_record_batches_and_answers_with_setpoint_
             got.update({f.sample: f for f in decode_frames(Setpoint, message.payload)})
         assert got == want and max(got) == 599 + 1 + 200
         assert batches <= 600 // 20 + 1  # a batch of set-points per record batch of feedback
+    finally:
+        stop.set("test")
+        thread.join(WAIT_S)
+    assert not thread.is_alive()
+
+
+def test_record_batches_with_a_fault_a_frame_batch_and_a_bad_payload_match_single_steps(
+    network: InprocNetwork,
+) -> None:
+    """The batch path and the row-by-row one give the set-points of one step per feedback: a fault and
+    its recovery inside a batch (row by row), a FrameBatch of feedback on the record key (row by row), a
+    payload that is neither (refused, counted, nothing lost)."""
+    streamer = dataclasses.replace(STREAMER, lookahead_samples=200)
+    config = TrajectoryNodeConfig(node=NodeOptions(), streamer=streamer)
+    thread, stop = start(config, network)
+    bus = InprocBus("bench", network)
+    source = publisher_for(bus, KEYS.feedback(Axis.A))
+    record_key = KEYS.record(KEYS.feedback(Axis.A))
+    raw = bus.publisher(record_key, StreamClass.RECORD)
+    setpoint_in = bus.inbox([KEYS.setpoint(Axis.A)])
+    reference = TrajectoryStreamer(streamer)
+    gate = DriveFaultGate(reference)
+    want: dict[int, Setpoint] = {}
+
+    def expect(frame: DriveFeedback) -> None:
+        gate.observe(frame.state, frame.error_code, frame.seq)
+        setpoints = reference.step(frame.position_counts * 1e-6, frame.seq)
+        want.update({f.sample: f for f in setpoints if isinstance(f, Setpoint)})
+
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while "trajectory" not in bus.alive_services():
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.05)
+        for k in range(400):
+            state = DriveState.ERROR if 130 <= k < 140 else DriveState.OPERATION_ENABLED
+            frame = feedback(k, 0.01 + 1e-5 * k, state)
+            source.put(frame.encode())
+            expect(frame)
+        source.flush()
+        raw.put(b"\x92\x01\x7f not a record")
+        batch = [feedback(k, 0.01) for k in range(400, 430)]
+        raw.put(FrameBatch(tuple(f.encode() for f in batch)).encode())
+        for frame in batch:
+            expect(frame)
+        got: dict[int, Setpoint] = {}
+        while len(got) < len(want):
+            message = setpoint_in.recv(WAIT_S)
+            assert message is not None, (len(got), len(want))
+            got.update({f.sample: f for f in decode_frames(Setpoint, message.payload)})
+        assert got == want
+        health = Peer(bus).wait_health(lambda h: h.counters["frames_in"] >= 430)
+        assert health.counters["drive_faults"] == 1 and health.counters["rejected_frames"] == 1
     finally:
         stop.set("test")
         thread.join(WAIT_S)
