@@ -222,7 +222,14 @@ def test_monitor_dies_its_recording_is_readable_and_a_restart_continues_the_same
         run.start_router()
         observer = run.observer((KeyKind.FEEDBACK, KeyKind.HEALTH))
         run.start_loop(observer, services=("monitor", *LOOP_SERVICES))
-        observer.wait_feedback(lambda r: r.seq > 2500, WAIT_S, "a running loop")
+        first = observer.wait_feedback(lambda r: True, WAIT_S, "a running loop")
+        # Seconds of feedback, not only samples: a fast box passes sample 2,500 within the first second,
+        # and the check below needs what the monitor took more than 1 s before the kill.
+        observer.wait_feedback(
+            lambda r: r.seq > 2500 and r.arrival_ns - first.arrival_ns > 2_500_000_000,
+            WAIT_S,
+            "2,500 samples over 2.5 s",
+        )
         run.kill("monitor")
         killed_ns = time.monotonic_ns()
         first = run.out_dir / "recording.rrd"

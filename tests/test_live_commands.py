@@ -287,7 +287,14 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     assert any(abs(k.control_point_before_m - ideal[k.updated_index]) > 1e-6 for k in before_reset)
     summary = json.loads((out / "summary.json").read_text())
     active = [c["rc_active"] for c in summary["cycles"]]
-    assert active[:2] == [False, False] and all(active[2:off_cycle]) and not any(active[off_cycle:])
+    shown = [(c["index"], c["rc_active"], c.get("reason", "")) for c in summary["cycles"]]
+    marks = {"reset": reset_cycle, "gain": gain_cycle, "via-points": moved_cycle, "rc off": off_cycle}
+    assert active[:2] == [False, False] and all(active[2:off_cycle]) and not any(active[off_cycle:]), (
+        marks,
+        shown,
+        summary["commands"],
+        summary["services"].get("trajectory"),
+    )
     error = {c["index"]: c["via_error_max_m"] for c in summary["cycles"]}
     assert error[off_cycle + 1] > 3 * error[off_cycle - 1], (off_cycle, error)  # the learned part is gone
     commands = [(c["service"], c["command"]) for c in summary["commands"]]
