@@ -31,6 +31,7 @@ from protocols.node import NodeOptions, StopFlag, run_node
 from services.controller.core import PositionController, SetpointSelector, SetpointStatus
 from services.controller.node import ControllerNodeConfig
 from services.controller.node import run as run_controller
+from services.rc_trajectory.fault_gate import DriveFaultGate, GateChange
 from services.rc_trajectory.repetitive import RepetitiveUpdater
 from services.rc_trajectory.streamer import StreamerConfig, TrajectoryStreamer, default_via_points
 
@@ -139,6 +140,97 @@ def test_a_pause_survives_save_and_restore() -> None:
 
 def setpoint(sample: int) -> Setpoint:
     return Setpoint(sample=sample, position_m=0.05, velocity_m_s=0.0, cycle=0, rc_active=False)
+
+
+def stand_still(
+    traj: TrajectoryStreamer, first: int, count: int, gate: DriveFaultGate | None = None
+) -> list[Frame]:
+    """A quick-stopped drive: it holds its position and reports QUICK_STOP; set-points are not followed."""
+    held_at = 0.05
+    frames: list[Frame] = []
+    for seq in range(first, first + count):
+        if gate is not None:
+            gate.observe(DriveState.QUICK_STOP, 0, seq)
+        frames += traj.step(held_at, seq)
+    return frames
+
+
+def operating(gate: DriveFaultGate, seq: int) -> GateChange | None:
+    return gate.observe(DriveState.OPERATION_ENABLED, 0, seq)
+
+
+def test_learning_through_a_quick_stop_winds_the_control_points_up() -> None:
+    """Why a quick stop holds the update: the errors of an axis that stands still do not shrink, so each
+    period adds them to the control points again, far outside the stroke (0..0.1 m) within a few."""
+    traj, plant = streamer(), LaggingPlant()
+    drive(traj, plant, 0, 3 * PERIOD)
+    learned = traj.control_points
+    stand_still(traj, 3 * PERIOD, 5 * PERIOD)
+    assert np.max(np.abs(traj.control_points - learned)) > 0.1
+
+
+def test_a_quick_stop_holds_the_update_and_the_run_stays_stable() -> None:
+    traj, plant = streamer(), LaggingPlant()
+    gate = DriveFaultGate(traj)
+    assert operating(gate, 0) is None  # the first operating sample: nothing to tell
+    drive(traj, plant, 0, 3 * PERIOD)
+    learned = traj.control_points
+    assert gate.observe(DriveState.QUICK_STOP, 0, 3 * PERIOD) is GateChange.HELD
+    assert traj.held_reason == f"drive QUICK_STOP at seq {3 * PERIOD}"
+    frames = stand_still(traj, 3 * PERIOD, 5 * PERIOD, gate)
+    assert not updates(frames) and np.array_equal(traj.control_points, learned)
+    cycles = [f for f in frames if isinstance(f, CycleFrame)]
+    assert len(cycles) == 5 and all(c.stable and not c.rc_active for c in cycles[1:])
+    assert traj.status is HealthStatus.RUNNING and (gate.faults, gate.holds) == (0, 1)
+
+    measured = traj._updater.measurements
+    assert operating(gate, 8 * PERIOD) is GateChange.RELEASED and traj.held_reason == ""
+    resumed = updates(drive(traj, plant, 8 * PERIOD, 3 * PERIOD))
+    # The first period whose FIR window (2r + 1 = 9 via-points before each update) follows the release.
+    assert resumed and resumed[0].cycle == measured // 20 + (1 if 20 - measured % 20 >= 9 else 2)
+    assert resumed[0].control_point_before_m == learned[resumed[0].updated_index]  # from the kept points
+
+
+def test_a_fault_during_a_hold_is_a_fault_and_its_recovery_resumes() -> None:
+    traj, plant = streamer(), LaggingPlant()
+    gate = DriveFaultGate(traj)
+    operating(gate, 0)
+    drive(traj, plant, 0, 3 * PERIOD)
+    assert gate.observe(DriveState.QUICK_STOP, 0, 3 * PERIOD) is GateChange.HELD
+    assert gate.observe(DriveState.ERROR, 0x0001, 3 * PERIOD + 5) is GateChange.FAULT
+    assert traj.status is HealthStatus.UNSTABLE and traj.held_reason == ""
+    assert gate.observe(DriveState.SWITCH_ON_DISABLED, 0, 3 * PERIOD + 9) is None  # acknowledging
+    assert operating(gate, 3 * PERIOD + 10) is GateChange.RECOVERED
+    assert traj.status is HealthStatus.RUNNING and (gate.faults, gate.holds) == (1, 1)
+    assert updates(drive(traj, plant, 3 * PERIOD, 3 * PERIOD))
+
+
+def test_rc_switched_on_during_a_hold_starts_after_the_release() -> None:
+    traj, plant = streamer(rc_start_cycle=None), LaggingPlant()
+    gate = DriveFaultGate(traj)
+    operating(gate, 0)
+    drive(traj, plant, 0, 2 * PERIOD)
+    gate.observe(DriveState.QUICK_STOP, 0, 2 * PERIOD)
+    on_at = traj.schedule("rc", True)
+    assert not updates(stand_still(traj, 2 * PERIOD, 3 * PERIOD, gate))  # its cycle came during the hold
+    assert on_at < 5
+    measured = traj._updater.measurements
+    operating(gate, 5 * PERIOD)
+    first = next(u.cycle for u in updates(drive(traj, plant, 5 * PERIOD, 2 * PERIOD)))
+    assert first == measured // 20 + (1 if 20 - measured % 20 >= 9 else 2)
+
+
+def test_a_hold_survives_save_and_restore() -> None:
+    traj, plant = streamer(), LaggingPlant()
+    drive(traj, plant, 0, 3 * PERIOD)
+    traj.report_hold("drive QUICK_STOP at seq 1200")
+    state = traj.state_dict()
+    restored = streamer()
+    restored.load_state_dict(state)
+    assert restored.held_reason == "drive QUICK_STOP at seq 1200" and restored.status is HealthStatus.RUNNING
+    assert not updates(stand_still(restored, 3 * PERIOD, 2 * PERIOD))
+    restored.report_released()
+    assert updates(drive(restored, LaggingPlant(), 5 * PERIOD, 3 * PERIOD))
 
 
 def test_a_replayed_set_point_is_counted_and_evicts_no_live_one() -> None:

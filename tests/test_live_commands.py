@@ -231,12 +231,17 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
             ideal, exact_control_points(np.asarray(default_via_points(20))), atol=1e-12
         )
 
-        # Quick stop and resume drive A (the drive reports QUICK_STOP, then operates again).
+        # Quick stop and resume drive A (the drive reports QUICK_STOP, then operates again). The stop lasts
+        # over three periods: RC holds its update meanwhile (the axis stands still, its errors would wind
+        # the control points up and trip the divergence stop), and resumes after it.
+        stopped_after = max(f.cycle for f in seen)
         stopped = send_command(bus, keys, "controller", "quick-stop")
         assert stopped.taken and "quick stop from sample" in stopped.message
         again = send_command(bus, keys, "controller", "quick-stop")
         assert not again.taken and "already quick-stopped" in again.message
         assert wait_state(bus, keys, "QUICK_STOP")
+        wait_cycle(cycles, stopped_after + 4, seen)
+        resumed_after = max(f.cycle for f in seen)
         resumed = send_command(bus, keys, "controller", "resume")
         assert resumed.taken and "operation enabled again" in resumed.message
         assert wait_state(bus, keys, "OPERATION_ENABLED")
@@ -286,15 +291,18 @@ def test_a_running_rig_takes_live_commands_at_their_boundaries(tmp_path: Path) -
     before_reset = [k for k in updates if k.cycle == reset_cycle - 1 and k.updated_index >= 0]
     assert any(abs(k.control_point_before_m - ideal[k.updated_index]) > 1e-6 for k in before_reset)
     summary = json.loads((out / "summary.json").read_text())
-    active = [c["rc_active"] for c in summary["cycles"]]
-    shown = [(c["index"], c["rc_active"], c.get("reason", "")) for c in summary["cycles"]]
-    marks = {"reset": reset_cycle, "gain": gain_cycle, "via-points": moved_cycle, "rc off": off_cycle}
-    assert active[:2] == [False, False] and all(active[2:off_cycle]) and not any(active[off_cycle:]), (
-        marks,
-        shown,
-        summary["commands"],
-        summary["services"].get("trajectory"),
-    )
+    active = {c["index"]: c["rc_active"] for c in summary["cycles"]}
+    held = [c for c in range(2, off_cycle) if not active[c]]
+    marks = {"reset": reset_cycle, "quick stop": stopped_after, "resume": resumed_after, "rc off": off_cycle}
+    why = (marks, [(c["index"], c["rc_active"], c["stable"]) for c in summary["cycles"]], summary["commands"])
+    assert sorted(active) == list(range(len(active))), why
+    assert not active[0] and not active[1] and not any(active[c] for c in active if c >= off_cycle), why
+    # Held: the periods of the quick stop, one run of them, from the stop's period to the first clean one.
+    assert held == list(range(held[0], held[-1] + 1)) and len(held) >= 3, why
+    assert stopped_after < held[0] <= stopped_after + 2 and held[-1] <= resumed_after + 3, why
+    assert summary["stable"], summary["stability_reason"]
+    trajectory = summary["services"]["trajectory"]
+    assert trajectory["drive_holds"] >= 1 and trajectory["drive_faults"] == 0, trajectory
     error = {c["index"]: c["via_error_max_m"] for c in summary["cycles"]}
     assert error[off_cycle + 1] > 3 * error[off_cycle - 1], (off_cycle, error)  # the learned part is gone
     commands = [(c["service"], c["command"]) for c in summary["commands"]]

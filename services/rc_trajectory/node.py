@@ -66,7 +66,15 @@ DEFAULT_LOOKAHEAD_S = 0.1
 RECORD_INPUT_MIN_LOOKAHEAD = 60
 #: ... and at least this many record batches of feedback (a batch waits for its last row, then travels).
 RECORD_INPUT_MIN_BATCHES = 3
-_COUNTERS = ("duplicate_feedback", "lost_feedback", "missed_via_points", "knots", "cycles", "drive_faults")
+_COUNTERS = (
+    "duplicate_feedback",
+    "lost_feedback",
+    "missed_via_points",
+    "knots",
+    "cycles",
+    "drive_faults",
+    "drive_holds",
+)
 
 
 @dataclass(frozen=True)
@@ -241,11 +249,18 @@ class _Loop:
         if self.saved is not None:
             self.resume(feedback.seq)
         change = self.fault_gate.observe(feedback.state, feedback.error_code, feedback.seq)
+        if change is not None:
+            self._note_gate_change(change, feedback.seq)
+        return self.publish(self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq))
+
+    def _note_gate_change(self, change: GateChange, seq: int) -> None:
         if change is GateChange.FAULT:
             self.node.counters.add("drive_faults")
-        elif change is GateChange.RECOVERED:
-            _log.info("drive operating again at seq %d: RC update resumes", feedback.seq)
-        return self.publish(self.streamer.step(self.scale.to_metres(feedback.position_counts), feedback.seq))
+        elif change is GateChange.HELD:
+            self.node.counters.add("drive_holds")
+            _log.info("%s: RC update held while the drive does not operate", self.streamer.held_reason)
+        else:
+            _log.info("drive operating again at seq %d: RC update resumes", seq)
 
     def answer_record(self, payload: bytes) -> tuple[int, list[Setpoint]]:
         """Step the streamer on a record batch of feedback: (rows taken, their set-points).

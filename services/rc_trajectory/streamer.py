@@ -26,6 +26,15 @@ Divergence: while RC is active, when the per-cycle max via-point error has grown
 control points (and by default reverts to :math:`p^*`, the trajectory known to be safe), and every later
 CycleFrame says ``stable=False`` with the reason.
 
+The drive (told by the node, :class:`~services.rc_trajectory.fault_gate.DriveFaultGate`): a fault
+pauses the update and marks the run unstable until the drive operates again
+(:meth:`TrajectoryStreamer.report_fault`); a drive that stops operating without a fault (a quick stop, a
+freeze, a disable) holds the update and the run stays stable (:meth:`TrajectoryStreamer.report_hold`).
+The axis then does not follow its set-points, so its via-point errors say nothing about the control
+points: learning from them would wind the correction up until the divergence check stops RC for good.
+Either way the learned control points are kept and the update resumes at the first period whose FIR
+window was measured after the drive operated again.
+
 Live changes (:meth:`TrajectoryStreamer.schedule`, the operator's commands): RC on / off (off also takes
 the learned correction away: the control points go back to :math:`p^*`, so the error returns to its
 no-RC level; on learns again from there), a new gain :math:`K_p`, a reset of the learned control points to
@@ -226,6 +235,7 @@ class TrajectoryStreamer:
         self._intersample_max = 0.0
         self._unstable_reason = ""
         self._paused_reason = ""
+        self._held_reason = ""
         self._growth = 0
         self._last_active_max: float | None = None
         self._last_stats: CycleStats | None = None
@@ -268,6 +278,11 @@ class TrajectoryStreamer:
     def unstable_reason(self) -> str:
         """Why the streamer stopped (divergence) or paused (drive fault) the RC update ("" while stable)."""
         return self._unstable_reason or self._paused_reason
+
+    @property
+    def held_reason(self) -> str:
+        """Why the update is held while the drive does not operate (a quick stop; "" otherwise)."""
+        return self._held_reason
 
     @property
     def status(self) -> HealthStatus:
@@ -415,8 +430,8 @@ class TrajectoryStreamer:
         self._forget_done()
 
     def _restore_schedule(self) -> None:
-        """Give the updater the operator's schedule, unless a fault pause or a divergence stop holds."""
-        if self.unstable_reason:
+        """Give the updater the operator's schedule, unless a fault pause, hold or divergence stop is on."""
+        if self.unstable_reason or self._held_reason:
             return
         start, stop = self._rc_start, self._rc_stop
         if start is not None and stop is not None and stop < start:
@@ -436,6 +451,7 @@ class TrajectoryStreamer:
         if self.unstable_reason:
             return
         self._paused_reason = f"drive fault: {reason}" if reason else "drive fault"
+        self._held_reason = ""  # the fault's pause holds from now on, and its recovery ends it
         self._updater.switch_off(self._updater.measurements // self._n)
 
     def report_recovered(self) -> None:
@@ -447,6 +463,27 @@ class TrajectoryStreamer:
         if not self._paused_reason:
             return
         self._paused_reason = ""
+        self._resume_schedule()
+
+    def report_hold(self, reason: str) -> None:
+        """The drive stopped operating without a fault (a quick stop): hold the update, keep the control
+        points; the run stays stable (see the module docstring). No-op while paused, stopped or held."""
+        if self.unstable_reason or self._held_reason:
+            return
+        self._held_reason = reason or "drive not operating"
+        self._updater.switch_off(self._updater.measurements // self._n)
+
+    def report_released(self) -> None:
+        """The drive operates again after a hold: resume the update as :meth:`report_recovered` does."""
+        if not self._held_reason:
+            return
+        self._held_reason = ""
+        if self._paused_reason:
+            return  # a fault came meanwhile: its recovery resumes
+        self._resume_schedule()
+
+    def _resume_schedule(self) -> None:
+        """The operator's schedule again, from the first period with a clean FIR window."""
         if self._unstable_reason:
             return  # diverged meanwhile: that stop is final
         start, stop = self._rc_start, self._rc_stop
@@ -713,6 +750,7 @@ class TrajectoryStreamer:
             "intersample_max_m": self._intersample_max,
             "unstable_reason": self._unstable_reason,
             "paused_reason": self._paused_reason,
+            "held_reason": self._held_reason,
             "growth": self._growth,
             "last_active_max_m": self._last_active_max,
             "last_stats": None if self._last_stats is None else dataclasses.asdict(self._last_stats),
@@ -761,13 +799,14 @@ class TrajectoryStreamer:
         self._intersample_max = float(state["intersample_max_m"])
         self._unstable_reason = str(state["unstable_reason"])
         self._paused_reason = str(state.get("paused_reason", ""))
+        self._held_reason = str(state.get("held_reason", ""))
         self._growth = int(state["growth"])
         last = state["last_active_max_m"]
         self._last_active_max = None if last is None else float(last)
         self._counters = {key: int(value) for key, value in state["counters"].items()}
         stats = state["last_stats"]
         self._last_stats = None if stats is None else CycleStats(**stats)
-        if self.unstable_reason:
+        if self.unstable_reason or self._held_reason:
             self._updater.switch_off(self._updater.measurements // self._n)
 
 

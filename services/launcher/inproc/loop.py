@@ -225,6 +225,7 @@ def simulate(
         "knots": len(knots),
         "cycles": len(cycles),
         "drive_faults": fault_gate.faults,
+        "drive_holds": fault_gate.holds,
     }
     return InprocResult(
         setup=setup,
