@@ -407,7 +407,7 @@ def markdown_table(report: dict[str, Any]) -> str:
     """The table as Markdown (for the README's performance section)."""
     lines = ["| figure | target | measured | pass | load avg |", "|---|---|---|---|---|"]
     for r in report["rows"]:
-        verdict = {True: "pass", False: "**FAIL**", None: "-", "noisy": "noisy (load)"}[r["pass"]]
+        verdict = {True: "pass", False: "**FAIL**", None: "-", "noisy": "noisy (load or steal)"}[r["pass"]]
         lines.append(
             f"| {r['figure']} | {r['target']} | {r['measured']} | {verdict} | {r['load_avg_1m']:.1f} |"
         )
