@@ -71,10 +71,12 @@ _DRAIN_S = 1.0
 # A quiet spell that ends the drain: longer than a publisher holds its last record batch (its node sends
 # batches older than 20 ms every 20 ms, protocols.node.RECORD_FLUSH_PERIOD_S).
 _QUIET_S = 0.1
-# Between two drains of the inbox. The monitor is not in the loop and cuts 0.75 s blocks: 10 ms of queueing
-# cost nothing, and 100 wakes a second instead of 500 took 13.3 -> 11.9 % of a core on the 2 kHz stream
-# (bench_monitor --only zenoh, five interleaved pairs).
-_NAP_S = 0.01
+# Between two drains of the inbox. The monitor is not in the loop and cuts 0.75 s blocks: 50 ms of queueing
+# cost nothing. Each wake finds its code and data evicted by the loop's processes, so fewer, larger drains
+# cost less: on the 2 kHz stream (bench_monitor --only zenoh, interleaved) 500 wakes a second took 13.3 %
+# of a core, 100 took 11.9 %; later, on a faster box, 100 took 8.3-9.6 % and 20 took 6.6-7.2 % (10 s
+# runs, load < 0.3); 10 wakes a second gained nothing more.
+_NAP_S = 0.05
 _COUNTER_UPDATE_NS = 250_000_000
 _SWITCH_INTERVAL_S = 0.0005
 
