@@ -861,6 +861,9 @@ def _layout(cls: type[Frame]) -> tuple[_Column, ...] | None:
     return tuple(columns)
 
 
+_isfinite, _min, _max, _all = np.isfinite, np.minimum.reduce, np.maximum.reduce, np.logical_and.reduce
+
+
 def _check_column(column: _Column, blob: object, rows: int) -> np.ndarray:
     """The column ``blob`` as a read-only array of ``rows`` values, checked against the field's rule."""
     where = f"RecordColumns.columns[{column.name}]"
@@ -873,24 +876,37 @@ def _check_column(column: _Column, blob: object, rows: int) -> np.ndarray:
         )
     values = np.frombuffer(blob, dtype=column.dtype)
     rule = column.rule
-    if rule.kind == _BOOL:
-        bad = values > 1
-        message = "expected 0 or 1"
-    elif rule.kind == _FLOAT:
-        bad = ~np.isfinite(values)
-        message = "expected a finite float"
-    elif rule.kind == _ENUM:
-        bad = ~column.members[values]  # type: ignore[index]
-        message = "not a known value"
+    # A good column passes with one or two reductions in C (a batch's columns are checked on every read
+    # of it); a bad one takes the element-wise check that names its row.
+    kind = rule.kind
+    if kind == _FLOAT:
+        if _all(_isfinite(values)):
+            return values
+    elif kind == _BOOL:
+        if _max(values) <= 1:
+            return values.view(np.bool_)
+    elif kind == _ENUM:
+        if _all(column.members[values]):  # type: ignore[index]
+            return values
     elif not column.in_range:
-        bad = (values < rule.lo) | (values > rule.hi)
-        message = f"expected an integer in [{rule.lo}, {rule.hi}]"
+        if rule.lo <= _min(values) and _max(values) <= rule.hi:
+            return values
     else:
         return values  # the dtype is the wire range exactly
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise ProtocolError(f"{where}: row {row}: {message}, got {values[row].item()!r}")
-    return values.view(np.bool_) if rule.kind == _BOOL else values
+    if kind == _BOOL:
+        bad = values > 1
+        message = "expected 0 or 1"
+    elif kind == _FLOAT:
+        bad = ~np.isfinite(values)
+        message = "expected a finite float"
+    elif kind == _ENUM:
+        bad = ~column.members[values]  # type: ignore[index]
+        message = "not a known value"
+    else:
+        bad = (values < rule.lo) | (values > rule.hi)
+        message = f"expected an integer in [{rule.lo}, {rule.hi}]"
+    row = int(np.flatnonzero(bad)[0])  # the quick check failed: a bad row exists
+    raise ProtocolError(f"{where}: row {row}: {message}, got {values[row].item()!r}")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -1021,10 +1037,10 @@ class RecordColumns(Frame, tag=int(FrameType.RECORD_COLUMNS)):
             raise ProtocolError(f"RecordColumns.columns: expected {len(layout)} ({names}), got {got!r}")
         columns = {c.name: _check_column(c, blob, rows) for c, blob in zip(layout, blobs, strict=True)}
         for column in layout:
-            if column.mask:
+            if column.mask and not _all(columns[column.name]):  # all present: nothing to check
                 name = column.name.removesuffix("_present")
                 values, absent = columns[name], ~columns[column.name]
-                if absent.any() and values[absent].any():
+                if values[absent].any():
                     row = int(np.flatnonzero(absent & (values != 0))[0])
                     raise ProtocolError(
                         f"RecordColumns.columns[{name}]: row {row}: expected 0 where {column.name} is 0, "
