@@ -233,6 +233,21 @@ def test_a_hold_survives_save_and_restore() -> None:
     assert updates(drive(restored, LaggingPlant(), 5 * PERIOD, 3 * PERIOD))
 
 
+def test_a_restarted_node_resumes_a_saved_pause_or_hold_once_the_drive_operates() -> None:
+    """The trajectory restarted from its state file: its new gate finds the streamer paused or held."""
+    for stop, change in (("report_fault", GateChange.RECOVERED), ("report_hold", GateChange.RELEASED)):
+        traj, plant = streamer(), LaggingPlant()
+        drive(traj, plant, 0, 3 * PERIOD)
+        getattr(traj, stop)("drive gone at seq 1200")
+        state = traj.state_dict()
+        restored = streamer()
+        restored.load_state_dict(state)
+        gate = DriveFaultGate(restored)
+        assert operating(gate, 3 * PERIOD) is change, stop
+        assert restored.status is HealthStatus.RUNNING and not restored.held_reason
+        assert updates(drive(restored, LaggingPlant(), 3 * PERIOD, 3 * PERIOD)), stop
+
+
 def test_a_replayed_set_point_is_counted_and_evicts_no_live_one() -> None:
     selector = SetpointSelector(timeout_samples=200, depth=16)
     selector.offer(setpoint(200))

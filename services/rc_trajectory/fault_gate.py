@@ -89,6 +89,10 @@ class DriveFaultGate:
         if state == _OPERATION_ENABLED and error_code == 0:
             if self.operating and not self.faulted and not self.held:
                 return None  # every sample of a run that goes well
+            if not self.operating:
+                # A streamer resumed from a saved state may be paused or held from before it was saved.
+                self.faulted = self.faulted or bool(self.streamer.paused_reason)
+                self.held = self.held or bool(self.streamer.held_reason)
             self.operating = True
             if self.faulted:
                 self.faulted = False

@@ -280,6 +280,11 @@ class TrajectoryStreamer:
         return self._unstable_reason or self._paused_reason
 
     @property
+    def paused_reason(self) -> str:
+        """Why a drive fault paused the update ("" otherwise)."""
+        return self._paused_reason
+
+    @property
     def held_reason(self) -> str:
         """Why the update is held while the drive does not operate (a quick stop; "" otherwise)."""
         return self._held_reason
