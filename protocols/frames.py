@@ -882,29 +882,25 @@ def _check_column(column: _Column, blob: object, rows: int) -> np.ndarray:
     if kind == _FLOAT:
         if _all(_isfinite(values)):
             return values
+        bad = ~np.isfinite(values)
+        message = "expected a finite float"
     elif kind == _BOOL:
         if _max(values) <= 1:
             return values.view(np.bool_)
+        bad = values > 1
+        message = "expected 0 or 1"
     elif kind == _ENUM:
         if _all(column.members[values]):  # type: ignore[index]
             return values
+        bad = ~column.members[values]  # type: ignore[index]
+        message = "not a known value"
     elif not column.in_range:
         if rule.lo <= _min(values) and _max(values) <= rule.hi:
             return values
-    else:
-        return values  # the dtype is the wire range exactly
-    if kind == _BOOL:
-        bad = values > 1
-        message = "expected 0 or 1"
-    elif kind == _FLOAT:
-        bad = ~np.isfinite(values)
-        message = "expected a finite float"
-    elif kind == _ENUM:
-        bad = ~column.members[values]  # type: ignore[index]
-        message = "not a known value"
-    else:
         bad = (values < rule.lo) | (values > rule.hi)
         message = f"expected an integer in [{rule.lo}, {rule.hi}]"
+    else:
+        return values  # the dtype is the wire range exactly
     row = int(np.flatnonzero(bad)[0])  # the quick check failed: a bad row exists
     raise ProtocolError(f"{where}: row {row}: {message}, got {values[row].item()!r}")
 
