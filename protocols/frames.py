@@ -88,6 +88,7 @@ __all__ = [
     "decode_frames",
     "decode_record",
     "decode_record_table",
+    "drive_state_name",
     "encode_all",
     "record_payloads",
 ]
@@ -221,6 +222,14 @@ class DriveState(IntEnum):
     PHASE_SEARCH = 19
     SPECIAL_MODE = 20
     BRAKE_DELAY = 21
+
+
+def drive_state_name(state: int) -> str:
+    """The :class:`DriveState` name of ``state``, or its number when it is none (for messages)."""
+    try:
+        return DriveState(state).name
+    except ValueError:
+        return str(state)
 
 
 class ErrorCode(IntEnum):

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from protocols.control import CommandRefusedError, CommandSpec, Outcome
-from protocols.frames import DriveState
+from protocols.frames import DriveState, drive_state_name
 from services.drive.sequencer import DriveSequencer
 
 __all__ = ["drive_commands"]
@@ -24,13 +24,6 @@ class OperatedCore(Protocol):
     last_state: int
 
     def acknowledge_fault(self) -> None: ...
-
-
-def _state_name(state: int) -> str:
-    try:
-        return DriveState(state).name
-    except ValueError:
-        return str(state)
 
 
 def drive_commands(
@@ -54,7 +47,7 @@ def drive_commands(
         refuse_when_stopping()
         if core.last_state != DriveState.ERROR and not lost_trajectory():
             raise CommandRefusedError(
-                f"drive {drive} has no fault to acknowledge (state {_state_name(core.last_state)})"
+                f"drive {drive} has no fault to acknowledge (state {drive_state_name(core.last_state)})"
             )
         core.acknowledge_fault()
         sample = next_sample()

@@ -7,7 +7,7 @@ Pure: names and strings only, no Rerun.
 
 from __future__ import annotations
 
-from protocols.frames import DriveState, ErrorCode
+from protocols.frames import ErrorCode, drive_state_name
 
 __all__ = [
     "CONTROL_POINTS",
@@ -68,11 +68,7 @@ def recording_name(rig: str, run_name: str) -> str:
 
 def drive_event(axis: str, state: int, error_code: int, sample: int) -> tuple[str, str]:
     """The event text and level (``"INFO"``, ``"WARN"`` with an error) of a drive state or error change."""
-    try:
-        name = DriveState(state).name
-    except ValueError:
-        name = str(state)
-    text = f"drive {axis}: {name} at sample {sample}"
+    text = f"drive {axis}: {drive_state_name(state)} at sample {sample}"
     if not error_code:
         return text, "INFO"
     try:

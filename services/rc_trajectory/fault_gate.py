@@ -16,20 +16,13 @@ from enum import Enum
 import numpy as np
 import numpy.typing as npt
 
-from protocols.frames import DriveState
+from protocols.frames import DriveState, drive_state_name
 from services.rc_trajectory.streamer import TrajectoryStreamer
 
 __all__ = ["DriveFaultGate", "GateChange"]
 
 _OPERATION_ENABLED = int(DriveState.OPERATION_ENABLED)  # a module int: an enum member read costs ~6x more
 _ERROR = int(DriveState.ERROR)
-
-
-def _state_name(state: int) -> str:
-    try:
-        return DriveState(state).name
-    except ValueError:
-        return f"state {state}"
 
 
 class GateChange(Enum):
@@ -115,5 +108,5 @@ class DriveFaultGate:
             return None
         self.held = True
         self.holds += 1
-        self.streamer.report_hold(f"drive {_state_name(state)} at seq {seq}")
+        self.streamer.report_hold(f"drive {drive_state_name(state)} at seq {seq}")
         return GateChange.HELD
