@@ -128,11 +128,13 @@ def publisher_for(bus: Bus, key: str) -> Publisher | RecordingPublisher:
 
 #: Rows and age of a record batch, per kind of the recorded stream. The feedback records also feed the
 #: trajectory service, whose set-points run ahead of the measurements by a look-ahead that must outlast
-#: a few batches (``services.rc_trajectory.node``): 25 ms of them at most. Every other record is read by
-#: the monitor only, where fewer, larger batches cost every process less (a put, a delivery and the
-#: columns' build and check are per batch) and give the recording larger chunks.
+#: three batches (``services.rc_trajectory.node``): 50 ms of them at most, so the trajectory wakes 20
+#: times a second at 2 kHz (25 ms batches cost it ~30 % more CPU in the loop: docs/performance.md,
+#: "Seventeenth session"). Every other record is read by the monitor only, where fewer, larger batches
+#: cost every process less (a put, a delivery and the columns' build and check are per batch) and give
+#: the recording larger chunks.
 RECORD_BATCHING: Mapping[KeyKind | None, tuple[int, float]] = {
-    KeyKind.FEEDBACK: (50, 0.025),
+    KeyKind.FEEDBACK: (100, 0.05),
     None: (100, 0.1),
 }
 

@@ -270,7 +270,7 @@ def test_a_replayed_set_point_is_no_sign_of_life_of_a_dead_trajectory() -> None:
 
 
 def test_a_replay_still_ahead_of_the_served_sample_is_counted_as_repeated_and_changes_nothing() -> None:
-    # Set-points go out ~200 samples ahead: a replay 0.5 s old can still lie ahead of the served sample,
+    # Set-points go out ~300 samples ahead: a replay 0.5 s old can still lie ahead of the served sample,
     # where the served-sample rule cannot see it. Issue 8: counted, not applied, no sign of life.
     selector = SetpointSelector(timeout_samples=3, depth=1024)
     live = Setpoint(sample=300, position_m=0.05, velocity_m_s=0.0, cycle=0, rc_active=False)

@@ -35,7 +35,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.multiprocess, pytest.mark.timeout(17
 
 FUZZ_S = 3.0
 FUZZ_RATE = 3000.0
-# Young replays too (0.5 s is the benchmark's): a set-point sent ~200 samples ahead and replayed 50 ms
+# Young replays too (0.5 s is the benchmark's): a set-point sent ~300 samples ahead and replayed 50 ms
 # later is still ahead of its use, where only the repeat check sees it (CI of stop 27 lost 204 of 468).
 STALE_MIN_AGE_S = 0.05
 WAIT_S = 30.0

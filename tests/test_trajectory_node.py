@@ -243,7 +243,8 @@ def test_a_fault_latched_before_the_drive_operated_is_not_divergence(network: In
 def test_with_lookahead_the_node_reads_record_batches_and_answers_with_setpoint_batches(
     network: InprocNetwork,
 ) -> None:
-    streamer = dataclasses.replace(STREAMER, lookahead_samples=200)
+    # 300 samples: three 100-row feedback batches (knots of 40 samples allow up to 560)
+    streamer = dataclasses.replace(STREAMER, knot_span_s=0.02, lookahead_samples=300)
     config = TrajectoryNodeConfig(node=NodeOptions(), streamer=streamer)
     assert config.uses_record_input and config.to_dict()["feedback_input"] == "record"
     thread, stop = start(config, network)
@@ -269,8 +270,9 @@ def test_with_lookahead_the_node_reads_record_batches_and_answers_with_setpoint_
             assert message is not None, (len(got), len(want))
             batches += 1
             got.update({f.sample: f for f in decode_frames(Setpoint, message.payload)})
-        assert got == want and max(got) == 599 + 1 + 200
-        assert batches <= 600 // 20 + 1  # a batch of set-points per record batch of feedback
+        assert got == want and max(got) == 599 + 1 + 300
+        # a batch of set-points per record batch of feedback (an age flush may split one)
+        assert batches <= 2 * (600 // record_batch_rows(KeyKind.FEEDBACK, streamer.ts_s)) + 1
     finally:
         stop.set("test")
         thread.join(WAIT_S)
@@ -283,7 +285,8 @@ def test_record_batches_with_a_fault_a_frame_batch_and_a_bad_payload_match_singl
     """The batch path and the row-by-row one give the set-points of one step per feedback: a fault and
     its recovery inside a batch (row by row), a FrameBatch of feedback on the record key (row by row), a
     payload that is neither (refused, counted, nothing lost)."""
-    streamer = dataclasses.replace(STREAMER, lookahead_samples=200)
+    # 300 samples: three 100-row feedback batches (knots of 40 samples allow up to 560)
+    streamer = dataclasses.replace(STREAMER, knot_span_s=0.02, lookahead_samples=300)
     config = TrajectoryNodeConfig(node=NodeOptions(), streamer=streamer)
     thread, stop = start(config, network)
     bus = InprocBus("bench", network)
@@ -334,11 +337,11 @@ def test_record_batches_with_a_fault_a_frame_batch_and_a_bad_payload_match_singl
 @pytest.mark.parametrize(
     ("ts_s", "lookahead_s", "record_input"),
     [
-        (0.0005, 0.1, True),  # 200 samples ahead of 50-row batches
-        (0.00025, 0.1, True),
-        (0.001, 0.1, True),  # 25-row batches (25 ms), 100 samples ahead
+        (0.0005, 0.15, True),  # 300 samples ahead of 100-row batches
+        (0.00025, 0.1, True),  # 400 samples ahead of 100-row batches (25 ms)
+        (0.001, 0.15, True),  # 50-row batches (50 ms), 150 samples ahead
         (0.002, 0.1, False),  # 50 samples: under RECORD_INPUT_MIN_LOOKAHEAD, answered per frame
-        (0.0005, 0.05, False),  # 100 samples: only two 50-row batches
+        (0.0005, 0.1, False),  # 200 samples: only two 100-row batches
     ],
 )
 def test_record_input_needs_a_lookahead_of_several_feedback_batches(
@@ -348,7 +351,7 @@ def test_record_input_needs_a_lookahead_of_several_feedback_batches(
     streamer = dataclasses.replace(streamer, lookahead_samples=round(lookahead_s / ts_s))
     config = TrajectoryNodeConfig(streamer=streamer)
     batch = record_batch_rows(KeyKind.FEEDBACK, ts_s)
-    assert batch == min(50, math.ceil(0.025 / ts_s))
+    assert batch == min(100, math.ceil(0.05 / ts_s))
     assert config.uses_record_input is record_input
     if record_input:
         assert streamer.lookahead_samples >= 3 * batch

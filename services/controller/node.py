@@ -49,7 +49,7 @@ SERVICE = ServiceName.CONTROLLER
 _CORE_COUNTERS = tuple(PositionController().counters())
 _OWN_COUNTERS = ("lockstep_timeouts", *FEEDBACK_COUNTERS)
 #: While set-points are held this many samples past the one answered, the set-point inbox is not polled
-#: after an answer (the trajectory's default lead is 0.1 s, 200 samples at 2 kHz; a shorter lead polls
+#: after an answer (the trajectory's default lead is 0.15 s, 300 samples at 2 kHz; a shorter lead polls
 #: after every answer, as before).
 SETPOINT_POLL_AHEAD_SAMPLES = 100
 

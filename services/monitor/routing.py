@@ -34,7 +34,7 @@ __all__ = [
 ]
 
 # Ring slots (samples) of the tracking-error join: a sample's set-point and feedback come in record batches
-# of different publishers, the set-point up to the trajectory's lookahead (0.1 s: 200 samples at 2 kHz)
+# of different publishers, the set-point up to the trajectory's lookahead (0.15 s: 300 samples at 2 kHz)
 # plus a batch age earlier; either half waits until the sample this many later takes its slot.
 JOIN_WINDOW = 1024
 # Accepted frames per key remembered for recognising retransmissions.

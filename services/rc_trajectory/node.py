@@ -59,9 +59,9 @@ __all__ = ["TrajectoryNodeConfig", "default_lookahead_samples", "main", "run"]
 _log = logging.getLogger("rc_hil.trajectory")
 
 SERVICE = ServiceName.TRAJECTORY
-#: Default lead of the set-points over the measurements (s): covers a record batch of feedback (at most
-#: 25 ms, ``protocols.bus.RECORD_BATCHING``) with room for a late delivery on a busy box.
-DEFAULT_LOOKAHEAD_S = 0.1
+#: Default lead of the set-points over the measurements (s): three record batches of feedback (at most
+#: 50 ms each, ``protocols.bus.RECORD_BATCHING``), so a late delivery on a busy box is still in time.
+DEFAULT_LOOKAHEAD_S = 0.15
 #: Smallest lookahead (samples) with which the node reads feedback from the record key ...
 RECORD_INPUT_MIN_LOOKAHEAD = 60
 #: ... and at least this many record batches of feedback (a batch waits for its last row, then travels).
@@ -323,7 +323,7 @@ class _Loop:
         """Answer drive A's feedback: frame by frame from its key, or a record batch at a time (L > 0).
 
         The set-points one message yields go out as one FrameBatch: with the record input that is one
-        put per record batch (up to 50 samples) instead of one per sample.
+        put per record batch (up to 100 samples) instead of one per sample.
         """
         setpoint_out = self.publishers[Setpoint]
         control = self.control
