@@ -1,7 +1,7 @@
 """The floor of the control path: rc-hil's real-time topology in bare zenoh-python, no rc-hil code.
 
 Run: ``.venv/bin/python -m benchmarks.bench_floor --ts 0.0005 --duration 60 --rt-priority 10`` (real time)
-or ``--mode lockstep --samples 20000``. Prints one JSON object.
+or ``--mode lockstep --samples 20000``, or ``--mode timer`` (a lone sleeper, below). Prints one JSON object.
 
 Processes (each its own Python interpreter, as in ``rc-hil up``):
 
@@ -25,6 +25,11 @@ waits (blocking) for both answers to sample k - depth before it publishes sample
 samples per second. ``--lockstep-depth 1`` (the default) is a strict round trip per sample; depth 2 is
 what rc-hil's emulator does, whose feedback k+1 does not depend on the answer to k (a latched command
 shows in the feedback after next), so two samples are in flight.
+
+``--mode timer`` runs the ticker's wait alone: one process at the ticker's priority sleeping to each
+deadline, no Zenoh and no peers. Its lateness is the stall the box adds to any loop (the longest, the
+count above 2 Ts), with the host's steal and the process's own run delay in the worst one's 50 ms window:
+steal says the virtual CPU itself was taken away, run delay that this kernel kept the process waiting.
 """
 
 from __future__ import annotations
@@ -219,6 +224,90 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
     return 0
 
 
+#: Samples per window of the lone sleeper's host-steal and run-delay readings (50 ms at 2 kHz).
+TIMER_WINDOW_SAMPLES = 100
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def _steal_ticks() -> int:
+    """The CPUs' steal time so far (``/proc/stat``, clock ticks): time the hypervisor ran something else."""
+    with open("/proc/stat", "rb") as stat:
+        fields = stat.readline().split()
+    return int(fields[8]) if len(fields) > 8 else 0
+
+
+def _run_delay_ns() -> int:
+    """How long this process has waited, runnable, for a CPU of this kernel (``schedstat``)."""
+    with open("/proc/self/schedstat", "rb") as schedstat:
+        return int(schedstat.read().split()[1])
+
+
+def role_timer(period_ns: int, samples: int, priority: int) -> int:
+    """A lone sleeper: the ticker's wait for each deadline with nothing else (no Zenoh, no peers).
+
+    Its lateness is what the box itself adds to any real-time loop. Per window of
+    ``TIMER_WINDOW_SAMPLES`` it reads the host's steal and its own run delay, so the report can say
+    whether the kernel kept the process from a CPU (run delay) or the CPU itself was gone (steal)."""
+    rt = _realtime(priority)
+    lateness: list[int] = []
+    marks: list[tuple[int, int]] = []
+    monotonic_ns = time.monotonic_ns
+    sleep = time.sleep
+    start_ns = monotonic_ns() + period_ns
+    for k in range(samples):
+        deadline_ns = start_ns + k * period_ns
+        now_ns = monotonic_ns()
+        if now_ns < deadline_ns:
+            sleep((deadline_ns - now_ns) / 1e9)
+        lateness.append(monotonic_ns() - deadline_ns)
+        if k % TIMER_WINDOW_SAMPLES == 0:
+            marks.append((_steal_ticks(), _run_delay_ns()))
+    marks.append((_steal_ticks(), _run_delay_ns()))
+    figures = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, _CLOCK_TICKS)
+    print(json.dumps({"realtime": rt, **figures}), flush=True)
+    return 0
+
+
+def timer_figures(
+    lateness_ns: list[int],
+    marks: list[tuple[int, int]],
+    period_ns: int,
+    window_samples: int,
+    clock_ticks: int,
+) -> dict[str, Any]:
+    """The lone sleeper's figures from its wake-up lateness per sample and its ``(steal ticks, run delay
+    ns)`` readings, taken after the wakes of samples 0, W, 2W, ... and once at the end."""
+    ordered = sorted(lateness_ns)
+    n = len(ordered)
+    worst = max(range(n), key=lateness_ns.__getitem__)
+    # The worst wake ends the wait that began at the wake before it: the window holding both.
+    window = max(worst - 1, 0) // window_samples
+    (steal0, delay0), (steal1, delay1) = marks[window], marks[window + 1]
+    return {
+        "samples": n,
+        "lateness_p50_us": ordered[n // 2] / 1e3,
+        "lateness_p99_us": ordered[min(n - 1, int(0.99 * n))] / 1e3,
+        "lateness_max_us": ordered[-1] / 1e3,
+        "lateness_max_sample": worst,
+        "stalls_over_2ts": sum(1 for late in lateness_ns if late > 2 * period_ns),
+        "worst_window_steal_ms": (steal1 - steal0) * 1e3 / clock_ticks,
+        "worst_window_run_delay_us": (delay1 - delay0) / 1e3,
+        "steal_ms": (marks[-1][0] - marks[0][0]) * 1e3 / clock_ticks,
+    }
+
+
+def run_timer(ts_s: float, samples: int, rt_priority: int = 0) -> dict[str, Any]:
+    """The lone sleeper at the ticker's priority (``rt_priority + 3``); its figures as one dict."""
+    proc = _spawn("timer", str(round(ts_s * 1e9)), str(samples), str(rt_priority + 3 if rt_priority else 0))
+    try:
+        out, _ = proc.communicate(timeout=samples * ts_s * 2 + 30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    figures = json.loads(out.strip().splitlines()[-1])
+    return {"mode": "timer", "ts_s": ts_s, "rt_priority": rt_priority, **figures}
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -315,7 +404,12 @@ def run_floor(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--role", nargs="+", help=argparse.SUPPRESS)
-    parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument(
+        "--mode",
+        choices=("realtime", "lockstep", "timer"),
+        default="realtime",
+        help="timer: a lone sleeper, no Zenoh (the box's own stalls)",
+    )
     parser.add_argument("--ts", type=float, default=0.0005, help="sample period, s (0.0005)")
     parser.add_argument("--duration", type=float, default=20.0, help="real time: seconds to run (20)")
     parser.add_argument("--samples", type=int, default=None, help="samples (overrides --duration)")
@@ -332,9 +426,15 @@ def main(argv: list[str] | None = None) -> int:
             return role_responder(int(rest[0]), rest[1], int(rest[2]))
         if role == "ticker":
             return role_ticker(int(rest[0]), int(rest[1]), int(rest[2]), int(rest[3]), int(rest[4]))
+        if role == "timer":
+            return role_timer(int(rest[0]), int(rest[1]), int(rest[2]))
         parser.error(f"unknown role {role!r}")
     samples = args.samples or round(args.duration / args.ts)
     load_before = os.getloadavg()[0]
+    if args.mode == "timer":
+        timer = run_timer(args.ts, samples, args.rt_priority)
+        print(json.dumps({**timer, "load_before": load_before, "load_after": os.getloadavg()[0]}, indent=2))
+        return 0
     result = run_floor(
         args.ts,
         samples,

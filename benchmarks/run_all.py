@@ -20,6 +20,8 @@ Rows (issue 17):
    floor's three processes, the monitor (<= 10 % of a core) and the trajectory (<= 5 %), the longest
    stall (largest wake-up lateness of the drive, <= 2 Ts) and its sample, the answer latency
    (feedback stamp -> command put) beside the floor's, and whether the kernel logged RT throttling;
+   before the floor, a lone sleeper (``bench_floor.py --mode timer``: the ticker's wait with no Zenoh)
+   gives the stalls the box itself adds, with the host's steal in the worst one's window;
 2. the same at Ts = 250 µs;
 3. lockstep over Zenoh (normal priority, as ``auto`` runs it) against the floor's lockstep rate (>= 0.8x,
    i.e. within 1.25x), and as a report against the floor with two samples in flight, as the emulator
@@ -145,6 +147,8 @@ def _verdict(passed: bool, quiet: bool) -> bool | str:
 def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[str, Any]]:
     """The floor and the loop at ``ts_s``, one after the other, and the rows comparing them."""
     label = f"{ts_s * 1e6:.0f} us"
+    load_timer = settle(settle_s)
+    timer = bench_floor.run_timer(ts_s, round(duration_s / ts_s), FLOOR_RT_PRIORITY)
     load_floor = settle(settle_s)
     steal = StealMeter()
     floor = bench_floor.run_floor(ts_s, round(duration_s / ts_s), FLOOR_RT_PRIORITY)
@@ -175,6 +179,19 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
     stability = "stable" if run["stable"] else f"UNSTABLE: {run['stability_reason']}"
     decided = throttling == "no" or throttling.startswith("yes")
     rows = [
+        _row(
+            f"lone sleeper {label}: the ticker's wait alone, no Zenoh, SCHED_FIFO {FLOOR_RT_PRIORITY + 3}",
+            "(the box)",
+            f"longest stall {_fmt(timer['lateness_max_us'])} us at sample {timer['lateness_max_sample']} "
+            f"(host steal {_fmt(timer['worst_window_steal_ms'])} ms and run delay "
+            f"{_fmt(timer['worst_window_run_delay_us'])} us in its 50 ms), {timer['stalls_over_2ts']} "
+            f"wakes later than 2 Ts, lateness p50/p99 {_fmt(timer['lateness_p50_us'])} / "
+            f"{_fmt(timer['lateness_p99_us'])} us; host steal {_fmt(timer['steal_ms'])} ms in "
+            f"{duration_s:.0f} s",
+            None,
+            load_avg_1m=load_timer,
+            timer=timer,
+        ),
         _row(
             f"floor {label}: bare zenoh-python, ticker + 2 responders, SCHED_FIFO {FLOOR_RT_PRIORITY}",
             "(floor)",
@@ -226,7 +243,8 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
             f"real time {label}: longest stall (largest wake-up lateness of the drive)",
             f"<= 2 Ts = {2 * ts_s * 1e6:.0f} us",
             f"{_fmt(stall)} us at sample {_fmt(run['longest_stall_sample'])} "
-            f"(floor {_fmt(floor['lateness_max_us'])} us; {_ratio(stall, floor['lateness_max_us'])})",
+            f"(floor {_fmt(floor['lateness_max_us'])} us, {_ratio(stall, floor['lateness_max_us'])}; "
+            f"lone sleeper {_fmt(timer['lateness_max_us'])} us)",
             _verdict(stall is not None and stall <= 2 * ts_s * 1e6, quiet),
             load_avg_1m=load,
         ),
