@@ -62,9 +62,9 @@ def trajectory(
         int | None,
         typer.Option(
             "--lookahead-samples",
-            help="Set-points run this many samples ahead of the measurements, sent in batches; at 60 or "
-            "more the feedback is read batched from its record key. Default: 0.1 s, capped at "
-            "(n - r - m) N. 0: one set-point per feedback.",
+            help="Set-points run this many samples ahead of the measurements, sent in batches; from 60 "
+            "samples and three feedback record batches (300 at 2 kHz) the feedback is read batched from "
+            "its record key. Default: 0.15 s, capped at (n - r - m) N. 0: one set-point per feedback.",
         ),
     ] = None,
 ) -> None:
