@@ -165,6 +165,7 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
     newest = {"A": -1, "B": -1}
     missed = 0
     lateness: list[int] = []
+    marks: list[tuple[int, int]] = []  # (host steal, own run delay) every TIMER_WINDOW_SAMPLES, as the timer
     cpu0 = time.process_time()
     t0 = time.monotonic_ns()
     start_ns = t0 + period_ns
@@ -184,6 +185,8 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
             if now_ns < deadline_ns:
                 time.sleep((deadline_ns - now_ns) / 1e9)
             lateness.append(monotonic_ns() - deadline_ns)
+            if k % TIMER_WINDOW_SAMPLES == 0:
+                marks.append((_steal_ticks(), _run_delay_ns()))
             for axis in "AB":
                 sub = subs[axis]
                 while (sample := sub.try_recv()) is not None:
@@ -201,22 +204,22 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
         pub.put(pack(0xFFFFFFFF, 0))
     time.sleep(0.1)
     session.close()
-    worst = max(range(len(lateness)), key=lateness.__getitem__) if lateness else None
-    ordered = sorted(lateness)
-    n = len(ordered)
+    if lateness:
+        marks.append((_steal_ticks(), _run_delay_ns()))
+        stalls = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, _CLOCK_TICKS)
+    else:  # lockstep: no deadlines
+        stalls = dict.fromkeys(("lateness_p50_us", "lateness_p99_us", "lateness_max_us"), None)
+        stalls["lateness_max_sample"] = None
     print(
         json.dumps(
             {
                 "realtime": rt,
-                "samples": samples,
                 "elapsed_s": elapsed_s,
                 "samples_per_s": samples / elapsed_s,
                 "cpu_s": cpu_s,
                 "missed_slots": missed,
-                "lateness_p50_us": ordered[n // 2] / 1e3 if n else None,
-                "lateness_p99_us": ordered[min(n - 1, int(0.99 * n))] / 1e3 if n else None,
-                "lateness_max_us": ordered[-1] / 1e3 if n else None,
-                "lateness_max_sample": worst,
+                **stalls,
+                "samples": samples,
             }
         ),
         flush=True,

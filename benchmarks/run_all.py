@@ -199,7 +199,9 @@ def realtime_rows(ts_s: float, duration_s: float, settle_s: float) -> list[dict[
             f"(ticker {floor['cpu_pct']['ticker']:.0f}, responders {floor['cpu_pct']['responder_a']:.0f} + "
             f"{floor['cpu_pct']['responder_b']:.0f}), answer latency p50/p99 "
             f"{_fmt(floor['latency_p50_us'])} / {_fmt(floor['latency_p99_us'])} us, longest stall "
-            f"{_fmt(floor['lateness_max_us'])} us; host steal over floor and loop "
+            f"{_fmt(floor['lateness_max_us'])} us (host steal {_fmt(floor.get('worst_window_steal_ms'))} ms "
+            f"and run delay {_fmt(floor.get('worst_window_run_delay_us'))} us in its 50 ms); host steal "
+            "over floor and loop "
             f"{_fmt(steal_pct, 2, ' %')} of the CPUs",
             None,
             load_avg_1m=load_floor,
