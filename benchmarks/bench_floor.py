@@ -165,7 +165,7 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
     newest = {"A": -1, "B": -1}
     missed = 0
     lateness: list[int] = []
-    marks: list[tuple[int, int]] = []  # (host steal, own run delay) every TIMER_WINDOW_SAMPLES, as the timer
+    marks: list[tuple[int, int]] = []  # window_mark() every TIMER_WINDOW_SAMPLES, as the lone sleeper
     cpu0 = time.process_time()
     t0 = time.monotonic_ns()
     start_ns = t0 + period_ns
@@ -186,7 +186,7 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
                 time.sleep((deadline_ns - now_ns) / 1e9)
             lateness.append(monotonic_ns() - deadline_ns)
             if k % TIMER_WINDOW_SAMPLES == 0:
-                marks.append((_steal_ticks(), _run_delay_ns()))
+                marks.append(window_mark())
             for axis in "AB":
                 sub = subs[axis]
                 while (sample := sub.try_recv()) is not None:
@@ -205,11 +205,10 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
     time.sleep(0.1)
     session.close()
     if lateness:
-        marks.append((_steal_ticks(), _run_delay_ns()))
-        stalls = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, _CLOCK_TICKS)
+        marks.append(window_mark())
+        stalls = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, CLOCK_TICKS)
     else:  # lockstep: no deadlines
-        stalls = dict.fromkeys(("lateness_p50_us", "lateness_p99_us", "lateness_max_us"), None)
-        stalls["lateness_max_sample"] = None
+        stalls = dict.fromkeys(_LATENESS_FIGURES)
     print(
         json.dumps(
             {
@@ -229,20 +228,22 @@ def role_ticker(port: int, period_ns: int, samples: int, priority: int, lockstep
 
 #: Samples per window of the lone sleeper's host-steal and run-delay readings (50 ms at 2 kHz).
 TIMER_WINDOW_SAMPLES = 100
-_CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+_LATENESS_FIGURES = ("lateness_p50_us", "lateness_p99_us", "lateness_max_us", "lateness_max_sample")
 
 
-def _steal_ticks() -> int:
-    """The CPUs' steal time so far (``/proc/stat``, clock ticks): time the hypervisor ran something else."""
+def steal_ticks() -> int:
+    """The CPUs' steal time since boot (``/proc/stat``, clock ticks): time the hypervisor ran something
+    else. OSError / IndexError / ValueError where the file or its field is missing."""
     with open("/proc/stat", "rb") as stat:
-        fields = stat.readline().split()
-    return int(fields[8]) if len(fields) > 8 else 0
+        return int(stat.readline().split()[8])
 
 
-def _run_delay_ns() -> int:
-    """How long this process has waited, runnable, for a CPU of this kernel (``schedstat``)."""
+def window_mark() -> tuple[int, int]:
+    """(host steal ticks, this process's run delay in ns): how long it waited, runnable, for a CPU of
+    this kernel (``/proc/self/schedstat``)."""
     with open("/proc/self/schedstat", "rb") as schedstat:
-        return int(schedstat.read().split()[1])
+        return steal_ticks(), int(schedstat.read().split()[1])
 
 
 def role_timer(period_ns: int, samples: int, priority: int) -> int:
@@ -264,9 +265,9 @@ def role_timer(period_ns: int, samples: int, priority: int) -> int:
             sleep((deadline_ns - now_ns) / 1e9)
         lateness.append(monotonic_ns() - deadline_ns)
         if k % TIMER_WINDOW_SAMPLES == 0:
-            marks.append((_steal_ticks(), _run_delay_ns()))
-    marks.append((_steal_ticks(), _run_delay_ns()))
-    figures = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, _CLOCK_TICKS)
+            marks.append(window_mark())
+    marks.append(window_mark())
+    figures = timer_figures(lateness, marks, period_ns, TIMER_WINDOW_SAMPLES, CLOCK_TICKS)
     print(json.dumps({"realtime": rt, **figures}), flush=True)
     return 0
 
@@ -313,7 +314,7 @@ def run_timer(ts_s: float, samples: int, rt_priority: int = 0) -> dict[str, Any]
 
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
 def _spawn(*args: str) -> subprocess.Popen[str]:

@@ -102,8 +102,7 @@ def steal_s() -> float | None:
     missed 16.8 % of its slots at load 0.5 while the host took ~48 s of CPU from it within the hour.
     """
     try:
-        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+        return bench_floor.steal_ticks() / bench_floor.CLOCK_TICKS
     except (OSError, IndexError, ValueError):
         return None
 
