@@ -159,6 +159,12 @@ def operating(gate: DriveFaultGate, seq: int) -> GateChange | None:
     return gate.observe(DriveState.OPERATION_ENABLED, 0, seq)
 
 
+def first_clean_cycle(measured: int) -> int:
+    """The period the update resumes in after a release ``measured`` via-points in: the next one if at
+    least 2r + 1 = 9 via-points of the current period remain for the FIR window, else the one after."""
+    return measured // 20 + (1 if 20 - measured % 20 >= 9 else 2)
+
+
 def test_learning_through_a_quick_stop_winds_the_control_points_up() -> None:
     """Why a quick stop holds the update: the errors of an axis that stands still do not shrink, so each
     period adds them to the control points again, far outside the stroke (0..0.1 m) within a few."""
@@ -186,8 +192,7 @@ def test_a_quick_stop_holds_the_update_and_the_run_stays_stable() -> None:
     measured = traj._updater.measurements
     assert operating(gate, 8 * PERIOD) is GateChange.RELEASED and traj.held_reason == ""
     resumed = updates(drive(traj, plant, 8 * PERIOD, 3 * PERIOD))
-    # The first period whose FIR window (2r + 1 = 9 via-points before each update) follows the release.
-    assert resumed and resumed[0].cycle == measured // 20 + (1 if 20 - measured % 20 >= 9 else 2)
+    assert resumed and resumed[0].cycle == first_clean_cycle(measured)
     assert resumed[0].control_point_before_m == learned[resumed[0].updated_index]  # from the kept points
 
 
@@ -217,7 +222,7 @@ def test_rc_switched_on_during_a_hold_starts_after_the_release() -> None:
     measured = traj._updater.measurements
     operating(gate, 5 * PERIOD)
     first = next(u.cycle for u in updates(drive(traj, plant, 5 * PERIOD, 2 * PERIOD)))
-    assert first == measured // 20 + (1 if 20 - measured % 20 >= 9 else 2)
+    assert first == first_clean_cycle(measured)
 
 
 def test_a_hold_survives_save_and_restore() -> None:
